@@ -294,3 +294,179 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
     axis = torch.arange(R, dtype=points.dtype, device=points.device) / max(R - 1, 1)
     index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"))  # [3,R,R,R]
     return torch.cat([grid[:6], index, grid[6:]], 0)  # [10,R,R,R]
+
+
+# ----------------------------------------------------------------------------------------------
+# Renderer: Eq. (2)-(3), alpha blending of projected 3D Gaussians with the rules of 3DGS
+# ----------------------------------------------------------------------------------------------
+#
+# Eq. (2) as printed multiplies (1 - w_j) over all N Gaussians; it must run over the Gaussians in
+# front of i, sorted by depth, as in 3DGS: C = sum_i c_i alpha_i prod_{j<i} (1 - alpha_j).
+#
+# Speed: a Gaussian can only reach pixels where its alpha is >= 1/255, i.e. where its Mahalanobis
+# distance is <= sqrt(2 ln(255 o)) <= 3.33. We enumerate exactly those (Gaussian, pixel) pairs
+# from each Gaussian's bounding box, sort them once by (pixel, depth) and blend each pixel's list
+# with segmented sums. Cost follows the number of overlaps, not N x pixels.
+
+def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """Sigma = R S S^T R^T (3DGS Eq. 6) from [N,4] quaternions and [N,3] standard deviations."""
+    RS = quat_to_matrix(quats) * scales[:, None, :]  # [N,3,3]: columns of R scaled by s
+    return RS @ RS.transpose(1, 2)
+
+
+def project_gaussians(means: torch.Tensor, Sigma: torch.Tensor, camera: Camera):
+    """World Gaussians -> camera z [N], pixel means [N,2] and 2D covariances [N,2,2] (EWA)."""
+    T = camera.world_to_camera.to(means)
+    K = camera.K.to(means)
+    W = T[:3, :3]
+    t = transform_points(T, means)  # [N,3] camera frame
+    x, y, z = t.unbind(-1)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    uv = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)  # the mean projects unclamped
+    lim_x = FRUSTUM_CLAMP * camera.width / (2 * fx)
+    lim_y = FRUSTUM_CLAMP * camera.height / (2 * fy)
+    tx = torch.clamp(x / z, -lim_x, lim_x) * z
+    ty = torch.clamp(y / z, -lim_y, lim_y) * z
+    zeros = torch.zeros_like(z)
+    J = torch.stack([fx / z, zeros, -fx * tx / (z * z),
+                     zeros, fy / z, -fy * ty / (z * z)], -1).reshape(-1, 2, 3)  # EWA Eq. 29
+    JW = J @ W  # [N,2,3]
+    Sigma2d = JW @ Sigma @ JW.transpose(1, 2)  # [N,2,2], EWA Eq. 31 / 3DGS Eq. 5
+    Sigma2d = Sigma2d + EWA_LOWPASS * torch.eye(2, dtype=means.dtype, device=means.device)
+    return z, uv, Sigma2d
+
+
+def _check_gaussians(means, quats, scales, opacities, colors, features):
+    _check("means", means, (None, 3))
+    N = means.shape[0]
+    _check("quats", quats, (N, 4))
+    _check("scales", scales, (N, 3))
+    _check("opacities", opacities, (N,))
+    _check("colors", colors, (N, None))
+    if features is not None:
+        _check("features", features, (N, None))
+    if N and not bool((scales > 0).all()):
+        raise ValueError("scales must be positive (they are standard deviations)")
+    if N and not bool(((opacities >= 0) & (opacities <= 1)).all()):
+        raise ValueError("opacities must lie in [0, 1]")
+    if N and not bool((quats.norm(dim=-1) > 0).all()):
+        raise ValueError("quats must be non-zero")
+
+
+def _overlaps(uv: torch.Tensor, Sigma2d: torch.Tensor, opacities: torch.Tensor, width: int, height: int):
+    """(gaussian, pixel) index pairs for every pixel centre inside each Gaussian's exact
+    alpha >= 1/255 bounding box. Integer work only: nothing here needs a gradient."""
+    with torch.no_grad():
+        r2 = 2 * torch.log((255.0 * opacities).clamp(min=1.0))  # squared Mahalanobis radius
+        ext = torch.sqrt(r2[:, None] * torch.diagonal(Sigma2d, dim1=1, dim2=2))  # [N,2] half box
+        lo = torch.ceil(uv - ext - 0.5).clamp(min=0)  # first pixel index whose centre is inside
+        hi = torch.floor(uv + ext - 0.5)
+        hi = torch.minimum(hi, torch.tensor([width - 1, height - 1], dtype=hi.dtype, device=hi.device))
+        size = (hi - lo + 1).clamp(min=0)
+        size = torch.where((r2 > 0)[:, None], size, torch.zeros_like(size)).long()  # [N,2] (w, h)
+        count = size[:, 0] * size[:, 1]  # [N]
+        gid = torch.repeat_interleave(torch.arange(uv.shape[0], device=uv.device), count)  # [P]
+        start = torch.cumsum(count, 0) - count
+        local = torch.arange(gid.shape[0], device=uv.device) - start[gid]
+        col = lo[gid, 0].long() + local % size[gid, 0]
+        row = lo[gid, 1].long() + local // size[gid, 0]
+        return gid, row * width + col
+
+
+def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
+                     opacities: torch.Tensor, colors: torch.Tensor, camera: Camera,
+                     features: torch.Tensor | None = None) -> dict:
+    """Render N Gaussians into `camera` on a black background.
+
+    means [N,3] world, quats [N,4] (w,x,y,z; normalised here), scales [N,3] standard deviations,
+    opacities [N] in [0,1], colors [N,C], features [N,F] or None.
+    Returns rgb [H,W,C], alpha [H,W] (sum of blend weights), depth [H,W] (sum of z_i w_i, not
+    divided by alpha) and, with features, features [H,W,F]. Differentiable in every tensor input.
+    """
+    _check_gaussians(means, quats, scales, opacities, colors, features)
+    H, W = camera.height, camera.width
+    C = colors.shape[1]
+    dtype, device = means.dtype, means.device
+
+    # Drop Gaussians at camera z <= 0.01 (3DGS in_frustum); sort the rest once, front to back.
+    z_all = transform_points(camera.world_to_camera.to(means), means.detach())[:, 2]
+    keep = torch.nonzero(z_all > NEAR_Z).squeeze(1)  # [N']
+    keep = keep[torch.argsort(z_all[keep], stable=True)]  # from here on, index = depth rank
+    z, uv, Sigma2d = project_gaussians(means[keep], covariance_3d(quats[keep], scales[keep]), camera)
+    o = opacities[keep].to(dtype)
+    values = [colors[keep].to(dtype), z[:, None]]  # everything is blended with the same weights
+    if features is not None:
+        values.append(features[keep].to(dtype))
+    values = torch.cat(values, 1)  # [N', C+1+F]
+
+    # Exact overlaps, then the alpha of each pair: Eq. (2)'s omega, with 3DGS's cap and skip.
+    gid, pix = _overlaps(uv.detach(), Sigma2d.detach(), o.detach(), W, H)  # [P], [P]
+    conic = torch.linalg.inv(Sigma2d)  # [N',2,2]
+    centre = torch.stack([(pix % W).to(dtype) + 0.5, (pix // W).to(dtype) + 0.5], -1)  # [P,2]
+    d = centre - uv[gid]  # [P,2]
+    cg = conic[gid]  # [P,2,2]
+    power = -0.5 * (cg[:, 0, 0] * d[:, 0] ** 2 + (cg[:, 0, 1] + cg[:, 1, 0]) * d[:, 0] * d[:, 1]
+                    + cg[:, 1, 1] * d[:, 1] ** 2)
+    alpha = torch.clamp(o[gid] * torch.exp(power), max=MAX_ALPHA)  # [P]
+    visible = alpha.detach() >= MIN_ALPHA  # a skipped pair changes nothing, so drop it here
+    gid, pix, alpha = gid[visible], pix[visible], alpha[visible]
+
+    # Group the pairs by pixel, each pixel's list in depth order (gid is the depth rank).
+    by_pixel = torch.argsort(pix * max(keep.shape[0], 1) + gid)
+    gid, pix, alpha = gid[by_pixel], pix[by_pixel], alpha[by_pixel]
+
+    # Transmittance in front of each pair, T_i = prod_{j<i} (1 - alpha_j) over the same pixel, as
+    # a segmented sum of logs (float64: the running sum spans all pixels).
+    log_keep = torch.log1p(-alpha.double())  # [P]
+    before = torch.cumsum(log_keep, 0) - log_keep  # exclusive running sum over all pairs
+    first = torch.ones_like(pix, dtype=torch.bool)
+    first[1:] = pix[1:] != pix[:-1]
+    seg_start = torch.cummax(torch.where(first, torch.arange(pix.shape[0], device=device), 0), 0).values
+    T_before = torch.exp(before - before[seg_start]).to(dtype)  # [P]
+    T_after = T_before * (1 - alpha)
+    # A pixel stops before the Gaussian that would bring T below 1e-4: T only falls along a
+    # pixel's list, so masking every pair past that point is the same as stopping.
+    weight = alpha * T_before * (T_after.detach() >= MIN_TRANSMITTANCE)  # Eq. (2): omega_i prod (1 - omega_j)
+
+    out = torch.zeros(H * W, values.shape[1], dtype=dtype, device=device)
+    out = out.index_add(0, pix, weight[:, None] * values[gid])  # [H*W, C+1+F], Eq. (2)-(3)
+    acc = torch.zeros(H * W, dtype=dtype, device=device).index_add(0, pix, weight)  # [H*W]
+    out = out.reshape(H, W, -1)  # [H*W,C+1+F] -> [H,W,C+1+F]
+    result = {"rgb": out[..., :C], "depth": out[..., C], "alpha": acc.reshape(H, W)}
+    if features is not None:
+        result["features"] = out[..., C + 1:]
+    return result
+
+
+# ----------------------------------------------------------------------------------------------
+# Chamfer distance: Eq. (8)
+# ----------------------------------------------------------------------------------------------
+
+CHAMFER_CHUNK_ELEMENTS = 2 ** 22  # ~16 MB of float32 distances per nearest-neighbour chunk
+
+
+def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """For each row of x [N,3] the index of its nearest row of y [M,3], in chunks of x."""
+    with torch.no_grad():
+        y2 = (y * y).sum(1)  # [M]
+        step = max(1, CHAMFER_CHUNK_ELEMENTS // max(y.shape[0], 1))
+        out = []
+        for chunk in x.split(step):
+            # |a-b|^2 = |a|^2 - 2 a.b + |b|^2; |a|^2 is constant per row, so it cannot move argmin
+            out.append((y2[None, :] - 2 * chunk @ y.T).argmin(1))  # [c,M] -> [c]
+        return torch.cat(out)
+
+
+def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
+
+    Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
+    O(chunk) rather than O(N M).
+    """
+    _check("x", x, (None, 3))
+    _check("y", y, (None, 3))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        raise ValueError(f"chamfer_distance needs non-empty clouds, got x {list(x.shape)} and y {list(y.shape)}")
+    x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
+    y_to_x = ((y - x[_nearest(y, x)]) ** 2).sum(1).mean()
+    return x_to_y + y_to_x
