@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------
@@ -470,3 +471,652 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
     y_to_x = ((y - x[_nearest(y, x)]) ** 2).sum(1).mean()
     return x_to_y + y_to_x
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration: CPU defaults, the paper's values beside them
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Config:
+    # observation and scene
+    image_size: int = 64  # paper: 128 (front RGB-D camera)
+    n_views: int = 4  # supervision views M; paper: 20
+    render_views: int = 1  # of the M views, how many are rendered per example and iteration
+    bounds: tuple = (0.15, -0.32, -0.01, 0.79, 0.32, 0.63)  # workspace (xyz min, xyz max), m
+    voxel_resolution: int = 32  # paper: 100
+    n_gaussians: int = 2048  # N, also the points of the cloud; paper: 16384
+    # f_sem, f_action
+    encoder_channels: int = 32
+    patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens
+    n_latents: int = 64  # paper (PerAct): 2048
+    latent_dim: int = 128  # paper (PerAct): 512
+    depth: int = 4  # self-attention layers; paper (PerAct): 6
+    n_heads: int = 4
+    max_tokens: int = 16  # instruction length; PerAct: 77 CLIP tokens
+    proprio_dim: int = 4  # gripper open, two finger positions, timestep
+    timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
+    rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
+    # f_reg, f_predict
+    feature_dim: int = 8  # semantic feature h per Gaussian
+    n_semantic_classes: int = 32  # labels the psi stand-in embeds
+    hidden_dim: int = 64
+    min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
+    max_scale: float = 0.03
+    # losses, Eq. (4), (7), (11)
+    lambda_cur: float = 1.0
+    lambda_pre: float = 1.0
+    lambda_sem: float = 0.1
+    lambda_p: float = 100.0  # Chamfer is in m^2: 1 cm^2 -> 0.01
+    # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
+    lr: float = 5e-4
+    weight_decay: float = 1e-6
+    batch_size: int = 2
+    iterations: int = 10000
+    phase1_fraction: float = 0.01  # paper: 3000 / 300000
+    # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
+    aug_translation: float = 0.08  # m, uniform in [-a, a] along x and y (z would lift the table out)
+    aug_yaw: float = 45.0  # degrees, uniform in [-a, a] about the workspace centre
+    # Algorithm 1
+    rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
+    tau: float = 0.0004  # Chamfer threshold in m^2; chosen by a sweep on validation episodes
+    max_rollbacks: int = 3  # per episode; Algorithm 1 itself rolls back at most once per step
+
+
+# ----------------------------------------------------------------------------------------------
+# Language: a word vocabulary from the task templates (stand-in for CLIP, see README)
+# ----------------------------------------------------------------------------------------------
+
+PAD, UNKNOWN = 0, 1
+
+
+def words_of(text: str) -> list[str]:
+    """Lower-case words with punctuation stripped."""
+    cleaned = "".join(ch if ch.isalnum() else " " for ch in text.lower())
+    return cleaned.split()
+
+
+class Vocabulary:
+    def __init__(self, words):
+        self.words = sorted(set(w for text in words for w in words_of(text)))
+        self.index = {w: i + 2 for i, w in enumerate(self.words)}  # 0 = padding, 1 = unknown
+
+    def __len__(self) -> int:
+        return len(self.words) + 2
+
+    def encode(self, text: str, max_tokens: int) -> torch.Tensor:
+        """Instruction -> [max_tokens] long ids, padded with 0, cut at max_tokens."""
+        ids = [self.index.get(w, UNKNOWN) for w in words_of(text)][:max_tokens]
+        return torch.tensor(ids + [PAD] * (max_tokens - len(ids)), dtype=torch.long)
+
+
+# ----------------------------------------------------------------------------------------------
+# f_sem, Eq. (9): a multi-scale voxel encoder (a shallow 3D U-Net)
+# ----------------------------------------------------------------------------------------------
+
+class VoxelEncoder(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        C = cfg.encoder_channels
+        self.stem = nn.Sequential(nn.Conv3d(VOXEL_CHANNELS, C, 3, padding=1), nn.GELU())
+        self.down = nn.Sequential(nn.Conv3d(C, 2 * C, 3, stride=2, padding=1), nn.GELU(),
+                                  nn.Conv3d(2 * C, 2 * C, 3, padding=1), nn.GELU())
+        self.fuse = nn.Sequential(nn.Conv3d(3 * C, C, 1), nn.GELU())
+
+    def forward(self, voxels: torch.Tensor) -> torch.Tensor:
+        fine = self.stem(voxels)  # [B,10,R,R,R] -> [B,C,R,R,R]
+        coarse = self.down(fine)  # -> [B,2C,R/2,R/2,R/2]
+        up = F.interpolate(coarse, size=fine.shape[2:], mode="trilinear", align_corners=False)
+        return self.fuse(torch.cat([fine, up], 1))  # [B,3C,R,R,R] -> [B,C,R,R,R]
+
+
+# ----------------------------------------------------------------------------------------------
+# f_action, Eq. (10): a PerceiverIO-like transformer with PerAct's heads
+# ----------------------------------------------------------------------------------------------
+
+class AttentionBlock(nn.Module):
+    """Pre-norm attention of queries over a context (self-attention when context is queries),
+    then an MLP; both residual."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.norm_q, self.norm_kv, self.norm_mlp = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, q: torch.Tensor, context: torch.Tensor | None = None,
+                padding_mask: torch.Tensor | None = None) -> torch.Tensor:
+        kv = self.norm_q(q) if context is None else self.norm_kv(context)
+        q = q + self.attn(self.norm_q(q), kv, kv, key_padding_mask=padding_mask, need_weights=False)[0]
+        return q + self.mlp(self.norm_mlp(q))
+
+
+class LanguageEncoder(nn.Module):
+    """Word embeddings + positions + one self-attention layer: the stand-in for CLIP's text tower."""
+
+    def __init__(self, vocab_size: int, cfg: Config):
+        super().__init__()
+        self.embed = nn.Embedding(vocab_size, cfg.latent_dim, padding_idx=PAD)
+        self.position = nn.Parameter(torch.randn(cfg.max_tokens, cfg.latent_dim) * 0.02)
+        self.block = AttentionBlock(cfg.latent_dim, cfg.n_heads)
+
+    def forward(self, tokens: torch.Tensor):
+        pad = tokens == PAD  # [B,L]
+        pad = pad & ~pad.all(1, keepdim=True)  # an empty instruction still attends to its pads
+        x = self.embed(tokens) + self.position[: tokens.shape[1]]  # [B,L] -> [B,L,D]
+        return self.block(x, padding_mask=pad), pad
+
+
+class ActionTransformer(nn.Module):
+    """PerceiverIO: voxel patches, words and proprioception are cross-attended into a small set of
+    latents, which self-attend and are decoded back onto the voxel patches; PerAct's heads read
+    the translation heatmap off the voxels and rotation / gripper / collision off the features
+    at the chosen voxel plus a global max-pool."""
+
+    def __init__(self, vocab_size: int, cfg: Config):
+        super().__init__()
+        C, D, R, p = cfg.encoder_channels, cfg.latent_dim, cfg.voxel_resolution, cfg.patch_size
+        if R % p:
+            raise ValueError(f"voxel_resolution {R} must be a multiple of patch_size {p}")
+        self.cfg = cfg
+        n_patches = (R // p) ** 3
+        self.patchify = nn.Conv3d(C, D, p, stride=p)
+        self.patch_position = nn.Parameter(torch.randn(n_patches, D) * 0.02)
+        self.language = LanguageEncoder(vocab_size, cfg)
+        self.proprio = nn.Linear(cfg.proprio_dim, D)
+        self.latents = nn.Parameter(torch.randn(cfg.n_latents, D) * 0.02)
+        self.encode = AttentionBlock(D, cfg.n_heads)
+        self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.depth))
+        self.decode = AttentionBlock(D, cfg.n_heads)
+        self.translation = nn.Conv3d(C + D, 1, 1)  # [B,C+D,R,R,R] -> [B,1,R,R,R] heatmap logits
+        self.heads = nn.Sequential(nn.Linear(2 * (C + D), 2 * D), nn.GELU(),
+                                   nn.Linear(2 * D, 3 * cfg.rotation_bins + 2 + 2))
+
+    def forward(self, z: torch.Tensor, tokens: torch.Tensor, proprio: torch.Tensor,
+                trans_index: torch.Tensor | None = None) -> dict:
+        """z [B,C,R,R,R], tokens [B,L], proprio [B,4]; trans_index [B,3] picks the voxel whose
+        features feed the rotation/gripper/collision heads (teacher forcing in training; the
+        heatmap's argmax when None)."""
+        B, C, R = z.shape[0], z.shape[1], z.shape[2]
+        g = R // self.cfg.patch_size
+        patches = self.patchify(z).flatten(2).transpose(1, 2) + self.patch_position  # [B,g^3,D]
+        words, pad = self.language(tokens)  # [B,L,D], [B,L]
+        prop = self.proprio(proprio)[:, None]  # [B,1,D]
+        inputs = torch.cat([patches, words, prop], 1)  # [B,g^3+L+1,D]
+        mask = torch.cat([torch.zeros(B, patches.shape[1], dtype=torch.bool, device=z.device), pad,
+                          torch.zeros(B, 1, dtype=torch.bool, device=z.device)], 1)
+        latents = self.encode(self.latents.expand(B, -1, -1), inputs, mask)  # [B,n_latents,D]
+        for block in self.process:
+            latents = block(latents)
+        decoded = self.decode(patches, latents)  # [B,g^3,D]
+        decoded = decoded.transpose(1, 2).reshape(B, -1, g, g, g)  # [B,D,g,g,g]
+        decoded = F.interpolate(decoded, size=(R, R, R), mode="trilinear", align_corners=False)
+        features = torch.cat([z, decoded], 1)  # [B,C+D,R,R,R]
+        heatmap = self.translation(features).flatten(1)  # [B,R^3]
+        if trans_index is None:
+            flat = heatmap.argmax(1)
+        else:
+            flat = (trans_index[:, 0] * R + trans_index[:, 1]) * R + trans_index[:, 2]
+        local = features.flatten(2)[torch.arange(B, device=z.device), :, flat]  # [B,C+D]
+        pooled = features.flatten(2).amax(2)  # [B,C+D]
+        out = self.heads(torch.cat([local, pooled], 1))  # [B,3*72+4]
+        nb = self.cfg.rotation_bins
+        return {"translation": heatmap, "rotation": out[:, : 3 * nb].reshape(B, 3, nb),
+                "gripper": out[:, 3 * nb: 3 * nb + 2], "collision": out[:, 3 * nb + 2:]}
+
+
+# ----------------------------------------------------------------------------------------------
+# f_reg, Eq. (1): one Gaussian per point of the front cloud, regressed from the voxel features
+# ----------------------------------------------------------------------------------------------
+
+def normalize_points(points: torch.Tensor, bounds) -> torch.Tensor:
+    """World points [...,3] -> [-1,1] over the workspace."""
+    b = _as_bounds(bounds, points)
+    return 2 * (points - b[0]) / (b[1] - b[0]) - 1
+
+
+def sample_voxel_features(z: torch.Tensor, points: torch.Tensor, bounds) -> torch.Tensor:
+    """Trilinear sample of z [B,C,R,R,R] (axes x, y, z) at world points [B,N,3] -> [B,N,C]."""
+    grid = normalize_points(points, bounds).flip(-1)  # grid_sample wants (W, H, D) = (z, y, x)
+    out = F.grid_sample(z, grid[:, :, None, None, :], align_corners=False)  # [B,C,N,1,1]
+    return out[:, :, :, 0, 0].transpose(1, 2)
+
+
+class GaussianRegressor(nn.Module):
+    """Omega = f_reg(z): offset, scale, rotation, colour, opacity and feature h per point."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        voxel = (cfg.bounds[3] - cfg.bounds[0]) / cfg.voxel_resolution
+        self.max_offset = voxel  # a Gaussian stays within a voxel of its point
+        self.mlp = nn.Sequential(nn.Linear(cfg.encoder_channels + 6, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, 3 + 3 + 4 + 3 + 1 + cfg.feature_dim))
+
+    def forward(self, z: torch.Tensor, points: torch.Tensor, colors: torch.Tensor) -> dict:
+        """z [B,C,R,R,R], points [B,N,3], colors [B,N,3] in [0,1] -> Gaussians, each [B,N,...]."""
+        cfg = self.cfg
+        x = torch.cat([sample_voxel_features(z, points, cfg.bounds),
+                       normalize_points(points, cfg.bounds), colors], -1)  # [B,N,C+6]
+        out = self.mlp(x)
+        offset, scale, rot, color, opacity, h = out.split([3, 3, 4, 3, 1, cfg.feature_dim], -1)
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=out.dtype, device=out.device)
+        c = colors.clamp(0.02, 0.98)
+        return {
+            "means": points + self.max_offset * torch.tanh(offset),  # mu_i
+            "scales": cfg.min_scale + (cfg.max_scale - cfg.min_scale) * torch.sigmoid(scale - 2.0),
+            "quats": quat_normalize(identity + rot),  # r_i
+            "colors": torch.sigmoid(torch.log(c / (1 - c)) + color),  # c_i, starts at the pixel's
+            "opacities": torch.sigmoid(opacity[..., 0] + 2.0),  # alpha_i
+            "features": h,  # h_i
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# psi for Eq. (4): the semantic target features (stand-in for Stable Diffusion, see README)
+# ----------------------------------------------------------------------------------------------
+
+class SegmentationFeatures(nn.Module):
+    """psi(I_m): a fixed random unit embedding of each pixel's semantic class label.
+
+    The paper uses Stable Diffusion features, which cannot be downloaded here. The simulator's
+    semantic segmentation is genuinely semantic, so a fixed embedding of it plays the same role
+    for the cosine term of Eq. (4). Any module mapping [H,W] labels (or an image) to [H,W,F]
+    features can be passed to ForesightPolicy instead.
+    """
+
+    def __init__(self, n_classes: int, dim: int, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.register_buffer("table", F.normalize(torch.randn(n_classes, dim, generator=g), dim=1))
+
+    def forward(self, seg: torch.Tensor) -> torch.Tensor:
+        return self.table[seg.long().clamp(0, self.table.shape[0] - 1)]  # [...] -> [...,F]
+
+
+# ----------------------------------------------------------------------------------------------
+# f_predict, Eq. (5)-(6): move each Gaussian as the planned action moves the scene
+# ----------------------------------------------------------------------------------------------
+
+def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
+    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+
+
+class ForesightPredictor(nn.Module):
+    """(Delta r_i, Delta mu_i) = f_predict(g_i, a), Eq. (5).
+
+    An MLP per Gaussian reads the Gaussian (position, colour, opacity, feature h), the gripper's
+    current pose and the action a, both as numbers and as the Gaussian's position relative to
+    them. Objects are rigid (the paper's premise), and what moves during a key-pose step moves
+    with the gripper, so the MLP outputs a gate m_i in [0,1] saying how much the Gaussian follows
+    the gripper's motion, plus a free residual offset and rotation:
+        Delta mu_i = m_i (R_a R_0^T (mu_i - p_0) + p_a - mu_i) + delta_i
+        Delta r_i  = nlerp(1, q_a q_0^-1; m_i) * (1 + rho_i)
+    With a zero MLP output the prediction is the current scene unchanged.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        n_in = 3 + 3 + 1 + cfg.feature_dim + 7 + 1 + 7 + 1 + 3 + 3
+        self.mlp = nn.Sequential(nn.Linear(n_in, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, 1 + 3 + 4))
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, gaussians: dict, gripper_pose: torch.Tensor, gripper_open: torch.Tensor,
+                action_position: torch.Tensor, action_quaternion: torch.Tensor,
+                action_gripper_open: torch.Tensor) -> dict:
+        """gaussians: dict of [B,N,...]; gripper_pose [B,7] (position, quaternion) before the
+        action; gripper_open [B]; action position [B,3], quaternion [B,4], gripper_open [B]."""
+        cfg = self.cfg
+        mu = gaussians["means"]  # [B,N,3]
+        B, N = mu.shape[:2]
+        p0, q0 = gripper_pose[:, :3], quat_normalize(gripper_pose[:, 3:])
+        pa, qa = action_position, quat_normalize(action_quaternion)
+        span = (cfg.bounds[3] - cfg.bounds[0]) / 2
+        per_scene = torch.cat([normalize_points(p0, cfg.bounds), q0, gripper_open[:, None].to(mu),
+                               normalize_points(pa, cfg.bounds), qa, action_gripper_open[:, None].to(mu)], 1)
+        x = torch.cat([normalize_points(mu, cfg.bounds), gaussians["colors"], gaussians["opacities"][..., None],
+                       gaussians["features"], per_scene[:, None].expand(B, N, -1),
+                       (mu - p0[:, None]) / span, (mu - pa[:, None]) / span], -1)  # [B,N,n_in]
+        m, delta, rho = self.mlp(x).split([1, 3, 4], -1)
+        m = m.clamp(0.0, 1.0)  # [B,N,1]
+        q_rel = quat_multiply(qa, quat_conjugate(q0))  # [B,4] the gripper's rotation
+        R_rel = quat_to_matrix(q_rel)  # [B,3,3]
+        follow = (mu - p0[:, None]) @ R_rel.transpose(1, 2) + pa[:, None]  # [B,N,3]
+        delta_mu = m * (follow - mu) + delta * span * 0.1
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device)
+        q_follow = torch.where((q_rel[:, :1] < 0), -q_rel, q_rel)[:, None]  # shortest arc, [B,1,4]
+        delta_r = quat_multiply(quat_normalize((1 - m) * identity + m * q_follow), quat_normalize(identity + rho))
+        moved = dict(gaussians)
+        moved["means"] = mu + delta_mu  # Eq. (6): mu+ = mu + Delta mu
+        # Eq. (6) writes r+ = r + Delta r; rotations compose by the quaternion product, so here
+        # r+ = Delta r * r, which rotates Sigma by Delta r (colour, opacity, h unchanged)
+        moved["quats"] = quat_multiply(delta_r, gaussians["quats"])
+        moved["gate"] = m[..., 0]
+        return moved
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses: l_action, Eq. (4) l_cur, Eq. (7) l_pre, Eq. (11) l_total
+# ----------------------------------------------------------------------------------------------
+
+def action_loss(logits: dict, batch: dict) -> dict:
+    """l_action: the four cross-entropies against PerAct's one-hot targets."""
+    R = round(logits["translation"].shape[1] ** (1 / 3))
+    t = batch["trans_index"]  # [B,3]
+    flat = (t[:, 0] * R + t[:, 1]) * R + t[:, 2]
+    terms = {
+        "trans": F.cross_entropy(logits["translation"], flat),
+        "rot": F.cross_entropy(logits["rotation"].flatten(0, 1), batch["rot_bins"].flatten()) * 3,
+        "grip": F.cross_entropy(logits["gripper"], batch["grip"]),
+        "coll": F.cross_entropy(logits["collision"], batch["coll"]),
+    }
+    terms["action"] = terms["trans"] + terms["rot"] + terms["grip"] + terms["coll"]
+    return terms
+
+
+def _gaussians_of(gaussians: dict, b: int) -> dict:
+    return {k: v[b] for k, v in gaussians.items()}
+
+
+def render_in_views(g: dict, Ks: torch.Tensor, Ts: torch.Tensor, size: int, features: bool) -> list:
+    """Render one scene's Gaussians (dict of [N,...]) into V cameras (Ks [V,3,3], Ts [V,4,4])."""
+    return [render_gaussians(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"],
+                             Camera(K=K, world_to_camera=T, width=size, height=size),
+                             features=g["features"] if features else None)
+            for K, T in zip(Ks, Ts)]
+
+
+def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config) -> dict:
+    """Eq. (4): colour loss + lambda_sem x semantic (1 - cos) loss over the supervision views.
+
+    The Frobenius norm is taken as a mean over pixels rather than a sum, so that the lambdas do
+    not depend on the image size; 1 - cos is averaged over the pixels that show an object
+    (segmentation label > 0)."""
+    color, sem = 0.0, 0.0
+    B = batch["sup_rgb"].shape[0]
+    for b in range(B):
+        views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
+                                cfg.image_size, features=True)
+        for v, out in enumerate(views):
+            color = color + ((out["rgb"] - batch["sup_rgb"][b, v]) ** 2).sum(-1).mean()
+            target = psi(batch["sup_seg"][b, v])  # [H,W,F]
+            fg = batch["sup_seg"][b, v] > 0
+            cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
+            sem = sem + (1 - cos).mean() if cos.numel() else sem
+    color, sem = color / B, sem / B
+    return {"cur": color + cfg.lambda_sem * sem, "cur_color": color, "cur_sem": sem}
+
+
+def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
+    """Eq. (7): colour loss of the foresight in the post-action views + lambda_p x Chamfer
+    between the predicted means and the ground-truth next cloud."""
+    color, chamfer = 0.0, 0.0
+    B = batch["next_sup_rgb"].shape[0]
+    for b in range(B):
+        views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
+                                cfg.image_size, features=False)
+        for v, out in enumerate(views):
+            color = color + ((out["rgb"] - batch["next_sup_rgb"][b, v]) ** 2).sum(-1).mean()
+        chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
+    color, chamfer = color / B, chamfer / B
+    return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
+
+
+def total_loss(l_action: torch.Tensor, l_cur: torch.Tensor, l_pre: torch.Tensor, cfg: Config) -> torch.Tensor:
+    return l_action + cfg.lambda_cur * l_cur + cfg.lambda_pre * l_pre  # Eq. (11)
+
+
+# ----------------------------------------------------------------------------------------------
+# The policy: f_sem -> f_action acts; f_reg -> f_predict foresees
+# ----------------------------------------------------------------------------------------------
+
+class ForesightPolicy(nn.Module):
+    def __init__(self, cfg: Config, vocab: Vocabulary, psi: nn.Module | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.vocab = vocab
+        self.f_sem = VoxelEncoder(cfg)
+        self.f_action = ActionTransformer(len(vocab), cfg)
+        self.f_reg = GaussianRegressor(cfg)
+        self.f_predict = ForesightPredictor(cfg)
+        self.psi = psi if psi is not None else SegmentationFeatures(cfg.n_semantic_classes, cfg.feature_dim)
+
+    def forward(self, batch: dict, teacher: bool = True):
+        """-> z [B,C,R,R,R] (Eq. 9) and the action logits (Eq. 10)."""
+        z = self.f_sem(batch["voxels"])
+        logits = self.f_action(z, batch["tokens"], batch["proprio"],
+                               batch["trans_index"] if teacher else None)
+        return z, logits
+
+    def foresee(self, z: torch.Tensor, batch: dict, action: dict) -> tuple[dict, dict]:
+        """Omega = f_reg(z) (Eq. 1) and Omega+ = f_predict(Omega, a) (Eq. 5-6)."""
+        current = self.f_reg(z, batch["points"], batch["point_colors"])
+        future = self.f_predict(current, batch["gripper_pose"], batch["proprio"][:, 0],
+                                action["position"], action["quaternion"], action["gripper_open"])
+        return current, future
+
+    def losses(self, batch: dict, phase: int) -> dict:
+        """Phase 1: l_action only. Phase 2: Eq. (11) with the expert's action driving f_predict."""
+        z, logits = self(batch)
+        terms = action_loss(logits, batch)
+        if phase == 1:
+            terms["total"] = terms["action"]
+            return terms
+        expert = {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
+                  "gripper_open": batch["grip"].to(z.dtype)}
+        current, future = self.foresee(z, batch, expert)
+        terms.update(current_scene_loss(current, batch, self.psi, self.cfg))
+        terms.update(foresight_loss(future, batch, self.cfg))
+        terms["total"] = total_loss(terms["action"], terms["cur"], terms["pre"], self.cfg)
+        return terms
+
+    def decode(self, logits: dict) -> dict:
+        """Logits -> a key pose: the heatmap's voxel centre, the rotation bins' centres, flags."""
+        R = self.cfg.voxel_resolution
+        flat = logits["translation"].argmax(1)
+        index = torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)  # [B,3]
+        bins = logits["rotation"].argmax(-1)  # [B,3]
+        return {"trans_index": index, "rot_bins": bins,
+                "position": voxel_to_point(index, self.cfg.bounds, R, dtype=logits["translation"].dtype),
+                "quaternion": undiscretize_rotation(bins, dtype=logits["translation"].dtype),
+                "gripper_open": logits["gripper"].argmax(1).to(logits["translation"].dtype),
+                "avoid_collisions": logits["collision"].argmax(1).bool()}
+
+    @torch.no_grad()
+    def act(self, batch: dict) -> tuple[dict, torch.Tensor]:
+        """Algorithm 1 lines 3-4: z = f_sem(o), a = f_action(z, q, p). Returns a and z."""
+        z, logits = self(batch, teacher=False)
+        return self.decode(logits), z
+
+    @torch.no_grad()
+    def action_accuracy(self, batch: dict) -> dict:
+        z, logits = self(batch, teacher=True)
+        a = self.decode(logits)
+        return {"trans": (a["trans_index"] == batch["trans_index"]).all(1).float().mean().item(),
+                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1).float().mean().item(),
+                "grip": (a["gripper_open"].long() == batch["grip"]).float().mean().item(),
+                "coll": (a["avoid_collisions"].long() == batch["coll"]).float().mean().item()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Data: a keyframe transition of a demo -> the tensors above (with PerAct's SE(3) augmentation)
+# ----------------------------------------------------------------------------------------------
+
+def yaw_transform(translation: torch.Tensor, yaw_deg: float, bounds) -> torch.Tensor:
+    """[4,4]: rotate by yaw about the workspace centre's vertical axis, then translate."""
+    b = _as_bounds(bounds, translation)
+    centre = (b[0] + b[1]) / 2
+    Rz = quat_to_matrix(euler_to_quat(torch.tensor([0.0, 0.0, yaw_deg], dtype=translation.dtype)))
+    T = torch.eye(4, dtype=translation.dtype)
+    T[:3, :3] = Rz
+    T[:3, 3] = centre + translation - Rz @ centre
+    return T
+
+
+def sample_augmentation(generator: torch.Generator, cfg: Config) -> dict:
+    """One SE(3) augmentation (translation, yaw) and a choice of supervision views."""
+    t = (torch.rand(3, generator=generator) * 2 - 1) * cfg.aug_translation
+    t[2] = 0.0  # the table sits at the bottom of the workspace; moving it up or down crops it
+    yaw = float((torch.rand(1, generator=generator) * 2 - 1) * cfg.aug_yaw)
+    views = torch.randperm(cfg.n_views, generator=generator)[: cfg.render_views]
+    return {"translation": t, "yaw": yaw, "views": views}
+
+
+def subsample(n: int, count: int) -> torch.Tensor:
+    """`count` indices spread evenly over range(n) (repeating when n < count)."""
+    if n == 0:
+        raise ValueError("the observation has no points inside the workspace bounds")
+    return torch.linspace(0, n - 1, count).round().long()
+
+
+def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
+    """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds."""
+    cam = Camera(K=torch.as_tensor(K, dtype=torch.float32), world_to_camera=torch.as_tensor(T, dtype=torch.float32),
+                 width=depth.shape[1], height=depth.shape[0])
+    points = transform_points(aug, depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
+    colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
+    keep = in_bounds(points, bounds)
+    return points[keep], colors[keep]
+
+
+def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: dict | None = None,
+                 timestep: int | None = None) -> dict:
+    """Transition k of a demo (observation k, action k, observation k+1) -> model tensors.
+
+    With `augment`, the clouds, supervision cameras, gripper pose and action are moved together
+    by one rigid transform (skipped when it would push the action out of the workspace).
+    """
+    bounds = cfg.bounds
+    aug = torch.eye(4)
+    q_aug = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    pos = torch.as_tensor(demo["action_position"][k], dtype=torch.float32)
+    grip_pos = torch.as_tensor(demo["gripper_pose"][k][:3], dtype=torch.float32)
+    if augment is not None:
+        T = yaw_transform(augment["translation"].float(), augment["yaw"], bounds)
+        moved = transform_points(T, torch.stack([pos, grip_pos]))
+        if bool(in_bounds(moved, bounds).all()):
+            aug = T
+            q_aug = euler_to_quat(torch.tensor([0.0, 0.0, augment["yaw"]]))
+    views = (augment or {}).get("views")
+    if views is None:
+        views = torch.arange(cfg.render_views)
+    sup = 1 + views  # supervision cameras follow the front camera
+
+    K, W2C = demo["intrinsics"], demo["world_to_camera"]
+    points, colors = front_cloud(demo["depth"][k, 0], demo["rgb"][k, 0], K[0], W2C[0], bounds, aug)
+    next_points, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
+    pick = subsample(points.shape[0], cfg.n_gaussians)
+    pick_next = subsample(next_points.shape[0], cfg.n_gaussians)
+
+    def rotate(q):
+        return quat_multiply(q_aug, torch.as_tensor(q, dtype=torch.float32))
+
+    t = int(demo["timestep"][k]) if timestep is None else timestep
+    proprio = torch.cat([torch.as_tensor(demo["proprio"][k], dtype=torch.float32),
+                         torch.tensor([t * cfg.timestep_scale])])
+    action_pos = transform_points(aug, pos[None])[0]
+    action_quat = rotate(demo["action_quaternion"][k])
+    gripper_pose = torch.cat([transform_points(aug, grip_pos[None])[0], rotate(demo["gripper_pose"][k][3:])])
+    instruction = demo["instruction"]
+    instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
+    return {
+        "voxels": voxelize(points, colors, bounds, cfg.voxel_resolution),  # [10,R,R,R]
+        "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
+        "next_points": next_points[pick_next],  # [N,3]
+        "tokens": vocab.encode(instruction, cfg.max_tokens),  # [L]
+        "proprio": proprio,  # [4]
+        "gripper_pose": gripper_pose,  # [7]
+        "trans_index": point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
+        "rot_bins": discretize_rotation(action_quat),  # [3]
+        "grip": torch.tensor(int(bool(demo["action_gripper_open"][k]))),
+        "coll": torch.tensor(int(bool(demo["action_avoid_collisions"][k]))),
+        "action_position": action_pos, "action_quaternion": action_quat,
+        "sup_K": torch.as_tensor(K[sup.numpy()], dtype=torch.float32),  # [r,3,3]
+        "sup_T": torch.as_tensor(W2C[sup.numpy()], dtype=torch.float32) @ torch.linalg.inv(aug),  # [r,4,4]
+        "sup_rgb": torch.as_tensor(demo["rgb"][k, sup.numpy()]).float() / 255.0,  # [r,H,W,3]
+        "sup_seg": torch.as_tensor(demo["seg"][k, sup.numpy()].astype("int64")),  # [r,H,W]
+        "next_sup_rgb": torch.as_tensor(demo["rgb"][k + 1, sup.numpy()]).float() / 255.0,
+        "next_sup_seg": torch.as_tensor(demo["seg"][k + 1, sup.numpy()].astype("int64")),
+    }
+
+
+def collate(examples: list) -> dict:
+    """Stack a list of make_example dicts along a new batch dimension."""
+    return {key: torch.stack([e[key] for e in examples]) for key in examples[0]}
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm 1: foresight-driven failure detection and self-correction
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class StepOutcome:
+    action: dict  # a, as executed (position [3], quaternion [4], gripper_open, avoid_collisions)
+    d: float  # Eq. (8): Chamfer distance between the foresight and the observation, m^2
+    rolled_back: bool  # d > tau
+    rollback_action: dict | None  # a^- + eps when rolled back
+    observation: object  # the last observation: after the rollback when there was one
+    predicted_points: torch.Tensor  # [N,3] means of Omega+
+    observed_points: torch.Tensor  # [P,3] the post-execution cloud P+
+
+
+def rollback_target(a_prev: dict, noise: float, bounds, generator: torch.Generator | None = None) -> dict:
+    """a^- + eps: eps ~ N(0, 1) x noise on the position, kept inside the workspace."""
+    position = torch.as_tensor(a_prev["position"], dtype=torch.float32)
+    eps = torch.randn(3, generator=generator) * noise
+    b = _as_bounds(bounds, position)
+    target = dict(a_prev)
+    target["position"] = torch.minimum(torch.maximum(position + eps, b[0]), b[1] - 1e-6)
+    return target
+
+
+@torch.no_grad()
+def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute, observe_cloud,
+                         tau: float, generator: torch.Generator | None = None) -> StepOutcome:
+    """One key-pose step of Algorithm 1.
+
+    policy: a ForesightPolicy; o: the pre-execution observation as a batch of one (collate of one
+    make_example-like dict: voxels, points, tokens q, proprio p, gripper pose); a_prev: the
+    previous action a^- (the pose the arm was at before this step) as a dict with position [3],
+    quaternion [4], gripper_open, avoid_collisions; execute(action dict) -> raw observation;
+    observe_cloud(raw observation) -> [P,3] world points; tau: the threshold on d.
+    """
+    # 1: Initialize previous action a^-  (the argument a_prev)
+    # 2: Pre-execution observation o, p, q  (the argument o)
+    # 3: Feature extraction z <- f_sem(o)
+    z = policy.f_sem(o["voxels"])
+    # 4: Action generation a <- f_action(z, q, p)
+    a = policy.decode(policy.f_action(z, o["tokens"], o["proprio"]))
+    # 5: Action execution and post-execution observation:
+    # 6: Execute a
+    action = {"position": a["position"][0], "quaternion": a["quaternion"][0],
+              "gripper_open": bool(a["gripper_open"][0] > 0.5), "avoid_collisions": bool(a["avoid_collisions"][0])}
+    o_plus = execute(action)
+    # 7: Observe o+  (returned by execute)
+    # 8: Estimate point cloud from observation: P+ <- o+
+    P_plus = observe_cloud(o_plus)
+    # 9: Foresight prediction
+    # 10: Estimate current Gaussians Omega <- f_cur(o, a)   (f_reg, Eq. 1)
+    Omega = policy.f_reg(z, o["points"], o["point_colors"])
+    # 11: Predict future Gaussians Omega+ <- f_pre(Omega, a)   (f_predict, Eq. 5-6)
+    Omega_plus = policy.f_predict(Omega, o["gripper_pose"], o["proprio"][:, 0],
+                                  a["position"], a["quaternion"], a["gripper_open"])
+    # 12: Predict point cloud from Gaussians: P~ <- Omega+
+    P_tilde = Omega_plus["means"][0]
+    # 13: Failure detection and self-correction
+    # 14: Estimate distance d <- D(P~, P+)   (Eq. 8)
+    d = float(chamfer_distance(P_tilde, P_plus.to(P_tilde)))
+    rollback, observation = None, o_plus
+    # 15: if d > tau then
+    if d > tau:
+        # 16: execute a^- + eps
+        rollback = rollback_target(a_prev, policy.cfg.rollback_noise, policy.cfg.bounds, generator)
+        observation = execute(rollback)
+    # 17: end if
+    return StepOutcome(action=action, d=d, rolled_back=rollback is not None, rollback_action=rollback,
+                       observation=observation, predicted_points=P_tilde, observed_points=P_plus)
