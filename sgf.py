@@ -984,65 +984,70 @@ def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
     return points[keep], colors[keep]
 
 
-def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: dict | None = None,
-                 timestep: int | None = None) -> dict:
+def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,
+                        instruction: str, cfg: Config, vocab: Vocabulary,
+                        aug: torch.Tensor | None = None) -> dict:
+    """One observation -> the policy's inputs: front rgb [H,W,3] uint8, depth [H,W], its camera
+    (K [3,3], world_to_camera [4,4]), proprio [3], gripper pose [7], the keyframe counter and the
+    instruction. `aug` [4,4] moves the whole scene rigidly (SE(3) augmentation)."""
+    aug = torch.eye(4) if aug is None else aug
+    points, colors = front_cloud(depth, rgb, K, world_to_camera, cfg.bounds, aug)
+    pick = subsample(points.shape[0], cfg.n_gaussians)
+    q_aug = matrix_to_quat(aug[:3, :3])
+    pose = torch.as_tensor(gripper_pose, dtype=torch.float32)
+    return {
+        "voxels": voxelize(points, colors, cfg.bounds, cfg.voxel_resolution),  # [10,R,R,R]
+        "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
+        "tokens": vocab.encode(instruction, cfg.max_tokens),  # [L]
+        "proprio": torch.cat([torch.as_tensor(proprio, dtype=torch.float32),
+                              torch.tensor([timestep * cfg.timestep_scale])]),  # [4]
+        "gripper_pose": torch.cat([transform_points(aug, pose[None, :3])[0],
+                                   quat_multiply(q_aug, pose[3:])]),  # [7]
+    }
+
+
+def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: dict | None = None) -> dict:
     """Transition k of a demo (observation k, action k, observation k+1) -> model tensors.
 
     With `augment`, the clouds, supervision cameras, gripper pose and action are moved together
-    by one rigid transform (skipped when it would push the action out of the workspace).
+    by one rigid transform (skipped when it would push the action or gripper out of bounds).
     """
     bounds = cfg.bounds
     aug = torch.eye(4)
-    q_aug = torch.tensor([1.0, 0.0, 0.0, 0.0])
     pos = torch.as_tensor(demo["action_position"][k], dtype=torch.float32)
     grip_pos = torch.as_tensor(demo["gripper_pose"][k][:3], dtype=torch.float32)
     if augment is not None:
         T = yaw_transform(augment["translation"].float(), augment["yaw"], bounds)
-        moved = transform_points(T, torch.stack([pos, grip_pos]))
-        if bool(in_bounds(moved, bounds).all()):
+        if bool(in_bounds(transform_points(T, torch.stack([pos, grip_pos])), bounds).all()):
             aug = T
-            q_aug = euler_to_quat(torch.tensor([0.0, 0.0, augment["yaw"]]))
     views = (augment or {}).get("views")
-    if views is None:
-        views = torch.arange(cfg.render_views)
-    sup = 1 + views  # supervision cameras follow the front camera
+    sup = 1 + (torch.arange(cfg.render_views) if views is None else views)  # front camera is 0
+    sup = sup.numpy()
 
     K, W2C = demo["intrinsics"], demo["world_to_camera"]
-    points, colors = front_cloud(demo["depth"][k, 0], demo["rgb"][k, 0], K[0], W2C[0], bounds, aug)
-    next_points, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
-    pick = subsample(points.shape[0], cfg.n_gaussians)
-    pick_next = subsample(next_points.shape[0], cfg.n_gaussians)
-
-    def rotate(q):
-        return quat_multiply(q_aug, torch.as_tensor(q, dtype=torch.float32))
-
-    t = int(demo["timestep"][k]) if timestep is None else timestep
-    proprio = torch.cat([torch.as_tensor(demo["proprio"][k], dtype=torch.float32),
-                         torch.tensor([t * cfg.timestep_scale])])
-    action_pos = transform_points(aug, pos[None])[0]
-    action_quat = rotate(demo["action_quaternion"][k])
-    gripper_pose = torch.cat([transform_points(aug, grip_pos[None])[0], rotate(demo["gripper_pose"][k][3:])])
     instruction = demo["instruction"]
     instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
-    return {
-        "voxels": voxelize(points, colors, bounds, cfg.voxel_resolution),  # [10,R,R,R]
-        "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
-        "next_points": next_points[pick_next],  # [N,3]
-        "tokens": vocab.encode(instruction, cfg.max_tokens),  # [L]
-        "proprio": proprio,  # [4]
-        "gripper_pose": gripper_pose,  # [7]
+    example = observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], K[0], W2C[0], demo["proprio"][k],
+                                  demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug)
+    next_points, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
+    action_pos = transform_points(aug, pos[None])[0]
+    action_quat = quat_multiply(matrix_to_quat(aug[:3, :3]),
+                                torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32))
+    example.update({
+        "next_points": next_points[subsample(next_points.shape[0], cfg.n_gaussians)],  # [N,3]
         "trans_index": point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
         "rot_bins": discretize_rotation(action_quat),  # [3]
         "grip": torch.tensor(int(bool(demo["action_gripper_open"][k]))),
         "coll": torch.tensor(int(bool(demo["action_avoid_collisions"][k]))),
-        "action_position": action_pos, "action_quaternion": action_quat,
-        "sup_K": torch.as_tensor(K[sup.numpy()], dtype=torch.float32),  # [r,3,3]
-        "sup_T": torch.as_tensor(W2C[sup.numpy()], dtype=torch.float32) @ torch.linalg.inv(aug),  # [r,4,4]
-        "sup_rgb": torch.as_tensor(demo["rgb"][k, sup.numpy()]).float() / 255.0,  # [r,H,W,3]
-        "sup_seg": torch.as_tensor(demo["seg"][k, sup.numpy()].astype("int64")),  # [r,H,W]
-        "next_sup_rgb": torch.as_tensor(demo["rgb"][k + 1, sup.numpy()]).float() / 255.0,
-        "next_sup_seg": torch.as_tensor(demo["seg"][k + 1, sup.numpy()].astype("int64")),
-    }
+        "action_position": action_pos, "action_quaternion": action_quat,  # [3], [4]
+        "sup_K": torch.as_tensor(K[sup], dtype=torch.float32),  # [r,3,3]
+        "sup_T": torch.as_tensor(W2C[sup], dtype=torch.float32) @ torch.linalg.inv(aug),  # [r,4,4]
+        "sup_rgb": torch.as_tensor(demo["rgb"][k, sup]).float() / 255.0,  # [r,H,W,3]
+        "sup_seg": torch.as_tensor(demo["seg"][k, sup].astype("int64")),  # [r,H,W]
+        "next_sup_rgb": torch.as_tensor(demo["rgb"][k + 1, sup]).float() / 255.0,
+        "next_sup_seg": torch.as_tensor(demo["seg"][k + 1, sup].astype("int64")),
+    })
+    return example
 
 
 def collate(examples: list) -> dict:
