@@ -483,7 +483,7 @@ class Config:
     image_size: int = 64  # paper: 128 (front RGB-D camera)
     n_views: int = 4  # supervision views M; paper: 20
     render_views: int = 1  # of the M views, how many are rendered per example and iteration
-    bounds: tuple = (0.15, -0.32, -0.01, 0.79, 0.32, 0.63)  # workspace (xyz min, xyz max), m
+    bounds: tuple = (0.10, -0.32, -0.01, 0.74, 0.32, 0.63)  # workspace (xyz min, xyz max), m = tasks.WORKSPACE_BOUNDS
     voxel_resolution: int = 32  # paper: 100
     n_gaussians: int = 2048  # N, also the points of the cloud; paper: 16384
     # f_sem, f_action
