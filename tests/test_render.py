@@ -97,6 +97,7 @@ scenes = dict(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 25), H=st.integ
 
 @settings(deadline=None)
 @given(**scenes)
+@example(seed=0, n=25, H=16, W=16, C=4, F=3)  # the largest scene
 def test_matches_loop_oracle(seed, n, H, W, C, F):
     scene = random_scene(seed, n, H, W, C, F)
     out = render(scene)
@@ -108,6 +109,7 @@ def test_matches_loop_oracle(seed, n, H, W, C, F):
 
 @settings(deadline=None)
 @given(**scenes)
+@example(seed=0, n=25, H=16, W=16, C=4, F=3)  # the largest scene
 def test_dense_matches_loop_oracle(seed, n, H, W, C, F):
     scene = random_scene(seed, n, H, W, C, F)
     assert_close(render(scene, oracles.render_dense), oracles.render_loop(**scene), 1e-9)
