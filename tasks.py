@@ -1,0 +1,1455 @@
+"""tasks: a PyBullet tabletop suite standing in for RLBench (the paper's ten tasks, Table 1).
+
+A Franka Panda (from `pybullet_data`, drawn with its collision meshes) in front of a table, a
+front RGB-D camera and M supervision cameras (each an `sgf.Camera`), ten tasks built from
+primitive shapes with language variations, scripted expert keyframe demos, success checks,
+failure injection (grasp slip, pose noise, disturbances) and Colosseum-style visual perturbations.
+
+Read it top to bottom: constants and the action, the URDF builder, the robot, the environment
+(reset, observation, step, failure injection), the ten tasks, then demo generation.
+
+    env = tasks.make("stack_blocks")
+    obs = env.reset(seed=0)
+    for action in env.expert():
+        obs, info = env.step(action)
+    env.success()  # True
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+import os
+import shutil
+import string
+import sys
+import tempfile
+import time
+from typing import Iterator, NamedTuple
+
+import numpy as np
+import torch
+
+import sgf
+
+# ----------------------------------------------------------------------------------------------
+# Constants: names, layout, control
+# ----------------------------------------------------------------------------------------------
+
+TASK_NAMES = ("close_jar", "open_drawer", "sweep_to_dustpan", "meat_off_grill", "turn_tap",
+              "slide_block_to_target", "put_item_in_drawer", "reach_and_drag", "push_buttons",
+              "stack_blocks")
+CATEGORIES = {  # the paper's Table 1 groups
+    "close_jar": "Screw", "open_drawer": "Occlusion", "sweep_to_dustpan": "Tools",
+    "meat_off_grill": "Planning", "turn_tap": "Motion", "slide_block_to_target": "Tools",
+    "put_item_in_drawer": "Long", "reach_and_drag": "Tools", "push_buttons": "Planning",
+    "stack_blocks": "Long",
+}
+PERTURBATIONS = ("light_color", "object_color", "object_texture", "table_color")  # Colosseum
+SPLIT_SEEDS = {"train": 0, "val": 100_000, "test": 200_000}  # episode i of split s: seed s + i
+SEMANTIC_CLASSES = ("background", "table", "robot", "block", "target", "drawer", "handle", "jar",
+                    "lid", "tap", "button", "broom", "dustpan", "dirt", "meat", "grill", "stick",
+                    "item", "cabinet")
+
+# The table top is the plane z = 0 and the robot's base stands on it at the origin. The workspace
+# is a 0.64 m cube (32^3 voxels of 2 cm) in front of the robot; zmin sits half a voxel below the
+# table so the table surface fills the bottom voxel layer.
+WORKSPACE_BOUNDS = ((0.10, -0.32, -0.01), (0.74, 0.32, 0.63))
+TABLE_SIZE = (1.4, 1.2, 0.05)  # m; x from -0.3 so the robot's base stands on it
+TABLE_COLOR = (0.62, 0.52, 0.42, 1.0)
+
+# RLBench's 20 colour names and values (rlbench/const.py)
+COLORS = {
+    "red": (1.0, 0.0, 0.0), "maroon": (0.5, 0.0, 0.0), "lime": (0.0, 1.0, 0.0),
+    "green": (0.0, 0.5, 0.0), "blue": (0.0, 0.0, 1.0), "navy": (0.0, 0.0, 0.5),
+    "yellow": (1.0, 1.0, 0.0), "cyan": (0.0, 1.0, 1.0), "magenta": (1.0, 0.0, 1.0),
+    "silver": (0.75, 0.75, 0.75), "gray": (0.5, 0.5, 0.5), "orange": (1.0, 0.5, 0.0),
+    "olive": (0.5, 0.5, 0.0), "purple": (0.5, 0.0, 0.5), "teal": (0.0, 0.5, 0.5),
+    "azure": (0.0, 0.5, 1.0), "violet": (0.5, 0.0, 1.0), "rose": (1.0, 0.0, 0.5),
+    "black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0),
+}
+COLOR_NAMES = tuple(COLORS)
+GREY = (0.55, 0.55, 0.58, 1.0)
+DARK = (0.2, 0.2, 0.22, 1.0)
+
+# Cameras. The front camera faces the robot across the table, as RLBench's front camera does.
+FRONT_EYE, FRONT_TARGET = (1.25, 0.0, 0.62), (0.42, 0.0, 0.08)
+FOV_DEG = 55.0
+NEAR, FAR = 0.05, 3.0  # m, the OpenGL clip planes
+SUPERVISION_RADIUS, SUPERVISION_HEIGHT = 0.85, 0.70  # m, a ring of cameras around the workspace
+WORKSPACE_CENTRE = (0.42, 0.0, 0.08)
+LIGHT_DIRECTION = (0.6, 0.3, 1.0)
+LIGHT_COLOR = (1.0, 1.0, 1.0)
+
+# Robot. The end-effector frame is the Panda's `panda_grasptarget`: between the fingertips, z
+# pointing out of the hand; the fingers open along its y axis.
+ARM_JOINTS = tuple(range(7))
+FINGER_JOINTS = (9, 10)
+EE_LINK = 11
+HOME_JOINTS = (0.0, -0.5, 0.0, -2.4, 0.0, 1.9, math.pi / 4)  # gripper down, ~0.4 m above the table
+ARM_FORCE = 240.0  # N m, stiffer than the real arm so carried tools do not sag
+FINGER_OPEN, FINGER_FORCE = 0.04, 40.0  # m per finger (the URDF limit), N
+FINGERTIP_BELOW_EE = 0.0126  # m: the fingertips reach this far below the end-effector frame (measured)
+SAFE_Z = 0.32  # m: avoid_collisions moves rise to this height (above every fixture) first
+WAYPOINT_STEP = 0.02  # m between IK waypoints on a straight line (DESIGN.md)
+IK_REFINEMENTS = 2  # IK calls per waypoint, each seeded with the last solution
+IK_ITERATIONS = 50  # per call (PyBullet stops early; two calls of 50 reach ~1 mm, measured)
+ARRIVED_ERROR, ARRIVED_SPEED = 0.01, 0.05  # rad, rad/s: the joint-space "arrived" test
+WAYPOINT_MAX_SUBSTEPS = 12  # 240 Hz steps allowed per intermediate waypoint
+FINAL_MAX_SUBSTEPS = 240  # 1 s to settle at the key pose
+REACH_TOLERANCE = 0.02  # m: a key pose further than this from the commanded one failed
+REACH_ANGLE_TOLERANCE = math.radians(10.0)
+SETTLE_MIN, SETTLE_MAX = 12, 120  # 240 Hz steps waited for the scene to come to rest
+SETTLE_SPEED = 0.01  # m/s
+ACTION_MARGIN = 0.1  # m: a commanded position this far outside WORKSPACE_BOUNDS is refused
+
+# Failure injection
+DISTURBANCE_RANGE = (0.02, 0.04)  # m: an object is nudged this far in a random direction
+
+
+class Action(NamedTuple):
+    """A PerAct next-best key pose: where the gripper goes, then whether it is open."""
+    position: tuple  # xyz in metres, world frame
+    quaternion: tuple  # (w, x, y, z) of the end-effector frame
+    gripper_open: bool
+    avoid_collisions: bool  # True: rise to SAFE_Z, cross over, descend; False: straight line
+
+
+def top_down(yaw: float) -> tuple:
+    """(w, x, y, z) of the gripper pointing straight down, turned by `yaw` radians about world z.
+
+    The gripper frame is Rz(yaw) Rx(pi): its closing axis is (sin yaw, -cos yaw, 0) in the world.
+    """
+    c, s = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (0.0, c, s, 0.0)  # Rz(yaw) * Rx(pi) = (c, 0, 0, s) * (0, 1, 0, 0)
+
+
+def _xyzw(q_wxyz) -> tuple:
+    w, x, y, z = q_wxyz
+    return (x, y, z, w)
+
+
+def _wxyz(q_xyzw) -> tuple:
+    x, y, z, w = q_xyzw
+    return (w, x, y, z)
+
+
+def _half_turn(yaw: float) -> float:
+    """The gripper is symmetric under a half turn: wrap a yaw into [-pi/2, pi/2)."""
+    return (yaw + math.pi / 2) % math.pi - math.pi / 2
+
+
+def _quarter_turn(yaw: float) -> float:
+    """Boxes are symmetric under quarter turns: wrap a yaw into [-pi/4, pi/4)."""
+    return (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+def _closing_yaw(direction_xy) -> float:
+    """The gripper yaw whose closing axis is parallel to `direction_xy` (wrapped to a half turn)."""
+    dx, dy = direction_xy
+    return _half_turn(math.atan2(dx, -dy))
+
+
+# ----------------------------------------------------------------------------------------------
+# URDF builder: every task object is a small URDF (joint limits must live in the joint itself)
+# ----------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Shape:
+    kind: str  # "box" (size = full extents xyz) or "cylinder" (size = (radius, length))
+    size: tuple
+    xyz: tuple = (0.0, 0.0, 0.0)
+    rgba: tuple = GREY
+    collide: bool = True  # False: drawn only (a dustpan's floor must not trip the dirt)
+
+
+@dataclasses.dataclass
+class Link:
+    name: str
+    shapes: list
+    mass: float  # kg; 0 on a base makes it static
+    semantic: str
+    joint: str = "fixed"  # joint to the parent: fixed / prismatic / revolute
+    parent: str = "base"
+    origin: tuple = (0.0, 0.0, 0.0)  # joint origin in the parent frame
+    axis: tuple = (0.0, 0.0, 1.0)
+    limits: tuple = (0.0, 0.0)
+
+
+def _geometry(shape: Shape) -> str:
+    if shape.kind == "box":
+        return '<box size="%.5f %.5f %.5f"/>' % tuple(shape.size)
+    return '<cylinder radius="%.5f" length="%.5f"/>' % tuple(shape.size)
+
+
+def _inertia(shapes, mass: float) -> str:
+    """Diagonal inertia of a solid box spanning the shapes' bounding box (good enough here)."""
+    lo = np.min([np.array(s.xyz) - _half_extents(s) for s in shapes], 0)
+    hi = np.max([np.array(s.xyz) + _half_extents(s) for s in shapes], 0)
+    a, b, c = np.maximum(hi - lo, 1e-3)
+    m = max(mass, 1e-3)
+    return ('<inertia ixx="%.3g" iyy="%.3g" izz="%.3g" ixy="0" ixz="0" iyz="0"/>'
+            % (m / 12 * (b * b + c * c), m / 12 * (a * a + c * c), m / 12 * (a * a + b * b)))
+
+
+def _half_extents(shape: Shape) -> np.ndarray:
+    if shape.kind == "box":
+        return np.array(shape.size) / 2
+    r, h = shape.size
+    return np.array([r, r, h / 2])
+
+
+def build_urdf(name: str, links: list) -> str:
+    """URDF text for a tree of links; the first link is the base. Each link's inertial frame is
+    its link frame, so PyBullet's base position is the URDF origin."""
+    out = ['<robot name="%s">' % name]
+    for li, link in enumerate(links):
+        out.append('<link name="%s"><inertial><origin xyz="0 0 0"/><mass value="%g"/>%s</inertial>'
+                   % (link.name, link.mass, _inertia(link.shapes, link.mass)))
+        for si, s in enumerate(link.shapes):
+            origin = '<origin xyz="%.5f %.5f %.5f"/>' % tuple(s.xyz)
+            out.append('<visual>%s<geometry>%s</geometry><material name="m%d_%d"><color rgba="%.4f %.4f %.4f %.4f"/>'
+                       '</material></visual>' % (origin, _geometry(s), li, si, *s.rgba))
+            if s.collide:
+                out.append('<collision>%s<geometry>%s</geometry></collision>' % (origin, _geometry(s)))
+        out.append("</link>")
+        if li > 0:
+            out.append('<joint name="%s_joint" type="%s"><parent link="%s"/><child link="%s"/>'
+                       '<origin xyz="%.5f %.5f %.5f"/><axis xyz="%g %g %g"/>'
+                       % (link.name, link.joint, link.parent, link.name, *link.origin, *link.axis))
+            if link.joint != "fixed":
+                out.append('<limit lower="%.5f" upper="%.5f" effort="100" velocity="10"/>' % link.limits)
+            out.append("</joint>")
+    out.append("</robot>")
+    return "\n".join(out)
+
+
+def _panda_urdf_text() -> str:
+    """pybullet_data's panda.urdf drawn with its collision meshes (its visual meshes cost ~10x
+    the render time) and with the base's inertial offset removed: PyBullet's IK solves for the
+    base's inertial frame, so a 5 cm offset there shifts every IK solution by 5 cm (measured)."""
+    import pybullet_data
+    root = os.path.join(pybullet_data.getDataPath(), "franka_panda")
+    text = open(os.path.join(root, "panda.urdf")).read()
+    text = text.replace("package://meshes/visual/", os.path.join(root, "meshes", "collision") + "/")
+    text = text.replace("package://meshes/", os.path.join(root, "meshes") + "/")
+    return text.replace('<origin rpy="0 0 0" xyz="0 0 0.05"/>', '<origin rpy="0 0 0" xyz="0 0 0"/>', 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# The robot: straight-line Cartesian moves through IK waypoints, a gear-coupled gripper
+# ----------------------------------------------------------------------------------------------
+
+class Robot:
+    """The Panda in one PyBullet client; grasping attaches the object with a fixed constraint, as
+    RLBench's gripper parents a grasped object to itself."""
+
+    def __init__(self, client, urdf_path: str):
+        self.p = client
+        self.id = client.loadURDF(urdf_path, (0.0, 0.0, 0.0), useFixedBase=True)
+        for j, q in zip(ARM_JOINTS, HOME_JOINTS):
+            client.resetJointState(self.id, j, q)
+        for j in FINGER_JOINTS:
+            client.resetJointState(self.id, j, FINGER_OPEN)
+            client.changeDynamics(self.id, j, lateralFriction=1.0)
+        # PyBullet ignores URDF <mimic>: a gear constraint keeps the fingers symmetric
+        gear = client.createConstraint(self.id, FINGER_JOINTS[0], self.id, FINGER_JOINTS[1],
+                                       client.JOINT_GEAR, (1, 0, 0), (0, 0, 0), (0, 0, 0))
+        client.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
+        info = [client.getJointInfo(self.id, j) for j in range(client.getNumJoints(self.id))]
+        self.movable = [j for j, i in enumerate(info) if i[2] != client.JOINT_FIXED]  # IK order
+        self.lower = [info[j][8] for j in self.movable]
+        self.upper = [info[j][9] for j in self.movable]
+        self.gripper_open = True
+        self.held = None  # (body id, constraint id) of the attached object
+        self.hold_targets(list(HOME_JOINTS))
+        self.set_fingers(FINGER_OPEN)
+
+    # state ------------------------------------------------------------------------------------
+    def joints(self) -> np.ndarray:
+        return np.array([s[0] for s in self.p.getJointStates(self.id, self.movable)])
+
+    def arm_speed(self) -> float:
+        return max(abs(s[1]) for s in self.p.getJointStates(self.id, ARM_JOINTS))
+
+    def fingers(self) -> np.ndarray:
+        return np.array([s[0] for s in self.p.getJointStates(self.id, FINGER_JOINTS)])
+
+    def ee_pose(self):
+        """(position [3], quaternion (x,y,z,w)) of the end-effector frame."""
+        s = self.p.getLinkState(self.id, EE_LINK, computeForwardKinematics=True)
+        return np.array(s[4]), s[5]
+
+    # control ----------------------------------------------------------------------------------
+    def hold_targets(self, arm_q) -> None:
+        self.p.setJointMotorControlArray(self.id, ARM_JOINTS, self.p.POSITION_CONTROL,
+                                         targetPositions=list(arm_q)[:7], forces=[ARM_FORCE] * 7)
+
+    def set_fingers(self, width: float) -> None:
+        self.p.setJointMotorControlArray(self.id, FINGER_JOINTS, self.p.POSITION_CONTROL,
+                                         targetPositions=[width, width], forces=[FINGER_FORCE] * 2)
+
+    def ik(self, position, orientation_xyzw, seed=None) -> np.ndarray:
+        """Joint positions [9] for an end-effector pose, refined from `seed` (the last waypoint's
+        solution). The first waypoint of a line starts from HOME_JOINTS with more iterations:
+        seeded from the current joints instead, the 7-DoF arm drifts over an episode towards its
+        joint limits, where low poses near the base become unreachable (measured)."""
+        q = list(HOME_JOINTS) + [FINGER_OPEN] * 2 if seed is None else list(seed)
+        for _ in range(IK_REFINEMENTS):
+            q = self.p.calculateInverseKinematics(self.id, EE_LINK, list(position), list(orientation_xyzw),
+                                                  currentPositions=q,
+                                                  maxNumIterations=IK_ITERATIONS * (4 if seed is None else 1),
+                                                  residualThreshold=1e-6)
+        q = np.clip(np.array(q), self.lower, self.upper)
+        return q
+
+
+class _Env:
+    """One PyBullet world running one task; built by `make`."""
+
+    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
+                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
+                 max_steps: int | None = None):
+        import pybullet
+        from pybullet_utils import bullet_client
+        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if pose_noise < 0:
+            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
+        if image_size <= 0 or n_views < 0:
+            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
+        self.task = task
+        self.name = task.name
+        self.category = CATEGORIES[task.name]
+        self.n_variations = task.n_variations
+        self.image_size, self.n_views = int(image_size), int(n_views)
+        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
+        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
+        self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
+        self._urdf_count = 0
+        self._panda_path = self._write("panda", _panda_urdf_text())
+        self._views = self._camera_matrices()
+        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
+                        for v, pr in self._views]
+        self.robot = None
+        self.variation = None
+        self.instruction = None
+
+    # plumbing ---------------------------------------------------------------------------------
+    def _write(self, name: str, text: str) -> str:
+        self._urdf_count += 1
+        path = os.path.join(self._tmpdir, f"{name}_{self._urdf_count}.urdf")
+        with open(path, "w") as f:
+            f.write(text)
+        return path
+
+    def _camera_matrices(self):
+        """OpenGL (view, projection) of the front camera then the supervision ring."""
+        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
+        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
+        cx, cy, cz = WORKSPACE_CENTRE
+        for k in range(self.n_views):
+            a = 2 * math.pi * (k + 0.5) / max(self.n_views, 1)  # offset so none sits behind the robot
+            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a), SUPERVISION_HEIGHT)
+            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
+        return views
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.disconnect()
+            self.p = None
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # scene building (used by the tasks) -------------------------------------------------------
+    def add(self, name: str, links: list, position, yaw: float = 0.0, *, fixed: bool = False,
+            graspable: bool = False, disturbable: bool | None = None, recolorable: bool = True) -> int:
+        """Load a URDF built from `links` at `position` turned by `yaw`; returns the body id.
+
+        disturbable: the disturbance may nudge it (default: free bodies only).
+        recolorable: the object's colour is not part of the instruction, so the object_color and
+        object_texture perturbations may change it."""
+        path = self._write(name, build_urdf(name, links))
+        body = self.p.loadURDF(path, list(position), self.p.getQuaternionFromEuler((0, 0, yaw)),
+                               useFixedBase=fixed)
+        self.bodies[name] = body
+        names = {self.p.getJointInfo(body, j)[12].decode(): j for j in range(self.p.getNumJoints(body))}
+        for link in links:
+            index = -1 if link is links[0] else names[link.name]
+            self._semantic[(body, index)] = SEMANTIC_CLASSES.index(link.semantic)
+            if recolorable:
+                self._recolorable.append((body, index))
+            self.p.changeDynamics(body, index, lateralFriction=0.8)
+        for j in range(self.p.getNumJoints(body)):  # joints start free: tasks add their friction
+            self.p.setJointMotorControl2(body, j, self.p.VELOCITY_CONTROL, targetVelocity=0, force=0)
+        if graspable:
+            self.graspable.append(body)
+        if not fixed:
+            self._free.append(body)
+        if (not fixed) if disturbable is None else disturbable:
+            self.disturbable.append(body)
+        return body
+
+    def link(self, body: int, name: str) -> int:
+        for j in range(self.p.getNumJoints(body)):
+            if self.p.getJointInfo(body, j)[12].decode() == name:
+                return j
+        raise KeyError(name)
+
+    def joint_friction(self, body: int, joint: int, force: float) -> None:
+        """A velocity motor with target 0 and a small force acts as joint friction."""
+        self.p.setJointMotorControl2(body, joint, self.p.VELOCITY_CONTROL, targetVelocity=0, force=force)
+
+    def position(self, body: int, link: int = -1) -> np.ndarray:
+        if link < 0:
+            return np.array(self.p.getBasePositionAndOrientation(body)[0])
+        return np.array(self.p.getLinkState(body, link, computeForwardKinematics=True)[4])
+
+    def yaw(self, body: int, link: int = -1) -> float:
+        q = (self.p.getBasePositionAndOrientation(body)[1] if link < 0
+             else self.p.getLinkState(body, link, computeForwardKinematics=True)[5])
+        return self.p.getEulerFromQuaternion(q)[2]
+
+    def to_local(self, body: int, point, link: int = -1) -> np.ndarray:
+        """A world point in the frame of `body` (or one of its links)."""
+        if link < 0:
+            pos, orn = self.p.getBasePositionAndOrientation(body)
+        else:
+            pos, orn = self.p.getLinkState(body, link, computeForwardKinematics=True)[4:6]
+        inv_pos, inv_orn = self.p.invertTransform(pos, orn)
+        return np.array(self.p.multiplyTransforms(inv_pos, inv_orn, list(point), (0, 0, 0, 1))[0])
+
+    def tilt(self, body: int) -> float:
+        """Angle in radians between the body's z axis and world z."""
+        R = np.array(self.p.getMatrixFromQuaternion(self.p.getBasePositionAndOrientation(body)[1])).reshape(3, 3)
+        return float(np.arccos(np.clip(R[2, 2], -1.0, 1.0)))
+
+    def joint_position(self, body: int, joint: int) -> float:
+        return self.p.getJointState(body, joint)[0]
+
+    def held(self) -> int | None:
+        return None if self.robot.held is None else self.robot.held[0]
+
+    def ee_position(self) -> np.ndarray:
+        return self.robot.ee_pose()[0]
+
+    # reset ------------------------------------------------------------------------------------
+    def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
+        """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        if perturbation is not None and perturbation not in PERTURBATIONS:
+            raise ValueError(f"unknown perturbation {perturbation!r}; valid: {PERTURBATIONS}")
+        seed = int(seed)
+        if variation is None:  # its own stream, so choosing a variation never shifts the layout
+            variation = int(np.random.default_rng([seed, 3]).integers(self.n_variations))
+        if not 0 <= int(variation) < self.n_variations:
+            raise ValueError(f"{self.name} has variations 0..{self.n_variations - 1}, got {variation}")
+        self.variation, self.seed, self.perturbation = int(variation), seed, perturbation
+        p = self.p
+        p.resetSimulation()
+        p.setGravity(0, 0, -9.81)
+        self.bodies, self._semantic, self._recolorable = {}, {}, []
+        self.graspable, self.disturbable, self._free = [], [], []
+        self._light_color = LIGHT_COLOR
+        tx, ty, tz = TABLE_SIZE
+        self.add("table", [Link("base", [Shape("box", TABLE_SIZE, rgba=TABLE_COLOR)], 0.0, "table")],
+                 (tx / 2 - 0.3, 0.0, -tz / 2), fixed=True, disturbable=False, recolorable=False)
+        self.robot = Robot(p, self._panda_path)
+        for j in range(-1, p.getNumJoints(self.robot.id)):
+            self._semantic[(self.robot.id, j)] = SEMANTIC_CLASSES.index("robot")
+        self.task.state = {}
+        self.instruction = self.task.build(self, np.random.default_rng([seed, 0]), self.variation)
+        self._settle()
+        if perturbation is not None:
+            self._perturb(perturbation, np.random.default_rng([seed, 2]))
+        self._inject_rng = np.random.default_rng([seed, 1])  # failure injection, reproducible
+        self._seg_lut = {body + ((link + 1) << 24): cls for (body, link), cls in self._semantic.items()}
+        self.timestep = 0
+        return self.observe()
+
+    def _perturb(self, kind: str, rng: np.random.Generator) -> None:
+        """Colosseum's perturbation factors; none of them touches geometry."""
+        if kind == "light_color":
+            self._light_color = tuple(rng.uniform(0.3, 1.0, 3))
+        elif kind == "table_color":
+            self.p.changeVisualShape(self.bodies["table"], -1, rgbaColor=(*rng.uniform(0.0, 1.0, 3), 1.0))
+        elif kind == "object_color":
+            for body, link in self._recolorable:
+                self.p.changeVisualShape(body, link, rgbaColor=(*rng.uniform(0.0, 1.0, 3), 1.0))
+        elif kind == "object_texture":
+            texture = self.p.loadTexture(self._checker_texture(rng))
+            for body, link in self._recolorable:
+                self.p.changeVisualShape(body, link, textureUniqueId=texture, rgbaColor=(1, 1, 1, 1))
+
+    def _checker_texture(self, rng: np.random.Generator) -> str:
+        """A random two-colour checkerboard written as a PNG (stdlib zlib; no image library)."""
+        import struct
+        import zlib
+        cells = int(rng.integers(2, 6))
+        a, b = rng.integers(0, 256, (2, 3), dtype=np.uint8)
+        pattern = (np.indices((cells, cells)).sum(0) % 2).astype(bool)
+        img = np.where(np.kron(pattern, np.ones((8, 8), bool))[..., None], a, b).astype(np.uint8)
+        h, w, _ = img.shape
+        raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
+
+        def chunk(tag, data):
+            return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+        path = os.path.join(self._tmpdir, f"texture_{self.seed}.png")
+        with open(path, "wb") as f:
+            f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                    + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+        return path
+
+    # observation ------------------------------------------------------------------------------
+    def render(self):
+        """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
+        H = W = self.image_size
+        rgbs, depths, segs = [], [], []
+        for view, proj in self._views:
+            _, _, px, dbuf, sbuf = self.p.getCameraImage(
+                W, H, view, proj, renderer=self.p.ER_TINY_RENDERER, shadow=0,
+                flags=self.p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+                lightDirection=LIGHT_DIRECTION, lightColor=self._light_color)
+            rgbs.append(np.asarray(px, np.uint8).reshape(H, W, 4)[..., :3])
+            dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
+            depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
+            raw = np.asarray(sbuf, np.int64).reshape(H, W)
+            values, inverse = np.unique(raw, return_inverse=True)
+            classes = np.array([self._seg_lut.get(int(v), 0) for v in values], np.int16)
+            segs.append(classes[inverse].reshape(H, W))
+        return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
+
+    def observe(self) -> dict:
+        rgb, depth, seg = self.render()
+        points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
+        keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
+        colors = rgb[0].reshape(-1, 3)[keep.numpy()].astype(np.float32) / 255.0
+        pos, orn = self.robot.ee_pose()
+        return {
+            "rgb": rgb, "depth": depth, "seg": seg,
+            "points": points[keep].numpy().astype(np.float32), "colors": colors,
+            "proprio": np.array([float(self.robot.gripper_open), *self.robot.fingers()], np.float32),
+            "timestep": int(self.timestep),
+            "gripper_pose": np.array([*pos, *_wxyz(orn)], np.float32),
+            "instruction": self.instruction,
+        }
+
+    # simulation -------------------------------------------------------------------------------
+    def _substep(self) -> None:
+        self.p.stepSimulation()
+        self.task.on_substep(self)
+
+    def _settle(self) -> None:
+        """Step until every free body has come to rest (at least SETTLE_MIN steps)."""
+        for i in range(SETTLE_MAX):
+            self._substep()
+            if i >= SETTLE_MIN and all(np.linalg.norm(self.p.getBaseVelocity(b)[0]) < SETTLE_SPEED for b in self._free):
+                return
+
+    def _line(self, target_pos, target_orn, plan: dict) -> bool:
+        """Move the end effector along a straight line (slerping orientation) through IK waypoints;
+        False if IK broke down. `plan` carries the slip schedule across the path's segments."""
+        robot = self.robot
+        start_pos, start_orn = robot.ee_pose()
+        dist = float(np.linalg.norm(np.asarray(target_pos) - start_pos))
+        angle = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, target_orn)))))
+        n = max(1, math.ceil(dist / WAYPOINT_STEP), math.ceil(angle / math.radians(10.0)))
+        q = None
+        for i in range(1, n + 1):
+            t = i / n
+            pos = start_pos + t * (np.asarray(target_pos) - start_pos)
+            orn = self.p.getQuaternionSlerp(start_orn, target_orn, t)
+            q = robot.ik(pos, orn, q)
+            if not np.all(np.isfinite(q)):
+                return False
+            robot.hold_targets(q)
+            for _ in range(WAYPOINT_MAX_SUBSTEPS):
+                self._substep()
+                if np.abs(robot.joints()[:7] - q[:7]).max() < 2 * ARRIVED_ERROR:
+                    break
+            plan["done"] += 1
+            if plan["slip_at"] is not None and plan["done"] >= plan["slip_at"] and robot.held is not None:
+                plan["events"].append({"type": "slip", "phase": "move", "body": self._name(robot.held[0])})
+                self._release()
+                plan["slip_at"] = None
+        for _ in range(FINAL_MAX_SUBSTEPS):  # the joint-space "arrived" test at the key pose
+            self._substep()
+            if np.abs(robot.joints()[:7] - q[:7]).max() < ARRIVED_ERROR and robot.arm_speed() < ARRIVED_SPEED:
+                break
+        return True
+
+    def _path(self, position, orn_xyzw, avoid_collisions: bool):
+        """Segments (position, orientation) of a move: straight, or up to SAFE_Z, across, down."""
+        if not avoid_collisions:
+            return [(position, orn_xyzw)]
+        start, start_orn = self.robot.ee_pose()
+        high = max(SAFE_Z, position[2])
+        path = []
+        if start[2] < high - 1e-3:
+            path.append(((start[0], start[1], high), start_orn))
+        path.append(((position[0], position[1], high), orn_xyzw))
+        path.append((position, orn_xyzw))
+        return path
+
+    def _name(self, body: int) -> str:
+        return next((n for n, b in self.bodies.items() if b == body), str(body))
+
+    def _close_gripper(self, events: list) -> None:
+        robot = self.robot
+        robot.gripper_open = False
+        robot.set_fingers(0.0)
+        self._wait_fingers()
+        for body in self.graspable:  # held = touched by both fingers
+            if all(self.p.getContactPoints(robot.id, body, linkIndexA=f) for f in FINGER_JOINTS):
+                self._attach(body)
+                if self.slip_prob > 0 and self._inject_rng.random() < self.slip_prob:
+                    events.append({"type": "slip", "phase": "grasp", "body": self._name(body)})
+                    self._release()
+                break
+
+    def _wait_fingers(self) -> None:
+        for i in range(120):
+            self._substep()
+            if i >= 10 and max(abs(s[1]) for s in self.p.getJointStates(self.robot.id, FINGER_JOINTS)) < 0.005:
+                break
+
+    def _attach(self, body: int) -> None:
+        ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
+        obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
+        inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
+        rel_pos, rel_orn = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+        cid = self.p.createConstraint(self.robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
+                                      rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
+        self.p.changeConstraint(cid, maxForce=500)
+        self.robot.held = (body, cid)
+
+    def _release(self) -> None:
+        """Detach whatever is held and open the fingers (a release, or an injected slip)."""
+        robot = self.robot
+        if robot.held is not None:
+            self.p.removeConstraint(robot.held[1])
+            robot.held = None
+        robot.gripper_open = True
+        robot.set_fingers(FINGER_OPEN)
+
+    def _disturb(self, events: list) -> None:
+        held = self.held()
+        candidates = [b for b in self.disturbable if b != held]
+        if not candidates:
+            return
+        body = candidates[int(self._inject_rng.integers(len(candidates)))]
+        angle = self._inject_rng.uniform(0, 2 * math.pi)
+        r = self._inject_rng.uniform(*DISTURBANCE_RANGE)
+        offset = [r * math.cos(angle), r * math.sin(angle), 0.0]
+        pos, orn = self.p.getBasePositionAndOrientation(body)
+        self.p.resetBasePositionAndOrientation(body, np.add(pos, offset).tolist(), orn)
+        self.p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
+        events.append({"type": "disturbance", "body": self._name(body), "offset": offset})
+        self._settle()
+
+    # the step ---------------------------------------------------------------------------------
+    def step(self, action) -> tuple:
+        """Execute one key pose: move (straight, or via SAFE_Z when avoid_collisions), then open or
+        close the gripper, wait for the scene to settle. Never raises on a bad action: it returns
+        info['ok'] = False with the reason in info['error']."""
+        info = {"ok": False, "error": None, "events": [], "success": False, "timestep": self.timestep}
+        try:
+            position = np.asarray(action.position, np.float64).reshape(-1)
+            quaternion = np.asarray(action.quaternion, np.float64).reshape(-1)
+            gripper_open, avoid = bool(action.gripper_open), bool(action.avoid_collisions)
+        except Exception as e:  # not an Action, or fields that are not numbers
+            info["error"] = f"malformed action: {e}"
+            return self._finish(info)
+        lo, hi = np.array(WORKSPACE_BOUNDS) + np.array([[-ACTION_MARGIN], [ACTION_MARGIN]])
+        if position.shape != (3,) or quaternion.shape != (4,):
+            info["error"] = f"malformed action: position {position.shape}, quaternion {quaternion.shape}"
+        elif not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
+            info["error"] = "malformed action: non-finite values"
+        elif np.linalg.norm(quaternion) < 1e-6:
+            info["error"] = "malformed action: zero quaternion"
+        elif np.any(position < lo) or np.any(position > hi):
+            info["error"] = f"unreachable: position {position.round(3).tolist()} is outside the workspace"
+        elif self.timestep >= self.max_steps:
+            info["error"] = f"episode over: max_steps={self.max_steps} reached"
+        if info["error"] is not None:
+            return self._finish(info)
+        self.timestep += 1
+        events = info["events"]
+        rng = self._inject_rng
+        if self.pose_noise > 0:
+            offset = rng.normal(0.0, self.pose_noise, 3)
+            position = position + offset
+            events.append({"type": "pose_noise", "offset": offset.tolist()})
+        orn = _xyzw(quaternion / np.linalg.norm(quaternion))
+        segments = self._path(position, orn, avoid)
+        plan = {"done": 0, "slip_at": None, "events": events}
+        if self.robot.held is not None and self.slip_prob > 0 and rng.random() < self.slip_prob:
+            start = self.robot.ee_pose()[0]
+            length = sum(np.linalg.norm(np.subtract(s[0], a)) for s, a in
+                         zip(segments, [start] + [s[0] for s in segments[:-1]]))
+            plan["slip_at"] = max(1, int(rng.uniform(0.2, 0.8) * length / WAYPOINT_STEP))
+        for seg_pos, seg_orn in segments:
+            if not self._line(seg_pos, seg_orn, plan):
+                info["error"] = "unreachable: inverse kinematics failed"
+                break
+        if gripper_open and not self.robot.gripper_open:
+            self._release()
+            self._wait_fingers()
+        elif not gripper_open and self.robot.gripper_open:
+            self._close_gripper(events)
+        self._settle()
+        if self.disturbance_prob > 0 and rng.random() < self.disturbance_prob:
+            self._disturb(events)
+        pos, now = self.robot.ee_pose()
+        err = float(np.linalg.norm(pos - position))
+        ang = 2 * math.acos(min(1.0, abs(float(np.dot(now, orn)))))
+        if info["error"] is None and (err > REACH_TOLERANCE or ang > REACH_ANGLE_TOLERANCE):
+            info["error"] = f"unreachable: key pose missed by {err:.3f} m, {math.degrees(ang):.1f} deg"
+        info["ok"] = info["error"] is None
+        info["position_error"] = err
+        return self._finish(info)
+
+    def _finish(self, info: dict) -> tuple:
+        info["success"] = self.success()
+        info["timestep"] = self.timestep
+        info["done"] = info["success"] or self.timestep >= self.max_steps
+        return self.observe(), info
+
+    def success(self) -> bool:
+        """The paper's reward 1.0: the task's goal condition holds and nothing is held."""
+        return bool(self.task.success(self))
+
+    def expert(self) -> Iterator[Action]:
+        """Keyframe actions planned from the live simulator state, one at a time."""
+        return self.task.expert(self)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tasks: each builds its scene, names its instruction, checks success and scripts an expert
+# ----------------------------------------------------------------------------------------------
+
+class Task:
+    """Base class. `build` fills the world and returns the instruction; `expert` yields Actions,
+    reading the live state before each one; `success` is the goal test."""
+    name = ""
+    n_variations = 1
+    max_steps = 15  # keyframes an episode may take (the expert needs fewer)
+
+    def __init__(self):
+        self.state = {}
+
+    def templates(self, variation: int) -> list:
+        raise NotImplementedError
+
+    def build(self, env: _Env, rng: np.random.Generator, variation: int) -> str:
+        raise NotImplementedError
+
+    def success(self, env: _Env) -> bool:
+        raise NotImplementedError
+
+    def expert(self, env: _Env) -> Iterator[Action]:
+        raise NotImplementedError
+
+    def on_substep(self, env: _Env) -> None:
+        """Called after every physics step (buttons latch their presses here)."""
+
+    def instruction(self, rng: np.random.Generator, variation: int) -> str:
+        options = self.templates(variation)
+        return options[int(rng.integers(len(options)))]
+
+
+def _sample_positions(rng, n: int, low, high, min_dist: float, fixed=()) -> list:
+    """n xy positions in the box [low, high] at least min_dist apart (and from `fixed`)."""
+    points = [np.asarray(f, float) for f in fixed]
+    out = []
+    for _ in range(n):
+        for _ in range(1000):
+            c = rng.uniform(low, high)
+            if all(np.linalg.norm(c - q) >= min_dist for q in points):
+                break
+        points.append(c)
+        out.append(c)
+    return out
+
+
+def _box_link(size, rgba, mass: float, semantic: str) -> Link:
+    return Link("base", [Shape("box", size, rgba=rgba)], mass, semantic)
+
+
+def _rgba(name: str) -> tuple:
+    return (*COLORS[name], 1.0)
+
+
+NUMBER_WORDS = {1: "one", 2: "two", 3: "three"}
+BLOCK = 0.05  # m: the side of a block or cube
+TARGET_SIZE, TARGET_HEIGHT = 0.1, 0.003  # m: a flat target square on the table
+
+
+def _target_link(rgba) -> Link:
+    return _box_link((TARGET_SIZE, TARGET_SIZE, TARGET_HEIGHT), rgba, 0.0, "target")
+
+
+class StackBlocks(Task):
+    """Stack n blocks of the named colour on the target square (RLBench stack_blocks)."""
+    name, n_variations, max_steps = "stack_blocks", 2 * len(COLOR_NAMES), 12
+    N_DISTRACTORS = 2
+    PLACE_CLEARANCE = 0.008  # m: a block is released this far above its resting height
+
+    def _spec(self, variation):
+        return COLOR_NAMES[variation % len(COLOR_NAMES)], 2 + variation // len(COLOR_NAMES)
+
+    def templates(self, variation):
+        color, n = self._spec(variation)
+        w = NUMBER_WORDS[n]
+        return [f"stack {w} {color} blocks", f"place {w} of the {color} cubes on top of each other",
+                f"build a tall tower out of {w} {color} cubes",
+                f"arrange {w} {color} blocks in a vertical stack on the table top"]
+
+    def build(self, env, rng, variation):
+        color, n = self._spec(variation)
+        others = [c for c in COLOR_NAMES if c != color]
+        spots = _sample_positions(rng, n + self.N_DISTRACTORS + 1, (0.33, -0.22), (0.62, 0.22), 0.12)
+        self.state["target"] = env.add("target", [_target_link(GREY)], (*spots[0], TARGET_HEIGHT / 2), fixed=True)
+        colors = [color] * n + [others[int(i)] for i in rng.choice(len(others), self.N_DISTRACTORS, replace=False)]
+        blocks = []
+        for i, (c, xy) in enumerate(zip(colors, spots[1:])):
+            blocks.append(env.add(f"block{i}", [_box_link((BLOCK,) * 3, _rgba(c), 0.1, "block")],
+                                  (*xy, BLOCK / 2), rng.uniform(-math.pi, math.pi), graspable=True,
+                                  recolorable=False))
+        self.state["blocks"], self.state["n"] = blocks[:n], n
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        blocks = self.state["blocks"]
+        for i, block in enumerate(blocks):
+            p = env.position(block)
+            yaw = _quarter_turn(env.yaw(block))
+            yield Action(tuple(p), top_down(yaw), False, True)
+            base = env.position(self.state["target"] if i == 0 else blocks[i - 1])
+            z = TARGET_HEIGHT + BLOCK / 2 + i * BLOCK + self.PLACE_CLEARANCE
+            yield Action((base[0], base[1], z), top_down(yaw), True, True)
+
+    def success(self, env):
+        if env.held() is not None:
+            return False
+        blocks = sorted((env.position(b) for b in self.state["blocks"]), key=lambda p: p[2])
+        if np.linalg.norm(blocks[0][:2] - env.position(self.state["target"])[:2]) > TARGET_SIZE / 2:
+            return False
+        for lower, upper in zip(blocks, blocks[1:]):
+            if np.linalg.norm(upper[:2] - lower[:2]) > 0.03 or not 0.04 < upper[2] - lower[2] < 0.06:
+                return False
+        return blocks[0][2] < BLOCK
+
+
+class CloseJar(Task):
+    """Put the lid on the jar of the named colour (RLBench close_jar; placing stands in for screwing)."""
+    name, n_variations, max_steps = "close_jar", len(COLOR_NAMES), 8
+    JAR_RADIUS, JAR_HEIGHT = 0.035, 0.08
+    LID_RADIUS, LID_THICKNESS, KNOB = 0.042, 0.016, (0.025, 0.025, 0.04)
+    LID_BOTTOM = -0.02  # m: the lid's frame sits 2 cm above its bottom face
+    PLACE_CLEARANCE = 0.006
+
+    def templates(self, variation):
+        c = COLOR_NAMES[variation]
+        return [f"close the {c} jar", f"screw on the {c} jar lid",
+                f"grasping the lid, lift it from the table and use it to seal the {c} jar",
+                f"pick up the lid from the table and put it on the {c} jar"]
+
+    def build(self, env, rng, variation):
+        color = COLOR_NAMES[variation]
+        others = [c for c in COLOR_NAMES if c != color]
+        distractor = others[int(rng.integers(len(others)))]
+        spots = _sample_positions(rng, 3, (0.34, -0.2), (0.6, 0.2), 0.14)
+        jars = []
+        for i, (c, xy) in enumerate(zip((color, distractor), spots)):
+            jar = Link("base", [Shape("cylinder", (self.JAR_RADIUS, self.JAR_HEIGHT), (0, 0, self.JAR_HEIGHT / 2), _rgba(c))],
+                       0.0, "jar")
+            jars.append(env.add(f"jar{i}", [jar], (*xy, 0.0), fixed=True, recolorable=False))
+        lid = Link("base", [Shape("cylinder", (self.LID_RADIUS, self.LID_THICKNESS), (0, 0, self.LID_BOTTOM + self.LID_THICKNESS / 2), GREY),
+                            Shape("box", self.KNOB, (0, 0, self.LID_BOTTOM + self.LID_THICKNESS + self.KNOB[2] / 2), DARK)],
+                   0.05, "lid")
+        self.state["lid"] = env.add("lid", [lid], (*spots[2], -self.LID_BOTTOM), rng.uniform(-math.pi, math.pi),
+                                    graspable=True)
+        self.state["jar"] = jars[0]
+        return self.instruction(rng, variation)
+
+    def _knob_centre(self):
+        return self.LID_BOTTOM + self.LID_THICKNESS + self.KNOB[2] / 2
+
+    def expert(self, env):
+        lid = self.state["lid"]
+        p = env.position(lid)
+        yaw = _quarter_turn(env.yaw(lid))
+        yield Action((p[0], p[1], p[2] + self._knob_centre()), top_down(yaw), False, True)
+        grip = env.ee_position()[2] - env.position(lid)[2]  # end effector above the lid frame
+        jar = env.position(self.state["jar"])
+        z = self.JAR_HEIGHT - self.LID_BOTTOM + grip + self.PLACE_CLEARANCE
+        yield Action((jar[0], jar[1], z), top_down(yaw), True, True)
+        yield Action((jar[0], jar[1], z + 0.1), top_down(yaw), True, False)
+
+    def success(self, env):
+        lid, jar = env.position(self.state["lid"]), env.position(self.state["jar"])
+        seated = abs(lid[2] + self.LID_BOTTOM - self.JAR_HEIGHT) < 0.01
+        return (env.held() is None and np.linalg.norm(lid[:2] - jar[:2]) < 0.02 and seated
+                and env.tilt(self.state["lid"]) < 0.2)
+
+
+class OpenDrawer(Task):
+    """Open the named drawer of a three-drawer cabinet facing the front camera (RLBench open_drawer).
+
+    Left and right are the robot's (+y is left). The gripper hooks its closed fingers behind the
+    handle bar and pulls."""
+    name, n_variations, max_steps = "open_drawer", 3, 8
+    DRAWERS = ("left", "middle", "right")
+    PITCH = 0.185  # m between drawer centres (y)
+    CAB_DEPTH, CAB_HEIGHT = 0.2, 0.105
+    DRAWER = (0.19, 0.17, 0.07)  # m: depth (x), width (y), height (z) of a drawer
+    DRAWER_Z = 0.05  # m: height of a drawer's centre
+    TRAVEL = 0.17  # m: the drawer joint's upper limit
+    HANDLE_REACH = 0.08  # m from the drawer face to the bar's inner edge
+    HOOK_GAP = 0.045  # m: the fingers go down this far in front of the face
+    PULL = 0.15  # m
+    OPEN = 0.1  # m of travel that counts as open
+    CABINET_COLOR, DRAWER_COLOR = (0.55, 0.6, 0.7, 1.0), (0.85, 0.83, 0.75, 1.0)
+
+    def templates(self, variation):
+        d = self.DRAWERS[variation]
+        return [f"open the {d} drawer", f"grip the {d} handle and pull the {d} drawer open",
+                f"slide the {d} drawer open"]
+
+    def _cabinet(self) -> list:
+        D, H, P = self.CAB_DEPTH, self.CAB_HEIGHT, self.PITCH
+        width = 3 * P + 0.01
+        shell = [Shape("box", (D, width, 0.01), (0, 0, 0.005), self.CABINET_COLOR),
+                 Shape("box", (D, width, 0.01), (0, 0, H - 0.005), self.CABINET_COLOR),
+                 Shape("box", (0.01, width, H), (-D / 2 + 0.005, 0, H / 2), self.CABINET_COLOR)]
+        shell += [Shape("box", (D, 0.01, H), (0, y * P, H / 2), self.CABINET_COLOR) for y in (-1.5, -0.5, 0.5, 1.5)]
+        links = [Link("base", shell, 0.0, "cabinet")]
+        d, w, h = self.DRAWER
+        for k in range(3):
+            drawer = [Shape("box", (d, w, 0.01), (0, 0, -h / 2 + 0.005), self.DRAWER_COLOR),
+                      Shape("box", (d, 0.01, h - 0.015), (0, w / 2 - 0.005, 0.0075 - 0.0), self.DRAWER_COLOR),
+                      Shape("box", (d, 0.01, h - 0.015), (0, -w / 2 + 0.005, 0.0075 - 0.0), self.DRAWER_COLOR),
+                      Shape("box", (0.01, w, h - 0.015), (-d / 2 + 0.005, 0, 0.0075), self.DRAWER_COLOR),
+                      Shape("box", (0.01, w + 0.01, h), (D / 2 - 0.005, 0, 0), self.DRAWER_COLOR)]
+            links.append(Link(f"drawer{k}", drawer, 0.3, "drawer", "prismatic", "base",
+                              (0.0, (1 - k) * P, self.DRAWER_Z), (1, 0, 0), (0.0, self.TRAVEL)))
+            r = self.HANDLE_REACH
+            handle = [Shape("box", (0.02, 0.12, 0.02), (r + 0.01, 0, 0), DARK),
+                      Shape("box", (r, 0.015, 0.02), (r / 2, 0.05, 0), DARK),
+                      Shape("box", (r, 0.015, 0.02), (r / 2, -0.05, 0), DARK)]
+            links.append(Link(f"handle{k}", handle, 0.05, "handle", "fixed", f"drawer{k}", (D / 2, 0, 0)))
+        return links
+
+    def _build_cabinet(self, env, rng):
+        face_x = rng.uniform(0.40, 0.44)
+        body = env.add("cabinet", self._cabinet(), (face_x - self.CAB_DEPTH / 2, rng.uniform(-0.02, 0.02), 0.0),
+                       fixed=True, disturbable=self.name == "open_drawer")
+        for k in range(3):
+            env.joint_friction(body, env.link(body, f"drawer{k}"), 3.0)
+        self.state["cabinet"] = body
+        return body
+
+    def build(self, env, rng, variation):
+        self._build_cabinet(env, rng)
+        return self.instruction(rng, variation)
+
+    def _open_expert(self, env, k: int):
+        body = self.state["cabinet"]
+        face = env.position(body, env.link(body, f"handle{k}"))  # the handle frame sits on the face
+        x, y = face[0] + self.HOOK_GAP, face[1]
+        yield Action((x, y, SAFE_Z), top_down(0.0), False, True)  # close the fingers up high
+        yield Action((x, y, self.DRAWER_Z), top_down(0.0), False, False)
+        yield Action((x + self.PULL, y, self.DRAWER_Z), top_down(0.0), False, False)
+
+    def expert(self, env):
+        yield from self._open_expert(env, env.variation)
+
+    def _opened(self, env, k: int) -> float:
+        body = self.state["cabinet"]
+        return env.joint_position(body, env.link(body, f"drawer{k}"))
+
+    def success(self, env):
+        return self._opened(env, env.variation) > self.OPEN
+
+
+class PutItemInDrawer(OpenDrawer):
+    """Open the named drawer, then put the item from the cabinet's top into it (RLBench
+    put_item_in_drawer)."""
+    name, n_variations, max_steps = "put_item_in_drawer", 3, 12
+    ITEM = 0.04  # m cube
+    BEHIND_FRONT = 0.04  # m: the item goes this far behind the drawer's front, in the pulled-out part
+
+    def templates(self, variation):
+        d = self.DRAWERS[variation]
+        return [f"put the item in the {d} drawer", f"put the block away in the {d} drawer",
+                f"open the {d} drawer and place the block inside of it", f"leave the block in the {d} drawer"]
+
+    def build(self, env, rng, variation):
+        cabinet = self._build_cabinet(env, rng)
+        top = env.position(cabinet)
+        xy = (top[0] + rng.uniform(-0.03, 0.03), rng.uniform(-0.2, 0.2))
+        color = COLORS[COLOR_NAMES[int(rng.integers(len(COLOR_NAMES)))]]
+        self.state["item"] = env.add("item", [_box_link((self.ITEM,) * 3, (*color, 1.0), 0.05, "item")],
+                                     (*xy, self.CAB_HEIGHT + self.ITEM / 2), rng.uniform(-math.pi / 4, math.pi / 4),
+                                     graspable=True)
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        k = env.variation
+        yield from self._open_expert(env, k)
+        item = self.state["item"]
+        p = env.position(item)
+        yaw = _quarter_turn(env.yaw(item))
+        yield Action((p[0], p[1], SAFE_Z), top_down(yaw), True, True)  # open up high, over the item
+        yield Action(tuple(p), top_down(yaw), False, False)
+        body = self.state["cabinet"]
+        drawer = env.position(body, env.link(body, f"drawer{k}"))  # where the drawer is now
+        bottom = drawer[2] - self.DRAWER[2] / 2 + 0.01
+        grip = env.ee_position()[2] - env.position(item)[2]
+        x = drawer[0] + self.DRAWER[0] / 2 - self.BEHIND_FRONT
+        yield Action((x, drawer[1], bottom + self.ITEM / 2 + grip + 0.008), top_down(0.0), True, True)
+
+    def success(self, env):
+        body, k = self.state["cabinet"], env.variation
+        local = env.to_local(body, env.position(self.state["item"]), env.link(body, f"drawer{k}"))
+        d, w, h = self.DRAWER
+        return env.held() is None and abs(local[0]) < d / 2 and abs(local[1]) < w / 2 and abs(local[2]) < h / 2
+
+
+class TurnTap(Task):
+    """Turn the named tap a quarter turn by pushing its lever round (RLBench turn_tap)."""
+    name, n_variations, max_steps = "turn_tap", 2, 10
+    SIDES = ("left", "right")  # the robot's left is +y
+    STEM_HEIGHT, LEVER_LENGTH = 0.12, 0.11
+    LEVER_Z = 0.135  # m: height of the lever's axis and centre line
+    PUSH_RADIUS = 0.08  # m from the axis where the fingers push
+    START_BEHIND = 0.5  # rad: the fingers start this far behind the lever (clear of it)
+    PUSH_PAST = 0.15  # rad past a quarter turn: the lever lags the fingers by ~0.4 rad
+    N_CHORDS = 3  # keyframes along the arc
+    TURNED = math.radians(60.0)
+    TAP_COLOR = (0.7, 0.72, 0.75, 1.0)
+
+    def templates(self, variation):
+        s = self.SIDES[variation]
+        return [f"turn {s} tap", f"rotate the {s} tap", f"grasp the {s} tap and turn it"]
+
+    def build(self, env, rng, variation):
+        taps = []
+        x = rng.uniform(0.44, 0.52)
+        for i, side in enumerate((1, -1)):
+            stem = Link("base", [Shape("cylinder", (0.025, self.STEM_HEIGHT), (0, 0, self.STEM_HEIGHT / 2), self.TAP_COLOR),
+                                 Shape("box", (0.08, 0.08, 0.01), (0, 0, 0.005), self.TAP_COLOR)], 0.0, "tap")
+            lever = Link("lever", [Shape("cylinder", (0.018, 0.02), (0, 0, 0), self.TAP_COLOR),
+                                   Shape("box", (self.LEVER_LENGTH, 0.02, 0.02), (self.LEVER_LENGTH / 2, 0, 0), DARK)],
+                         0.1, "handle", "revolute", "base", (0, 0, self.LEVER_Z), (0, 0, 1), (0.0, math.pi / 2))
+            body = env.add(f"tap{i}", [stem, lever], (x + rng.uniform(-0.02, 0.02), side * rng.uniform(0.12, 0.14), 0.0),
+                           rng.uniform(-0.3, 0.3), fixed=True, disturbable=True)
+            env.joint_friction(body, 0, 0.5)
+            taps.append(body)
+        self.state["tap"] = taps[variation]
+        return self.instruction(rng, variation)
+
+    def _lever_angle(self, env) -> float:
+        tap = self.state["tap"]
+        return env.yaw(tap) + env.joint_position(tap, 0)
+
+    def expert(self, env):
+        tap = self.state["tap"]
+        start = self._lever_angle(env) - self.START_BEHIND
+        end = env.yaw(tap) + math.pi / 2 + self.PUSH_PAST
+        yaw = _half_turn(start)
+        for k in range(self.N_CHORDS + 1):
+            a = start + (end - start) * k / self.N_CHORDS
+            c = env.position(tap)  # live: a nudged tap moves the arc with it
+            pos = (c[0] + self.PUSH_RADIUS * math.cos(a), c[1] + self.PUSH_RADIUS * math.sin(a), self.LEVER_Z)
+            yield Action(pos, top_down(yaw), False, k == 0)
+        yield Action((pos[0], pos[1], self.LEVER_Z + 0.1), top_down(yaw), False, False)
+
+    def success(self, env):
+        return env.joint_position(self.state["tap"], 0) > self.TURNED
+
+
+class PushButtons(Task):
+    """Push the named buttons in order (RLBench push_buttons): 1-3 presses, 20 first colours."""
+    name, n_variations, max_steps = "push_buttons", 3 * len(COLOR_NAMES), 10
+    N_BUTTONS = 3
+    HOUSING = (0.07, 0.07, 0.02)
+    CAP = (0.05, 0.05, 0.02)
+    TRAVEL = 0.015  # m: the cap's joint limit
+    PRESSED, RELEASED = -0.008, -0.004  # m: joint positions that latch and unlatch a press
+    PRESS_DEPTH = 0.016  # m: fingertips commanded this far below the cap top (DESIGN.md: below it)
+    SPRING_FORCE = 4.0  # N pushing the cap back up
+    COLOR_STEPS = (0, 7, 13)  # the 2nd and 3rd colours are this far along COLOR_NAMES (distinct)
+
+    def _sequence(self, variation):
+        n, first = variation // len(COLOR_NAMES) + 1, variation % len(COLOR_NAMES)
+        return [COLOR_NAMES[(first + s) % len(COLOR_NAMES)] for s in self.COLOR_STEPS[:n]]
+
+    def templates(self, variation):
+        seq = self._sequence(variation)
+        return [", then ".join(f"{verb} the {c} button" for c in seq) for verb in ("push", "press")]
+
+    def build(self, env, rng, variation):
+        seq = self._sequence(variation)
+        others = [c for c in COLOR_NAMES if c not in seq]
+        colors = seq + [others[int(i)] for i in rng.choice(len(others), self.N_BUTTONS - len(seq), replace=False)]
+        order = rng.permutation(self.N_BUTTONS)
+        spots = _sample_positions(rng, self.N_BUTTONS, (0.36, -0.2), (0.6, 0.2), 0.13)
+        buttons = {}
+        for i in order:
+            c = colors[i]
+            housing = Link("base", [Shape("box", self.HOUSING, (0, 0, self.HOUSING[2] / 2), DARK)], 0.0, "button")
+            cap = Link("cap", [Shape("box", self.CAP, (0, 0, self.CAP[2] / 2), _rgba(c))], 0.02, "button",
+                       "prismatic", "base", (0, 0, self.HOUSING[2]), (0, 0, 1), (-self.TRAVEL, 0.0))
+            body = env.add(f"button_{c}", [housing, cap], (*spots[i], 0.0), rng.uniform(-0.5, 0.5), fixed=True,
+                           disturbable=True, recolorable=False)
+            env.p.setJointMotorControl2(body, 0, env.p.POSITION_CONTROL, targetPosition=0.0, force=self.SPRING_FORCE)
+            buttons[c] = body
+        self.state.update(buttons=buttons, sequence=seq, presses=[], down=set())
+        return self.instruction(rng, variation)
+
+    def on_substep(self, env):
+        for color, body in self.state["buttons"].items():
+            q = env.joint_position(body, 0)
+            if q < self.PRESSED and color not in self.state["down"]:
+                self.state["down"].add(color)
+                self.state["presses"].append(color)
+            elif q > self.RELEASED:
+                self.state["down"].discard(color)
+
+    def expert(self, env):
+        top = self.HOUSING[2] + self.CAP[2]
+        first = env.position(self.state["buttons"][self.state["sequence"][0]])
+        yield Action((first[0], first[1], SAFE_Z), top_down(0.0), False, True)  # close the fingers
+        for color in self.state["sequence"]:
+            b = env.position(self.state["buttons"][color])
+            yield Action((b[0], b[1], top - self.PRESS_DEPTH + FINGERTIP_BELOW_EE), top_down(0.0), False, True)
+        yield Action((b[0], b[1], top + 0.1), top_down(0.0), False, False)
+
+    def success(self, env):
+        return self.state["presses"] == self.state["sequence"] and not self.state["down"]
+
+
+class SlideBlockToTarget(Task):
+    """Push the block onto the target of the named colour with the closed gripper (RLBench
+    slide_block_to_color_target)."""
+    name, n_variations, max_steps = "slide_block_to_target", 4, 8
+    TARGET_COLORS = ("green", "blue", "yellow", "magenta")
+    RADIUS = 0.16  # m from the block to each target
+    PUSHER = 0.02  # m: half the closed fingers' width along the push
+    GAP = 0.015  # m between the fingers and the block before the push
+    SHORT = 0.04  # m: the first push stops this short; the second one re-aims at the target
+    BLOCK_COLOR = (0.9, 0.25, 0.2, 1.0)
+
+    def templates(self, variation):
+        c = self.TARGET_COLORS[variation]
+        return [f"slide the block to {c} target", f"push the block until it is sitting on top of the {c} target",
+                f"slide the block onto the {c} square"]
+
+    def build(self, env, rng, variation):
+        block_xy = np.array([rng.uniform(0.44, 0.5), rng.uniform(-0.05, 0.05)])
+        base = rng.uniform(0, 2 * math.pi)
+        colors = rng.permutation(len(self.TARGET_COLORS))
+        targets = {}
+        for k, ci in enumerate(colors):
+            a = base + k * math.pi / 2 + rng.uniform(-0.2, 0.2)
+            xy = block_xy + self.RADIUS * np.array([math.cos(a), math.sin(a)])
+            targets[int(ci)] = env.add(f"target{k}", [_target_link(_rgba(self.TARGET_COLORS[ci]))],
+                                       (*xy, TARGET_HEIGHT / 2), fixed=True, recolorable=False)
+        self.state["target"] = targets[variation]
+        self.state["block"] = env.add("block", [_box_link((BLOCK,) * 3, self.BLOCK_COLOR, 0.1, "block")],
+                                      (*block_xy, BLOCK / 2), rng.uniform(-0.3, 0.3))
+        return self.instruction(rng, variation)
+
+    def _push_line(self, env):
+        block, target = env.position(self.state["block"])[:2], env.position(self.state["target"])[:2]
+        d = (target - block) / max(np.linalg.norm(target - block), 1e-6)
+        return block, target, d
+
+    def expert(self, env):
+        contact = BLOCK / 2 + self.PUSHER
+        z = BLOCK / 2
+        for stop_short in (self.SHORT, 0.0):  # a long push, then a short one re-aimed from behind
+            block, target, d = self._push_line(env)
+            yaw = _closing_yaw((-d[1], d[0]))  # the closing axis across the push: the wider face leads
+            start = block - d * (contact + self.GAP)
+            yield Action((*start, z), top_down(yaw), False, True)
+            end = target - d * (contact + stop_short)
+            yield Action((*end, z), top_down(yaw), False, False)
+
+    def success(self, env):
+        block, target = env.position(self.state["block"]), env.position(self.state["target"])
+        return np.linalg.norm(block[:2] - target[:2]) < 0.04 and block[2] < BLOCK
+
+
+def _tool_key_pose(env, tool: int, tool_yaw: float, point_local, point_world, tool_z: float):
+    """End-effector (position, yaw) that puts the held tool's local point `point_local` (xy) at
+    `point_world` (xy) with the tool turned to `tool_yaw` and its frame at height `tool_z`."""
+    grip = env.to_local(tool, env.ee_position())  # where the hand holds the tool, in its frame
+    R = np.array(env.p.getMatrixFromQuaternion(env.robot.ee_pose()[1])).reshape(3, 3)
+    ee_yaw = math.atan2(R[0, 1], -R[1, 1])  # top_down(yaw) has its y axis at (sin yaw, -cos yaw)
+    turn = math.atan2(math.sin(tool_yaw - env.yaw(tool)), math.cos(tool_yaw - env.yaw(tool)))
+    c, s = math.cos(tool_yaw), math.sin(tool_yaw)
+    rot = np.array([[c, -s], [s, c]])
+    origin = np.asarray(point_world) - rot @ np.asarray(point_local)
+    xy = origin + rot @ grip[:2]
+    return (xy[0], xy[1], tool_z + grip[2]), ee_yaw + turn
+
+
+class ReachAndDrag(Task):
+    """Grasp the stick and drag the cube onto the target of the named colour (RLBench
+    reach_and_drag). The stick is held across the drag direction, like a rake."""
+    name, n_variations, max_steps = "reach_and_drag", len(COLOR_NAMES), 8
+    STICK = (0.02, 0.3, 0.025)  # m: lying along its local y
+    GRIP_Z = 0.02  # m: end-effector height that grips the stick lying on the table
+    DRAG_Z = 0.025  # m: lifts the held stick 5 mm off the table
+    GAP = 0.02  # m between the stick and the cube before the drag
+    GRIP_ALONG = 0.1  # m from the stick's centre to where it is held
+    CONTACT_ALONG = 0.03  # m past the centre, on the other side, where it drags the cube
+    N_TARGETS = 3
+    STICK_COLOR, CUBE_COLOR = (0.55, 0.35, 0.2, 1.0), (0.2, 0.4, 0.9, 1.0)
+
+    def templates(self, variation):
+        c = COLOR_NAMES[variation]
+        return [f"use the stick to drag the cube onto the {c} target",
+                f"pick up the stick and use it to push or pull the cube onto the {c} target",
+                f"drag the block towards the {c} square on the table top"]
+
+    def build(self, env, rng, variation):
+        color = COLOR_NAMES[variation]
+        others = [c for c in COLOR_NAMES if c != color]
+        colors = [color] + [others[int(i)] for i in rng.choice(len(others), self.N_TARGETS - 1, replace=False)]
+        slots = rng.permutation(self.N_TARGETS)
+        targets = []
+        for k, c in enumerate(colors):
+            xy = (rng.uniform(0.46, 0.48), (slots[k] - 1) * 0.17 + rng.uniform(-0.01, 0.01))
+            targets.append(env.add(f"target{k}", [_target_link(_rgba(c))], (*xy, TARGET_HEIGHT / 2), fixed=True,
+                                   recolorable=False))
+        self.state["target"] = targets[0]
+        self.state["stick"] = env.add("stick", [_box_link(self.STICK, self.STICK_COLOR, 0.1, "stick")],
+                                      (rng.uniform(0.36, 0.39), rng.uniform(-0.05, 0.05), self.STICK[2] / 2),
+                                      rng.uniform(-0.15, 0.15), graspable=True)
+        self.state["cube"] = env.add("cube", [_box_link((BLOCK,) * 3, self.CUBE_COLOR, 0.1, "block")],
+                                     (rng.uniform(0.61, 0.64), rng.uniform(-0.12, 0.12), BLOCK / 2),
+                                     rng.uniform(-0.3, 0.3))
+        return self.instruction(rng, variation)
+
+    def _drag_line(self, env):
+        cube, target = env.position(self.state["cube"])[:2], env.position(self.state["target"])[:2]
+        return cube, target, (target - cube) / max(np.linalg.norm(target - cube), 1e-6)
+
+    def _drag_plan(self, env, grip_yaw: float, stick_yaw: float):
+        """The stick's yaw during the drag (across d, turned so the gripper's yaw stays within
+        [-pi/2, pi/2): the wrist has a dead zone beyond) and which end to hold (the one nearer the
+        robot during the drag)."""
+        cube, target, d = self._drag_line(env)
+        across = math.atan2(d[1], d[0])
+        tool_yaw = next(across + k * math.pi for k in range(-3, 4)
+                        if -math.pi / 2 <= grip_yaw + across + k * math.pi - stick_yaw < math.pi / 2)
+        along = np.array([-math.sin(tool_yaw), math.cos(tool_yaw)])  # the stick's length during the drag
+        end = 1.0 if along[0] < 0 else -1.0
+        return tool_yaw - stick_yaw, end
+
+    def expert(self, env):
+        stick = self.state["stick"]
+        s, ys = env.position(stick), env.yaw(stick)
+        grip_yaw = _closing_yaw((math.cos(ys), math.sin(ys)))
+        turn, end = self._drag_plan(env, grip_yaw, ys)
+        grip = s[:2] + end * self.GRIP_ALONG * np.array([-math.sin(ys), math.cos(ys)])
+        yield Action((*grip, self.GRIP_Z), top_down(grip_yaw), False, True)
+        contact = (0.0, -end * self.CONTACT_ALONG)  # the cube meets the stick here, far from the fingers
+        reach = BLOCK / 2 + self.STICK[0] / 2
+        z = self.DRAG_Z - (self.GRIP_Z - self.STICK[2] / 2)
+        cube, target, d = self._drag_line(env)
+        pos, yaw = _tool_key_pose(env, stick, ys + turn, contact, cube - d * (reach + self.GAP), z)
+        yield Action(pos, top_down(yaw), False, True)
+        cube, target, d = self._drag_line(env)
+        pos, yaw = _tool_key_pose(env, stick, env.yaw(stick), contact, target - d * reach, z)
+        yield Action(pos, top_down(yaw), False, False)
+
+    def success(self, env):
+        cube, target = env.position(self.state["cube"]), env.position(self.state["target"])
+        return np.linalg.norm(cube[:2] - target[:2]) < 0.04 and cube[2] < BLOCK
+
+
+class SweepToDustpan(Task):
+    """Grasp the broom and sweep the dirt into the named dustpan (RLBench sweep_to_dustpan)."""
+    name, n_variations, max_steps = "sweep_to_dustpan", 2, 8
+    SIZES = ("small", "large")
+    PAN_INNER = ((0.08, 0.15), (0.1, 0.2))  # m: depth (local x) and width (local y) inside the walls
+    WALL = (0.01, 0.03)  # m: thickness, height
+    PAN_X, PAN_Y = 0.62, 0.16  # m: where the dustpans stand (either side), open towards the dirt
+    HANDLE = (0.14, 0.02, 0.02)  # m: along the broom's local x
+    HEAD = (0.03, 0.12, 0.025)
+    HEAD_X = 0.085  # m: the head's centre on the broom's local x
+    GRIP_X = 0.0  # m: the gripper holds the handle here
+    GRIP_Z = 0.018  # m: end-effector height that grips the handle lying on the table
+    LIFT = 0.004  # m: the head sweeps this far above the table
+    DIRT, N_DIRT = 0.025, 2
+    GAP = 0.025  # m between the head and the dirt before the sweep
+    BROOM_COLOR, DIRT_COLOR, PAN_COLOR = (0.85, 0.7, 0.3, 1.0), (0.35, 0.25, 0.15, 1.0), (0.3, 0.55, 0.35, 1.0)
+
+    def templates(self, variation):
+        s = self.SIZES[variation]
+        return [f"sweep dirt to the {s} dustpan", f"sweep the dirt up into the {s} dustpan",
+                f"use the broom to brush the dirt into the {s} dustpan"]
+
+    def _dustpan(self, depth, width) -> list:
+        t, h = self.WALL
+        shapes = [Shape("box", (t, width + 2 * t, h), (depth / 2 + t / 2, 0, h / 2), self.PAN_COLOR),
+                  Shape("box", (depth, t, h), (0, width / 2 + t / 2, h / 2), self.PAN_COLOR),
+                  Shape("box", (depth, t, h), (0, -width / 2 - t / 2, h / 2), self.PAN_COLOR),
+                  Shape("box", (depth, width, 0.002), (0, 0, 0.001), self.PAN_COLOR, collide=False)]
+        return [Link("base", shapes, 0.0, "dustpan")]
+
+    def build(self, env, rng, variation):
+        sides = (1, -1) if rng.random() < 0.5 else (-1, 1)
+        centre = np.array([rng.uniform(0.42, 0.45), rng.uniform(-0.02, 0.02)])
+        pans = []
+        for i, ((depth, width), side) in enumerate(zip(self.PAN_INNER, sides)):
+            xy = np.array([self.PAN_X + rng.uniform(-0.01, 0.01), side * self.PAN_Y + rng.uniform(-0.01, 0.01)])
+            facing = math.atan2(*(xy - centre)[::-1])  # the open side faces the dirt
+            pans.append(env.add(f"dustpan_{self.SIZES[i]}", self._dustpan(depth, width), (*xy, 0.0), facing, fixed=True))
+        self.state["pan"], self.state["pan_inner"] = pans[variation], self.PAN_INNER[variation]
+        dirt = []
+        for k, dy in enumerate(np.linspace(-0.015, 0.015, self.N_DIRT)):
+            xy = centre + (rng.uniform(-0.005, 0.005), dy + rng.uniform(-0.005, 0.005))
+            dirt.append(env.add(f"dirt{k}", [_box_link((self.DIRT,) * 3, self.DIRT_COLOR, 0.02, "dirt")],
+                                (*xy, self.DIRT / 2), rng.uniform(-0.5, 0.5)))
+        self.state["dirt"] = dirt
+        broom = [Link("base", [Shape("box", self.HANDLE, (0, 0, 0), self.BROOM_COLOR),
+                               Shape("box", self.HEAD, (self.HEAD_X, 0, (self.HEAD[2] - self.HANDLE[2]) / 2), DARK)],
+                      0.1, "broom")]
+        self.state["broom"] = env.add("broom", broom, (rng.uniform(0.32, 0.34), -sides[variation] * 0.21,
+                                                       self.HANDLE[2] / 2), rng.uniform(-0.1, 0.1), graspable=True)
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        broom = self.state["broom"]
+        b, yb = env.position(broom), env.yaw(broom)
+        grip = b[:2] + self.GRIP_X * np.array([math.cos(yb), math.sin(yb)])
+        yield Action((*grip, self.GRIP_Z), top_down(_closing_yaw((-math.sin(yb), math.cos(yb)))), False, True)
+        dirt = np.mean([env.position(d)[:2] for d in self.state["dirt"]], 0)
+        pan = env.position(self.state["pan"])[:2]
+        d = (pan - dirt) / np.linalg.norm(pan - dirt)
+        sweep_yaw = math.atan2(d[1], d[0])  # the handle points along the sweep, head first
+        head = dirt - d * (self.DIRT / 2 + self.HEAD[0] / 2 + self.GAP)
+        z = self.HANDLE[2] / 2 + self.LIFT
+        pos, yaw = _tool_key_pose(env, broom, sweep_yaw, (self.HEAD_X, 0.0), head, z)
+        yield Action(pos, top_down(yaw), False, True)
+        shift = pan - d * (self.DIRT / 2 + self.HEAD[0] / 2) - head
+        yield Action((pos[0] + shift[0], pos[1] + shift[1], pos[2]), top_down(yaw), False, False)
+
+    def success(self, env):
+        depth, width = self.state["pan_inner"]
+        for d in self.state["dirt"]:
+            local = env.to_local(self.state["pan"], env.position(d))
+            if abs(local[0]) > depth / 2 or abs(local[1]) > width / 2:
+                return False
+        return True
+
+
+class MeatOffGrill(Task):
+    """Take the named piece of meat off the grill and put it on the plate (RLBench meat_off_grill)."""
+    name, n_variations, max_steps = "meat_off_grill", 2, 8
+    MEATS = ("chicken", "steak")
+    MEAT_SIZE = {"chicken": (0.045, 0.07, 0.035), "steak": (0.05, 0.085, 0.022)}  # narrow side along x
+    MEAT_COLOR = {"chicken": (0.85, 0.65, 0.35, 1.0), "steak": (0.5, 0.12, 0.1, 1.0)}
+    GRILL = (0.24, 0.22, 0.05)
+    BAR_HEIGHT = 0.01
+    PLATE = (0.12, 0.12, 0.005)
+    PLATE_COLOR = (0.95, 0.95, 0.95, 1.0)
+
+    def templates(self, variation):
+        m = self.MEATS[variation]
+        return [f"take the {m} off the grill", f"pick the {m} up from the grill and set it down on the plate",
+                f"remove the {m} from the grill and put it on the plate"]
+
+    def build(self, env, rng, variation):
+        gx, gy, gz = self.GRILL
+        top = gz + self.BAR_HEIGHT
+        shapes = [Shape("box", self.GRILL, (0, 0, gz / 2), DARK)]
+        shapes += [Shape("box", (gx, 0.012, self.BAR_HEIGHT), (0, y, gz + self.BAR_HEIGHT / 2), GREY)
+                   for y in np.linspace(-0.08, 0.08, 5)]
+        grill_xy = np.array([rng.uniform(0.48, 0.52), rng.uniform(-0.1, -0.06) * (1 if rng.random() < 0.5 else -1)])
+        env.add("grill", [Link("base", shapes, 0.0, "grill")], (*grill_xy, 0.0), fixed=True)
+        plate_xy = (rng.uniform(0.45, 0.52), -np.sign(grill_xy[1]) * rng.uniform(0.17, 0.2))
+        self.state["plate"] = env.add("plate", [_box_link(self.PLATE, self.PLATE_COLOR, 0.0, "target")],
+                                      (*plate_xy, self.PLATE[2] / 2), fixed=True)
+        meats = {}
+        for m, dy in zip(self.MEATS, (0.05, -0.05) if rng.random() < 0.5 else (-0.05, 0.05)):
+            size = self.MEAT_SIZE[m]
+            xy = grill_xy + (rng.uniform(-0.03, 0.03), dy)
+            meats[m] = env.add(m, [_box_link(size, self.MEAT_COLOR[m], 0.05, "meat")], (*xy, top + size[2] / 2),
+                               rng.uniform(-0.3, 0.3), graspable=True, recolorable=False)
+        self.state["meat"], self.state["grill_top"] = meats[self.MEATS[variation]], top
+        self.state["size"] = self.MEAT_SIZE[self.MEATS[variation]]
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        meat = self.state["meat"]
+        p, ym = env.position(meat), env.yaw(meat)
+        yaw = _closing_yaw((math.cos(ym), math.sin(ym)))  # close across the narrow side
+        z = max(p[2], self.state["grill_top"] + FINGERTIP_BELOW_EE + 0.003)  # fingertips clear the bars
+        yield Action((p[0], p[1], z), top_down(yaw), False, True)
+        grip = env.ee_position()[2] - env.position(meat)[2]
+        plate = env.position(self.state["plate"])
+        z = self.PLATE[2] + self.state["size"][2] / 2 + grip + 0.01
+        yield Action((plate[0], plate[1], z), top_down(yaw), True, True)
+        yield Action((plate[0], plate[1], z + 0.1), top_down(yaw), True, False)
+
+    def success(self, env):
+        meat, plate = env.position(self.state["meat"]), env.position(self.state["plate"])
+        return (env.held() is None and np.linalg.norm(meat[:2] - plate[:2]) < self.PLATE[0] / 2
+                and meat[2] < self.PLATE[2] + self.state["size"][2])
+
+
+# ----------------------------------------------------------------------------------------------
+# The suite: make(), the instruction vocabulary
+# ----------------------------------------------------------------------------------------------
+
+TASKS = {cls.name: cls for cls in (CloseJar, OpenDrawer, SweepToDustpan, MeatOffGrill, TurnTap,
+                                    SlideBlockToTarget, PutItemInDrawer, ReachAndDrag, PushButtons,
+                                    StackBlocks)}
+
+
+def _check_task(name: str) -> None:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASK_NAMES)}")
+
+
+def make(name: str, *, image_size: int = 64, n_views: int = 4, gui: bool = False, slip_prob: float = 0.0,
+         pose_noise: float = 0.0, disturbance_prob: float = 0.0, max_steps: int | None = None) -> _Env:
+    """An environment for task `name` (call reset(seed) before stepping).
+
+    slip_prob: probability that a grasp does not hold, and that a held object drops during a move.
+    pose_noise: std (m) of Gaussian noise added to every commanded position.
+    disturbance_prob: probability that a task object is nudged 2-4 cm after a step."""
+    _check_task(name)
+    return _Env(TASKS[name](), image_size=image_size, n_views=n_views, gui=gui, slip_prob=slip_prob,
+                pose_noise=pose_noise, disturbance_prob=disturbance_prob, max_steps=max_steps)
+
+
+def _words(text: str) -> list:
+    return text.lower().translate(str.maketrans("", "", string.punctuation)).split()
+
+
+def instruction_vocabulary() -> list:
+    """Every word any instruction template can produce, lower-case, punctuation stripped, sorted."""
+    words = set()
+    for name in TASK_NAMES:
+        task = TASKS[name]()
+        for v in range(task.n_variations):
+            for t in task.templates(v):
+                words.update(_words(t))
+    return sorted(words)
