@@ -73,11 +73,13 @@ GREY = (0.55, 0.55, 0.58, 1.0)
 DARK = (0.2, 0.2, 0.22, 1.0)
 
 # Cameras. The front camera faces the robot across the table, as RLBench's front camera does.
-FRONT_EYE, FRONT_TARGET = (1.25, 0.0, 0.62), (0.42, 0.0, 0.08)
-FOV_DEG = 55.0
+FRONT_EYE, FRONT_TARGET = (1.0, 0.0, 0.55), (0.42, 0.0, 0.04)
+FOV_DEG = 50.0  # vertical; at 64x64 about 1.2 cm per pixel at the workspace centre
 NEAR, FAR = 0.05, 3.0  # m, the OpenGL clip planes
-SUPERVISION_RADIUS, SUPERVISION_HEIGHT = 0.85, 0.70  # m, a ring of cameras around the workspace
-WORKSPACE_CENTRE = (0.42, 0.0, 0.08)
+# Supervision cameras on an arc in front of the robot (behind it the arm hides the table).
+SUPERVISION_RADIUS, SUPERVISION_HEIGHTS = 0.7, (0.45, 0.7)  # m; heights alternate
+SUPERVISION_ARC = math.radians(160.0)  # spread of their azimuths around +x
+WORKSPACE_CENTRE = (0.42, 0.0, 0.05)
 LIGHT_DIRECTION = (0.6, 0.3, 1.0)
 LIGHT_COLOR = (1.0, 1.0, 1.0)
 
@@ -351,8 +353,9 @@ class _Env:
         views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
         cx, cy, cz = WORKSPACE_CENTRE
         for k in range(self.n_views):
-            a = 2 * math.pi * (k + 0.5) / max(self.n_views, 1)  # offset so none sits behind the robot
-            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a), SUPERVISION_HEIGHT)
+            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
+            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
+                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
             views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
         return views
 
@@ -1453,3 +1456,142 @@ def instruction_vocabulary() -> list:
             for t in task.templates(v):
                 words.update(_words(t))
     return sorted(words)
+
+
+# ----------------------------------------------------------------------------------------------
+# Demos: expert keyframe transitions cached as compressed .npz, generated in worker processes
+# ----------------------------------------------------------------------------------------------
+
+_WORKER_ENVS = {}  # one env per (task, image size, views) in each worker process
+
+
+def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> dict | None:
+    """One expert episode as stacked arrays (observation k before action k), or None if the
+    expert failed."""
+    obs = [env.reset(seed, variation)]
+    actions = []
+    for action in env.expert():
+        o, info = env.step(action)
+        actions.append(action)
+        obs.append(o)
+        if info["timestep"] >= env.max_steps:
+            break
+    if not env.success() or not actions:
+        return None
+    stack = lambda key, dtype: np.stack([o[key] for o in obs]).astype(dtype)  # noqa: E731
+    return {
+        "rgb": stack("rgb", np.uint8), "depth": stack("depth", np.float32), "seg": stack("seg", np.int16),
+        "proprio": stack("proprio", np.float32), "gripper_pose": stack("gripper_pose", np.float32),
+        "timestep": np.array([o["timestep"] for o in obs], np.int32),
+        "action_position": np.array([a.position for a in actions], np.float32),
+        "action_quaternion": np.array([a.quaternion for a in actions], np.float32),
+        "action_gripper_open": np.array([a.gripper_open for a in actions], np.uint8),
+        "action_avoid_collisions": np.array([a.avoid_collisions for a in actions], np.uint8),
+        "intrinsics": np.stack([c.K.numpy() for c in env.cameras]).astype(np.float32),
+        "world_to_camera": np.stack([c.world_to_camera.numpy() for c in env.cameras]).astype(np.float32),
+        "instruction": np.array(env.instruction), "task": np.array(env.name),
+        "variation": np.array(env.variation), "seed": np.array(seed),
+    }
+
+
+def demo_path(cache_dir: str, task: str, split: str, seed: int) -> str:
+    return os.path.join(cache_dir, task, f"{split}_{seed:06d}.npz")
+
+
+def _demo_worker(job) -> tuple:
+    """Run one episode in a worker and write it; returns (task, seed, kept, keyframes)."""
+    task, seed, split, cache_dir, image_size, n_views = job
+    torch.set_num_threads(1)  # each worker is one core
+    key = (task, image_size, n_views)
+    if key not in _WORKER_ENVS:
+        _WORKER_ENVS[key] = make(task, image_size=image_size, n_views=n_views)
+    demo = run_expert_episode(_WORKER_ENVS[key], seed)
+    if demo is None:
+        return task, seed, False, 0
+    path = demo_path(cache_dir, task, split, seed)
+    tmp = path + ".tmp.npz"  # never leave a half-written file under the final name
+    np.savez_compressed(tmp, **demo)
+    os.replace(tmp, path)
+    return task, seed, True, len(demo["action_position"])
+
+
+def generate_demos(task_names, n_per_task: int, cache_dir: str, split: str = "train", workers: int = 2,
+                   image_size: int = 64, n_views: int = 4, overwrite: bool = False) -> dict:
+    """Write n_per_task successful expert demos per task to cache_dir/{task}/{split}_{seed:06d}.npz.
+
+    Episode i of a split uses seed SPLIT_SEEDS[split] + i; a seed whose expert fails is dropped
+    (counted) and the next seed is tried, up to 3 n_per_task + 10 seeds. Files already there are
+    kept and counted as skipped unless overwrite. Returns totals and per-task counts."""
+    if split not in SPLIT_SEEDS:
+        raise ValueError(f"unknown split {split!r}; valid: {list(SPLIT_SEEDS)}")
+    task_names = [task_names] if isinstance(task_names, str) else list(task_names)
+    for name in task_names:
+        _check_task(name)
+    counts = {name: {"kept": 0, "dropped": 0, "skipped": 0} for name in task_names}
+    next_index = {name: 0 for name in task_names}
+    max_tries = 3 * n_per_task + 10
+    transitions, start = 0, time.time()
+
+    def pending_jobs():
+        jobs = []
+        for name in task_names:
+            os.makedirs(os.path.join(cache_dir, name), exist_ok=True)
+            c = counts[name]
+            while c["kept"] + c["skipped"] + sum(1 for j in jobs if j[0] == name) < n_per_task \
+                    and next_index[name] < max_tries:
+                seed = SPLIT_SEEDS[split] + next_index[name]
+                next_index[name] += 1
+                if not overwrite and os.path.exists(demo_path(cache_dir, name, split, seed)):
+                    c["skipped"] += 1
+                    continue
+                jobs.append((name, seed, split, cache_dir, image_size, n_views))
+        return jobs
+
+    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: no forked PyBullet or torch state
+    jobs = pending_jobs()
+    pool = ctx.Pool(workers) if workers > 1 and jobs else None
+    try:
+        while jobs:
+            results = pool.imap_unordered(_demo_worker, jobs) if pool else map(_demo_worker, jobs)
+            for name, seed, kept, k in results:
+                counts[name]["kept" if kept else "dropped"] += 1
+                transitions += k
+                done = sum(c["kept"] + c["skipped"] for c in counts.values())
+                dropped = sum(c["dropped"] for c in counts.values())
+                rate = transitions / max(time.time() - start, 1e-9)
+                print(f"\rdemos {split}: {done}/{n_per_task * len(task_names)} kept, {dropped} dropped, "
+                      f"{rate:.1f} transitions/s", end="", file=sys.stderr, flush=True)
+            jobs = pending_jobs()  # replacements for dropped seeds
+    finally:
+        if pool:
+            pool.close()
+            pool.join()
+    print(file=sys.stderr)
+    total = {k: sum(c[k] for c in counts.values()) for k in ("kept", "dropped", "skipped")}
+    return {**total, "transitions": transitions, "seconds": time.time() - start, "per_task": counts}
+
+
+def list_demos(cache_dir: str, task_names, split: str = "train") -> list:
+    """Sorted paths of the cached demos of these tasks and split."""
+    if split not in SPLIT_SEEDS:
+        raise ValueError(f"unknown split {split!r}; valid: {list(SPLIT_SEEDS)}")
+    task_names = [task_names] if isinstance(task_names, str) else list(task_names)
+    paths = []
+    for name in task_names:
+        _check_task(name)
+        folder = os.path.join(cache_dir, name)
+        if os.path.isdir(folder):
+            paths += [os.path.join(folder, f) for f in os.listdir(folder)
+                      if f.startswith(split + "_") and f.endswith(".npz") and ".tmp" not in f]
+    return sorted(paths)
+
+
+def load_demo(path: str) -> dict:
+    """A cached demo as a dict of arrays; `instruction` and `task` as str, `variation` and `seed` as int."""
+    with np.load(path) as data:
+        demo = {k: data[k] for k in data.files}
+    for k in ("instruction", "task"):
+        demo[k] = str(demo[k])
+    for k in ("variation", "seed"):
+        demo[k] = int(demo[k])
+    return demo
