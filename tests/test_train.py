@@ -1,0 +1,284 @@
+"""train.py at tiny budgets: LAMB against a hand computation, exact resume (after a crash and after
+Ctrl-C), two-process DDP, a subprocess smoke run, and bad input that must stop before it overwrites
+anything."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+import tasks
+import train
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# A model small enough for a few steps a second on two cores.
+TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5"]
+TASK = tasks.TASK_NAMES[0]
+
+
+def tiny_argv(cache: Path, out: Path, iterations: int = 4, *extra: str) -> list[str]:
+    argv = ["--tasks", TASK, "--demos-per-task", "2", "--iterations", str(iterations), "--seed", "3",
+            "--cache", str(cache), "--out", str(out), "--log-every", "1", "--checkpoint-every", "2",
+            "--workers", "1"]
+    for item in TINY:
+        argv += ["--set", item]
+    return argv + list(extra)
+
+
+@pytest.fixture(scope="session")
+def cache(tmp_path_factory) -> Path:
+    """Two demos of one task at the tiny sizes, generated once per test session."""
+    path = tmp_path_factory.mktemp("demos")
+    tasks.generate_demos([TASK], 2, str(path), split="train", workers=1, image_size=16, n_views=1)
+    assert len(tasks.list_demos(str(path), [TASK], "train")) == 2
+    return path
+
+
+@pytest.fixture(scope="session")
+def finished_run(cache, tmp_path_factory) -> Path:
+    """A completed 4-iteration run, for the tests that only read or try to overwrite one."""
+    out = tmp_path_factory.mktemp("run") / "out"
+    train.main(tiny_argv(cache, out))
+    return out
+
+
+def losses(out: Path) -> list[dict]:
+    """metrics.jsonl without its timing fields."""
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in row.items() if k not in ("it_per_s", "eta_s", "elapsed_s")} for row in rows]
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file's bytes and mtime, to prove a refused command touched nothing."""
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
+
+
+def expect_refusal(argv: list[str], capsys, *phrases: str) -> str:
+    with pytest.raises(SystemExit) as stop:
+        train.main(argv)
+    assert stop.value.code not in (0, None)
+    err = capsys.readouterr().err
+    for phrase in phrases:
+        assert phrase in err, err
+    return err
+
+
+# ----------------------------------------------------------------------------------------------
+# LAMB and the schedule
+# ----------------------------------------------------------------------------------------------
+
+def test_lamb_first_step_matches_hand_computation():
+    w = torch.nn.Parameter(torch.tensor([3.0, 4.0], dtype=torch.float64))
+    zero = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))  # ||w|| = 0 -> trust ratio 1
+    w.grad = torch.tensor([1.0, -2.0], dtype=torch.float64)
+    zero.grad = torch.tensor([0.5, 0.0], dtype=torch.float64)
+    lr, wd, eps = 0.1, 0.01, 1e-6
+    train.Lamb([w, zero], lr=lr, eps=eps, weight_decay=wd).step()
+
+    # Step 1: m_hat = g and v_hat = g^2 after bias correction, so r = g / (|g| + eps).
+    r = [1.0 / (1.0 + eps) + wd * 3.0, -2.0 / (2.0 + eps) + wd * 4.0]
+    trust = 5.0 / math.hypot(*r)  # ||w|| = 5
+    assert w.detach().tolist() == pytest.approx([3.0 - lr * trust * r[0], 4.0 - lr * trust * r[1]], rel=1e-12)
+    assert zero.detach().tolist() == pytest.approx([-lr * 0.5 / (0.5 + eps), 0.0], rel=1e-12)
+
+
+def test_lamb_second_step_uses_bias_corrected_moments():
+    w = torch.nn.Parameter(torch.tensor([2.0], dtype=torch.float64))
+    opt = train.Lamb([w], lr=0.01, betas=(0.9, 0.999), eps=0.0)
+    for g in (1.0, 3.0):
+        w.grad = torch.tensor([g], dtype=torch.float64)
+        before = float(w.detach())
+        opt.step()
+    m = (0.9 * 0.1 * 1.0 + 0.1 * 3.0) / (1 - 0.9 ** 2)
+    v = (0.999 * 0.001 * 1.0 + 0.001 * 9.0) / (1 - 0.999 ** 2)
+    r = m / math.sqrt(v)
+    assert float(w.detach()) == pytest.approx(before - 0.01 * (abs(before) / abs(r)) * r, rel=1e-12)
+
+
+def test_cosine_schedule_and_phases():
+    assert train.cosine_lr(5e-4, 0, 100) == 5e-4
+    assert train.cosine_lr(5e-4, 50, 100) == pytest.approx(2.5e-4)
+    assert train.cosine_lr(5e-4, 100, 100) == pytest.approx(0.0, abs=1e-20)
+    cfg = train.sgf.Config(iterations=300_000, phase1_fraction=0.01)
+    assert [train.phase_of(i, cfg) for i in (0, 2999, 3000)] == [1, 1, 2]  # paper: 3000 of 300k
+
+
+def test_iteration_data_depends_only_on_seed_and_iteration():
+    a = torch.randint(1000, (4,), generator=train.seed_iteration(7, 12, rank=0))
+    torch.rand(100)  # whatever ran before must not matter
+    b = torch.randint(1000, (4,), generator=train.seed_iteration(7, 12, rank=1))
+    c = torch.randint(1000, (4,), generator=train.seed_iteration(7, 13, rank=0))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+# ----------------------------------------------------------------------------------------------
+# Exact resume
+# ----------------------------------------------------------------------------------------------
+
+def interrupt_at(monkeypatch, call: int, how: str):
+    """Make train_step fail on its `call`-th call: a crash (RuntimeError before the step) or a
+    Ctrl-C (SIGINT delivered while the step runs)."""
+    real, calls = train.train_step, {"n": 0}
+
+    def step(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == call and how == "crash":
+            raise RuntimeError("simulated crash")
+        if calls["n"] == call and how == "sigint":
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train, "train_step", step)
+
+
+def test_resume_after_crash_and_ctrl_c_equals_uninterrupted_run(cache, tmp_path, monkeypatch):
+    n = 6
+    straight = train.main(tiny_argv(cache, tmp_path / "straight", n))
+
+    out = tmp_path / "pieces"
+    with monkeypatch.context() as m:  # crash in iteration 4: checkpoint 2, metrics 1..3 on disk
+        interrupt_at(m, 4, "crash")
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            train.main(tiny_argv(cache, out, n))
+    assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
+    with monkeypatch.context() as m:  # Ctrl-C in the 2nd resumed step (iteration 4): checkpoint 4
+        interrupt_at(m, 2, "sigint")
+        with pytest.raises(SystemExit) as stop:
+            train.main(tiny_argv(cache, out, n, "--resume"))
+        assert stop.value.code == train.EXIT_INTERRUPTED
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 4
+    resumed = train.main(tiny_argv(cache, out, n, "--resume"))
+
+    assert losses(out) == losses(tmp_path / "straight")  # bitwise: same floats, no duplicates
+    assert [r["phase"] for r in losses(out)] == [1, 1, 1, 2, 2, 2]
+    for (name, a), b in zip(straight.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_load_checkpoint_restores_the_trained_model(finished_run):
+    model, cfg, vocab, payload = train.load_checkpoint(finished_run / "checkpoint.pt")
+    assert payload["iteration"] == cfg.iterations == 4
+    assert cfg.image_size == 16 and list(vocab.words) == payload["vocab"]
+    config = json.loads((finished_run / "config.json").read_text())
+    assert config["config"]["n_gaussians"] == 128 and config["args"]["seed"] == 3
+    assert len(losses(finished_run)) == 4
+
+
+# ----------------------------------------------------------------------------------------------
+# Data-parallel: two gloo processes end with the same parameters
+# ----------------------------------------------------------------------------------------------
+
+def ddp_worker(rank: int, world_size: int, port: int, argv: list[str], result_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world_size),
+                      RANK=str(rank), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world_size))
+    model = train.main(argv)
+    torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
+    out = tmp_path / "ddp"
+    mp.spawn(ddp_worker, args=(2, free_port(), tiny_argv(cache, out, 3), str(tmp_path)), nprocs=2)
+    rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
+    for name in rank0:
+        assert torch.equal(rank0[name], rank1[name]), name
+        assert torch.equal(rank0[name], saved[name]), name
+    assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
+
+
+# ----------------------------------------------------------------------------------------------
+# The script as a user runs it
+# ----------------------------------------------------------------------------------------------
+
+def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_path):
+    out = tmp_path / "smoke"
+    run = subprocess.run([sys.executable, str(ROOT / "train.py"), *tiny_argv(cache, out, 3)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl"}
+    assert "phase 2" in run.stdout and "it/s" in run.stdout and "ETA" in run.stdout
+    assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
+    assert json.loads((out / "config.json").read_text())["config"]["iterations"] == 3
+
+
+# ----------------------------------------------------------------------------------------------
+# Bad input: a clear message, a non-zero exit, nothing overwritten
+# ----------------------------------------------------------------------------------------------
+
+def test_unknown_task_lists_the_valid_names(cache, tmp_path, capsys):
+    argv = tiny_argv(cache, tmp_path / "out")
+    argv[argv.index(TASK)] = "no_such_task"
+    expect_refusal(argv, capsys, "no_such_task", *tasks.TASK_NAMES)
+    assert not (tmp_path / "out").exists()
+
+
+def test_resume_without_a_checkpoint_is_refused(cache, tmp_path, capsys):
+    expect_refusal(tiny_argv(cache, tmp_path / "out", 4, "--resume"), capsys, "no checkpoint")
+    assert not (tmp_path / "out").exists()
+
+
+def test_corrupt_checkpoint_is_refused_and_left_alone(cache, tmp_path, capsys, finished_run):
+    out = tmp_path / "out"
+    out.mkdir()
+    for p in finished_run.iterdir():
+        (out / p.name).write_bytes(p.read_bytes())
+    (out / "checkpoint.pt").write_bytes((finished_run / "checkpoint.pt").read_bytes()[:1000])  # truncated
+    before = snapshot(out)
+    expect_refusal(tiny_argv(cache, out, 4, "--resume"), capsys, "not a readable checkpoint")
+    assert snapshot(out) == before
+    with pytest.raises(ValueError):
+        train.load_checkpoint(out / "checkpoint.pt")
+    with pytest.raises(FileNotFoundError):
+        train.load_checkpoint(out / "missing.pt")
+
+
+@pytest.mark.parametrize("change, phrase", [(["--set", "n_gaussians=64"], "n_gaussians"),
+                                            (["--seed", "4"], "--seed"),
+                                            (["--iterations", "8"], "iterations")])
+def test_resume_with_different_settings_is_refused(cache, finished_run, capsys, change, phrase):
+    before = snapshot(finished_run)
+    argv = tiny_argv(cache, finished_run, 4, "--resume")
+    flag = change[0] if change[0] != "--set" else None
+    if flag:  # replace the flag's value rather than repeating the flag
+        argv[argv.index(flag) + 1] = change[1]
+    else:
+        argv += change
+    expect_refusal(argv, capsys, "different settings", phrase)
+    assert snapshot(finished_run) == before
+
+
+def test_existing_run_is_not_overwritten_without_resume(cache, finished_run, capsys):
+    before = snapshot(finished_run)
+    expect_refusal(tiny_argv(cache, finished_run), capsys, "already exists", "--resume")
+    assert snapshot(finished_run) == before
+
+
+def test_empty_demo_folder_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(tasks, "generate_demos", lambda *args, **kwargs: {"kept": 0, "dropped": 2})
+    (tmp_path / "cache" / TASK).mkdir(parents=True)
+    expect_refusal(tiny_argv(tmp_path / "cache", tmp_path / "out"), capsys, "no demos", TASK)
+    assert not (tmp_path / "out").exists()
+
+
+def test_cache_at_other_sizes_is_refused(cache, tmp_path, capsys):
+    argv = tiny_argv(cache, tmp_path / "out") + ["--set", "image_size=32"]
+    expect_refusal(argv, capsys, "16x16", "--cache")
+    assert not (tmp_path / "out").exists()

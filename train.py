@@ -1,0 +1,644 @@
+"""train.py: two-phase training of the foresight policy on cached expert demos.
+
+Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight",
+sections "Foresight-driven self-correcting manipulation" (the two phases, Eq. 11) and
+"Implementation details" (LAMB, lr 5e-4, cosine schedule, batch 2, SE(3) augmentation,
+3000 of 300k iterations in phase 1).
+
+    python train.py                                  # ten tasks x 20 demos, about an hour on 2 cores
+    python train.py --resume                         # continue runs/default exactly where it stopped
+    python train.py --tasks stack_blocks --iterations 500 --set n_gaussians=512 --out runs/small
+    torchrun --nproc_per_node 2 train.py --out runs/ddp   # data-parallel (gloo on CPU, nccl on GPU)
+
+Writes OUT/checkpoint.pt (atomically), OUT/config.json and OUT/metrics.jsonl (one JSON object per
+logged iteration). Ctrl-C finishes the current iteration, writes a checkpoint and exits; --resume
+then continues bitwise-identically on CPU, because everything random about iteration i (which
+transitions, which augmentation, any dropout) is drawn from seeds that depend only on
+(--seed, i).
+
+References: You et al. 2019, "Large Batch Optimization for Deep Learning: Training BERT in 76
+minutes" (LAMB); Shridhar et al. 2022, "Perceiver-Actor" (PerAct: SE(3) augmentation, LAMB).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+import sgf
+import tasks
+
+# Chosen so that the default run (ten tasks x 20 demos, default sizes, 2 CPU cores) finishes
+# within 60 minutes including demo generation; see the measurement in the README.
+DEFAULT_ITERATIONS = 3000
+SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "config", "vocab", "args")
+EXIT_INTERRUPTED = 130  # the shell's code for "stopped by SIGINT"
+
+
+# ----------------------------------------------------------------------------------------------
+# Arguments
+# ----------------------------------------------------------------------------------------------
+
+def arg(default, help: str, **argparse_options):
+    """A dataclass field that carries its command-line help."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=dict(help=help, **argparse_options))
+    return field(default=default, metadata=dict(help=help, **argparse_options))
+
+
+@dataclass
+class Args:
+    tasks: str = arg("all", "comma-separated task names, or 'all' for every name in tasks.TASK_NAMES")
+    demos_per_task: int = arg(20, "expert demos per task (paper: 20)")
+    iterations: int = arg(DEFAULT_ITERATIONS, "optimiser steps in all, both phases (paper: 300000)")
+    seed: int = arg(0, "seeds model initialisation and every iteration's data and augmentation")
+    out: str = arg("runs/default", "folder for checkpoint.pt, config.json and metrics.jsonl")
+    resume: bool = arg(False, "continue from OUT/checkpoint.pt; the flags must match the original run")
+    device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
+    cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
+    workers: int = arg(2, "processes for demo generation")
+    log_every: int = arg(50, "iterations between progress lines and metrics.jsonl records")
+    checkpoint_every: int = arg(250, "iterations between checkpoints (one is always written at the end)")
+    overrides: list = arg([], "override a sgf.Config field, e.g. --set n_gaussians=512 (repeatable)",
+                          flag="--set", action="append", metavar="KEY=VALUE")
+
+
+def parse_args(argv: list[str] | None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(Args):
+        options = dict(f.metadata)
+        flag = options.pop("flag", "--" + f.name.replace("_", "-"))
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if isinstance(default, bool):
+            parser.add_argument(flag, dest=f.name, action="store_true", **options)
+        elif isinstance(default, list):
+            parser.add_argument(flag, dest=f.name, default=default, **options)
+        else:
+            parser.add_argument(flag, dest=f.name, type=type(default), default=default, **options)
+    return Args(**vars(parser.parse_args(argv)))
+
+
+def fail(message: str) -> None:
+    """Stop with a clear message and a non-zero exit status (2, as argparse does)."""
+    print(f"train.py: error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
+def parse_tasks(spec: str) -> list[str]:
+    names = list(tasks.TASK_NAMES) if spec == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    unknown = [n for n in names if n not in tasks.TASK_NAMES]
+    if unknown or not names:
+        fail(f"unknown task(s) {unknown or [spec]}; valid names: {', '.join(tasks.TASK_NAMES)}")
+    return names
+
+
+def parse_override_value(text: str, current):
+    """A --set value as JSON (3, 0.5, true, [0, 1]) or else a bare string, checked against the
+    type of the field's default."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    kind = type(current)
+    if kind is float and type(value) is int:
+        return float(value)
+    if kind is tuple and type(value) is list:
+        return tuple(value)
+    if type(value) is not kind:
+        raise ValueError(f"expected {kind.__name__}, got {text!r}")
+    return value
+
+
+def make_config(args: Args) -> sgf.Config:
+    """sgf.Config defaults, then each --set KEY=VALUE, then --iterations."""
+    cfg = sgf.Config()
+    changes = {}
+    for item in args.overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not hasattr(cfg, key):
+            fail(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(dataclasses.asdict(cfg)))}")
+        try:
+            changes[key] = parse_override_value(text, getattr(cfg, key))
+        except ValueError as e:
+            fail(f"--set {item!r}: {e}")
+    if "iterations" in changes:
+        fail("set the number of iterations with --iterations, not --set")
+    changes["iterations"] = args.iterations
+    return dataclasses.replace(cfg, **changes)
+
+
+def check_args(args: Args, cfg: sgf.Config) -> None:
+    if args.demos_per_task < 1:
+        fail(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
+    if args.iterations < 1:
+        fail(f"--iterations must be at least 1, got {args.iterations}")
+    if args.log_every < 1 or args.checkpoint_every < 1:
+        fail("--log-every and --checkpoint-every must be at least 1")
+    if args.device not in ("cpu", "cuda"):
+        fail(f"--device must be 'cpu' or 'cuda', got {args.device!r}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        fail("--device cuda was asked for but torch.cuda.is_available() is False")
+
+
+# ----------------------------------------------------------------------------------------------
+# Distributed setup: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK; without them this is one process
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Dist:
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device_kind: str) -> Dist:
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size <= 1:
+        return Dist()
+    d = Dist(rank=int(os.environ["RANK"]), local_rank=int(os.environ.get("LOCAL_RANK", "0")),
+             world_size=world_size)
+    if device_kind == "cuda":
+        torch.cuda.set_device(d.local_rank)
+    else:  # share the cores between the ranks on this machine instead of oversubscribing them
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world_size))
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
+    dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
+    return d
+
+
+def pick_device(args: Args, d: Dist) -> torch.device:
+    if args.device == "cuda":
+        return torch.device("cuda", d.local_rank if d.enabled else torch.cuda.current_device())
+    return torch.device("cpu")
+
+
+def barrier(d: Dist) -> None:
+    if d.enabled:
+        dist.barrier()
+
+
+# ----------------------------------------------------------------------------------------------
+# Seeding: the only places that seed anything
+# ----------------------------------------------------------------------------------------------
+
+def seed_everything(seed: int) -> None:
+    """Seeds model initialisation (and numpy/random for any library that uses them)."""
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    """The one seed behind iteration `iteration`: its batch, its augmentation, its dropout."""
+    return seed * SEED_STRIDE + iteration
+
+
+def seed_iteration(seed: int, iteration: int, rank: int) -> torch.Generator:
+    """A generator for the data of iteration i (the same on every rank), and the global torch
+    RNG reseeded per rank for anything random inside the model. Both depend on (seed, i) only,
+    which is what makes --resume exact."""
+    torch.manual_seed(iteration_seed(seed, iteration) * SEED_STRIDE + rank)
+    return torch.Generator().manual_seed(iteration_seed(seed, iteration))
+
+
+# ----------------------------------------------------------------------------------------------
+# Demos: generate what is missing, then hold every demo in memory
+# ----------------------------------------------------------------------------------------------
+
+def demo_paths(args: Args, task_names: list[str]) -> dict[str, list[str]]:
+    return {t: sorted(tasks.list_demos(args.cache, [t], "train"))[:args.demos_per_task] for t in task_names}
+
+
+def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist) -> dict[str, list[str]]:
+    """Rank 0 generates the demos the cache lacks; every rank then lists the same files."""
+    if d.is_main:
+        short = [t for t, paths in demo_paths(args, task_names).items() if len(paths) < args.demos_per_task]
+        if short:
+            print(f"generating demos for {', '.join(short)} into {args.cache} ...", flush=True)
+            start = time.time()
+            counts = tasks.generate_demos(short, args.demos_per_task, args.cache, split="train",
+                                          workers=args.workers, image_size=cfg.image_size,
+                                          n_views=cfg.n_views)
+            print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
+                  f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
+    barrier(d)
+    paths = demo_paths(args, task_names)
+    empty = [t for t, p in paths.items() if not p]
+    if empty:
+        fail(f"no demos for {', '.join(empty)} in {args.cache} after generation "
+             f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
+    for t, p in paths.items():
+        if len(p) < args.demos_per_task and d.is_main:
+            print(f"warning: {t} has {len(p)} demos, fewer than --demos-per-task {args.demos_per_task}", flush=True)
+    return paths
+
+
+def load_demos(paths: dict[str, list[str]], cfg: sgf.Config) -> list[dict]:
+    demos = []
+    for path in (p for task in sorted(paths) for p in paths[task]):
+        demos.append(tasks.load_demo(path))
+        check_demo_fits(demos[-1], cfg, path)
+    return demos
+
+
+def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
+    """A cache made at another image size or with fewer views cannot feed this config."""
+    frames, views, height, width = demo["rgb"].shape[:4]  # [K+1, 1 + M, H, W, 3]
+    if (height, width) != (cfg.image_size, cfg.image_size) or views < 1 + cfg.n_views:
+        fail(f"{path} holds {height}x{width} images from {views} cameras, but this config needs "
+             f"{cfg.image_size}x{cfg.image_size} and 1 + {cfg.n_views}; pass a --cache for these sizes")
+
+
+def transition_index(demos: list[dict]) -> list[tuple[int, int]]:
+    """Every (demo, keyframe) pair that make_example can turn into a training example."""
+    return [(i, k) for i, demo in enumerate(demos) for k in range(len(demo["action_position"]))]
+
+
+def sample_batch(pairs, demos, cfg: sgf.Config, vocab, generator: torch.Generator, d: Dist) -> dict:
+    """Iteration i's global batch of cfg.batch_size examples is drawn from the iteration's
+    generator alone; each rank keeps its own disjoint slice of it."""
+    picks = torch.randint(len(pairs), (cfg.batch_size,), generator=generator).tolist()
+    augments = [sgf.sample_augmentation(generator, cfg) for _ in picks]
+    share = cfg.batch_size // d.world_size
+    mine = range(d.rank * share, (d.rank + 1) * share)
+    return sgf.collate([sgf.make_example(demos[pairs[picks[j]][0]], pairs[picks[j]][1], cfg, vocab,
+                                         augment=augments[j]) for j in mine])
+
+
+def to_device(batch, device: torch.device):
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(to_device(v, device) for v in batch)
+    return batch
+
+
+# ----------------------------------------------------------------------------------------------
+# LAMB (You et al. 2019, Algorithm 2) and the cosine schedule
+# ----------------------------------------------------------------------------------------------
+
+class Lamb(torch.optim.Optimizer):
+    """Adam's moments with bias correction, decoupled weight decay, and a per-tensor trust ratio
+    ||w|| / ||update|| that scales each layer's step to its weights' size (1 where either norm is 0)."""
+
+    def __init__(self, params, lr: float, betas=(0.9, 0.999), eps: float = 1e-6, weight_decay: float = 0.0):
+        super().__init__(params, dict(lr=lr, betas=betas, eps=eps, weight_decay=weight_decay))
+
+    @torch.no_grad()
+    def step(self):
+        for group in self.param_groups:
+            beta1, beta2 = group["betas"]
+            for w in group["params"]:
+                if w.grad is None:
+                    continue
+                state = self.state[w]
+                if not state:
+                    state["step"] = 0
+                    state["m"] = torch.zeros_like(w)
+                    state["v"] = torch.zeros_like(w)
+                state["step"] += 1
+                t, m, v = state["step"], state["m"], state["v"]
+                m.mul_(beta1).add_(w.grad, alpha=1 - beta1)                      # m_t = b1 m + (1-b1) g
+                v.mul_(beta2).addcmul_(w.grad, w.grad, value=1 - beta2)          # v_t = b2 v + (1-b2) g^2
+                m_hat, v_hat = m / (1 - beta1 ** t), v / (1 - beta2 ** t)        # bias correction
+                update = m_hat / (v_hat.sqrt() + group["eps"]) + group["weight_decay"] * w
+                w_norm, u_norm = w.norm(), update.norm()
+                trust = torch.where((w_norm > 0) & (u_norm > 0), w_norm / u_norm, torch.ones_like(w_norm))
+                w.sub_(group["lr"] * trust * update)                             # w -= lr * phi(||w||)/||r|| * r
+
+
+def cosine_lr(base_lr: float, iteration: int, iterations: int) -> float:
+    """Cosine decay from base_lr at iteration 0 to 0 at the end. No warm-up: LAMB's trust ratio
+    already bounds every step to a fraction lr of each tensor's norm."""
+    return 0.5 * base_lr * (1.0 + math.cos(math.pi * iteration / iterations))
+
+
+def phase_of(iteration: int, cfg: sgf.Config) -> int:
+    """Phase 1 (l_action only) for the first round(phase1_fraction * iterations) steps, then Eq. (11)."""
+    return 1 if iteration < round(cfg.phase1_fraction * cfg.iterations) else 2
+
+
+# ----------------------------------------------------------------------------------------------
+# Model and optimiser
+# ----------------------------------------------------------------------------------------------
+
+class PolicyLoss(nn.Module):
+    """Routes ForesightPolicy.losses through forward(), which DistributedDataParallel needs in
+    order to average the gradients."""
+
+    def __init__(self, policy: nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict, phase: int) -> dict[str, torch.Tensor]:
+        # Only 'total' is backpropagated; detaching the reported terms keeps DDP from waiting
+        # for gradients that phase 1 never produces.
+        losses = self.policy.losses(batch, phase)
+        return {k: v if k == "total" else v.detach() for k, v in losses.items()}
+
+
+def make_optimizer(model: nn.Module, cfg: sgf.Config) -> Lamb:
+    return Lamb(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def wrap_for_training(model: nn.Module, device: torch.device, d: Dist) -> nn.Module:
+    loss_module = PolicyLoss(model)
+    if not d.enabled:
+        return loss_module
+    # Phase 1 leaves the Gaussian regressor and predictor without gradients, hence find_unused.
+    return nn.parallel.DistributedDataParallel(
+        loss_module, device_ids=[device.index] if device.type == "cuda" else None,
+        find_unused_parameters=True)
+
+
+def train_step(trainer: nn.Module, optimizer: Lamb, batch: dict, phase: int, lr: float) -> dict:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    optimizer.zero_grad(set_to_none=True)
+    losses = trainer(batch, phase)
+    losses["total"].backward()
+    optimizer.step()
+    return {k: v.detach() for k, v in losses.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp_path), then rename over `path`: a reader sees the old file or the new one, never half."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: Path, model, optimizer, iteration: int, cfg, vocab, args: Args) -> None:
+    payload = dict(model=model.state_dict(), optimizer=optimizer.state_dict(), iteration=iteration,
+                   config=dataclasses.asdict(cfg), vocab=list(vocab.words), args=dataclasses.asdict(args))
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def load_checkpoint(path, device="cpu"):
+    """(model, cfg, vocab, payload) from a train.py checkpoint; FileNotFoundError if it is missing,
+    ValueError if it is unreadable, incomplete or does not fit this sgf.ForesightPolicy."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # torch raises several types for a truncated or foreign file
+        raise ValueError(f"{path} is not a readable checkpoint: {type(e).__name__}: {e}") from e
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(payload, dict) or k not in payload]
+    if missing:
+        raise ValueError(f"{path} is not a train.py checkpoint: missing {missing}")
+    try:
+        cfg = sgf.Config(**payload["config"])
+        vocab = sgf.Vocabulary(list(payload["vocab"]))
+        model = sgf.ForesightPolicy(cfg, vocab).to(device)
+        model.load_state_dict(payload["model"])
+    except (TypeError, RuntimeError, ValueError) as e:
+        raise ValueError(f"{path} does not match this version of sgf.ForesightPolicy: {e}") from e
+    return model, cfg, vocab, payload
+
+
+def comparable(d: dict) -> dict:
+    """JSON round trip, so that tuples and lists (checkpoint vs command line) compare equal."""
+    return json.loads(json.dumps(d))
+
+
+RUN_DEFINING_ARGS = ("tasks", "demos_per_task", "seed")
+
+
+def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path: Path) -> None:
+    """Resuming continues the same run: same Config, vocabulary, tasks, demos and seed."""
+    saved_cfg, want_cfg = comparable(payload["config"]), comparable(dataclasses.asdict(cfg))
+    diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
+             for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k)]
+    saved_args = payload["args"]
+    diffs += [f"--{k.replace('_', '-')}: checkpoint {saved_args.get(k)!r}, now {getattr(args, k)!r}"
+              for k in RUN_DEFINING_ARGS if saved_args.get(k) != getattr(args, k)]
+    if list(payload["vocab"]) != list(vocab.words):
+        diffs.append("instruction vocabulary differs from tasks.instruction_vocabulary()")
+    if diffs:
+        fail(f"--resume: {path} was trained with different settings; pass the original flags "
+             f"(or use another --out):\n  " + "\n  ".join(diffs))
+
+
+def prepare_out(args: Args) -> Path:
+    """Refuse to overwrite an earlier run unless asked to resume it."""
+    out = Path(args.out)
+    path = out / CHECKPOINT_NAME
+    if path.exists() and not args.resume:
+        fail(f"{path} already exists; pass --resume to continue that run or --out for a new one")
+    if args.resume and not path.is_file():
+        fail(f"--resume: no checkpoint at {path}")
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# Logging: config.json once, metrics.jsonl one line per logged iteration, a progress line
+# ----------------------------------------------------------------------------------------------
+
+def write_config(out: Path, cfg, vocab, args: Args, d: Dist) -> None:
+    record = dict(config=dataclasses.asdict(cfg), args=dataclasses.asdict(args), vocab=list(vocab.words),
+                  world_size=d.world_size, torch=torch.__version__)
+    atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
+
+
+def open_metrics(out: Path, start_iteration: int):
+    """metrics.jsonl, cut back to the checkpoint's iteration on resume so no record appears twice."""
+    path = out / "metrics.jsonl"
+    kept = []
+    if start_iteration > 0 and path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                if json.loads(line)["iteration"] <= start_iteration:
+                    kept.append(line + "\n")
+            except (json.JSONDecodeError, KeyError):  # a line cut short by a crash
+                continue
+    atomic_write(path, lambda tmp: tmp.write_text("".join(kept)))
+    return open(path, "a", buffering=1)
+
+
+def mean_over_ranks(values: dict[str, torch.Tensor], d: Dist) -> dict[str, float]:
+    if d.enabled:
+        names = sorted(values)
+        stacked = torch.stack([values[k].float() for k in names])
+        dist.all_reduce(stacked)
+        return {k: float(v) / d.world_size for k, v in zip(names, stacked)}
+    return {k: float(v) for k, v in values.items()}
+
+
+def progress_line(record: dict) -> str:
+    losses = " ".join(f"{k} {record['loss_' + k]:.4f}" for k in record_losses(record))
+    eta = record["eta_s"]
+    return (f"it {record['iteration']:>6}/{record['iterations']} | phase {record['phase']} | {losses} | "
+            f"lr {record['lr']:.2e} | {record['it_per_s']:.2f} it/s | ETA {eta // 60:.0f}m{eta % 60:02.0f}s")
+
+
+def record_losses(record: dict) -> list[str]:
+    """Loss names, Eq. (11)'s total and its terms first, then the four action terms."""
+    names = [k[len("loss_"):] for k in record if k.startswith("loss_")]
+    first = [n for n in ("total", "action", "cur", "pre") if n in names]
+    return first + [n for n in names if n not in first]
+
+
+# ----------------------------------------------------------------------------------------------
+# Ctrl-C: finish the iteration, checkpoint, exit (a second Ctrl-C stops at once)
+# ----------------------------------------------------------------------------------------------
+
+class StopRequest:
+    """SIGINT/SIGTERM set a flag that the loop checks between iterations, so a checkpoint never
+    holds a half-applied optimiser step. Under torchrun the ranks agree on the flag each step."""
+
+    def __init__(self):
+        self.requested = False
+        self.previous = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self.handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    def handle(self, signum, frame):
+        print("\ninterrupt: stopping after this iteration (Ctrl-C again to abort without a checkpoint)",
+              file=sys.stderr, flush=True)
+        self.requested = True
+        signal.signal(signum, self.previous[signum])
+
+    def agreed(self, d: Dist, device: torch.device) -> bool:
+        if not d.enabled:
+            return self.requested
+        flag = torch.tensor([float(self.requested)], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+
+# ----------------------------------------------------------------------------------------------
+# The training loop
+# ----------------------------------------------------------------------------------------------
+
+def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, device, start: int,
+          ckpt_path: Path, metrics) -> bool:
+    """Iterations start..cfg.iterations-1; returns False if stopped early by a signal."""
+    pairs = transition_index(demos)
+    window_start, window_iterations, run_start = time.time(), 0, time.time()
+    with StopRequest() as stop:
+        for i in range(start, cfg.iterations):
+            generator = seed_iteration(args.seed, i, d.rank)
+            batch = to_device(sample_batch(pairs, demos, cfg, vocab, generator, d), device)
+            phase, lr = phase_of(i, cfg), cosine_lr(cfg.lr, i, cfg.iterations)
+            losses = train_step(trainer, optimizer, batch, phase, lr)
+            done, window_iterations = i + 1, window_iterations + 1
+
+            if done % args.log_every == 0 or done == cfg.iterations:
+                losses = mean_over_ranks(losses, d)
+                if d.is_main:
+                    rate = window_iterations / max(time.time() - window_start, 1e-9)
+                    record = dict(iteration=done, iterations=cfg.iterations, phase=phase, lr=lr,
+                                  **{f"loss_{k}": v for k, v in losses.items()},
+                                  **{f"acc_{k}": v for k, v in model.action_accuracy(batch).items()},
+                                  it_per_s=rate, eta_s=(cfg.iterations - done) / rate,
+                                  elapsed_s=time.time() - run_start)
+                    metrics.write(json.dumps(record) + "\n")
+                    print(progress_line(record), flush=True)
+                window_start, window_iterations = time.time(), 0
+
+            stopping = stop.agreed(d, device)
+            if d.is_main and (done % args.checkpoint_every == 0 or done == cfg.iterations or stopping):
+                save_checkpoint(ckpt_path, model, optimizer, done, cfg, vocab, args)
+            if stopping:
+                if d.is_main:
+                    print(f"stopped at iteration {done}; checkpoint written to {ckpt_path} "
+                          f"(continue with --resume)", flush=True)
+                return False
+    return True
+
+
+def main(argv: list[str] | None = None) -> nn.Module:
+    """Runs train.py with `argv` (sys.argv by default) and returns the trained policy."""
+    # -- arguments and configuration; every check that can fail runs before anything is written
+    args = parse_args(argv)
+    task_names = parse_tasks(args.tasks)
+    cfg = make_config(args)
+    check_args(args, cfg)
+    vocab = sgf.Vocabulary(tasks.instruction_vocabulary())
+    ckpt_path = prepare_out(args)
+    d = setup_distributed(args.device)
+    if cfg.batch_size % d.world_size:
+        fail(f"batch_size {cfg.batch_size} does not split over {d.world_size} processes; "
+             f"use --set batch_size=<a multiple of {d.world_size}>")
+    device = pick_device(args, d)
+
+    # -- seeding, model, optimiser (or the checkpoint's, on --resume)
+    seed_everything(args.seed)
+    if args.resume:
+        try:
+            model, _, _, payload = load_checkpoint(ckpt_path, device)
+        except (FileNotFoundError, ValueError) as e:
+            fail(f"--resume: {e}")
+        check_resume_matches(payload, cfg, vocab, args, ckpt_path)
+        optimizer = make_optimizer(model, cfg)
+        optimizer.load_state_dict(payload["optimizer"])
+        start = int(payload["iteration"])
+    else:
+        model, start = sgf.ForesightPolicy(cfg, vocab).to(device), 0
+        optimizer = make_optimizer(model, cfg)
+
+    # -- data
+    demos = load_demos(ensure_demos(args, cfg, task_names, d), cfg)
+    if d.is_main:
+        print(f"{len(demos)} demos, {len(transition_index(demos))} transitions, tasks: {', '.join(task_names)}; "
+              f"{sum(p.numel() for p in model.parameters()):,} parameters; device {device}, "
+              f"{d.world_size} process(es); iterations {start}..{cfg.iterations}", flush=True)
+
+    # -- outputs (rank 0 only) and the loop
+    metrics = None
+    if d.is_main:
+        ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+        write_config(ckpt_path.parent, cfg, vocab, args, d)
+        metrics = open_metrics(ckpt_path.parent, start)
+    trainer = wrap_for_training(model, device, d)
+    try:
+        finished = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics)
+    finally:
+        if metrics is not None:
+            metrics.close()
+        if d.enabled:
+            dist.destroy_process_group()
+    if not finished:
+        raise SystemExit(EXIT_INTERRUPTED)
+    return model
+
+
+if __name__ == "__main__":
+    main()
