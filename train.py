@@ -12,9 +12,9 @@ sections "Foresight-driven self-correcting manipulation" (the two phases, Eq. 11
 
 Writes OUT/checkpoint.pt (atomically), OUT/config.json and OUT/metrics.jsonl (one JSON object per
 logged iteration). Ctrl-C finishes the current iteration, writes a checkpoint and exits; --resume
-then continues bitwise-identically on CPU, because everything random about iteration i (which
-transitions, which augmentation, any dropout) is drawn from seeds that depend only on
-(--seed, i).
+then continues bitwise-identically on CPU (at the same torch thread count), because everything
+random about iteration i (which transitions, which augmentation, any dropout) is drawn from seeds
+that depend only on (--seed, i).
 
 References: You et al. 2019, "Large Batch Optimization for Deep Learning: Training BERT in 76
 minutes" (LAMB); Shridhar et al. 2022, "Perceiver-Actor" (PerAct: SE(3) augmentation, LAMB).
@@ -238,10 +238,11 @@ def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist) ->
         short = [t for t, paths in demo_paths(args, task_names).items() if len(paths) < args.demos_per_task]
         if short:
             print(f"generating demos for {', '.join(short)} into {args.cache} ...", flush=True)
-            start = time.time()
+            start, threads = time.time(), torch.get_num_threads()
             counts = tasks.generate_demos(short, args.demos_per_task, args.cache, split="train",
                                           workers=args.workers, image_size=cfg.image_size,
                                           n_views=cfg.n_views)
+            torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
             print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
                   f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
     barrier(d)
@@ -399,7 +400,8 @@ def atomic_write(path: Path, write) -> None:
 
 def save_checkpoint(path: Path, model, optimizer, iteration: int, cfg, vocab, args: Args) -> None:
     payload = dict(model=model.state_dict(), optimizer=optimizer.state_dict(), iteration=iteration,
-                   config=dataclasses.asdict(cfg), vocab=list(vocab.words), args=dataclasses.asdict(args))
+                   config=dataclasses.asdict(cfg), vocab=list(vocab.words), args=dataclasses.asdict(args),
+                   threads=torch.get_num_threads())
     atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
@@ -447,6 +449,10 @@ def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path
     if diffs:
         fail(f"--resume: {path} was trained with different settings; pass the original flags "
              f"(or use another --out):\n  " + "\n  ".join(diffs))
+    if payload.get("threads", torch.get_num_threads()) != torch.get_num_threads():
+        print(f"warning: the checkpoint was written with {payload['threads']} torch threads and this run has "
+              f"{torch.get_num_threads()}; CPU results are bitwise repeatable only at the same thread count",
+              flush=True)
 
 
 def prepare_out(args: Args) -> Path:
@@ -466,7 +472,7 @@ def prepare_out(args: Args) -> Path:
 
 def write_config(out: Path, cfg, vocab, args: Args, d: Dist) -> None:
     record = dict(config=dataclasses.asdict(cfg), args=dataclasses.asdict(args), vocab=list(vocab.words),
-                  world_size=d.world_size, torch=torch.__version__)
+                  world_size=d.world_size, threads=torch.get_num_threads(), torch=torch.__version__)
     atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
 
 

@@ -40,7 +40,9 @@ def tiny_argv(cache: Path, out: Path, iterations: int = 4, *extra: str) -> list[
 def cache(tmp_path_factory) -> Path:
     """Two demos of one task at the tiny sizes, generated once per test session."""
     path = tmp_path_factory.mktemp("demos")
+    threads = torch.get_num_threads()
     tasks.generate_demos([TASK], 2, str(path), split="train", workers=1, image_size=16, n_views=1)
+    torch.set_num_threads(threads)  # the in-process demo worker pins torch to one thread
     assert len(tasks.list_demos(str(path), [TASK], "train")) == 2
     return path
 
@@ -208,15 +210,15 @@ def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
 # The script as a user runs it
 # ----------------------------------------------------------------------------------------------
 
-def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_path):
+def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_path, finished_run):
     out = tmp_path / "smoke"
-    run = subprocess.run([sys.executable, str(ROOT / "train.py"), *tiny_argv(cache, out, 3)],
+    run = subprocess.run([sys.executable, str(ROOT / "train.py"), *tiny_argv(cache, out, 4)],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl"}
     assert "phase 2" in run.stdout and "it/s" in run.stdout and "ETA" in run.stdout
-    assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
-    assert json.loads((out / "config.json").read_text())["config"]["iterations"] == 3
+    assert json.loads((out / "config.json").read_text())["config"]["iterations"] == 4
+    assert losses(out) == losses(finished_run)  # a fresh process repeats the in-process run bitwise
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,4 +283,17 @@ def test_empty_demo_folder_is_refused(tmp_path, capsys, monkeypatch):
 def test_cache_at_other_sizes_is_refused(cache, tmp_path, capsys):
     argv = tiny_argv(cache, tmp_path / "out") + ["--set", "image_size=32"]
     expect_refusal(argv, capsys, "16x16", "--cache")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("item, phrase", [("no_such_field=1", "KEY one of"), ("n_gaussians=1.5", "expected int"),
+                                          ("n_gaussians", "KEY=VALUE")])
+def test_bad_config_override_is_refused(cache, tmp_path, capsys, item, phrase):
+    expect_refusal(tiny_argv(cache, tmp_path / "out") + ["--set", item], capsys, phrase)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message for a machine without CUDA")
+def test_cuda_without_a_gpu_is_refused(cache, tmp_path, capsys):
+    expect_refusal(tiny_argv(cache, tmp_path / "out") + ["--device", "cuda"], capsys, "cuda")
     assert not (tmp_path / "out").exists()
