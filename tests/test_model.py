@@ -1,0 +1,482 @@
+"""The model side of sgf.py: f_sem, f_action, f_reg, psi, f_predict, the losses, the policy and
+the data preparation (make_example with SE(3) augmentation, collate), on a tiny synthetic demo."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, strategies as st
+
+import oracles
+import sgf
+import synthetic
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These tensors are tiny and the machine's two cores are shared: one thread is ~10x faster
+    than two threads fighting over them."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return synthetic.tiny_config()
+
+
+@pytest.fixture(scope="module")
+def vocab():
+    return synthetic.vocabulary()
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return synthetic.make_demo()
+
+
+@pytest.fixture(scope="module")
+def batch(demo, cfg, vocab):
+    return synthetic.batch_of(demo, cfg, vocab, ks=(0, 1))
+
+
+def policy_for(cfg, vocab, seed=0) -> sgf.ForesightPolicy:
+    torch.manual_seed(seed)
+    return sgf.ForesightPolicy(cfg, vocab)
+
+
+def expert_action(batch) -> dict:
+    return {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
+            "gripper_open": batch["grip"].float()}
+
+
+def random_unit_quats(g: torch.Generator, n: int, dtype=torch.float64) -> torch.Tensor:
+    q = torch.randn(n, 4, generator=g, dtype=dtype)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Shapes and ranges of every part
+# ----------------------------------------------------------------------------------------------
+
+def test_f_sem_and_f_action_shapes(cfg, vocab, batch):
+    policy = policy_for(cfg, vocab)
+    B, C, R = 2, cfg.encoder_channels, cfg.voxel_resolution
+    z = policy.f_sem(batch["voxels"])
+    assert z.shape == (B, C, R, R, R)
+    outputs = {}
+    for name, index in (("teacher", batch["trans_index"]), ("argmax", None)):
+        logits = policy.f_action(z, batch["tokens"], batch["proprio"], index)
+        assert logits["translation"].shape == (B, R ** 3)
+        assert logits["rotation"].shape == (B, 3, sgf.ROTATION_BINS)
+        assert logits["gripper"].shape == (B, 2)
+        assert logits["collision"].shape == (B, 2)
+        assert all(bool(torch.isfinite(v).all()) for v in logits.values())
+        outputs[name] = logits
+    # the heatmap does not depend on the voxel chosen for the heads; the heads do
+    torch.testing.assert_close(outputs["teacher"]["translation"], outputs["argmax"]["translation"])
+    other = (batch["trans_index"] + 5) % R
+    moved = policy.f_action(z, batch["tokens"], batch["proprio"], other)
+    assert not torch.allclose(moved["rotation"], outputs["teacher"]["rotation"])
+
+
+def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
+    """A heatmap peaked at voxel (i, j, k) decodes to that voxel's centre and is the minimum of
+    the translation cross-entropy for the target (i, j, k): one flattening order everywhere."""
+    policy = policy_for(cfg, vocab)
+    R = cfg.voxel_resolution
+    target = torch.tensor([[3, 11, 6], [14, 0, 9]])
+    heatmap = torch.zeros(2, R ** 3)
+    for b, (i, j, k) in enumerate(target.tolist()):
+        heatmap.view(2, R, R, R)[b, i, j, k] = 50.0
+    bins = torch.tensor([[0, 35, 71], [12, 0, 40]])
+    rotation = torch.full((2, 3, sgf.ROTATION_BINS), -10.0).scatter(2, bins[..., None], 10.0)
+    logits = {"translation": heatmap, "rotation": rotation,
+              "gripper": torch.tensor([[0.0, 3.0], [3.0, 0.0]]), "collision": torch.tensor([[3.0, 0.0], [0.0, 3.0]])}
+    a = policy.decode(logits)
+    assert torch.equal(a["trans_index"], target)
+    lo, hi = np.array(cfg.bounds[:3]), np.array(cfg.bounds[3:])
+    centre = lo + (target.numpy() + 0.5) * (hi - lo) / R
+    np.testing.assert_allclose(a["position"].numpy(), centre, atol=1e-6)
+    assert torch.equal(a["rot_bins"], bins)
+    torch.testing.assert_close(a["quaternion"], sgf.undiscretize_rotation(bins))
+    assert a["gripper_open"].tolist() == [1.0, 0.0]
+    assert a["avoid_collisions"].tolist() == [False, True]
+    terms = sgf.action_loss(logits, {"trans_index": target, "rot_bins": bins,
+                                     "grip": torch.tensor([1, 0]), "coll": torch.tensor([0, 1])})
+    assert terms["trans"].item() < 1e-6
+    wrong = sgf.action_loss(logits, {"trans_index": target.flip(1), "rot_bins": bins,
+                                     "grip": torch.tensor([1, 0]), "coll": torch.tensor([0, 1])})
+    assert wrong["trans"].item() > 40.0
+
+
+@pytest.mark.parametrize("gain", [0.0, 1.0, 4.0])
+def test_f_reg_gaussians_have_valid_parameters(cfg, batch, gain):
+    """Positive scales within [min_scale, max_scale], unit quaternions, opacities and colours in
+    (0, 1), means within a voxel of their points; with a zero last layer each Gaussian starts at
+    its point, with its pixel's colour and no rotation."""
+    torch.manual_seed(4)
+    reg = sgf.GaussianRegressor(cfg)
+    with torch.no_grad():
+        last = reg.mlp[-1]
+        last.weight.copy_(torch.randn_like(last.weight) * gain)
+        last.bias.copy_(torch.randn_like(last.bias) * gain)
+    B, N, R = 2, cfg.n_gaussians, cfg.voxel_resolution
+    z = torch.randn(B, cfg.encoder_channels, R, R, R)
+    g = reg(z, batch["points"], batch["point_colors"])
+    shapes = {"means": (B, N, 3), "scales": (B, N, 3), "quats": (B, N, 4), "colors": (B, N, 3),
+              "opacities": (B, N), "features": (B, N, cfg.feature_dim)}
+    assert {k: tuple(v.shape) for k, v in g.items()} == shapes
+    assert bool((g["scales"] > 0).all())
+    assert bool((g["scales"] >= cfg.min_scale).all()) and bool((g["scales"] <= cfg.max_scale).all())
+    torch.testing.assert_close(g["quats"].norm(dim=-1), torch.ones(B, N))
+    assert bool((g["opacities"] > 0).all()) and bool((g["opacities"] < 1).all())
+    assert bool((g["colors"] > 0).all()) and bool((g["colors"] < 1).all())
+    voxel = (cfg.bounds[3] - cfg.bounds[0]) / R
+    assert (g["means"] - batch["points"]).abs().max().item() <= voxel + 1e-6
+    if gain == 0.0:
+        torch.testing.assert_close(g["means"], batch["points"])
+        torch.testing.assert_close(g["colors"], batch["point_colors"].clamp(0.02, 0.98))
+        torch.testing.assert_close(g["quats"], torch.tensor([1.0, 0, 0, 0]).expand(B, N, 4))
+    else:
+        assert (g["means"] - batch["points"]).abs().max().item() > 0.1 * voxel
+
+
+def test_psi_is_a_fixed_unit_embedding_of_labels(cfg):
+    psi = sgf.SegmentationFeatures(cfg.n_semantic_classes, cfg.feature_dim, seed=3)
+    seg = torch.tensor([[0, 1, 2], [2, 1, 0]])
+    h = psi(seg)
+    assert h.shape == (2, 3, cfg.feature_dim)
+    torch.testing.assert_close(h.norm(dim=-1), torch.ones(2, 3))
+    torch.testing.assert_close(h[0, 1], h[1, 1])
+    assert not torch.allclose(h[0, 1], h[0, 2])
+    torch.testing.assert_close(sgf.SegmentationFeatures(cfg.n_semantic_classes, cfg.feature_dim, seed=3)(seg), h)
+
+
+def test_f_predict_shapes(cfg, vocab, batch):
+    policy = policy_for(cfg, vocab)
+    z = policy.f_sem(batch["voxels"])
+    current, future = policy.foresee(z, batch, expert_action(batch))
+    B, N = 2, cfg.n_gaussians
+    assert future["means"].shape == (B, N, 3)
+    assert future["quats"].shape == (B, N, 4)
+    assert future["gate"].shape == (B, N)
+    for key in ("scales", "colors", "opacities", "features"):
+        assert future[key].shape == current[key].shape
+
+
+# ----------------------------------------------------------------------------------------------
+# f_predict, Eq. (5)-(6)
+# ----------------------------------------------------------------------------------------------
+
+def assert_scene_unchanged(future: dict, current: dict):
+    for key in ("means", "quats"):
+        torch.testing.assert_close(future[key], current[key], rtol=0.0, atol=1e-7)
+    for key in ("scales", "colors", "opacities", "features"):
+        assert torch.equal(future[key], current[key]), key
+    assert torch.equal(future["gate"], torch.zeros_like(future["gate"]))
+
+
+def test_f_predict_with_zero_output_is_the_identity(cfg, vocab, batch):
+    policy = policy_for(cfg, vocab, seed=5)
+    z = policy.f_sem(batch["voxels"])
+    action = expert_action(batch)
+    current, future = policy.foresee(z, batch, action)  # zero-initialised last layer
+    assert_scene_unchanged(future, current)
+    with torch.no_grad():
+        for p in policy.f_predict.parameters():
+            p.normal_(0.0, 0.5)
+    _, moved = policy.foresee(z, batch, action)
+    assert (moved["means"] - current["means"]).abs().max().item() > 1e-3  # the perturbation acts
+    with torch.no_grad():
+        policy.f_predict.mlp[-1].weight.zero_()
+        policy.f_predict.mlp[-1].bias.zero_()
+    _, future = policy.foresee(z, batch, action)
+    assert_scene_unchanged(future, current)
+
+
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(seed):
+    """Gate m = 1, no residual: every Gaussian moves by the gripper's rigid motion from its pose
+    (p0, q0) to the action's (pa, qa): mu+ = Ra R0^T (mu - p0) + pa, R(r+) = Ra R0^T R(r)."""
+    cfg = synthetic.tiny_config()
+    g = torch.Generator().manual_seed(seed)
+    predictor = sgf.ForesightPredictor(cfg).double()
+    with torch.no_grad():
+        for p in predictor.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.5)
+        predictor.mlp[-1].weight.zero_()
+        predictor.mlp[-1].bias.zero_()
+        predictor.mlp[-1].bias[0] = 1.0  # output 0 is the gate
+    N = 12
+    lo, hi = torch.tensor(cfg.bounds[:3], dtype=torch.float64), torch.tensor(cfg.bounds[3:], dtype=torch.float64)
+    inside = lambda n: lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    p0, pa = inside(1), inside(1)
+    q0, qa = random_unit_quats(g, 1), random_unit_quats(g, 1)
+    means = torch.cat([inside(N - 1), p0])  # the last Gaussian sits at the gripper
+    gaussians = {"means": means[None], "quats": random_unit_quats(g, N)[None],
+                 "scales": torch.rand(1, N, 3, generator=g, dtype=torch.float64) * 0.02 + 0.005,
+                 "colors": torch.rand(1, N, 3, generator=g, dtype=torch.float64),
+                 "opacities": torch.rand(1, N, generator=g, dtype=torch.float64),
+                 "features": torch.randn(1, N, cfg.feature_dim, generator=g, dtype=torch.float64)}
+    with torch.no_grad():
+        out = predictor(gaussians, torch.cat([p0, q0], 1), torch.tensor([1.0], dtype=torch.float64),
+                        pa, qa, torch.tensor([0.0], dtype=torch.float64))
+    R_rel = oracles.quat_to_matrix_np(qa[0].numpy()) @ oracles.quat_to_matrix_np(q0[0].numpy()).T
+    expected = (means.numpy() - p0.numpy()) @ R_rel.T + pa.numpy()
+    np.testing.assert_allclose(out["means"][0].numpy(), expected, atol=1e-10)
+    np.testing.assert_allclose(out["means"][0, -1].numpy(), pa[0].numpy(), atol=1e-10)
+    for i in range(N):
+        R_new = oracles.quat_to_matrix_np(out["quats"][0, i].numpy())
+        R_old = oracles.quat_to_matrix_np(gaussians["quats"][0, i].numpy())
+        np.testing.assert_allclose(R_new, R_rel @ R_old, atol=1e-10)
+    np.testing.assert_allclose(out["gate"].numpy(), 1.0)
+    for key in ("scales", "colors", "opacities", "features"):
+        assert torch.equal(out[key], gaussians[key])
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses
+# ----------------------------------------------------------------------------------------------
+
+def test_action_loss_is_the_sum_of_the_four_cross_entropies(cfg, vocab, batch):
+    policy = policy_for(cfg, vocab)
+    _, logits = policy(batch)
+    terms = sgf.action_loss(logits, batch)
+    R = cfg.voxel_resolution
+    i, j, k = batch["trans_index"].unbind(1)
+    log_p = torch.log_softmax(logits["translation"].view(2, R, R, R).flatten(1), 1).view(2, R, R, R)
+    trans = -log_p[torch.arange(2), i, j, k].mean()
+    log_rot = torch.log_softmax(logits["rotation"], -1)  # [B,3,72]
+    rot = -log_rot.gather(2, batch["rot_bins"][..., None]).mean(0).sum()  # summed over the 3 axes
+    grip = -torch.log_softmax(logits["gripper"], 1)[torch.arange(2), batch["grip"]].mean()
+    coll = -torch.log_softmax(logits["collision"], 1)[torch.arange(2), batch["coll"]].mean()
+    for name, value in (("trans", trans), ("rot", rot), ("grip", grip), ("coll", coll)):
+        torch.testing.assert_close(terms[name], value)
+    torch.testing.assert_close(terms["action"], trans + rot + grip + coll)
+
+
+def test_phase_one_is_action_only_and_phase_two_is_eq_11(vocab, batch):
+    cfg = synthetic.tiny_config(lambda_cur=0.3, lambda_pre=2.5)
+    policy = policy_for(cfg, vocab)
+    one = policy.losses(batch, phase=1)
+    assert set(one) == {"trans", "rot", "grip", "coll", "action", "total"}
+    torch.testing.assert_close(one["total"], one["action"])
+    two = policy.losses(batch, phase=2)
+    torch.testing.assert_close(two["action"], one["action"])
+    torch.testing.assert_close(two["total"], two["action"] + 0.3 * two["cur"] + 2.5 * two["pre"])
+    torch.testing.assert_close(two["cur"], two["cur_color"] + cfg.lambda_sem * two["cur_sem"])
+    torch.testing.assert_close(two["pre"], two["pre_color"] + cfg.lambda_p * two["pre_chamfer"])
+    assert all(two[k].item() > 0 for k in ("cur_color", "cur_sem", "pre_color", "pre_chamfer"))
+
+
+@pytest.mark.parametrize("term", ["action", "cur", "pre"])
+def test_each_loss_term_decreases_under_its_own_gradient(cfg, vocab, batch, term):
+    policy = policy_for(cfg, vocab, seed=6)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    values = []
+    for _ in range(8):
+        loss = policy.losses(batch, phase=2)[term]
+        values.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    final = policy.losses(batch, phase=2)[term].item()
+    assert final < 0.98 * values[0], (term, values, final)
+
+
+@pytest.mark.slow
+def test_overfits_a_few_transitions(demo, cfg, vocab):
+    """Phase-2 training (Eq. 11) on two transitions: the action is reproduced exactly and l_cur
+    falls at least 10x. Checked every 10 Adam steps; with this seed it gets there in ~190 steps
+    (~18 s on one core)."""
+    batch = synthetic.batch_of(demo, cfg, vocab, ks=(0, 1))
+    policy = policy_for(cfg, vocab, seed=0)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    first_cur = policy.losses(batch, phase=2)["cur"].item()
+    history = []
+    for step in range(501):
+        terms = policy.losses(batch, phase=2)
+        if step % 10 == 0:
+            accuracy = policy.action_accuracy(batch)
+            history.append((step, round(terms["cur"].item(), 5), accuracy))
+            if min(accuracy.values()) == 1.0 and terms["cur"].item() <= first_cur / 10:
+                break
+        opt.zero_grad()
+        terms["total"].backward()
+        opt.step()
+    accuracy = policy.action_accuracy(batch)
+    cur = policy.losses(batch, phase=2)["cur"].item()
+    assert min(accuracy.values()) == 1.0, history[-5:]
+    assert cur <= first_cur / 10, (first_cur, history[-5:])
+
+
+# ----------------------------------------------------------------------------------------------
+# Data: make_example, augmentation, collate
+# ----------------------------------------------------------------------------------------------
+
+EXAMPLE_SHAPES = {
+    "voxels": (sgf.VOXEL_CHANNELS, 16, 16, 16), "points": (96, 3), "point_colors": (96, 3),
+    "tokens": (16,), "proprio": (4,), "gripper_pose": (7,), "next_points": (96, 3),
+    "trans_index": (3,), "rot_bins": (3,), "grip": (), "coll": (), "action_position": (3,),
+    "action_quaternion": (4,), "sup_K": (1, 3, 3), "sup_T": (1, 4, 4), "sup_rgb": (1, 16, 16, 3),
+    "sup_seg": (1, 16, 16), "next_sup_rgb": (1, 16, 16, 3), "next_sup_seg": (1, 16, 16),
+}
+
+
+def matched(points: np.ndarray, reference: np.ndarray, tol: float) -> bool:
+    """Every point lies within tol of some reference point."""
+    d = np.linalg.norm(points[:, None] - reference[None], axis=-1).min(1)
+    return bool((d < tol).all())
+
+
+def in_workspace(points: np.ndarray, bounds) -> np.ndarray:
+    return ((points >= np.array(bounds[:3])) & (points < np.array(bounds[3:]))).all(-1)
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_make_example_keys_shapes_and_values(demo, cfg, vocab, k):
+    ex = sgf.make_example(demo, k, cfg, vocab)
+    assert {key: tuple(v.shape) for key, v in ex.items()} == EXAMPLE_SHAPES
+    bounds = cfg.bounds
+    cloud = synthetic.camera_points(demo["depth"][k, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
+    cloud = cloud[in_workspace(cloud, bounds)]
+    nxt = synthetic.camera_points(demo["depth"][k + 1, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
+    nxt = nxt[in_workspace(nxt, bounds)]
+    assert matched(ex["points"].numpy(), cloud, 1e-4) and matched(ex["next_points"].numpy(), nxt, 1e-4)
+    assert not matched(ex["next_points"].numpy(), cloud, 1e-3)  # the gripper moved
+    R = cfg.voxel_resolution
+    cells = np.floor((cloud - np.array(bounds[:3])) / (np.array(bounds[3:]) - np.array(bounds[:3])) * R)
+    assert ex["voxels"][9].sum().item() == len(np.unique(cells.astype(int), axis=0))
+    assert torch.equal(ex["tokens"], vocab.encode(synthetic.INSTRUCTION, cfg.max_tokens))
+    np.testing.assert_allclose(ex["proprio"].numpy(), np.append(demo["proprio"][k], k * cfg.timestep_scale), atol=1e-7)
+    np.testing.assert_allclose(ex["gripper_pose"].numpy(), demo["gripper_pose"][k], atol=1e-6)
+    np.testing.assert_allclose(ex["action_position"].numpy(), demo["action_position"][k], atol=1e-7)
+    lo, hi = np.array(bounds[:3]), np.array(bounds[3:])
+    target = np.floor((demo["action_position"][k] - lo) / (hi - lo) * R).astype(int)
+    assert ex["trans_index"].tolist() == target.tolist()
+    assert ex["grip"].item() == int(demo["action_gripper_open"][k])
+    assert ex["coll"].item() == int(demo["action_avoid_collisions"][k])
+    np.testing.assert_allclose(ex["sup_K"][0].numpy(), demo["intrinsics"][1])
+    np.testing.assert_allclose(ex["sup_T"][0].numpy(), demo["world_to_camera"][1], atol=1e-7)
+    np.testing.assert_allclose(ex["sup_rgb"][0].numpy(), demo["rgb"][k, 1] / 255.0, atol=1e-7)
+    np.testing.assert_allclose(ex["next_sup_rgb"][0].numpy(), demo["rgb"][k + 1, 1] / 255.0, atol=1e-7)
+    assert ex["sup_seg"][0].tolist() == demo["seg"][k, 1].tolist()
+    assert ex["next_sup_seg"][0].tolist() == demo["seg"][k + 1, 1].tolist()
+
+
+def test_collate_stacks_every_key(demo, cfg, vocab):
+    examples = [sgf.make_example(demo, k, cfg, vocab) for k in (0, 1, 2)]
+    batch = sgf.collate(examples)
+    assert set(batch) == set(examples[0])
+    for key, value in batch.items():
+        assert value.shape == (3, *examples[0][key].shape)
+        for i in range(3):
+            assert torch.equal(value[i], examples[i][key])
+
+
+AUG = {"translation": torch.tensor([0.04, -0.03, 0.0]), "yaw": 25.0, "views": torch.tensor([1])}
+
+
+def test_augmentation_moves_scene_action_and_cameras_together(demo, cfg, vocab):
+    k = 1
+    base = sgf.make_example(demo, k, cfg, vocab, {"translation": torch.zeros(3), "yaw": 0.0, "views": AUG["views"]})
+    aug = sgf.make_example(demo, k, cfg, vocab, AUG)
+    bounds = cfg.bounds
+    lo, hi = np.array(bounds[:3]), np.array(bounds[3:])
+    Rz = synthetic.rotation_z(AUG["yaw"])
+    centre = (lo + hi) / 2
+    move = lambda p: (p - centre) @ Rz.T + centre + AUG["translation"].numpy()
+    # the action, its voxel label and its rotation
+    a = move(demo["action_position"][k].astype(np.float64))
+    np.testing.assert_allclose(aug["action_position"].numpy(), a, atol=1e-6)
+    assert aug["trans_index"].tolist() == np.floor((a - lo) / (hi - lo) * cfg.voxel_resolution).astype(int).tolist()
+    R_action = oracles.quat_to_matrix_np(demo["action_quaternion"][k].astype(np.float64))
+    np.testing.assert_allclose(oracles.quat_to_matrix_np(aug["action_quaternion"].numpy().astype(np.float64)),
+                               Rz @ R_action, atol=1e-6)
+    assert aug["rot_bins"].tolist() == sgf.discretize_rotation(aug["action_quaternion"]).tolist()
+    # the gripper pose
+    np.testing.assert_allclose(aug["gripper_pose"][:3].numpy(), move(demo["gripper_pose"][k, :3]), atol=1e-6)
+    np.testing.assert_allclose(oracles.quat_to_matrix_np(aug["gripper_pose"][3:].numpy().astype(np.float64)),
+                               Rz @ oracles.quat_to_matrix_np(demo["gripper_pose"][k, 3:].astype(np.float64)), atol=1e-6)
+    # the clouds: the front camera's pixels, moved, cropped to the workspace
+    for key, frame in (("points", k), ("next_points", k + 1)):
+        cloud = synthetic.camera_points(demo["depth"][frame, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
+        moved = move(cloud)
+        assert matched(aug[key].numpy(), moved[in_workspace(moved, bounds)], 1e-4), key
+    # the label still sits where the augmented cloud puts the target: moved back, the cloud's red
+    # points lie on the box and the action keeps its place above the box top
+    back = lambda p: (p - centre - AUG["translation"].numpy()) @ Rz + centre
+    red = np.isclose(aug["point_colors"].numpy(), np.array(synthetic.COLORS[synthetic.BOX]) / 255.0, atol=1e-6).all(1)
+    assert red.sum() >= 3
+    on_box = back(aug["points"].numpy()[red].astype(np.float64))
+    assert bool(((on_box > synthetic.BOX_MIN - 1e-4) & (on_box < synthetic.BOX_MAX + 1e-4)).all())
+    a_back = back(aug["action_position"].numpy().astype(np.float64))
+    np.testing.assert_allclose(a_back, demo["action_position"][k], atol=1e-6)
+    assert synthetic.BOX_MIN[0] < a_back[0] < synthetic.BOX_MAX[0] and a_back[2] > synthetic.BOX_MAX[2]
+    # images are unchanged; cameras moved with the scene
+    assert torch.equal(aug["sup_rgb"], base["sup_rgb"])
+    torch.manual_seed(7)
+    g = sgf.GaussianRegressor(cfg)(torch.randn(1, cfg.encoder_channels, *(3 * [cfg.voxel_resolution])),
+                                   base["points"][None], base["point_colors"][None])
+    g = {key: v[0].detach() for key, v in g.items()}
+    T = sgf.yaw_transform(AUG["translation"], AUG["yaw"], bounds)
+    q_yaw = sgf.euler_to_quat(torch.tensor([0.0, 0.0, AUG["yaw"]]))
+    g_moved = dict(g, means=sgf.transform_points(T, g["means"]),
+                   quats=sgf.quat_multiply(q_yaw.expand_as(g["quats"]), g["quats"]))
+    size = cfg.image_size
+    before = sgf.render_in_views(g, base["sup_K"], base["sup_T"], size, features=True)[0]
+    after = sgf.render_in_views(g_moved, aug["sup_K"], aug["sup_T"], size, features=True)[0]
+    assert before["alpha"].max() > 0.5
+    for key in ("rgb", "alpha", "depth", "features"):
+        torch.testing.assert_close(after[key], before[key], atol=2e-4, rtol=1e-3)
+
+
+def test_augmentation_is_skipped_when_it_would_push_the_action_out(demo, cfg, vocab):
+    far = {"translation": torch.tensor([0.5, 0.0, 0.0]), "yaw": 10.0, "views": torch.tensor([0])}
+    base = sgf.make_example(demo, 0, cfg, vocab)
+    ex = sgf.make_example(demo, 0, cfg, vocab, far)
+    for key in base:
+        torch.testing.assert_close(ex[key], base[key])
+
+
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_sample_augmentation_ranges(seed):
+    cfg = synthetic.tiny_config()
+    a = sgf.sample_augmentation(torch.Generator().manual_seed(seed), cfg)
+    assert a["translation"][2].item() == 0.0
+    assert a["translation"][:2].abs().max().item() <= cfg.aug_translation
+    assert abs(a["yaw"]) <= cfg.aug_yaw
+    views = a["views"].tolist()
+    assert len(views) == cfg.render_views and len(set(views)) == len(views)
+    assert all(0 <= v < cfg.n_views for v in views)
+    b = sgf.sample_augmentation(torch.Generator().manual_seed(seed), cfg)
+    assert torch.equal(a["translation"], b["translation"]) and a["yaw"] == b["yaw"]
+
+
+@pytest.mark.parametrize("frame", ["current", "next"])
+def test_make_example_without_points_in_bounds_raises(demo, cfg, vocab, frame):
+    empty = dict(demo, depth=demo["depth"].copy())
+    empty["depth"][0 if frame == "current" else 1, 0] = synthetic.FAR_DEPTH
+    with pytest.raises(ValueError, match="no points"):
+        sgf.make_example(empty, 0, cfg, vocab)
+
+
+# ----------------------------------------------------------------------------------------------
+# Vocabulary
+# ----------------------------------------------------------------------------------------------
+
+def test_vocabulary_pads_truncates_and_maps_unknown_words_to_one():
+    vocab = sgf.Vocabulary(["Pick up the red box.", "open the drawer"])
+    assert len(vocab) == len({"pick", "up", "the", "red", "box", "open", "drawer"}) + 2
+    ids = vocab.encode("pick up the red box", 8)
+    assert ids.dtype == torch.long and ids.shape == (8,)
+    assert ids[5:].tolist() == [sgf.PAD] * 3 and bool((ids[:5] > sgf.UNKNOWN).all())
+    assert [vocab.words[i - 2] for i in ids[:5].tolist()] == ["pick", "up", "the", "red", "box"]
+    assert torch.equal(vocab.encode("PICK up, the RED box!", 8), ids)
+    assert vocab.encode("pick up the purple box", 8).tolist()[:5] == ids[:3].tolist() + [sgf.UNKNOWN, ids[4].item()]
+    assert vocab.encode("pick up the red box", 3).tolist() == ids[:3].tolist()
+    assert vocab.encode("", 4).tolist() == [sgf.PAD] * 4
+    assert len(set(vocab.index.values())) == len(vocab) - 2 and min(vocab.index.values()) == 2
