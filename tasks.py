@@ -92,8 +92,9 @@ HOME_JOINTS = (0.0, -0.5, 0.0, -2.4, 0.0, 1.9, math.pi / 4)  # gripper down, ~0.
 ARM_FORCE = 240.0  # N m, stiffer than the real arm so carried tools do not sag
 FINGER_OPEN, FINGER_FORCE = 0.04, 40.0  # m per finger (the URDF limit), N
 FINGERTIP_BELOW_EE = 0.0126  # m: the fingertips reach this far below the end-effector frame (measured)
-SAFE_Z = 0.32  # m: avoid_collisions moves rise to this height (above every fixture) first
+SAFE_Z = 0.26  # m: avoid_collisions moves rise to this height (above every fixture and a carried block) first
 WAYPOINT_STEP = 0.02  # m between IK waypoints on a straight line (DESIGN.md)
+FREE_WAYPOINT_STEP = 0.05  # m: rising to and crossing at SAFE_Z, where nothing is in the way
 IK_REFINEMENTS = 2  # IK calls per waypoint, each seeded with the last solution
 IK_ITERATIONS = 50  # per call (PyBullet stops early; two calls of 50 reach ~1 mm, measured)
 ARRIVED_ERROR, ARRIVED_SPEED = 0.01, 0.05  # rad, rad/s: the joint-space "arrived" test
@@ -558,14 +559,14 @@ class _Env:
             if i >= SETTLE_MIN and all(np.linalg.norm(self.p.getBaseVelocity(b)[0]) < SETTLE_SPEED for b in self._free):
                 return
 
-    def _line(self, target_pos, target_orn, plan: dict) -> bool:
-        """Move the end effector along a straight line (slerping orientation) through IK waypoints;
-        False if IK broke down. `plan` carries the slip schedule across the path's segments."""
+    def _line(self, target_pos, target_orn, plan: dict, step: float = WAYPOINT_STEP) -> bool:
+        """Move the end effector along a straight line (slerping orientation) through IK waypoints
+        `step` apart; False if IK broke down. `plan` carries the slip schedule across segments."""
         robot = self.robot
         start_pos, start_orn = robot.ee_pose()
         dist = float(np.linalg.norm(np.asarray(target_pos) - start_pos))
         angle = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, target_orn)))))
-        n = max(1, math.ceil(dist / WAYPOINT_STEP), math.ceil(angle / math.radians(10.0)))
+        n = max(1, math.ceil(dist / step), math.ceil(angle / math.radians(10.0)))
         q = None
         for i in range(1, n + 1):
             t = i / n
@@ -591,16 +592,17 @@ class _Env:
         return True
 
     def _path(self, position, orn_xyzw, avoid_collisions: bool):
-        """Segments (position, orientation) of a move: straight, or up to SAFE_Z, across, down."""
+        """Segments (position, orientation, waypoint step) of a move: straight, or up to SAFE_Z,
+        across, down."""
         if not avoid_collisions:
-            return [(position, orn_xyzw)]
+            return [(position, orn_xyzw, WAYPOINT_STEP)]
         start, start_orn = self.robot.ee_pose()
         high = max(SAFE_Z, position[2])
         path = []
         if start[2] < high - 1e-3:
-            path.append(((start[0], start[1], high), start_orn))
-        path.append(((position[0], position[1], high), orn_xyzw))
-        path.append((position, orn_xyzw))
+            path.append(((start[0], start[1], high), start_orn, FREE_WAYPOINT_STEP))
+        path.append(((position[0], position[1], high), orn_xyzw, FREE_WAYPOINT_STEP))
+        path.append((position, orn_xyzw, WAYPOINT_STEP))
         return path
 
     def _name(self, body: int) -> str:
@@ -697,11 +699,11 @@ class _Env:
         plan = {"done": 0, "slip_at": None, "events": events}
         if self.robot.held is not None and self.slip_prob > 0 and rng.random() < self.slip_prob:
             start = self.robot.ee_pose()[0]
-            length = sum(np.linalg.norm(np.subtract(s[0], a)) for s, a in
-                         zip(segments, [start] + [s[0] for s in segments[:-1]]))
-            plan["slip_at"] = max(1, int(rng.uniform(0.2, 0.8) * length / WAYPOINT_STEP))
-        for seg_pos, seg_orn in segments:
-            if not self._line(seg_pos, seg_orn, plan):
+            waypoints = sum(np.linalg.norm(np.subtract(s[0], a)) / s[2] for s, a in
+                            zip(segments, [start] + [s[0] for s in segments[:-1]]))
+            plan["slip_at"] = max(1, int(rng.uniform(0.2, 0.8) * waypoints))
+        for seg_pos, seg_orn, seg_step in segments:
+            if not self._line(seg_pos, seg_orn, plan, seg_step):
                 info["error"] = "unreachable: inverse kinematics failed"
                 break
         if gripper_open and not self.robot.gripper_open:
