@@ -367,6 +367,18 @@ def test_make_example_keys_shapes_and_values(demo, cfg, vocab, k):
     assert ex["next_sup_seg"][0].tolist() == demo["seg"][k + 1, 1].tolist()
 
 
+def test_observation_tensors_are_the_policy_inputs_of_make_example(demo, cfg, vocab):
+    """At run time (no next frame, no action) observation_tensors builds the same inputs."""
+    k = 1
+    ex = sgf.make_example(demo, k, cfg, vocab)
+    obs = sgf.observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], demo["intrinsics"][0],
+                                  demo["world_to_camera"][0], demo["proprio"][k], demo["gripper_pose"][k],
+                                  int(demo["timestep"][k]), synthetic.INSTRUCTION, cfg, vocab)
+    assert set(obs) == {"voxels", "points", "point_colors", "tokens", "proprio", "gripper_pose"}
+    for key, value in obs.items():
+        assert torch.equal(value, ex[key]), key
+
+
 def test_collate_stacks_every_key(demo, cfg, vocab):
     examples = [sgf.make_example(demo, k, cfg, vocab) for k in (0, 1, 2)]
     batch = sgf.collate(examples)
