@@ -108,6 +108,7 @@ ACTION_MARGIN = 0.1  # m: a commanded position this far outside WORKSPACE_BOUNDS
 
 # Failure injection
 DISTURBANCE_RANGE = (0.02, 0.04)  # m: an object is nudged this far in a random direction
+MOVE_SLIP_FRACTION = (0.05, 0.25)  # a held object drops this far into a move: near where it was
 
 
 class Action(NamedTuple):
@@ -477,6 +478,7 @@ class _Env:
         self._inject_rng = np.random.default_rng([seed, 1])  # failure injection, reproducible
         self._seg_lut = {body + ((link + 1) << 24): cls for (body, link), cls in self._semantic.items()}
         self.timestep = 0
+        self.grasp_lost = False
         return self.observe()
 
     def _perturb(self, kind: str, rng: np.random.Generator) -> None:
@@ -583,7 +585,7 @@ class _Env:
             plan["done"] += 1
             if plan["slip_at"] is not None and plan["done"] >= plan["slip_at"] and robot.held is not None:
                 plan["events"].append({"type": "slip", "phase": "move", "body": self._name(robot.held[0])})
-                self._release()
+                self._slip()
                 plan["slip_at"] = None
         for _ in range(FINAL_MAX_SUBSTEPS):  # the joint-space "arrived" test at the key pose
             self._substep()
@@ -618,7 +620,7 @@ class _Env:
                 self._attach(body)
                 if self.slip_prob > 0 and self._inject_rng.random() < self.slip_prob:
                     events.append({"type": "slip", "phase": "grasp", "body": self._name(body)})
-                    self._release()
+                    self._slip()
                 break
 
     def _wait_fingers(self) -> None:
@@ -636,15 +638,27 @@ class _Env:
                                       rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
         self.p.changeConstraint(cid, maxForce=500)
         self.robot.held = (body, cid)
+        self.grasp_lost = False
 
     def _release(self) -> None:
-        """Detach whatever is held and open the fingers (a release, or an injected slip)."""
-        robot = self.robot
-        if robot.held is not None:
-            self.p.removeConstraint(robot.held[1])
-            robot.held = None
-        robot.gripper_open = True
-        robot.set_fingers(FINGER_OPEN)
+        """Detach whatever is held and open the fingers."""
+        self._detach()
+        self.robot.gripper_open = True
+        self.robot.set_fingers(FINGER_OPEN)
+        self.grasp_lost = False
+
+    def _detach(self) -> None:
+        if self.robot.held is not None:
+            self.p.removeConstraint(self.robot.held[1])
+            self.robot.held = None
+
+    def _slip(self) -> None:
+        """An injected slip: the object leaves the hand, which stays commanded closed (the
+        controller believes it still holds it); the fingers spread so the object can fall."""
+        self._detach()
+        self.robot.set_fingers(FINGER_OPEN)
+        self.grasp_lost = True
+
 
     def _disturb(self, events: list) -> None:
         held = self.held()
@@ -701,7 +715,12 @@ class _Env:
             start = self.robot.ee_pose()[0]
             waypoints = sum(np.linalg.norm(np.subtract(s[0], a)) / s[2] for s, a in
                             zip(segments, [start] + [s[0] for s in segments[:-1]]))
-            plan["slip_at"] = max(1, int(rng.uniform(0.2, 0.8) * waypoints))
+            plan["slip_at"] = max(1, int(rng.uniform(*MOVE_SLIP_FRACTION) * waypoints))
+        if not gripper_open and self.grasp_lost:
+            # after a slip the hand is closed on nothing: a closing key pose grasps afresh, so the
+            # fingers open on the way (this is what makes "roll back and retry" possible)
+            self.robot.gripper_open = True
+            self.robot.set_fingers(FINGER_OPEN)
         for seg_pos, seg_orn, seg_step in segments:
             if not self._line(seg_pos, seg_orn, plan, seg_step):
                 info["error"] = "unreachable: inverse kinematics failed"
@@ -724,6 +743,7 @@ class _Env:
         return self._finish(info)
 
     def _finish(self, info: dict) -> tuple:
+        info["grasp_lost"] = self.grasp_lost  # ground truth: the hand believes it holds what it lost
         info["success"] = self.success()
         info["timestep"] = self.timestep
         info["done"] = info["success"] or self.timestep >= self.max_steps

@@ -213,6 +213,22 @@ def test_slip_is_recoverable_by_retrying():
     env.close()
 
 
+def test_a_slip_leaves_the_hand_closed_on_nothing_and_a_closing_pose_grasps_again():
+    env = tasks.make("meat_off_grill", slip_prob=1.0, **FAST)
+    env.reset(0)
+    grasp = next(env.expert())
+    obs, info = env.step(grasp)
+    assert info["grasp_lost"] and env.held() is None
+    assert obs["proprio"][0] == 0.0  # the controller still believes the hand is closed
+    lift = tasks.Action(np.add(grasp.position, (0, 0, 0.1)), grasp.quaternion, False, False)
+    _, info = env.step(lift)
+    assert info["grasp_lost"] and env.held() is None  # nothing came up with the hand
+    env.slip_prob = 0.0
+    _, info = env.step(grasp)  # the same closing key pose again: the fingers reopen on the way
+    assert env.held() is not None and not info["grasp_lost"]
+    env.close()
+
+
 def test_pose_noise_and_disturbance_are_recorded():
     env = tasks.make("slide_block_to_target", pose_noise=0.01, disturbance_prob=1.0, **FAST)
     env.reset(1)
