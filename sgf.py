@@ -569,16 +569,17 @@ class VoxelEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         C = cfg.encoder_channels
-        self.stem = nn.Sequential(nn.Conv3d(VOXEL_CHANNELS, C, 3, padding=1), nn.GELU())
-        self.down = nn.Sequential(nn.Conv3d(C, 2 * C, 3, stride=2, padding=1), nn.GELU(),
-                                  nn.Conv3d(2 * C, 2 * C, 3, padding=1), nn.GELU())
-        self.fuse = nn.Sequential(nn.Conv3d(3 * C, C, 1), nn.GELU())
+        # the full-resolution layers set the cost on a CPU, so the fine scale is kept narrow
+        self.stem = nn.Sequential(nn.Conv3d(VOXEL_CHANNELS, C // 2, 3, padding=1), nn.GELU())
+        self.down = nn.Sequential(nn.Conv3d(C // 2, C, 3, stride=2, padding=1), nn.GELU(),
+                                  nn.Conv3d(C, C, 3, padding=1), nn.GELU())
+        self.fuse = nn.Sequential(nn.Conv3d(C // 2 + C, C, 1), nn.GELU())
 
     def forward(self, voxels: torch.Tensor) -> torch.Tensor:
-        fine = self.stem(voxels)  # [B,10,R,R,R] -> [B,C,R,R,R]
-        coarse = self.down(fine)  # -> [B,2C,R/2,R/2,R/2]
+        fine = self.stem(voxels)  # [B,10,R,R,R] -> [B,C/2,R,R,R]
+        coarse = self.down(fine)  # -> [B,C,R/2,R/2,R/2]
         up = F.interpolate(coarse, size=fine.shape[2:], mode="trilinear", align_corners=False)
-        return self.fuse(torch.cat([fine, up], 1))  # [B,3C,R,R,R] -> [B,C,R,R,R]
+        return self.fuse(torch.cat([fine, up], 1))  # [B,3C/2,R,R,R] -> [B,C,R,R,R]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -620,9 +621,10 @@ class LanguageEncoder(nn.Module):
 
 class ActionTransformer(nn.Module):
     """PerceiverIO: voxel patches, words and proprioception are cross-attended into a small set of
-    latents, which self-attend and are decoded back onto the voxel patches; PerAct's heads read
-    the translation heatmap off the voxels and rotation / gripper / collision off the features
-    at the chosen voxel plus a global max-pool."""
+    latents, which self-attend and are decoded back onto the voxel patches. PerAct's heads: the
+    translation heatmap over every voxel (each decoded patch token unfolds into its p^3 voxels,
+    plus a per-voxel term from f_sem), and rotation / gripper / collision from the features at
+    the chosen voxel and a global max-pool."""
 
     def __init__(self, vocab_size: int, cfg: Config):
         super().__init__()
@@ -639,7 +641,8 @@ class ActionTransformer(nn.Module):
         self.encode = AttentionBlock(D, cfg.n_heads)
         self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.depth))
         self.decode = AttentionBlock(D, cfg.n_heads)
-        self.translation = nn.Conv3d(C + D, 1, 1)  # [B,C+D,R,R,R] -> [B,1,R,R,R] heatmap logits
+        self.unpatchify = nn.Linear(D, p ** 3)  # a patch token -> logits of its p^3 voxels
+        self.voxel_logit = nn.Conv3d(C, 1, 1)  # [B,C,R,R,R] -> [B,1,R,R,R]
         self.heads = nn.Sequential(nn.Linear(2 * (C + D), 2 * D), nn.GELU(),
                                    nn.Linear(2 * D, 3 * cfg.rotation_bins + 2 + 2))
 
@@ -649,7 +652,8 @@ class ActionTransformer(nn.Module):
         features feed the rotation/gripper/collision heads (teacher forcing in training; the
         heatmap's argmax when None)."""
         B, C, R = z.shape[0], z.shape[1], z.shape[2]
-        g = R // self.cfg.patch_size
+        p = self.cfg.patch_size
+        g = R // p
         patches = self.patchify(z).flatten(2).transpose(1, 2) + self.patch_position  # [B,g^3,D]
         words, pad = self.language(tokens)  # [B,L,D], [B,L]
         prop = self.proprio(proprio)[:, None]  # [B,1,D]
@@ -660,16 +664,17 @@ class ActionTransformer(nn.Module):
         for block in self.process:
             latents = block(latents)
         decoded = self.decode(patches, latents)  # [B,g^3,D]
-        decoded = decoded.transpose(1, 2).reshape(B, -1, g, g, g)  # [B,D,g,g,g]
-        decoded = F.interpolate(decoded, size=(R, R, R), mode="trilinear", align_corners=False)
-        features = torch.cat([z, decoded], 1)  # [B,C+D,R,R,R]
-        heatmap = self.translation(features).flatten(1)  # [B,R^3]
+        local_logits = self.unpatchify(decoded).reshape(B, g, g, g, p, p, p)  # [B,g,g,g,p,p,p]
+        local_logits = local_logits.permute(0, 1, 4, 2, 5, 3, 6).reshape(B, R, R, R)  # voxel order
+        heatmap = (local_logits + self.voxel_logit(z)[:, 0]).flatten(1)  # [B,R^3]
         if trans_index is None:
             flat = heatmap.argmax(1)
-        else:
-            flat = (trans_index[:, 0] * R + trans_index[:, 1]) * R + trans_index[:, 2]
-        local = features.flatten(2)[torch.arange(B, device=z.device), :, flat]  # [B,C+D]
-        pooled = features.flatten(2).amax(2)  # [B,C+D]
+            trans_index = torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)
+        i, j, k = trans_index.unbind(-1)  # [B] each
+        batch = torch.arange(B, device=z.device)
+        patch = ((i // p) * g + j // p) * g + k // p
+        local = torch.cat([z[batch, :, i, j, k], decoded[batch, patch]], 1)  # [B,C+D]
+        pooled = torch.cat([z.flatten(2).amax(2), decoded.amax(1)], 1)  # [B,C+D]
         out = self.heads(torch.cat([local, pooled], 1))  # [B,3*72+4]
         nb = self.cfg.rotation_bins
         return {"translation": heatmap, "rotation": out[:, : 3 * nb].reshape(B, 3, nb),
