@@ -515,6 +515,7 @@ class Config:
     min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
     max_scale: float = 0.03
     # losses, Eq. (4), (7), (11)
+    background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0
     lambda_pre: float = 1.0
     lambda_sem: float = 0.1
@@ -847,6 +848,11 @@ def render_in_views(g: dict, Ks: torch.Tensor, Ts: torch.Tensor, size: int, feat
             for K, T in zip(Ks, Ts)]
 
 
+def over_background(out: dict, background: float) -> torch.Tensor:
+    """The rendered rgb [H,W,C] composited over a uniform background: C + (1 - alpha) bg."""
+    return out["rgb"] + (1 - out["alpha"])[..., None] * background
+
+
 def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config) -> dict:
     """Eq. (4): colour loss + lambda_sem x semantic (1 - cos) loss over the supervision views.
 
@@ -859,7 +865,7 @@ def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config
         views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
                                 cfg.image_size, features=True)
         for v, out in enumerate(views):
-            color = color + ((out["rgb"] - batch["sup_rgb"][b, v]) ** 2).sum(-1).mean()
+            color = color + ((over_background(out, cfg.background) - batch["sup_rgb"][b, v]) ** 2).sum(-1).mean()
             target = psi(batch["sup_seg"][b, v])  # [H,W,F]
             fg = batch["sup_seg"][b, v] > 0
             cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
@@ -877,7 +883,7 @@ def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
         views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
                                 cfg.image_size, features=False)
         for v, out in enumerate(views):
-            color = color + ((out["rgb"] - batch["next_sup_rgb"][b, v]) ** 2).sum(-1).mean()
+            color = color + ((over_background(out, cfg.background) - batch["next_sup_rgb"][b, v]) ** 2).sum(-1).mean()
         chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
     color, chamfer = color / B, chamfer / B
     return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
