@@ -1,0 +1,576 @@
+"""Closed-loop evaluation of the foresight policy, with and without self-correction (Algorithm 1).
+
+Reproduces, at CPU scale on the PyBullet suite of tasks.py, the paper's Table 1 (success per task
+and category), Table 3 (without / with self-correction), Table 4 (visual perturbations), Table 5
+(the threshold tau) and the quality of failure detection against the injected ground truth, and
+writes the Fig. 4 / Fig. 5 style figures as PNG.
+
+    python evaluate.py --checkpoint runs/default/checkpoint.pt --out runs/default/eval
+
+Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import multiprocessing as mp
+import os
+import struct
+import sys
+import time
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+import sgf
+import tasks
+
+TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
+CONDITIONS = ("off", "on", "oracle")  # no correction, foresight (Algorithm 1), ground-truth detector
+
+
+@dataclass
+class Args:
+    checkpoint: str = "runs/default/checkpoint.pt"  # a train.py checkpoint
+    tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
+    episodes: int = 25  # test episodes per task and seed (paper: 25)
+    seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
+    tau: float | None = None  # threshold on d; None: chosen on validation episodes
+    self_correction: str = "both"  # on | off | both
+    slip_prob: float = 0.3  # failure injection: probability that a grasp slips
+    pose_noise: float = 0.0  # failure injection: sigma of the commanded position noise, metres
+    disturbance_prob: float = 0.1  # failure injection: probability of a nudge after a step
+    perturbations: str = "all"  # Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'
+    perturbation_episodes: int = 10  # episodes per Table 4 task and perturbation (seed 0 only)
+    val_episodes: int = 4  # validation episodes per task used to choose tau
+    sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
+    sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
+    oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
+    budget_factor: float = 2.0  # key-pose budget per episode = factor x the expert's key poses
+    workers: int = 2  # parallel episode processes
+    figures: bool = True
+    out: str = "runs/default/eval"
+    train_if_missing: bool = False  # train the default policy first when the checkpoint is absent
+    device: str = "cpu"
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool",) or isinstance(f.default, bool):
+            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes", "on"), default=f.default,
+                           metavar="on|off")
+        elif f.name == "tau":
+            p.add_argument(flag, type=float, default=None)
+        else:
+            p.add_argument(flag, type=type(f.default), default=f.default)
+    args = Args(**vars(p.parse_args(argv)))
+    if args.self_correction not in ("on", "off", "both"):
+        p.error("--self-correction must be on, off or both")
+    return args
+
+
+# ----------------------------------------------------------------------------------------------
+# One episode: the policy in the loop, Algorithm 1 at every key pose
+# ----------------------------------------------------------------------------------------------
+
+_MODEL = None  # per worker process: (model, cfg, vocab)
+
+
+def _load_model(checkpoint: str, device: str):
+    global _MODEL
+    if _MODEL is None:
+        import train  # the checkpoint format lives with the code that writes it
+        torch.set_num_threads(1)
+        model, cfg, vocab, _ = train.load_checkpoint(checkpoint, device=device)
+        model.eval()
+        _MODEL = (model, cfg, vocab)
+    return _MODEL
+
+
+def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timestep: int) -> dict:
+    """A live observation -> a batch of one for the policy."""
+    cam = env.cameras[0]
+    return sgf.collate([sgf.observation_tensors(
+        obs["rgb"][0], obs["depth"][0], cam.K, cam.world_to_camera, obs["proprio"], obs["gripper_pose"],
+        timestep, obs["instruction"], cfg, vocab)])
+
+
+def cloud_of(obs: dict) -> torch.Tensor:
+    return torch.as_tensor(obs["points"], dtype=torch.float32)
+
+
+def to_env_action(a: dict) -> tasks.Action:
+    return tasks.Action(position=np.asarray(a["position"], dtype=np.float64),
+                        quaternion=np.asarray(a["quaternion"], dtype=np.float64),
+                        gripper_open=bool(a["gripper_open"]), avoid_collisions=bool(a["avoid_collisions"]))
+
+
+POSE_NOISE_FAILURE = 0.01  # m: pose noise larger than this counts as an execution failure
+
+
+def is_failure(info: dict) -> bool:
+    """Ground truth for detection, read from the simulator: this step had an injected slip or
+    disturbance or large pose noise, or it ran with a hand that had lost its object."""
+    events = info.get("events", [])
+    return bool(info.get("grasp_lost")) or any(e.get("type") in ("slip", "disturbance") for e in events) or any(
+        e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > POSE_NOISE_FAILURE
+        for e in events)
+
+
+def expert_keyframes(task: str, seed: int, perturbation, cfg: sgf.Config) -> int:
+    env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
+    try:
+        env.reset(seed, perturbation=perturbation)
+        return sum(1 for _ in env.expert())
+    finally:
+        env.close()
+
+
+def run_episode(job: dict) -> dict:
+    """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ..."""
+    model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
+    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(job["task"], job["env_seed"], job["perturbation"], cfg))))
+    env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
+                     pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"])
+    start = time.perf_counter()
+    try:
+        obs = env.reset(job["env_seed"], perturbation=job["perturbation"])
+        generator = torch.Generator().manual_seed(job["env_seed"])
+        pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
+        a_prev = {"position": torch.tensor(pose[:3], dtype=torch.float32),
+                  "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
+                  "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
+        timestep, executed, rollbacks, log = 0, 0, 0, []
+        condition = job["condition"]
+        while executed < budget and not env.success():
+            infos = []
+
+            def execute(a):
+                o, info = env.step(to_env_action(a))
+                infos.append(info)
+                return o
+
+            before = cloud_of(obs)
+            allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
+            tau = job["tau"] if (condition == "on" and allow) else math.inf
+            outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep), a_prev,
+                                               execute, cloud_of, tau, generator)
+            events = list(infos[0].get("events", []))
+            failure = is_failure(infos[0])
+            rolled_back = outcome.rolled_back
+            obs = outcome.observation
+            if condition == "oracle" and allow and failure:  # Algorithm 1 lines 15-16 on the truth
+                obs = execute(sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator))
+                rolled_back = True
+            executed += len(infos)
+            log.append({"d": outcome.d, "d_free": float(sgf.chamfer_distance(before, outcome.observed_points)),
+                        "failure": failure, "events": [e.get("type") for e in events],
+                        "rolled_back": rolled_back, "ok": bool(infos[0].get("ok", True))})
+            if rolled_back:
+                rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
+            else:
+                a_prev = {k: outcome.action[k] for k in ("position", "quaternion", "gripper_open", "avoid_collisions")}
+                timestep += 1
+        success = bool(env.success())
+    finally:
+        env.close()
+    return {**{k: job[k] for k in ("key", "phase", "condition", "task", "seed", "episode", "env_seed", "tau",
+                                   "perturbation")},
+            "success": success, "key_poses": executed, "budget": budget, "rollbacks": rollbacks,
+            "wall_s": time.perf_counter() - start, "steps": log}
+
+
+# ----------------------------------------------------------------------------------------------
+# Running many episodes: worker processes, a progress line, resumable results
+# ----------------------------------------------------------------------------------------------
+
+def load_done(path: str) -> dict:
+    done = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by an interruption: run it again
+                    continue
+                done[r["key"]] = r
+    return done
+
+
+def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
+    todo = [j for j in jobs if j["key"] not in done]
+    out = [done[j["key"]] for j in jobs if j["key"] in done]
+    if not todo:
+        return out
+    start = time.perf_counter()
+    with open(results_path, "a") as f:
+        ctx = mp.get_context("spawn")
+        pool = ctx.Pool(args.workers) if args.workers > 1 else None
+        try:
+            it = pool.imap_unordered(run_episode, todo) if pool else map(run_episode, todo)
+            for n, r in enumerate(it, 1):
+                f.write(json.dumps(r) + "\n")
+                f.flush()
+                done[r["key"]] = r
+                out.append(r)
+                rate = n / (time.perf_counter() - start)
+                phase = todo[0]["phase"]
+                print(f"\r[{phase}] {n}/{len(todo)} episodes, {rate * 60:.1f}/min, "
+                      f"eta {(len(todo) - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
+        finally:
+            if pool:
+                pool.close()
+                pool.join()
+    print(file=sys.stderr)
+    return out
+
+
+def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test", perturbation=None) -> list:
+    jobs = []
+    for condition in conditions:
+        for task in names:
+            for s in seeds:
+                for i in range(episodes):
+                    env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
+                    key = f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}"
+                    jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
+                                 "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
+                                 "checkpoint": args.checkpoint, "device": args.device, "slip_prob": args.slip_prob,
+                                 "pose_noise": args.pose_noise, "disturbance_prob": args.disturbance_prob,
+                                 "budget_factor": args.budget_factor})
+    return jobs
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics: success tables and failure-detection quality
+# ----------------------------------------------------------------------------------------------
+
+def auroc(scores, labels) -> float:
+    """Area under the ROC curve by the rank-sum (Mann-Whitney U) statistic; ties count half."""
+    scores, labels = np.asarray(scores, dtype=float), np.asarray(labels, dtype=bool)
+    pos, neg = scores[labels], scores[~labels]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def precision_recall(flags, labels) -> tuple[float, float]:
+    flags, labels = np.asarray(flags, dtype=bool), np.asarray(labels, dtype=bool)
+    tp = (flags & labels).sum()
+    precision = tp / flags.sum() if flags.sum() else float("nan")
+    recall = tp / labels.sum() if labels.sum() else float("nan")
+    return float(precision), float(recall)
+
+
+def choose_tau(steps: list) -> float:
+    """The tau that maximises F1 of 'd > tau' against the ground-truth failures (validation)."""
+    d = np.array([s["d"] for s in steps])
+    y = np.array([s["failure"] for s in steps], dtype=bool)
+    if not y.any() or y.all():
+        return float(np.quantile(d, 0.9)) if len(d) else math.inf
+    best, best_f1 = math.inf, -1.0
+    for t in np.unique(d):
+        p, r = precision_recall(d > t, y)
+        f1 = 0.0 if (math.isnan(p) or p + r == 0) else 2 * p * r / (p + r)
+        if f1 > best_f1:
+            best, best_f1 = float(t), f1
+    return best
+
+
+def success_by(results: list, condition: str, names, seeds) -> dict:
+    """{task: [success rate per seed]} in percent."""
+    table = {}
+    for task in names:
+        table[task] = []
+        for s in seeds:
+            rs = [r["success"] for r in results if r["condition"] == condition and r["task"] == task and r["seed"] == s]
+            table[task].append(100.0 * np.mean(rs) if rs else float("nan"))
+    return table
+
+
+def categories_of(table: dict) -> dict:
+    groups = {}
+    for task, rates in table.items():
+        groups.setdefault(tasks.CATEGORIES[task], []).append(np.nanmean(rates))
+    return {c: float(np.mean(v)) for c, v in groups.items()}
+
+
+def average_row(table: dict) -> tuple[float, float, float]:
+    """Average over tasks: (mean over tasks and seeds, std over seeds, best seed)."""
+    per_seed = np.nanmean(np.array(list(table.values())), axis=0)  # [seeds]
+    return float(per_seed.mean()), float(per_seed.std()), float(per_seed.max())
+
+
+def fmt(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+
+
+def markdown_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures (Fig. 4: rendered views; Fig. 5: predicted against observed clouds), PNG by hand
+# ----------------------------------------------------------------------------------------------
+
+def write_png(path: str, image: np.ndarray) -> None:
+    """Write an [H,W,3] uint8 image as PNG with the standard library only."""
+    image = np.ascontiguousarray(image, dtype=np.uint8)
+    h, w, _ = image.shape
+    raw = b"".join(b"\x00" + image[r].tobytes() for r in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+    with open(path, "wb") as f:
+        f.write(png)
+
+
+def upscale(image: np.ndarray, factor: int) -> np.ndarray:
+    return image.repeat(factor, 0).repeat(factor, 1)
+
+
+def to_uint8(x) -> np.ndarray:
+    return (np.clip(np.asarray(x, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
+
+
+def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int) -> np.ndarray:
+    """Project world clouds into a camera and draw each point as a 2x2 dot."""
+    img = np.full((size, size, 3), 255, np.uint8)
+    s = size / camera.width
+    for pts, col in zip(clouds, colors):
+        cam = sgf.transform_points(camera.world_to_camera, pts.float())
+        front = cam[:, 2] > sgf.NEAR_Z
+        uv = (cam[front, :2] / cam[front, 2:]) @ camera.K[:2, :2].T + camera.K[:2, 2]
+        uv = (uv.numpy() * s).astype(int)
+        for du in (0, 1):
+            for dv in (0, 1):
+                u, v = uv[:, 0] + du, uv[:, 1] + dv
+                ok = (u >= 0) & (u < size) & (v >= 0) & (v < size)
+                img[v[ok], u[ok]] = col
+    return img
+
+
+def write_figures(args: Args, task: str, out_dir: str) -> list:
+    """Run one clean episode of `task` and draw, at its first key pose: the observed supervision
+    view before and after, the current Gaussians and the foresight rendered into it (Fig. 4), and
+    the foresight's means against the observed next cloud (Fig. 5)."""
+    model, cfg, vocab = _load_model(args.checkpoint, args.device)
+    env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
+    try:
+        obs = env.reset(tasks.SPLIT_SEEDS["test"])
+        batch = policy_input(obs, env, cfg, vocab, 0)
+        with torch.no_grad():
+            a, z = model.act(batch)
+            current, future = model.foresee(z, batch, a)
+        after, _ = env.step(to_env_action({k: (v[0] if torch.is_tensor(v) else v) for k, v in a.items()}))
+        view = min(1, len(env.cameras) - 1)
+        cam = env.cameras[view]
+        g0 = {k: v[0] for k, v in current.items()}
+        g1 = {k: v[0] for k, v in future.items()}
+        with torch.no_grad():
+            r0, r1 = (sgf.over_background(sgf.render_in_views(g, cam.K[None], cam.world_to_camera[None],
+                                                              cfg.image_size, False)[0], cfg.background)
+                      for g in (g0, g1))
+        panels = [obs["rgb"][view], to_uint8(r0), to_uint8(r1), after["rgb"][view]]
+        gap = np.full((cfg.image_size, 2, 3), 255, np.uint8)
+        fig4 = upscale(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], 1), 4)
+        p4 = os.path.join(out_dir, f"fig4_{task}.png")
+        write_png(p4, fig4)
+        size = 4 * cfg.image_size
+        front = env.cameras[0]
+        fig5 = np.concatenate([scatter_image([g1["means"]], [(220, 40, 40)], front, size),
+                               np.full((size, 4, 3), 255, np.uint8),
+                               scatter_image([cloud_of(after)], [(40, 80, 220)], front, size),
+                               np.full((size, 4, 3), 255, np.uint8),
+                               scatter_image([cloud_of(after), g1["means"]], [(40, 80, 220), (220, 40, 40)], front, size)], 1)
+        p5 = os.path.join(out_dir, f"fig5_{task}.png")
+        write_png(p5, fig5)
+        return [p4, p5]
+    finally:
+        env.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation
+# ----------------------------------------------------------------------------------------------
+
+def check_checkpoint(args: Args):
+    if not os.path.exists(args.checkpoint):
+        if args.train_if_missing:
+            import train
+            print(f"no checkpoint at {args.checkpoint}: training the default policy first", file=sys.stderr)
+            train.main(["--out", os.path.dirname(args.checkpoint) or "."])
+        else:
+            raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist "
+                             f"(train one with `python train.py`, or pass --train-if-missing)")
+    try:
+        return _load_model(args.checkpoint, args.device)
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
+    unknown = [t for t in names if t not in tasks.TASK_NAMES]
+    if unknown:
+        raise SystemExit(f"error: unknown task(s) {unknown}; valid: {', '.join(tasks.TASK_NAMES)}")
+    seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    model, cfg, vocab = check_checkpoint(args)
+    os.makedirs(args.out, exist_ok=True)
+    results_path = os.path.join(args.out, "episodes.jsonl")
+    done = load_done(results_path)
+    t0 = time.perf_counter()
+
+    # Choose tau on validation episodes (never on test): run without correction, record d and the
+    # injected ground truth, take the tau with the best F1.
+    tau = args.tau
+    tau_source = "given by --tau"
+    if tau is None:
+        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["off"], None, args, split="val"),
+                       args, results_path, done)
+        tau = choose_tau([s for r in val for s in r["steps"]])
+        tau_source = f"best F1 of d > tau on {len(val)} validation episodes"
+
+    conditions = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
+    if args.oracle:
+        conditions = conditions + ["oracle"]
+    test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args), args, results_path, done)
+
+    sweep = []
+    if args.sweep != "none" and "on" in conditions:
+        taus = ([tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)] if args.sweep == "auto"
+                else [float(t) for t in args.sweep.split(",")])
+        for t in taus:
+            sweep.append((t, run_jobs(make_jobs("sweep", names, [0], args.sweep_episodes, ["on"], t, args),
+                                      args, results_path, done)))
+
+    perturbed = []
+    perts = [] if args.perturbations == "none" else (
+        list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
+    p_tasks = [t for t in TABLE4_TASKS if t in names]
+    for p in perts:
+        perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
+                                                ["on"], tau, args, perturbation=p), args, results_path, done)))
+    wall = time.perf_counter() - t0
+
+    report = write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, perturbed, wall)
+    if args.figures:
+        figs = []
+        for task in [n for n in ("open_drawer", "turn_tap") if n in names] or names[:1]:
+            figs += write_figures(args, task, args.out)
+        print("figures: " + ", ".join(figs))
+    return report
+
+
+def write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, perturbed, wall) -> dict:
+    md, rows_csv = [], []
+    md.append(f"# Evaluation of {args.checkpoint}\n")
+    md.append(f"Test episodes: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
+              f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
+              f"{args.budget_factor} x the expert's. tau = {tau:.3g} m^2 ({tau_source}).\n")
+
+    # Table 1: success per task, with and without self-correction
+    tables = {c: success_by(test, c, names, seeds) for c in conditions}
+    header = ["condition"] + [n.replace("_", " ") for n in names] + ["Average (mean+-std, best)"]
+    rows = []
+    for c in conditions:
+        m, s, best = average_row(tables[c])
+        rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in names] + [f"{best:.1f} ({m:.1f}+-{s:.1f})"])
+        for n in names:
+            for si, rate in zip(seeds, tables[c][n]):
+                rows_csv.append({"table": "1", "condition": c, "task": n, "seed": si, "success": rate})
+    md.append("## Table 1: success rate (%) per task\n\n" + markdown_table(header, rows) + "\n")
+
+    # Table 3: the categories, without / with self-correction
+    cats = ["Planning", "Long", "Tools", "Motion", "Screw", "Occlusion"]
+    rows = []
+    for c in conditions:
+        g = categories_of(tables[c])
+        m, s, best = average_row(tables[c])
+        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [f"{best:.1f} ({m:.1f}+-{s:.1f})"])
+        for k in cats:
+            rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
+    md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
+    summary = {c: average_row(tables[c])[0] for c in conditions}
+    if "on" in summary and "off" in summary:
+        md.append(f"Self-correction adds {summary['on'] - summary['off']:+.1f} points of average success.\n")
+
+    # Failure detection against the injected ground truth (from the uncorrected runs)
+    base = [s for r in test if r["condition"] == ("off" if "off" in conditions else "on") for s in r["steps"]]
+    if base:
+        y = [s["failure"] for s in base]
+        d = [s["d"] for s in base]
+        free = [s["d_free"] for s in base]
+        p_f, r_f = precision_recall(np.array(d) > tau, y)
+        tau_free = choose_tau([{"d": s["d_free"], "failure": s["failure"]} for s in base])
+        p_m, r_m = precision_recall(np.array(free) > tau_free, y)
+        det = [["foresight d (Eq. 8), d > tau", fmt(100 * p_f), fmt(100 * r_f), f"{auroc(d, y):.3f}"],
+               ["model-free: Chamfer(pre, post) (best-F1 threshold on test)", fmt(100 * p_m), fmt(100 * r_m), f"{auroc(free, y):.3f}"],
+               ["oracle: simulator truth", *(fmt(100 * v) for v in precision_recall(y, y)), f"{auroc(y, y):.3f}"]]
+        md.append(f"## Failure detection ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
+                  + markdown_table(["detector", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+        summary["auroc"] = auroc(d, y)
+        summary["auroc_model_free"] = auroc(free, y)
+        for row in det:
+            rows_csv.append({"table": "detection", "condition": row[0], "task": "", "seed": "",
+                             "success": "", "precision": row[1], "recall": row[2], "auroc": row[3]})
+
+    # Table 5: the threshold sweep
+    if sweep:
+        rows = []
+        for t, rs in sweep:
+            rate = 100.0 * np.mean([r["success"] for r in rs])
+            rows.append([f"{t:.3g}", fmt(rate)])
+            rows_csv.append({"table": "5", "condition": "on", "task": "all", "seed": 0, "success": rate, "tau": t})
+        md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0)\n\n"
+                  + markdown_table(["tau (m^2)", "success"], rows) + "\n")
+
+    # Table 4: visual perturbations
+    if perturbed:
+        rows = []
+        p_tasks = sorted({r["task"] for _, rs in perturbed for r in rs})
+        for p, rs in perturbed:
+            row = [p]
+            for t in p_tasks:
+                rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t])
+                row.append(fmt(rate))
+                rows_csv.append({"table": "4", "condition": p, "task": t, "seed": 0, "success": rate})
+            rows.append(row)
+        md.append("## Table 4: success (%) under visual perturbations, with self-correction\n\n"
+                  + markdown_table(["perturbation"] + p_tasks, rows) + "\n")
+
+    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
+    md.append(f"Wall time {wall / 60:.1f} min for the episodes run now; "
+              f"{np.mean([r['wall_s'] for r in test]):.1f} s per test episode in a worker, "
+              f"{len(test) / max(sum(r['wall_s'] for r in test), 1e-9) * 60 * args.workers:.1f} episodes per minute "
+              f"with {args.workers} workers ({n_eps} episodes in all).\n")
+
+    text = "\n".join(md)
+    with open(os.path.join(args.out, "results.md"), "w") as f:
+        f.write(text)
+    fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
+    with open(os.path.join(args.out, "results.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for row in rows_csv:
+            w.writerow({k: row.get(k, "") for k in fields})
+    print(text)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
