@@ -1,0 +1,203 @@
+"""evaluate.py: the detection metrics against brute force, the PNG writer against a decoder, and
+a subprocess smoke run on a tiny checkpoint whose tables parse, whose figures are valid PNGs and
+which resumes without rerunning episodes; missing and mismatched checkpoints stop with a message."""
+from __future__ import annotations
+
+import csv
+import itertools
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, strategies as st
+
+import evaluate
+import train
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5"]
+TASK = "open_drawer"
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics
+# ----------------------------------------------------------------------------------------------
+
+def auroc_brute(scores, labels) -> float:
+    """P(score of a random positive > score of a random negative), ties counting half."""
+    pos = [s for s, y in zip(scores, labels) if y]
+    neg = [s for s, y in zip(scores, labels) if not y]
+    wins = sum(1.0 if p > n else 0.5 if p == n else 0.0 for p, n in itertools.product(pos, neg))
+    return wins / (len(pos) * len(neg))
+
+
+@given(st.lists(st.tuples(st.integers(0, 5), st.booleans()), min_size=2, max_size=30))
+def test_auroc_matches_brute_force(pairs):
+    scores, labels = [float(s) for s, _ in pairs], [y for _, y in pairs]
+    got = evaluate.auroc(scores, labels)
+    if all(labels) or not any(labels):
+        assert np.isnan(got)
+    else:
+        assert got == pytest.approx(auroc_brute(scores, labels), abs=1e-12)
+
+
+def test_auroc_of_a_perfect_and_a_reversed_detector():
+    assert evaluate.auroc([0.1, 0.2, 0.9, 1.0], [False, False, True, True]) == 1.0
+    assert evaluate.auroc([0.9, 1.0, 0.1, 0.2], [False, False, True, True]) == 0.0
+
+
+def test_precision_recall_by_hand():
+    p, r = evaluate.precision_recall([True, True, False, False, True], [True, False, True, False, True])
+    assert (p, r) == (pytest.approx(2 / 3), pytest.approx(2 / 3))
+
+
+def test_choose_tau_separates_separable_scores():
+    steps = [{"d": d, "failure": d > 0.5} for d in (0.1, 0.2, 0.3, 0.7, 0.8, 0.9)]
+    tau = evaluate.choose_tau(steps)
+    assert 0.3 <= tau < 0.7
+    assert evaluate.precision_recall([s["d"] > tau for s in steps], [s["failure"] for s in steps]) == (1.0, 1.0)
+
+
+def test_failure_ground_truth():
+    assert evaluate.is_failure({"events": [{"type": "slip"}]})
+    assert evaluate.is_failure({"events": [], "grasp_lost": True})
+    assert evaluate.is_failure({"events": [{"type": "pose_noise", "offset": [0.02, 0, 0]}]})
+    assert not evaluate.is_failure({"events": [{"type": "pose_noise", "offset": [0.002, 0, 0]}]})
+    assert not evaluate.is_failure({"events": [], "grasp_lost": False})
+
+
+# ----------------------------------------------------------------------------------------------
+# PNG
+# ----------------------------------------------------------------------------------------------
+
+def read_png(path: Path) -> np.ndarray:
+    """Decode an 8-bit RGB, filter-0 PNG (what write_png writes), checking every chunk's CRC."""
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, chunks = 8, {}
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
+        (crc,) = struct.unpack(">I", data[pos + 8 + length:pos + 12 + length])
+        assert crc == zlib.crc32(tag + body) & 0xFFFFFFFF, tag
+        chunks[tag] = chunks.get(tag, b"") + body
+        pos += 12 + length
+    w, h, depth, color, _, _, _ = struct.unpack(">IIBBBBB", chunks[b"IHDR"])
+    assert (depth, color) == (8, 2) and b"IEND" in chunks
+    raw = zlib.decompress(chunks[b"IDAT"])
+    assert len(raw) == h * (1 + 3 * w)
+    rows = np.frombuffer(raw, np.uint8).reshape(h, 1 + 3 * w)
+    assert (rows[:, 0] == 0).all()
+    return rows[:, 1:].reshape(h, w, 3)
+
+
+def test_png_round_trip(tmp_path):
+    image = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
+    evaluate.write_png(str(tmp_path / "x.png"), image)
+    np.testing.assert_array_equal(read_png(tmp_path / "x.png"), image)
+
+
+# ----------------------------------------------------------------------------------------------
+# The script on a tiny checkpoint
+# ----------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    cache = tmp_path_factory.mktemp("demos")
+    out = tmp_path_factory.mktemp("run") / "out"
+    threads = torch.get_num_threads()
+    argv = ["--tasks", TASK, "--demos-per-task", "2", "--iterations", "4", "--cache", str(cache),
+            "--out", str(out), "--log-every", "2", "--workers", "1"]
+    for item in TINY:
+        argv += ["--set", item]
+    train.main(argv)
+    torch.set_num_threads(threads)
+    return out / "checkpoint.pt"
+
+
+def run_evaluate(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+
+
+def parse_markdown_tables(text: str) -> list:
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            current.append([c.strip() for c in line.strip("|").split("|")])
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    argv = ["--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0,1",
+            "--val-episodes", "1", "--sweep", "auto", "--sweep-episodes", "1", "--perturbations", "light_color",
+            "--perturbation-episodes", "1", "--slip-prob", "0.5", "--workers", "1", "--out", str(out)]
+    first = run_evaluate(*argv)
+    assert first.returncode == 0, first.stderr[-2000:]
+
+    tables = parse_markdown_tables((out / "results.md").read_text())
+    assert len(tables) == 5  # Table 1, Table 3, detection, Table 5, Table 4
+    for table in tables:
+        assert len(table) >= 3 and all(len(row) == len(table[0]) for row in table)
+        assert set(table[1]) == {"---"}
+    table1 = tables[0]
+    assert [row[0] for row in table1[2:]] == ["off", "on", "oracle"]
+    for row in table1[2:]:
+        assert 0.0 <= float(row[1]) <= 100.0
+
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    t1 = [r for r in rows if r["table"] == "1"]
+    assert {(r["condition"], r["seed"]) for r in t1} == {(c, s) for c in ("off", "on", "oracle") for s in ("0", "1")}
+    assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
+    assert len([r for r in rows if r["table"] == "5"]) == 6
+
+    for name in (f"fig4_{TASK}.png", f"fig5_{TASK}.png"):
+        image = read_png(out / name)
+        assert image.shape[0] > 0 and image.std() > 0  # something was drawn
+
+    episodes = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(episodes) == 1 + 3 * 2 + 6 + 1  # val, test (3 conditions x 2 seeds), sweep, perturbation
+    second = run_evaluate(*argv)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    r = run_evaluate("--checkpoint", str(tmp_path / "nope.pt"), "--tasks", TASK, "--out", str(tmp_path / "e"))
+    assert r.returncode != 0
+    assert "does not exist" in r.stderr
+    assert not (tmp_path / "e").exists()
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    r = run_evaluate("--checkpoint", str(bad), "--tasks", TASK, "--out", str(tmp_path / "e"))
+    assert r.returncode != 0
+    assert "cannot use checkpoint" in r.stderr
+
+
+def test_mismatched_checkpoint_is_a_clear_error(checkpoint, tmp_path):
+    payload = torch.load(checkpoint, weights_only=True)
+    payload["config"]["latent_dim"] = 48  # the weights no longer fit the model this config builds
+    other = tmp_path / "other.pt"
+    torch.save(payload, other)
+    r = run_evaluate("--checkpoint", str(other), "--tasks", TASK, "--out", str(tmp_path / "e"))
+    assert r.returncode != 0
+    assert "does not match" in r.stderr
+
+
+def test_unknown_task_is_a_clear_error(checkpoint, tmp_path):
+    r = run_evaluate("--checkpoint", str(checkpoint), "--tasks", "fly_to_the_moon", "--out", str(tmp_path / "e"))
+    assert r.returncode != 0
+    assert "unknown task" in r.stderr and "open_drawer" in r.stderr
