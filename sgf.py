@@ -1,19 +1,27 @@
 """sgf: self-correcting robot manipulation via Gaussian-splatted foresight, in one file.
 
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
-The pieces, in the order this file defines them:
+The pieces, in the order this file defines them (each section uses only those above it):
 
-- geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV convention),
-  depth -> world point clouds, the 10-channel voxel grid;
-- render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the
-  original 3DGS rasteriser's rules (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
-- chamfer_distance: Eq. (8), exact and memory-bounded.
+- geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV
+  convention, built from PyBullet's matrices), depth -> world point clouds, the voxel grid;
+- render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
+  the original 3DGS rasteriser (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
+- chamfer_distance: Eq. (8), exact and memory-bounded;
+- Config: every size, the paper's value beside the CPU default;
+- Vocabulary + LanguageEncoder: the instruction q (a stand-in for CLIP);
+- VoxelEncoder: f_sem, Eq. (9);
+- ActionTransformer: f_action, Eq. (10), PerceiverIO with PerAct's heads;
+- GaussianRegressor: f_reg, Eq. (1);  SegmentationFeatures: psi of Eq. (4) (a stand-in for
+  Stable Diffusion features);  ForesightPredictor: f_predict, Eq. (5)-(6);
+- action_loss, current_scene_loss (Eq. 4), foresight_loss (Eq. 7), total_loss (Eq. 11);
+- ForesightPolicy: the parts together; make_example: a demo transition -> tensors, with SE(3)
+  augmentation;
+- self_correcting_step: Algorithm 1, its lines numbered as in the paper.
 
 References: Kerbl et al. 2023, "3D Gaussian Splatting for Real-Time Radiance Field Rendering"
 (3DGS); Zwicker et al. 2002, "EWA Splatting" (EWA); Jaegle et al. 2021, "Perceiver IO";
 Shridhar et al. 2022, "Perceiver-Actor" (PerAct).
-
-Read it top to bottom: every section uses only the ones above it.
 """
 from __future__ import annotations
 
