@@ -41,9 +41,11 @@ import torch.nn as nn
 import sgf
 import tasks
 
-# Chosen so that the default run (ten tasks x 20 demos, default sizes, 2 CPU cores) finishes
-# within 60 minutes including demo generation; see the measurement in the README.
-DEFAULT_ITERATIONS = 3000
+# The default run (ten tasks x 20 demos, default Config, 2 cores) must finish within 60 minutes.
+# Measured on this machine with sgf at f190e9b: generating the 200 demos takes ~30 s; one
+# iteration costs 0.24 s in phase 1 and 0.40 s in phase 2 on ONE thread (two threads are faster
+# on an idle machine, far slower on a busy one). 8000 x 0.40 s + startup is ~54 min at worst.
+DEFAULT_ITERATIONS = 8000
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "config", "vocab", "args")
@@ -625,7 +627,8 @@ def main(argv: list[str] | None = None) -> nn.Module:
     if d.is_main:
         print(f"{len(demos)} demos, {len(transition_index(demos))} transitions, tasks: {', '.join(task_names)}; "
               f"{sum(p.numel() for p in model.parameters()):,} parameters; device {device}, "
-              f"{d.world_size} process(es); iterations {start}..{cfg.iterations}", flush=True)
+              f"{d.world_size} process(es); iterations {start}..{cfg.iterations}, phase 2 (Eq. 11) from "
+              f"{round(cfg.phase1_fraction * cfg.iterations)}", flush=True)
 
     # -- outputs (rank 0 only) and the loop
     metrics = None
