@@ -277,7 +277,7 @@ def test_each_loss_term_decreases_under_its_own_gradient(cfg, vocab, batch, term
     policy = policy_for(cfg, vocab, seed=6)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
     values = []
-    for _ in range(8):
+    for _ in range(20):
         loss = policy.losses(batch, phase=2)[term]
         values.append(loss.item())
         opt.zero_grad()
