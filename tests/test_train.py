@@ -212,8 +212,12 @@ def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
 
 def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_path, finished_run):
     out = tmp_path / "smoke"
+    # CPU results are bitwise repeatable at the same thread count: give the fresh process the
+    # count the in-process run had (earlier tests in the session may have changed it)
+    threads = json.loads((finished_run / "config.json").read_text())["threads"]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     run = subprocess.run([sys.executable, str(ROOT / "train.py"), *tiny_argv(cache, out, 4)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert run.returncode == 0, run.stderr
     assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl"}
     assert "phase 2" in run.stdout and "it/s" in run.stdout and "ETA" in run.stdout
