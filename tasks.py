@@ -16,6 +16,7 @@ Read it top to bottom: constants and the action, the URDF builder, the robot, th
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import multiprocessing
@@ -308,6 +309,20 @@ class Robot:
         return q
 
 
+@contextlib.contextmanager
+def _stdout_silenced():
+    """Send file descriptor 1 to /dev/null for a moment (C-level prints bypass sys.stdout)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 class _Env:
     """One PyBullet world running one task; built by `make`."""
 
@@ -330,7 +345,8 @@ class _Env:
         self.image_size, self.n_views = int(image_size), int(n_views)
         self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
         self.max_steps = task.max_steps if max_steps is None else int(max_steps)
-        self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
+            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
         self._urdf_count = 0
         self._panda_path = self._write("panda", _panda_urdf_text())
