@@ -861,6 +861,11 @@ def over_background(out: dict, background: float) -> torch.Tensor:
     return out["rgb"] + (1 - out["alpha"])[..., None] * background
 
 
+def color_error(out: dict, image: torch.Tensor, background: float) -> torch.Tensor:
+    """||I~ - I||^2 per pixel, averaged, against the observed image [H,W,C] in [0,1]."""
+    return ((over_background(out, background) - image) ** 2).sum(-1).mean()
+
+
 def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config) -> dict:
     """Eq. (4): colour loss + lambda_sem x semantic (1 - cos) loss over the supervision views.
 
@@ -873,7 +878,7 @@ def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config
         views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
                                 cfg.image_size, features=True)
         for v, out in enumerate(views):
-            color = color + ((over_background(out, cfg.background) - batch["sup_rgb"][b, v]) ** 2).sum(-1).mean()
+            color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background)
             target = psi(batch["sup_seg"][b, v])  # [H,W,F]
             fg = batch["sup_seg"][b, v] > 0
             cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
@@ -891,7 +896,7 @@ def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
         views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
                                 cfg.image_size, features=False)
         for v, out in enumerate(views):
-            color = color + ((over_background(out, cfg.background) - batch["next_sup_rgb"][b, v]) ** 2).sum(-1).mean()
+            color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background)
         chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
     color, chamfer = color / B, chamfer / B
     return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
