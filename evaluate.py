@@ -40,7 +40,7 @@ class Args:
     tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
     episodes: int = 25  # test episodes per task and seed (paper: 25)
     seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
-    tau: float | None = None  # threshold on d; None: chosen on validation episodes
+    tau: float | None = None  # threshold on d (m^2); None: chosen on validation episodes
     self_correction: str = "both"  # on | off | both
     slip_prob: float = 0.3  # failure injection: probability that a grasp slips
     pose_noise: float = 0.0  # failure injection: sigma of the commanded position noise, metres
@@ -439,7 +439,9 @@ def main(argv=None) -> dict:
     # injected ground truth, take the tau with the best F1.
     tau = args.tau
     tau_source = "given by --tau"
-    if tau is None:
+    if tau is None and args.val_episodes <= 0:
+        tau, tau_source = cfg.tau, "the checkpoint's Config.tau"
+    elif tau is None:
         val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["off"], None, args, split="val"),
                        args, results_path, done)
         tau = choose_tau([s for r in val for s in r["steps"]])
