@@ -521,7 +521,7 @@ class Config:
     n_semantic_classes: int = 32  # labels the psi stand-in embeds
     hidden_dim: int = 64
     min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
-    max_scale: float = 0.03
+    max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0
