@@ -42,10 +42,10 @@ import sgf
 import tasks
 
 # The default run (ten tasks x 20 demos, default Config, 2 cores) must finish within 60 minutes.
-# Measured on this machine with sgf at f190e9b: generating the 200 demos takes ~30 s; one
-# iteration costs 0.24 s in phase 1 and 0.40 s in phase 2 on ONE thread (two threads are faster
-# on an idle machine, far slower on a busy one). 8000 x 0.40 s + startup is ~54 min at worst.
-DEFAULT_ITERATIONS = 8000
+# Measured on this machine: generating the 200 demos takes ~50 s; a phase-2 iteration costs
+# ~0.3 s on two threads of an idle machine and ~0.45 s on one thread (two threads are far slower
+# when anything else runs). 6000 iterations are ~30-45 minutes; the README's results used them.
+DEFAULT_ITERATIONS = 6000
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "config", "vocab", "args")
