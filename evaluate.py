@@ -51,6 +51,7 @@ class Args:
     sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
     sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
     oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
+    ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
     budget_factor: float = 2.0  # key-pose budget per episode = factor x the expert's key poses
     workers: int = 2  # parallel episode processes
     figures: bool = True
@@ -94,16 +95,30 @@ def _load_model(checkpoint: str, device: str):
     return _MODEL
 
 
-def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timestep: int) -> dict:
-    """A live observation -> a batch of one for the policy."""
+ROBOT = tasks.SEMANTIC_CLASSES.index("robot")
+
+
+def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timestep: int,
+                 ignore_robot: bool) -> dict:
+    """A live observation -> a batch of one for the policy; with ignore_robot, the Gaussians that
+    come from the robot's own pixels do not count for d (foresight_mask)."""
     cam = env.cameras[0]
-    return sgf.collate([sgf.observation_tensors(
+    batch = sgf.collate([sgf.observation_tensors(
         obs["rgb"][0], obs["depth"][0], cam.K, cam.world_to_camera, obs["proprio"], obs["gripper_pose"],
-        timestep, obs["instruction"], cfg, vocab)])
+        timestep, obs["instruction"], cfg, vocab, seg=obs["seg"][0])])
+    if ignore_robot:
+        batch["foresight_mask"] = batch["point_labels"] != ROBOT
+    return batch
 
 
-def cloud_of(obs: dict) -> torch.Tensor:
-    return torch.as_tensor(obs["points"], dtype=torch.float32)
+def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool) -> torch.Tensor:
+    """The front camera's world cloud inside the workspace, without the robot's own points when
+    ignore_robot (what a real robot does by self-filtering with its forward kinematics)."""
+    points = sgf.depth_to_points(torch.as_tensor(obs["depth"][0]), camera)
+    keep = sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS)
+    if ignore_robot:
+        keep &= torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1) != ROBOT
+    return points[keep]
 
 
 def to_env_action(a: dict) -> tasks.Action:
@@ -157,10 +172,13 @@ def run_episode(job: dict) -> dict:
                 infos.append(info)
                 return o
 
+            def cloud_of(o):
+                return scene_cloud(o, env.cameras[0], job["ignore_robot"])
+
             before = cloud_of(obs)
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
             tau = job["tau"] if (condition == "on" and allow) else math.inf
-            outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep), a_prev,
+            outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"]), a_prev,
                                                execute, cloud_of, tau, generator)
             events = list(infos[0].get("events", []))
             failure = is_failure(infos[0])
@@ -239,12 +257,13 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
             for s in seeds:
                 for i in range(episodes):
                     env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
-                    key = f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}"
+                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}|{args.slip_prob}|"
+                           f"{args.pose_noise}|{args.disturbance_prob}|{args.budget_factor}|{args.ignore_robot}")
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
                                  "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
                                  "checkpoint": args.checkpoint, "device": args.device, "slip_prob": args.slip_prob,
                                  "pose_noise": args.pose_noise, "disturbance_prob": args.disturbance_prob,
-                                 "budget_factor": args.budget_factor})
+                                 "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot})
     return jobs
 
 
@@ -371,7 +390,7 @@ def write_figures(args: Args, task: str, out_dir: str) -> list:
     env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
     try:
         obs = env.reset(tasks.SPLIT_SEEDS["test"])
-        batch = policy_input(obs, env, cfg, vocab, 0)
+        batch = policy_input(obs, env, cfg, vocab, 0, args.ignore_robot)
         with torch.no_grad():
             a, z = model.act(batch)
             current, future = model.foresee(z, batch, a)
@@ -391,11 +410,12 @@ def write_figures(args: Args, task: str, out_dir: str) -> list:
         write_png(p4, fig4)
         size = 4 * cfg.image_size
         front = env.cameras[0]
-        fig5 = np.concatenate([scatter_image([g1["means"]], [(220, 40, 40)], front, size),
-                               np.full((size, 4, 3), 255, np.uint8),
-                               scatter_image([cloud_of(after)], [(40, 80, 220)], front, size),
-                               np.full((size, 4, 3), 255, np.uint8),
-                               scatter_image([cloud_of(after), g1["means"]], [(40, 80, 220), (220, 40, 40)], front, size)], 1)
+        predicted = g1["means"][batch["foresight_mask"][0]] if "foresight_mask" in batch else g1["means"]
+        observed = scene_cloud(after, front, args.ignore_robot)
+        gap = np.full((size, 4, 3), 255, np.uint8)
+        fig5 = np.concatenate([scatter_image([predicted], [(220, 40, 40)], front, size), gap,
+                               scatter_image([observed], [(40, 80, 220)], front, size), gap,
+                               scatter_image([observed, predicted], [(40, 80, 220), (220, 40, 40)], front, size)], 1)
         p5 = os.path.join(out_dir, f"fig5_{task}.png")
         write_png(p5, fig5)
         return [p4, p5]

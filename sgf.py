@@ -1010,29 +1010,34 @@ def subsample(n: int, count: int) -> torch.Tensor:
 
 
 def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
-    """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds."""
+    """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds, and
+    the [H*W] mask of the pixels they came from."""
     cam = Camera(K=torch.as_tensor(K, dtype=torch.float32), world_to_camera=torch.as_tensor(T, dtype=torch.float32),
                  width=depth.shape[1], height=depth.shape[0])
     points = transform_points(aug, depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
     colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
     keep = in_bounds(points, bounds)
-    return points[keep], colors[keep]
+    return points[keep], colors[keep], keep
 
 
 def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,
                         instruction: str, cfg: Config, vocab: Vocabulary,
-                        aug: torch.Tensor | None = None) -> dict:
+                        aug: torch.Tensor | None = None, seg=None) -> dict:
     """One observation -> the policy's inputs: front rgb [H,W,3] uint8, depth [H,W], its camera
     (K [3,3], world_to_camera [4,4]), proprio [3], gripper pose [7], the keyframe counter and the
-    instruction. `aug` [4,4] moves the whole scene rigidly (SE(3) augmentation)."""
+    instruction. `aug` [4,4] moves the whole scene rigidly (SE(3) augmentation). With the front
+    segmentation `seg` [H,W], each point (and so each Gaussian) keeps its pixel's label."""
     aug = torch.eye(4) if aug is None else aug
-    points, colors = front_cloud(depth, rgb, K, world_to_camera, cfg.bounds, aug)
+    points, colors, keep = front_cloud(depth, rgb, K, world_to_camera, cfg.bounds, aug)
     pick = subsample(points.shape[0], cfg.n_gaussians)
+    labels = torch.zeros(points.shape[0], dtype=torch.long) if seg is None else \
+        torch.as_tensor(seg.astype("int64") if hasattr(seg, "astype") else seg).reshape(-1)[keep]
     q_aug = matrix_to_quat(aug[:3, :3])
     pose = torch.as_tensor(gripper_pose, dtype=torch.float32)
     return {
         "voxels": voxelize(points, colors, cfg.bounds, cfg.voxel_resolution),  # [10,R,R,R]
         "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
+        "point_labels": labels[pick],  # [N] semantic label of each point's pixel (0 if unknown)
         "tokens": vocab.encode(instruction, cfg.max_tokens),  # [L]
         "proprio": torch.cat([torch.as_tensor(proprio, dtype=torch.float32),
                               torch.tensor([timestep * cfg.timestep_scale])]),  # [4]
@@ -1063,8 +1068,9 @@ def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: di
     instruction = demo["instruction"]
     instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
     example = observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], K[0], W2C[0], demo["proprio"][k],
-                                  demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug)
-    next_points, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
+                                  demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug,
+                                  seg=demo["seg"][k, 0])
+    next_points, _, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
     action_pos = transform_points(aug, pos[None])[0]
     action_quat = quat_multiply(matrix_to_quat(aug[:3, :3]),
                                 torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32))
@@ -1121,7 +1127,9 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     """One key-pose step of Algorithm 1.
 
     policy: a ForesightPolicy; o: the pre-execution observation as a batch of one (collate of one
-    make_example-like dict: voxels, points, tokens q, proprio p, gripper pose); a_prev: the
+    make_example-like dict: voxels, points, tokens q, proprio p, gripper pose; optionally a
+    foresight_mask [1,N] of the Gaussians that count for d, which must match what observe_cloud
+    keeps, e.g. both without the robot's own body); a_prev: the
     previous action a^- (the pose the arm was at before this step) as a dict with position [3],
     quaternion [4], gripper_open, avoid_collisions; execute(action dict) -> raw observation;
     observe_cloud(raw observation) -> [P,3] world points; tau: the threshold on d.
@@ -1148,6 +1156,8 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
                                   a["position"], a["quaternion"], a["gripper_open"])
     # 12: Predict point cloud from Gaussians: P~ <- Omega+
     P_tilde = Omega_plus["means"][0]
+    if "foresight_mask" in o and bool(o["foresight_mask"][0].any()):  # e.g. the robot's own points
+        P_tilde = P_tilde[o["foresight_mask"][0]]
     # 13: Failure detection and self-correction
     # 14: Estimate distance d <- D(P~, P+)   (Eq. 8)
     d = float(chamfer_distance(P_tilde, P_plus.to(P_tilde)))

@@ -109,6 +109,21 @@ def test_executes_the_decoded_action_and_d_is_the_chamfer_distance_of_foresight_
     assert outcome.observation == "observation 1" and not outcome.rolled_back
 
 
+def test_foresight_mask_selects_the_gaussians_that_count_for_d():
+    """With o["foresight_mask"] (e.g. the robot's own points left out), line 12 keeps only the
+    masked Gaussians' means, and d compares those with the cloud."""
+    policy, o = setup()
+    _, predicted = foresight()
+    mask = torch.zeros(1, predicted.shape[0], dtype=torch.bool)
+    mask[0, ::3] = True
+    cloud = predicted[::2] + 0.01
+    masked = dict(o, foresight_mask=mask)
+    outcome = sgf.self_correcting_step(policy, masked, A_PREV, Robot().execute, lambda _: cloud, math.inf)
+    torch.testing.assert_close(outcome.predicted_points, predicted[mask[0]], rtol=0.0, atol=1e-6)
+    assert outcome.d == pytest.approx(sgf.chamfer_distance(predicted[mask[0]], cloud).item(), rel=1e-5)
+    assert outcome.d != pytest.approx(sgf.chamfer_distance(predicted, cloud).item(), rel=1e-3)
+
+
 # ----------------------------------------------------------------------------------------------
 # Lines 15-17: roll back to a^- + eps when d > tau, never otherwise
 # ----------------------------------------------------------------------------------------------

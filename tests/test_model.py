@@ -319,7 +319,7 @@ def test_overfits_a_few_transitions(demo, cfg, vocab):
 
 EXAMPLE_SHAPES = {
     "voxels": (sgf.VOXEL_CHANNELS, 16, 16, 16), "points": (96, 3), "point_colors": (96, 3),
-    "tokens": (16,), "proprio": (4,), "gripper_pose": (7,), "next_points": (96, 3),
+    "point_labels": (96,), "tokens": (16,), "proprio": (4,), "gripper_pose": (7,), "next_points": (96, 3),
     "trans_index": (3,), "rot_bins": (3,), "grip": (), "coll": (), "action_position": (3,),
     "action_quaternion": (4,), "sup_K": (1, 3, 3), "sup_T": (1, 4, 4), "sup_rgb": (1, 16, 16, 3),
     "sup_seg": (1, 16, 16), "next_sup_rgb": (1, 16, 16, 3), "next_sup_seg": (1, 16, 16),
@@ -334,6 +334,18 @@ def matched(points: np.ndarray, reference: np.ndarray, tol: float) -> bool:
 
 def in_workspace(points: np.ndarray, bounds) -> np.ndarray:
     return ((points >= np.array(bounds[:3])) & (points < np.array(bounds[3:]))).all(-1)
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_each_point_keeps_its_pixels_segmentation_label(demo, cfg, vocab, k):
+    ex = sgf.make_example(demo, k, cfg, vocab)
+    cloud = synthetic.camera_points(demo["depth"][k, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
+    kept = np.flatnonzero(in_workspace(cloud, cfg.bounds))  # pixel indices, row-major
+    pick = np.linspace(0, len(kept) - 1, cfg.n_gaussians).round().astype(int)
+    expected = demo["seg"][k, 0].reshape(-1)[kept[pick]]
+    np.testing.assert_array_equal(ex["point_labels"].numpy(), expected)
+    np.testing.assert_allclose(ex["points"].numpy(), cloud[kept[pick]], atol=1e-5)
+    assert len(np.unique(expected)) > 1  # the scene shows more than one class
 
 
 @pytest.mark.parametrize("k", [0, 2])
@@ -373,8 +385,8 @@ def test_observation_tensors_are_the_policy_inputs_of_make_example(demo, cfg, vo
     ex = sgf.make_example(demo, k, cfg, vocab)
     obs = sgf.observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], demo["intrinsics"][0],
                                   demo["world_to_camera"][0], demo["proprio"][k], demo["gripper_pose"][k],
-                                  int(demo["timestep"][k]), synthetic.INSTRUCTION, cfg, vocab)
-    assert set(obs) == {"voxels", "points", "point_colors", "tokens", "proprio", "gripper_pose"}
+                                  int(demo["timestep"][k]), synthetic.INSTRUCTION, cfg, vocab, seg=demo["seg"][k, 0])
+    assert set(obs) == {"voxels", "points", "point_colors", "point_labels", "tokens", "proprio", "gripper_pose"}
     for key, value in obs.items():
         assert torch.equal(value, ex[key]), key
 
