@@ -31,7 +31,10 @@ import sgf
 import tasks
 
 TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
-CONDITIONS = ("off", "on", "oracle")  # no correction, foresight (Algorithm 1), ground-truth detector
+# actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
+# followed blindly, re-planned from the live state after a rollback); detector "off" (never roll
+# back), "on" (the foresight, Algorithm 1) or "oracle" (the simulator's ground truth)
+CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 
 
 @dataclass
@@ -51,6 +54,7 @@ class Args:
     sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
     sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
     oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
+    expert_actor: bool = True  # also wrap the scripted expert's blind plan in the same detector
     ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
     budget_factor: float = 2.0  # key-pose budget per episode = factor x the expert's key poses
     workers: int = 2  # parallel episode processes
@@ -163,7 +167,16 @@ def run_episode(job: dict) -> dict:
                   "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
                   "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
         timestep, executed, rollbacks, log = 0, 0, 0, []
-        condition = job["condition"]
+        actor, _, detector = job["condition"].rpartition("-")  # "expert-on" -> ("expert", "on")
+        plan = env.expert() if actor == "expert" else None
+
+        def act():
+            a = next(plan)
+            return {"position": torch.tensor([a.position], dtype=torch.float32),
+                    "quaternion": torch.tensor([a.quaternion], dtype=torch.float32),
+                    "gripper_open": torch.tensor([float(a.gripper_open)]),
+                    "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
+
         while executed < budget and not env.success():
             infos = []
 
@@ -177,14 +190,18 @@ def run_episode(job: dict) -> dict:
 
             before = cloud_of(obs)
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            tau = job["tau"] if (condition == "on" and allow) else math.inf
-            outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"]), a_prev,
-                                               execute, cloud_of, tau, generator)
+            tau = job["tau"] if (detector == "on" and allow) else math.inf
+            try:
+                outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"]),
+                                                   a_prev, execute, cloud_of, tau, generator,
+                                                   act=act if plan is not None else None)
+            except StopIteration:  # the expert's plan is spent
+                break
             events = list(infos[0].get("events", []))
             failure = is_failure(infos[0])
             rolled_back = outcome.rolled_back
             obs = outcome.observation
-            if condition == "oracle" and allow and failure:  # Algorithm 1 lines 15-16 on the truth
+            if detector == "oracle" and allow and failure:  # Algorithm 1 lines 15-16 on the truth
                 obs = execute(sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator))
                 rolled_back = True
             executed += len(infos)
@@ -193,6 +210,8 @@ def run_episode(job: dict) -> dict:
                         "rolled_back": rolled_back, "ok": bool(infos[0].get("ok", True))})
             if rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
+                if plan is not None:
+                    plan = env.expert()
             else:
                 a_prev = {k: outcome.action[k] for k in ("position", "quaternion", "gripper_open", "avoid_collisions")}
                 timestep += 1
@@ -462,22 +481,25 @@ def main(argv=None) -> dict:
     if tau is None and args.val_episodes <= 0:
         tau, tau_source = cfg.tau, "the checkpoint's Config.tau"
     elif tau is None:
-        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["off"], None, args, split="val"),
+        uncorrected = ["off"] + (["expert-off"] if args.expert_actor else [])
+        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, uncorrected, None, args, split="val"),
                        args, results_path, done)
         tau = choose_tau([s for r in val for s in r["steps"]])
         tau_source = f"best F1 of d > tau on {len(val)} validation episodes"
 
-    conditions = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
+    detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
     if args.oracle:
-        conditions = conditions + ["oracle"]
+        detectors = detectors + ["oracle"]
+    conditions = detectors + ([f"expert-{d}" for d in detectors] if args.expert_actor else [])
     test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args), args, results_path, done)
 
     sweep = []
-    if args.sweep != "none" and "on" in conditions:
+    corrected = [c for c in conditions if c.endswith("on")]
+    if args.sweep != "none" and corrected:
         taus = ([tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)] if args.sweep == "auto"
                 else [float(t) for t in args.sweep.split(",")])
         for t in taus:
-            sweep.append((t, run_jobs(make_jobs("sweep", names, [0], args.sweep_episodes, ["on"], t, args),
+            sweep.append((t, run_jobs(make_jobs("sweep", names, [0], args.sweep_episodes, corrected, t, args),
                                       args, results_path, done)))
 
     perturbed = []
@@ -486,7 +508,8 @@ def main(argv=None) -> dict:
     p_tasks = [t for t in TABLE4_TASKS if t in names]
     for p in perts:
         perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
-                                                ["on"], tau, args, perturbation=p), args, results_path, done)))
+                                                corrected or conditions[:1], tau, args, perturbation=p),
+                                      args, results_path, done)))
     wall = time.perf_counter() - t0
 
     report = write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, perturbed, wall)
@@ -528,12 +551,16 @@ def write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, 
             rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
     md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
     summary = {c: average_row(tables[c])[0] for c in conditions}
-    if "on" in summary and "off" in summary:
-        md.append(f"Self-correction adds {summary['on'] - summary['off']:+.1f} points of average success.\n")
+    for actor, prefix in (("the learned policy", ""), ("the scripted expert's plan", "expert-")):
+        if prefix + "on" in summary and prefix + "off" in summary:
+            md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
+                      f"average success to {actor}.\n")
 
-    # Failure detection against the injected ground truth (from the uncorrected runs)
-    base = [s for r in test if r["condition"] == ("off" if "off" in conditions else "on") for s in r["steps"]]
-    if base:
+    # Failure detection against the injected ground truth, on the uncorrected runs of each actor
+    for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
+        base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
+        if not base:
+            continue
         y = [s["failure"] for s in base]
         d = [s["d"] for s in base]
         free = [s["d_free"] for s in base]
@@ -543,37 +570,42 @@ def write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, 
         det = [["foresight d (Eq. 8), d > tau", fmt(100 * p_f), fmt(100 * r_f), f"{auroc(d, y):.3f}"],
                ["model-free: Chamfer(pre, post) (best-F1 threshold on test)", fmt(100 * p_m), fmt(100 * r_m), f"{auroc(free, y):.3f}"],
                ["oracle: simulator truth", *(fmt(100 * v) for v in precision_recall(y, y)), f"{auroc(y, y):.3f}"]]
-        md.append(f"## Failure detection ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
+        md.append(f"## Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
                   + markdown_table(["detector", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
-        summary["auroc"] = auroc(d, y)
-        summary["auroc_model_free"] = auroc(free, y)
+        summary[prefix + "auroc"] = auroc(d, y)
+        summary[prefix + "auroc_model_free"] = auroc(free, y)
         for row in det:
-            rows_csv.append({"table": "detection", "condition": row[0], "task": "", "seed": "",
+            rows_csv.append({"table": "detection", "condition": prefix + row[0], "task": "", "seed": "",
                              "success": "", "precision": row[1], "recall": row[2], "auroc": row[3]})
 
     # Table 5: the threshold sweep
     if sweep:
+        swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=CONDITIONS.index)
         rows = []
         for t, rs in sweep:
-            rate = 100.0 * np.mean([r["success"] for r in rs])
-            rows.append([f"{t:.3g}", fmt(rate)])
-            rows_csv.append({"table": "5", "condition": "on", "task": "all", "seed": 0, "success": rate, "tau": t})
+            row = [f"{t:.3g}"]
+            for c in swept:
+                rate = 100.0 * np.mean([r["success"] for r in rs if r["condition"] == c])
+                row.append(fmt(rate))
+                rows_csv.append({"table": "5", "condition": c, "task": "all", "seed": 0, "success": rate, "tau": t})
+            rows.append(row)
         md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0)\n\n"
-                  + markdown_table(["tau (m^2)", "success"], rows) + "\n")
+                  + markdown_table(["tau (m^2)"] + swept, rows) + "\n")
 
     # Table 4: visual perturbations
     if perturbed:
         rows = []
-        p_tasks = sorted({r["task"] for _, rs in perturbed for r in rs})
+        cols = sorted({(r["condition"], r["task"]) for _, rs in perturbed for r in rs},
+                      key=lambda ct: (CONDITIONS.index(ct[0]), ct[1]))
         for p, rs in perturbed:
             row = [p]
-            for t in p_tasks:
-                rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t])
+            for c, t in cols:
+                rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t and r["condition"] == c])
                 row.append(fmt(rate))
-                rows_csv.append({"table": "4", "condition": p, "task": t, "seed": 0, "success": rate})
+                rows_csv.append({"table": "4", "condition": f"{c} {p}", "task": t, "seed": 0, "success": rate})
             rows.append(row)
         md.append("## Table 4: success (%) under visual perturbations, with self-correction\n\n"
-                  + markdown_table(["perturbation"] + p_tasks, rows) + "\n")
+                  + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
 
     n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
     md.append(f"Wall time {wall / 60:.1f} min for the episodes run now; "

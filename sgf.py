@@ -1123,7 +1123,7 @@ def rollback_target(a_prev: dict, noise: float, bounds, generator: torch.Generat
 
 @torch.no_grad()
 def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute, observe_cloud,
-                         tau: float, generator: torch.Generator | None = None) -> StepOutcome:
+                         tau: float, generator: torch.Generator | None = None, act=None) -> StepOutcome:
     """One key-pose step of Algorithm 1.
 
     policy: a ForesightPolicy; o: the pre-execution observation as a batch of one (collate of one
@@ -1132,14 +1132,16 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     keeps, e.g. both without the robot's own body); a_prev: the
     previous action a^- (the pose the arm was at before this step) as a dict with position [3],
     quaternion [4], gripper_open, avoid_collisions; execute(action dict) -> raw observation;
-    observe_cloud(raw observation) -> [P,3] world points; tau: the threshold on d.
+    observe_cloud(raw observation) -> [P,3] world points; tau: the threshold on d. `act`, when
+    given, replaces f_action in line 4 (act() -> the same dict as policy.decode, batch of one):
+    the scheme wraps any policy, as the paper says.
     """
     # 1: Initialize previous action a^-  (the argument a_prev)
     # 2: Pre-execution observation o, p, q  (the argument o)
     # 3: Feature extraction z <- f_sem(o)
     z = policy.f_sem(o["voxels"])
     # 4: Action generation a <- f_action(z, q, p)
-    a = policy.decode(policy.f_action(z, o["tokens"], o["proprio"]))
+    a = policy.decode(policy.f_action(z, o["tokens"], o["proprio"])) if act is None else act()
     # 5: Action execution and post-execution observation:
     # 6: Execute a
     action = {"position": a["position"][0], "quaternion": a["quaternion"][0],

@@ -109,6 +109,22 @@ def test_executes_the_decoded_action_and_d_is_the_chamfer_distance_of_foresight_
     assert outcome.observation == "observation 1" and not outcome.rolled_back
 
 
+def test_a_given_actor_replaces_f_action_and_drives_the_foresight():
+    """act() stands in for line 4 (the scheme wraps any policy): its action is executed and is
+    the one f_predict is conditioned on."""
+    policy, o = setup()
+    planned = {"position": torch.tensor([[0.5, -0.1, 0.2]]), "quaternion": torch.tensor([[0.0, 1.0, 0.0, 0.0]]),
+               "gripper_open": torch.tensor([0.0]), "avoid_collisions": torch.tensor([True])}
+    robot = Robot()
+    outcome = sgf.self_correcting_step(policy, o, A_PREV, robot.execute, lambda _: o["points"][0], math.inf,
+                                       act=lambda: planned)
+    assert torch.equal(robot.calls[0]["position"], planned["position"][0])
+    assert robot.calls[0]["gripper_open"] is False and robot.calls[0]["avoid_collisions"] is True
+    with torch.no_grad():
+        _, future = policy.foresee(policy.f_sem(o["voxels"]), o, planned)
+    torch.testing.assert_close(outcome.predicted_points, future["means"][0])
+
+
 def test_foresight_mask_selects_the_gaussians_that_count_for_d():
     """With o["foresight_mask"] (e.g. the robot's own points left out), line 12 keeps only the
     masked Gaussians' means, and d compares those with the cloud."""

@@ -146,27 +146,29 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     assert first.returncode == 0, first.stderr[-2000:]
 
     tables = parse_markdown_tables((out / "results.md").read_text())
-    assert len(tables) == 5  # Table 1, Table 3, detection, Table 5, Table 4
+    assert len(tables) == 6  # Table 1, Table 3, detection for each actor, Table 5, Table 4
     for table in tables:
         assert len(table) >= 3 and all(len(row) == len(table[0]) for row in table)
         assert set(table[1]) == {"---"}
     table1 = tables[0]
-    assert [row[0] for row in table1[2:]] == ["off", "on", "oracle"]
+    assert [row[0] for row in table1[2:]] == list(evaluate.CONDITIONS)
     for row in table1[2:]:
         assert 0.0 <= float(row[1]) <= 100.0
 
     rows = list(csv.DictReader(open(out / "results.csv")))
     t1 = [r for r in rows if r["table"] == "1"]
-    assert {(r["condition"], r["seed"]) for r in t1} == {(c, s) for c in ("off", "on", "oracle") for s in ("0", "1")}
+    assert {(r["condition"], r["seed"]) for r in t1} == {(c, s) for c in evaluate.CONDITIONS for s in ("0", "1")}
     assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
-    assert len([r for r in rows if r["table"] == "5"]) == 6
+    assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
 
     for name in (f"fig4_{TASK}.png", f"fig5_{TASK}.png"):
         image = read_png(out / name)
         assert image.shape[0] > 0 and image.std() > 0  # something was drawn
 
     episodes = (out / "episodes.jsonl").read_text().splitlines()
-    assert len(episodes) == 1 + 3 * 2 + 6 + 1  # val, test (3 conditions x 2 seeds), sweep, perturbation
+    # validation (two actors without correction), test (six conditions x two seeds), the sweep (six
+    # taus x two corrected conditions) and the perturbation (two corrected conditions)
+    assert len(episodes) == 2 + 6 * 2 + 6 * 2 + 2
     second = run_evaluate(*argv)
     assert second.returncode == 0, second.stderr[-2000:]
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
