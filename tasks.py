@@ -718,6 +718,7 @@ class _Env:
         if info["error"] is not None:
             return self._finish(info)
         self.timestep += 1
+        info["lost_at_start"] = self.grasp_lost
         events = info["events"]
         rng = self._inject_rng
         if self.pose_noise > 0:
@@ -759,7 +760,9 @@ class _Env:
         return self._finish(info)
 
     def _finish(self, info: dict) -> tuple:
-        info["grasp_lost"] = self.grasp_lost  # ground truth: the hand believes it holds what it lost
+        # ground truth: during this step the hand believed it held what it had lost (a release at
+        # the end of the step clears grasp_lost, but the step still carried nothing)
+        info["grasp_lost"] = bool(info.pop("lost_at_start", False) or self.grasp_lost)
         info["success"] = self.success()
         info["timestep"] = self.timestep
         info["done"] = info["success"] or self.timestep >= self.max_steps

@@ -229,6 +229,19 @@ def test_a_slip_leaves_the_hand_closed_on_nothing_and_a_closing_pose_grasps_agai
     env.close()
 
 
+def test_a_step_that_carried_a_lost_object_is_labelled_even_if_it_ends_with_a_release():
+    env = tasks.make("meat_off_grill", slip_prob=1.0, **FAST)
+    env.reset(0)
+    grasp = next(env.expert())
+    env.step(grasp)
+    carry_and_release = tasks.Action(np.add(grasp.position, (0.05, 0, 0.1)), grasp.quaternion, True, True)
+    _, info = env.step(carry_and_release)
+    assert info["grasp_lost"]  # it carried nothing, though it ends with an open hand
+    _, info = env.step(carry_and_release)
+    assert not info["grasp_lost"]
+    env.close()
+
+
 def test_pose_noise_and_disturbance_are_recorded():
     env = tasks.make("slide_block_to_target", pose_noise=0.01, disturbance_prob=1.0, **FAST)
     env.reset(1)
