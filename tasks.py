@@ -762,7 +762,8 @@ class _Env:
     def _finish(self, info: dict) -> tuple:
         # ground truth: during this step the hand believed it held what it had lost (a release at
         # the end of the step clears grasp_lost, but the step still carried nothing)
-        info["grasp_lost"] = bool(info.pop("lost_at_start", False) or self.grasp_lost)
+        lost_at_start = info.pop("lost_at_start", False)
+        info["grasp_lost"] = bool((lost_at_start and self.robot.held is None) or self.grasp_lost)
         info["success"] = self.success()
         info["timestep"] = self.timestep
         info["done"] = info["success"] or self.timestep >= self.max_steps
