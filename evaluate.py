@@ -56,7 +56,7 @@ class Args:
     oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
     expert_actor: bool = True  # also wrap the scripted expert's blind plan in the same detector
     ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
-    budget_factor: float = 2.0  # key-pose budget per episode = factor x the expert's key poses
+    budget_factor: float = 3.0  # key-pose budget per episode = factor x the expert's key poses (room to recover)
     workers: int = 2  # parallel episode processes
     figures: bool = True
     out: str = "runs/default/eval"
