@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -143,8 +144,10 @@ def is_failure(info: dict) -> bool:
         for e in events)
 
 
-def expert_keyframes(task: str, seed: int, perturbation, cfg: sgf.Config) -> int:
-    env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
+@functools.lru_cache(maxsize=None)
+def expert_keyframes(task: str, seed: int, perturbation, image_size: int, n_views: int) -> int:
+    """Key poses of the clean expert episode; every condition of a (task, seed) shares one run."""
+    env = tasks.make(task, image_size=image_size, n_views=n_views)
     try:
         env.reset(seed, perturbation=perturbation)
         return sum(1 for _ in env.expert())
@@ -155,7 +158,8 @@ def expert_keyframes(task: str, seed: int, perturbation, cfg: sgf.Config) -> int
 def run_episode(job: dict) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ..."""
     model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
-    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(job["task"], job["env_seed"], job["perturbation"], cfg))))
+    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
+        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
     env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
                      pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"])
     start = time.perf_counter()
