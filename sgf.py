@@ -512,7 +512,7 @@ class Config:
     latent_dim: int = 128  # paper (PerAct): 512
     depth: int = 4  # self-attention layers; paper (PerAct): 6
     n_heads: int = 4
-    max_tokens: int = 16  # instruction length; PerAct: 77 CLIP tokens
+    max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
     rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
@@ -528,15 +528,20 @@ class Config:
     lambda_pre: float = 1.0
     lambda_sem: float = 0.1
     lambda_p: float = 100.0  # Chamfer is in m^2: 1 cm^2 -> 0.01
+    # action targets (PerAct: one-hot; RVT: a Gaussian-smoothed translation heatmap)
+    trans_sigma: float = 1.0  # voxels; the translation target is exp(-d^2 / 2 sigma^2), 0 = one-hot
+    rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
     # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
-    lr: float = 5e-4
+    optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
+    lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords
+    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine
     weight_decay: float = 1e-6
     batch_size: int = 2
     iterations: int = 10000
-    phase1_fraction: float = 0.01  # paper: 3000 / 300000
+    phase1_fraction: float = 0.5  # paper: 3000 / 300000; here half: the action loss needs the steps, phase-1 steps cost half
     # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
-    aug_translation: float = 0.08  # m, uniform in [-a, a] along x and y (z would lift the table out)
-    aug_yaw: float = 45.0  # degrees, uniform in [-a, a] about the workspace centre
+    aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y (z would lift the table out); PerAct-scale 0.08 fits nothing in this budget
+    aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
     # Algorithm 1
     rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
     tau: float = 0.0004  # Chamfer threshold in m^2; chosen by a sweep on validation episodes
@@ -651,7 +656,12 @@ class ActionTransformer(nn.Module):
         self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.depth))
         self.decode = AttentionBlock(D, cfg.n_heads)
         self.unpatchify = nn.Linear(D, p ** 3)  # a patch token -> logits of its p^3 voxels
-        self.voxel_logit = nn.Conv3d(C, 1, 1)  # [B,C,R,R,R] -> [B,1,R,R,R]
+        # PerAct's decoder: each voxel reads its f_sem feature together with its patch's decoded
+        # token (upsampled), through a 1x1x1 conv MLP. The first conv of cat(z, up(token)) is
+        # split into its two linear halves, so the token half runs once per patch.
+        self.voxel_from_z = nn.Conv3d(C, C, 1)  # [B,C,R,R,R] -> [B,C,R,R,R]
+        self.voxel_from_token = nn.Linear(D, C)  # [B,g^3,D] -> [B,g^3,C]
+        self.voxel_logit = nn.Sequential(nn.GELU(), nn.Conv3d(C, 1, 1))  # -> [B,1,R,R,R]
         self.heads = nn.Sequential(nn.Linear(2 * (C + D), 2 * D), nn.GELU(),
                                    nn.Linear(2 * D, 3 * cfg.rotation_bins + 2 + 2))
 
@@ -675,7 +685,10 @@ class ActionTransformer(nn.Module):
         decoded = self.decode(patches, latents)  # [B,g^3,D]
         local_logits = self.unpatchify(decoded).reshape(B, g, g, g, p, p, p)  # [B,g,g,g,p,p,p]
         local_logits = local_logits.permute(0, 1, 4, 2, 5, 3, 6).reshape(B, R, R, R)  # voxel order
-        heatmap = (local_logits + self.voxel_logit(z)[:, 0]).flatten(1)  # [B,R^3]
+        token = self.voxel_from_token(decoded).transpose(1, 2).reshape(B, C, g, g, g)  # [B,C,g,g,g]
+        token = token.repeat_interleave(p, 2).repeat_interleave(p, 3).repeat_interleave(p, 4)  # [B,C,R,R,R]
+        voxel = self.voxel_logit(self.voxel_from_z(z) + token)[:, 0]  # [B,R,R,R]
+        heatmap = (local_logits + voxel).flatten(1)  # [B,R^3]
         if trans_index is None:
             flat = heatmap.argmax(1)
             trans_index = torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)
@@ -829,14 +842,42 @@ class ForesightPredictor(nn.Module):
 # Losses: l_action, Eq. (4) l_cur, Eq. (7) l_pre, Eq. (11) l_total
 # ----------------------------------------------------------------------------------------------
 
-def action_loss(logits: dict, batch: dict) -> dict:
-    """l_action: the four cross-entropies against PerAct's one-hot targets."""
+def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of -sum_c p_c log softmax(logits)_c, logits and target [B,C]."""
+    return -(target.to(logits.dtype) * F.log_softmax(logits, -1)).sum(-1).mean()
+
+
+def translation_target(index: torch.Tensor, R: int, sigma: float) -> torch.Tensor:
+    """[B,3] voxel indices -> [B,R^3] target: a 3D Gaussian of `sigma` voxels around the index,
+    normalised (RVT's smoothed heatmap); one-hot when sigma is 0 (PerAct)."""
+    if sigma <= 0:
+        flat = (index[:, 0] * R + index[:, 1]) * R + index[:, 2]
+        return F.one_hot(flat, R ** 3).float()
+    grid = torch.arange(R, device=index.device, dtype=torch.float32)
+    sq = [(grid[None] - index[:, a, None]) ** 2 / (2 * sigma ** 2) for a in range(3)]  # [B,R] per axis
+    logp = sq[0][:, :, None, None] + sq[1][:, None, :, None] + sq[2][:, None, None, :]  # [B,R,R,R]
+    return F.softmax(-logp.flatten(1), -1)  # [B,R^3]
+
+
+def rotation_target(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Tensor:
+    """[B,3] bin indices -> [B,3,n_bins]: a circular Gaussian of `sigma` bins (one-hot at 0)."""
+    c = torch.arange(n_bins, device=bins.device)
+    d = (c - bins[..., None]).remainder(n_bins)
+    d = torch.minimum(d, n_bins - d).float()  # circular distance in bins, [B,3,n_bins]
+    if sigma <= 0:
+        return (d == 0).float()
+    return F.softmax(-d ** 2 / (2 * sigma ** 2), -1)
+
+
+def action_loss(logits: dict, batch: dict, cfg: Config) -> dict:
+    """l_action: PerAct's four cross-entropies, with Gaussian-smoothed translation and rotation
+    targets (cfg.trans_sigma, cfg.rot_sigma; 0 gives PerAct's one-hot targets)."""
     R = round(logits["translation"].shape[1] ** (1 / 3))
-    t = batch["trans_index"]  # [B,3]
-    flat = (t[:, 0] * R + t[:, 1]) * R + t[:, 2]
+    rot = logits["rotation"]  # [B,3,nb]
     terms = {
-        "trans": F.cross_entropy(logits["translation"], flat),
-        "rot": F.cross_entropy(logits["rotation"].flatten(0, 1), batch["rot_bins"].flatten()) * 3,
+        "trans": soft_cross_entropy(logits["translation"], translation_target(batch["trans_index"], R, cfg.trans_sigma)),
+        "rot": soft_cross_entropy(rot.flatten(0, 1),
+                                  rotation_target(batch["rot_bins"], rot.shape[-1], cfg.rot_sigma).flatten(0, 1)) * 3,
         "grip": F.cross_entropy(logits["gripper"], batch["grip"]),
         "coll": F.cross_entropy(logits["collision"], batch["coll"]),
     }
@@ -861,24 +902,30 @@ def over_background(out: dict, background: float) -> torch.Tensor:
     return out["rgb"] + (1 - out["alpha"])[..., None] * background
 
 
-def color_error(out: dict, image: torch.Tensor, background: float) -> torch.Tensor:
-    """||I~ - I||^2 per pixel, averaged, against the observed image [H,W,C] in [0,1]."""
-    return ((over_background(out, background) - image) ** 2).sum(-1).mean()
+def color_error(out: dict, image: torch.Tensor, background: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """||I~ - I||^2 per pixel, averaged over the pixels of `mask` [H,W] (all when None), against
+    the observed image [H,W,C] in [0,1]."""
+    err = ((over_background(out, background) - image) ** 2).sum(-1)  # [H,W]
+    if mask is None:
+        return err.mean()
+    return err[mask].sum() / mask.sum().clamp(min=1)
 
 
 def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config) -> dict:
     """Eq. (4): colour loss + lambda_sem x semantic (1 - cos) loss over the supervision views.
 
     The Frobenius norm is taken as a mean over pixels rather than a sum, so that the lambdas do
-    not depend on the image size; 1 - cos is averaged over the pixels that show an object
-    (segmentation label > 0)."""
+    not depend on the image size, and only over the pixels a Gaussian can explain: those whose
+    depth unprojects inside the workspace (batch["sup_mask"]; the paper sums over every pixel,
+    but the table beyond the bounds has no Gaussian and only teaches the model to bloat its
+    Gaussians). 1 - cos is averaged over the pixels that show an object (label > 0)."""
     color, sem = 0.0, 0.0
     B = batch["sup_rgb"].shape[0]
     for b in range(B):
         views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
                                 cfg.image_size, features=True)
         for v, out in enumerate(views):
-            color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background)
+            color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background, batch["sup_mask"][b, v])
             target = psi(batch["sup_seg"][b, v])  # [H,W,F]
             fg = batch["sup_seg"][b, v] > 0
             cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
@@ -888,15 +935,16 @@ def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config
 
 
 def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
-    """Eq. (7): colour loss of the foresight in the post-action views + lambda_p x Chamfer
-    between the predicted means and the ground-truth next cloud."""
+    """Eq. (7): colour loss of the foresight in the post-action views (over the pixels inside the
+    workspace, as in Eq. 4) + lambda_p x Chamfer between the predicted means and the ground-truth
+    next cloud."""
     color, chamfer = 0.0, 0.0
     B = batch["next_sup_rgb"].shape[0]
     for b in range(B):
         views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
                                 cfg.image_size, features=False)
         for v, out in enumerate(views):
-            color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background)
+            color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background, batch["next_sup_mask"][b, v])
         chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
     color, chamfer = color / B, chamfer / B
     return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
@@ -921,6 +969,11 @@ class ForesightPolicy(nn.Module):
         self.f_predict = ForesightPredictor(cfg)
         self.psi = psi if psi is not None else SegmentationFeatures(cfg.n_semantic_classes, cfg.feature_dim)
 
+    def zero_initialised(self) -> list:
+        """Parameters that start at zero (f_predict's last layer: the foresight starts as 'nothing
+        moves'); an optimiser must not scale their steps by their norm."""
+        return [self.f_predict.mlp[-1].weight, self.f_predict.mlp[-1].bias]
+
     def forward(self, batch: dict, teacher: bool = True):
         """-> z [B,C,R,R,R] (Eq. 9) and the action logits (Eq. 10)."""
         z = self.f_sem(batch["voxels"])
@@ -938,7 +991,7 @@ class ForesightPolicy(nn.Module):
     def losses(self, batch: dict, phase: int) -> dict:
         """Phase 1: l_action only. Phase 2: Eq. (11) with the expert's action driving f_predict."""
         z, logits = self(batch)
-        terms = action_loss(logits, batch)
+        terms = action_loss(logits, batch, self.cfg)
         if phase == 1:
             terms["total"] = terms["action"]
             return terms
@@ -972,8 +1025,13 @@ class ForesightPolicy(nn.Module):
     def action_accuracy(self, batch: dict) -> dict:
         z, logits = self(batch, teacher=True)
         a = self.decode(logits)
+        nb = self.cfg.rotation_bins
+        bin_error = (a["rot_bins"] - batch["rot_bins"]).remainder(nb)
+        bin_error = torch.minimum(bin_error, nb - bin_error)  # circular, [B,3]
         return {"trans": (a["trans_index"] == batch["trans_index"]).all(1).float().mean().item(),
+                "trans_1": ((a["trans_index"] - batch["trans_index"]).abs() <= 1).all(1).float().mean().item(),
                 "rot": (a["rot_bins"] == batch["rot_bins"]).all(1).float().mean().item(),
+                "rot_1": (bin_error <= 1).all(1).float().mean().item(),
                 "grip": (a["gripper_open"].long() == batch["grip"]).float().mean().item(),
                 "coll": (a["avoid_collisions"].long() == batch["coll"]).float().mean().item()}
 
@@ -1002,6 +1060,18 @@ def sample_augmentation(generator: torch.Generator, cfg: Config) -> dict:
     return {"translation": t, "yaw": yaw, "views": views}
 
 
+HALF_TURN_Z = (0.0, 0.0, 0.0, 1.0)  # a half turn about the gripper's own approach (z) axis
+
+
+def canonical_grasp(q: torch.Tensor) -> torch.Tensor:
+    """The parallel gripper is the same under a half turn about its approach axis: of q [4] and
+    q * HALF_TURN_Z, keep the one whose Euler yaw lies in [-90, 90) degrees, as the expert does
+    (tasks._half_turn). An augmentation yaw must not push a label to the other, equivalent side."""
+    flipped = quat_multiply(q, torch.tensor(HALF_TURN_Z, dtype=q.dtype))
+    yaw = quat_to_euler(q)[..., 2]
+    return q if -90.0 <= float(yaw) < 90.0 else flipped
+
+
 def subsample(n: int, count: int) -> torch.Tensor:
     """`count` indices spread evenly over range(n) (repeating when n < count)."""
     if n == 0:
@@ -1018,6 +1088,18 @@ def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
     colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
     keep = in_bounds(points, bounds)
     return points[keep], colors[keep], keep
+
+
+def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> torch.Tensor:
+    """Depth [V,H,W] of V cameras (K [V,3,3], world_to_camera [V,4,4]) -> [V,H,W] bool: the pixels
+    whose point, moved by `aug` [4,4], lies inside the workspace (what the Gaussians can explain)."""
+    masks = []
+    for d, k, t in zip(depth, K, world_to_camera):
+        cam = Camera(K=torch.as_tensor(k, dtype=torch.float32), world_to_camera=torch.as_tensor(t, dtype=torch.float32),
+                     width=d.shape[1], height=d.shape[0])
+        points = transform_points(aug, depth_to_points(torch.as_tensor(d, dtype=torch.float32), cam))
+        masks.append(in_bounds(points, bounds).reshape(d.shape))
+    return torch.stack(masks)
 
 
 def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,
@@ -1072,8 +1154,8 @@ def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: di
                                   seg=demo["seg"][k, 0])
     next_points, _, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
     action_pos = transform_points(aug, pos[None])[0]
-    action_quat = quat_multiply(matrix_to_quat(aug[:3, :3]),
-                                torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32))
+    action_quat = canonical_grasp(quat_multiply(matrix_to_quat(aug[:3, :3]),
+                                                torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32)))
     example.update({
         "next_points": next_points[subsample(next_points.shape[0], cfg.n_gaussians)],  # [N,3]
         "trans_index": point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
@@ -1087,6 +1169,8 @@ def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: di
         "sup_seg": torch.as_tensor(demo["seg"][k, sup].astype("int64")),  # [r,H,W]
         "next_sup_rgb": torch.as_tensor(demo["rgb"][k + 1, sup]).float() / 255.0,
         "next_sup_seg": torch.as_tensor(demo["seg"][k + 1, sup].astype("int64")),
+        "sup_mask": workspace_pixels(demo["depth"][k, sup], K[sup], W2C[sup], bounds, aug),  # [r,H,W]
+        "next_sup_mask": workspace_pixels(demo["depth"][k + 1, sup], K[sup], W2C[sup], bounds, aug),
     })
     return example
 

@@ -104,11 +104,12 @@ def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
     torch.testing.assert_close(a["quaternion"], sgf.undiscretize_rotation(bins))
     assert a["gripper_open"].tolist() == [1.0, 0.0]
     assert a["avoid_collisions"].tolist() == [False, True]
+    one_hot = synthetic.tiny_config(trans_sigma=0.0, rot_sigma=0.0)
     terms = sgf.action_loss(logits, {"trans_index": target, "rot_bins": bins,
-                                     "grip": torch.tensor([1, 0]), "coll": torch.tensor([0, 1])})
+                                     "grip": torch.tensor([1, 0]), "coll": torch.tensor([0, 1])}, one_hot)
     assert terms["trans"].item() < 1e-6
     wrong = sgf.action_loss(logits, {"trans_index": target.flip(1), "rot_bins": bins,
-                                     "grip": torch.tensor([1, 0]), "coll": torch.tensor([0, 1])})
+                                     "grip": torch.tensor([1, 0]), "coll": torch.tensor([0, 1])}, one_hot)
     assert wrong["trans"].item() > 40.0
 
 
@@ -241,10 +242,12 @@ def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(seed):
 # Losses
 # ----------------------------------------------------------------------------------------------
 
-def test_action_loss_is_the_sum_of_the_four_cross_entropies(cfg, vocab, batch):
+def test_action_loss_is_the_sum_of_the_four_cross_entropies(vocab, batch):
+    """With trans_sigma = rot_sigma = 0 the targets are PerAct's one-hot ones."""
+    cfg = synthetic.tiny_config(trans_sigma=0.0, rot_sigma=0.0)
     policy = policy_for(cfg, vocab)
     _, logits = policy(batch)
-    terms = sgf.action_loss(logits, batch)
+    terms = sgf.action_loss(logits, batch, cfg)
     R = cfg.voxel_resolution
     i, j, k = batch["trans_index"].unbind(1)
     log_p = torch.log_softmax(logits["translation"].view(2, R, R, R).flatten(1), 1).view(2, R, R, R)
@@ -256,6 +259,82 @@ def test_action_loss_is_the_sum_of_the_four_cross_entropies(cfg, vocab, batch):
     for name, value in (("trans", trans), ("rot", rot), ("grip", grip), ("coll", coll)):
         torch.testing.assert_close(terms[name], value)
     torch.testing.assert_close(terms["action"], trans + rot + grip + coll)
+
+
+def test_smoothed_targets_against_a_hand_computation():
+    """The translation target is exp(-|v - t|^2 / 2 sigma^2) over voxels v, normalised; the
+    rotation target the same over circular bin distances (bin 71 is next to bin 0)."""
+    R, sigma = 5, 0.8
+    t = torch.tensor([[1, 4, 0]])
+    target = sgf.translation_target(t, R, sigma).view(R, R, R)
+    hand = torch.zeros(R, R, R)
+    for i in range(R):
+        for j in range(R):
+            for k in range(R):
+                hand[i, j, k] = math.exp(-((i - 1) ** 2 + (j - 4) ** 2 + k ** 2) / (2 * sigma ** 2))
+    torch.testing.assert_close(target, hand / hand.sum())
+    assert sgf.translation_target(t, R, 0.0).view(R, R, R)[1, 4, 0] == 1.0
+    assert sgf.translation_target(t, R, 0.0).sum() == 1.0
+
+    rot = sgf.rotation_target(torch.tensor([[0, 35, 71]]), 72, 1.0)[0]  # [3,72]
+    torch.testing.assert_close(rot.sum(-1), torch.ones(3))
+    torch.testing.assert_close(rot[0, 71], rot[0, 1])  # circular: 71 and 1 are both one bin from 0
+    torch.testing.assert_close(rot[2, 0], rot[2, 70])
+    assert rot[0, 71] / rot[0, 0] == pytest.approx(math.exp(-0.5), rel=1e-5)
+    assert torch.equal(sgf.rotation_target(torch.tensor([[3, 4, 5]]), 72, 0.0)[0].argmax(-1), torch.tensor([3, 4, 5]))
+
+
+def test_smoothed_action_loss_is_minimal_at_the_target_distribution(vocab, batch):
+    """l_trans with a smoothed target is the cross-entropy against it: its value at logits equal
+    to the target's log is the target's entropy, and any other heatmap costs more."""
+    cfg = synthetic.tiny_config(trans_sigma=1.0, rot_sigma=1.0)
+    R = cfg.voxel_resolution
+    p = sgf.translation_target(batch["trans_index"], R, 1.0)
+    q = sgf.rotation_target(batch["rot_bins"], cfg.rotation_bins, 1.0)
+    tiny = 1e-30  # far from the target p underflows to 0
+    logits = {"translation": (p + tiny).log(), "rotation": (q + tiny).log(), "gripper": torch.zeros(2, 2),
+              "collision": torch.zeros(2, 2)}
+    best = sgf.action_loss(logits, batch, cfg)
+    torch.testing.assert_close(best["trans"], -torch.special.xlogy(p, p).sum(-1).mean())  # the entropy
+    torch.testing.assert_close(best["rot"], -torch.special.xlogy(q, q).sum(-1).mean(0).sum())
+    shifted = dict(logits, translation=(sgf.translation_target(batch["trans_index"] + 1, R, 1.0) + tiny).log())
+    assert sgf.action_loss(shifted, batch, cfg)["trans"] > best["trans"] + 0.1
+
+
+@given(st.floats(-180.0, 179.9), st.floats(-60.0, 60.0))
+def test_canonical_grasp_keeps_labels_on_one_side_of_the_half_turn(yaw_deg, aug_deg):
+    """A top-down grasp turned by an augmentation yaw is labelled with its Euler yaw in [-90, 90)
+    and is the same gripper pose up to the half turn about its approach axis."""
+    q = sgf.euler_to_quat(torch.tensor([180.0, 0.0, yaw_deg], dtype=torch.float64))
+    turned = sgf.quat_multiply(sgf.euler_to_quat(torch.tensor([0.0, 0.0, aug_deg], dtype=torch.float64)), q)
+    c = sgf.canonical_grasp(turned)
+    yaw = float(sgf.quat_to_euler(c)[2])
+    assert -90.0 - 1e-6 <= yaw < 90.0 + 1e-6
+    R, R0 = sgf.quat_to_matrix(c), sgf.quat_to_matrix(turned)
+    torch.testing.assert_close(R[:, 2], R0[:, 2])  # the same approach axis
+    assert abs(float(R[:, 1] @ R0[:, 1])) == pytest.approx(1.0, abs=1e-9)  # closing axis up to sign
+
+
+def test_color_error_with_a_mask_averages_over_the_masked_pixels():
+    out = {"rgb": torch.zeros(2, 2, 3), "alpha": torch.zeros(2, 2)}  # renders the background only
+    image = torch.tensor([[[1.0, 1, 1], [0.0, 0, 0]], [[0.5, 1, 1], [1.0, 0, 1]]])
+    mask = torch.tensor([[False, True], [True, False]])
+    # pixel (0,1): error 3 (white against black); pixel (1,0): 0.25
+    assert sgf.color_error(out, image, 1.0, mask).item() == pytest.approx((3.0 + 0.25) / 2)
+    assert sgf.color_error(out, image, 1.0).item() == pytest.approx((0.0 + 3.0 + 0.25 + 1.0) / 4)
+
+
+def test_supervision_masks_are_the_pixels_inside_the_workspace(demo, cfg, vocab):
+    """sup_mask marks the supervision pixels whose depth unprojects inside the bounds (after the
+    augmentation), the same test front_cloud applies to the front camera's points."""
+    ex = sgf.make_example(demo, 0, cfg, vocab)
+    cam = sgf.Camera(K=torch.as_tensor(demo["intrinsics"][1], dtype=torch.float32),
+                     world_to_camera=torch.as_tensor(demo["world_to_camera"][1], dtype=torch.float32),
+                     width=cfg.image_size, height=cfg.image_size)
+    points = sgf.depth_to_points(torch.as_tensor(demo["depth"][0, 1], dtype=torch.float32), cam)
+    expected = sgf.in_bounds(points, cfg.bounds).reshape(cfg.image_size, cfg.image_size)
+    assert torch.equal(ex["sup_mask"][0], expected)
+    assert 0 < int(expected.sum()) < expected.numel()  # the synthetic scene has misses (far depth)
 
 
 def test_phase_one_is_action_only_and_phase_two_is_eq_11(vocab, batch):
@@ -319,10 +398,11 @@ def test_overfits_a_few_transitions(demo, cfg, vocab):
 
 EXAMPLE_SHAPES = {
     "voxels": (sgf.VOXEL_CHANNELS, 16, 16, 16), "points": (96, 3), "point_colors": (96, 3),
-    "point_labels": (96,), "tokens": (16,), "proprio": (4,), "gripper_pose": (7,), "next_points": (96, 3),
+    "point_labels": (96,), "tokens": (20,), "proprio": (4,), "gripper_pose": (7,), "next_points": (96, 3),
     "trans_index": (3,), "rot_bins": (3,), "grip": (), "coll": (), "action_position": (3,),
     "action_quaternion": (4,), "sup_K": (1, 3, 3), "sup_T": (1, 4, 4), "sup_rgb": (1, 16, 16, 3),
     "sup_seg": (1, 16, 16), "next_sup_rgb": (1, 16, 16, 3), "next_sup_seg": (1, 16, 16),
+    "sup_mask": (1, 16, 16), "next_sup_mask": (1, 16, 16),
 }
 
 
