@@ -45,7 +45,7 @@ import tasks
 # Measured on this machine: generating the 200 demos takes ~50 s; a phase-2 iteration costs
 # ~0.3 s on two threads of an idle machine and ~0.45 s on one thread (two threads are far slower
 # when anything else runs). 6000 iterations are ~30-45 minutes; the README's results used them.
-DEFAULT_ITERATIONS = 6000
+DEFAULT_ITERATIONS = 8000
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "config", "vocab", "args")
@@ -74,8 +74,12 @@ class Args:
     device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
     cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
     workers: int = arg(2, "processes for demo generation")
+    threads: int = arg(1, "torch threads; 1 is as fast as 2 for phase 1 on two cores and does not collapse when "
+                          "anything else runs (2 threads under load: 3.2 -> 0.24 it/s)")
     log_every: int = arg(50, "iterations between progress lines and metrics.jsonl records")
     checkpoint_every: int = arg(250, "iterations between checkpoints (one is always written at the end)")
+    val_demos: int = arg(2, "held-out validation demos per task whose action accuracy is logged (0: none)")
+    eval_every: int = arg(500, "iterations between accuracy measurements on training and validation transitions")
     overrides: list = arg([], "override a sgf.Config field, e.g. --set n_gaussians=512 (repeatable)",
                           flag="--set", action="append", metavar="KEY=VALUE")
 
@@ -151,6 +155,10 @@ def check_args(args: Args, cfg: sgf.Config) -> None:
         fail(f"--iterations must be at least 1, got {args.iterations}")
     if args.log_every < 1 or args.checkpoint_every < 1:
         fail("--log-every and --checkpoint-every must be at least 1")
+    if args.threads < 1:
+        fail(f"--threads must be at least 1, got {args.threads}")
+    if cfg.optimizer not in ("lamb", "adamw"):
+        fail(f"--set optimizer={cfg.optimizer!r}: expected 'lamb' or 'adamw'")
     if args.device not in ("cpu", "cuda"):
         fail(f"--device must be 'cpu' or 'cuda', got {args.device!r}")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -230,32 +238,35 @@ def seed_iteration(seed: int, iteration: int, rank: int) -> torch.Generator:
 # Demos: generate what is missing, then hold every demo in memory
 # ----------------------------------------------------------------------------------------------
 
-def demo_paths(args: Args, task_names: list[str]) -> dict[str, list[str]]:
-    return {t: sorted(tasks.list_demos(args.cache, [t], "train"))[:args.demos_per_task] for t in task_names}
+def demo_paths(args: Args, task_names: list[str], split: str = "train", count: int | None = None) -> dict[str, list[str]]:
+    count = args.demos_per_task if count is None else count
+    return {t: sorted(tasks.list_demos(args.cache, [t], split))[:count] for t in task_names}
 
 
-def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist) -> dict[str, list[str]]:
+def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, split: str = "train",
+                 count: int | None = None) -> dict[str, list[str]]:
     """Rank 0 generates the demos the cache lacks; every rank then lists the same files."""
+    count = args.demos_per_task if count is None else count
     if d.is_main:
-        short = [t for t, paths in demo_paths(args, task_names).items() if len(paths) < args.demos_per_task]
+        short = [t for t, paths in demo_paths(args, task_names, split, count).items() if len(paths) < count]
         if short:
-            print(f"generating demos for {', '.join(short)} into {args.cache} ...", flush=True)
+            print(f"generating {split} demos for {', '.join(short)} into {args.cache} ...", flush=True)
             start, threads = time.time(), torch.get_num_threads()
-            counts = tasks.generate_demos(short, args.demos_per_task, args.cache, split="train",
+            counts = tasks.generate_demos(short, count, args.cache, split=split,
                                           workers=args.workers, image_size=cfg.image_size,
                                           n_views=cfg.n_views)
             torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
             print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
                   f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
     barrier(d)
-    paths = demo_paths(args, task_names)
+    paths = demo_paths(args, task_names, split, count)
     empty = [t for t, p in paths.items() if not p]
     if empty:
-        fail(f"no demos for {', '.join(empty)} in {args.cache} after generation "
+        fail(f"no {split} demos for {', '.join(empty)} in {args.cache} after generation "
              f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
     for t, p in paths.items():
-        if len(p) < args.demos_per_task and d.is_main:
-            print(f"warning: {t} has {len(p)} demos, fewer than --demos-per-task {args.demos_per_task}", flush=True)
+        if len(p) < count and d.is_main:
+            print(f"warning: {t} has {len(p)} {split} demos, fewer than the {count} asked for", flush=True)
     return paths
 
 
@@ -291,6 +302,30 @@ def sample_batch(pairs, demos, cfg: sgf.Config, vocab, generator: torch.Generato
                                          augment=augments[j]) for j in mine])
 
 
+ACCURACY_TRANSITIONS = 120  # training transitions (spread over the demos) whose accuracy is logged
+
+
+def accuracy_batches(demos: list[dict], cfg: sgf.Config, vocab, limit: int | None = None, size: int = 16) -> list:
+    """Un-augmented examples of every transition of `demos` (or `limit` of them, spread evenly),
+    collated into batches for action_accuracy."""
+    pairs = transition_index(demos)
+    if limit is not None and len(pairs) > limit:
+        pairs = [pairs[int(j)] for j in np.linspace(0, len(pairs) - 1, limit).round()]
+    examples = [sgf.make_example(demos[i], k, cfg, vocab) for i, k in pairs]
+    return [sgf.collate(examples[j:j + size]) for j in range(0, len(examples), size)]
+
+
+def measure_accuracy(model: nn.Module, batches: list, device) -> dict[str, float]:
+    """Action accuracy (sgf.ForesightPolicy.action_accuracy) over all examples of `batches`."""
+    totals, n = {}, 0
+    for batch in batches:
+        b = batch["voxels"].shape[0]
+        for k, v in model.action_accuracy(to_device(batch, device)).items():
+            totals[k] = totals.get(k, 0.0) + v * b
+        n += b
+    return {k: v / n for k, v in totals.items()}
+
+
 def to_device(batch, device: torch.device):
     if isinstance(batch, torch.Tensor):
         return batch.to(device)
@@ -307,10 +342,18 @@ def to_device(batch, device: torch.device):
 
 class Lamb(torch.optim.Optimizer):
     """Adam's moments with bias correction, decoupled weight decay, and a per-tensor trust ratio
-    ||w|| / ||update|| that scales each layer's step to its weights' size (1 where either norm is 0)."""
+    ||w|| / ||update|| that scales each layer's step to its weights' size (1 where either norm is 0).
 
-    def __init__(self, params, lr: float, betas=(0.9, 0.999), eps: float = 1e-6, weight_decay: float = 0.0):
-        super().__init__(params, dict(lr=lr, betas=betas, eps=eps, weight_decay=weight_decay))
+    A parameter group with trust=False takes plain AdamW steps. make_optimizer puts biases,
+    norms, embeddings and zero-initialised layers there, as common LAMB implementations do: under
+    the trust ratio a weight grows at most x(1 + lr) per step, so a zero-initialised layer (the
+    last layer of f_predict) would stay near zero for the whole run. The trust ratio is clamped
+    to max_trust (the phi of You et al. bounds it too)."""
+
+    def __init__(self, params, lr: float, betas=(0.9, 0.999), eps: float = 1e-6, weight_decay: float = 0.0,
+                 trust: bool = True, max_trust: float = 10.0):
+        super().__init__(params, dict(lr=lr, betas=betas, eps=eps, weight_decay=weight_decay, trust=trust,
+                                      max_trust=max_trust))
 
     @torch.no_grad()
     def step(self):
@@ -330,15 +373,19 @@ class Lamb(torch.optim.Optimizer):
                 v.mul_(beta2).addcmul_(w.grad, w.grad, value=1 - beta2)          # v_t = b2 v + (1-b2) g^2
                 m_hat, v_hat = m / (1 - beta1 ** t), v / (1 - beta2 ** t)        # bias correction
                 update = m_hat / (v_hat.sqrt() + group["eps"]) + group["weight_decay"] * w
-                w_norm, u_norm = w.norm(), update.norm()
-                trust = torch.where((w_norm > 0) & (u_norm > 0), w_norm / u_norm, torch.ones_like(w_norm))
-                w.sub_(group["lr"] * trust * update)                             # w -= lr * phi(||w||)/||r|| * r
+                if group["trust"]:
+                    w_norm, u_norm = w.norm(), update.norm()
+                    trust = torch.where((w_norm > 0) & (u_norm > 0), w_norm / u_norm, torch.ones_like(w_norm))
+                    update = update * trust.clamp(max=group["max_trust"])
+                w.sub_(group["lr"] * update)                                     # w -= lr * phi(||w||)/||r|| * r
 
 
-def cosine_lr(base_lr: float, iteration: int, iterations: int) -> float:
-    """Cosine decay from base_lr at iteration 0 to 0 at the end. No warm-up: LAMB's trust ratio
-    already bounds every step to a fraction lr of each tensor's norm."""
-    return 0.5 * base_lr * (1.0 + math.cos(math.pi * iteration / iterations))
+def lr_at(base_lr: float, iteration: int, iterations: int, warmup: int = 0) -> float:
+    """Linear warm-up from base_lr / warmup over the first `warmup` iterations, then cosine decay
+    to 0 at the end."""
+    if iteration < warmup:
+        return base_lr * (iteration + 1) / warmup
+    return 0.5 * base_lr * (1.0 + math.cos(math.pi * (iteration - warmup) / max(iterations - warmup, 1)))
 
 
 def phase_of(iteration: int, cfg: sgf.Config) -> int:
@@ -365,8 +412,24 @@ class PolicyLoss(nn.Module):
         return {k: v if k == "total" else v.detach() for k, v in losses.items()}
 
 
-def make_optimizer(model: nn.Module, cfg: sgf.Config) -> Lamb:
-    return Lamb(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+def trust_ratio_split(model: nn.Module) -> tuple[list, list]:
+    """(the weights of conv and linear layers that get LAMB's trust ratio, all the others):
+    biases, norms, embeddings, learned positions and latents, and the zero-initialised last layer
+    of f_predict take plain Adam steps."""
+    zero_init = {id(p) for p in getattr(model, "zero_initialised", lambda: [])()}
+    adapted = {id(m.weight) for m in model.modules()
+               if isinstance(m, (nn.Linear, nn.Conv3d)) and id(m.weight) not in zero_init}
+    params = [p for p in model.parameters() if p.requires_grad]
+    return [p for p in params if id(p) in adapted], [p for p in params if id(p) not in adapted]
+
+
+def make_optimizer(model: nn.Module, cfg: sgf.Config) -> torch.optim.Optimizer:
+    adapted, plain = trust_ratio_split(model)
+    groups = [dict(params=adapted, weight_decay=cfg.weight_decay), dict(params=plain, weight_decay=0.0)]
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=cfg.lr, eps=1e-6)
+    groups[1]["trust"] = False
+    return Lamb(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
 def wrap_for_training(model: nn.Module, device: torch.device, d: Dist) -> nn.Module:
@@ -379,7 +442,7 @@ def wrap_for_training(model: nn.Module, device: torch.device, d: Dist) -> nn.Mod
         find_unused_parameters=True)
 
 
-def train_step(trainer: nn.Module, optimizer: Lamb, batch: dict, phase: int, lr: float) -> dict:
+def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, phase: int, lr: float) -> dict:
     for group in optimizer.param_groups:
         group["lr"] = lr
     optimizer.zero_grad(set_to_none=True)
@@ -504,9 +567,11 @@ def mean_over_ranks(values: dict[str, torch.Tensor], d: Dist) -> dict[str, float
 
 def progress_line(record: dict) -> str:
     losses = " ".join(f"{k} {record['loss_' + k]:.4f}" for k in record_losses(record))
-    eta = record["eta_s"]
+    eta = round(record["eta_s"])
+    accuracy = "".join(f" | {name} voxel<=1 {100 * record[name + '_trans_1']:.0f}% rot<=1 {100 * record[name + '_rot_1']:.0f}%"
+                       for name in ("train", "val") if name + "_trans_1" in record)
     return (f"it {record['iteration']:>6}/{record['iterations']} | phase {record['phase']} | {losses} | "
-            f"lr {record['lr']:.2e} | {record['it_per_s']:.2f} it/s | ETA {eta // 60:.0f}m{eta % 60:02.0f}s")
+            f"lr {record['lr']:.2e} | {record['it_per_s']:.2f} it/s | ETA {eta // 60}m{eta % 60:02d}s{accuracy}")
 
 
 def record_losses(record: dict) -> list[str]:
@@ -555,31 +620,51 @@ class StopRequest:
 # The training loop
 # ----------------------------------------------------------------------------------------------
 
+PHASE2_COST = 2.0  # a phase-2 iteration costs about this many phase-1 iterations (renders); for the ETA only
+
+
+def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict) -> float:
+    """Time left after iteration i, from this run's mean seconds per iteration of each phase
+    (a phase not seen yet is estimated from the other with PHASE2_COST)."""
+    switch = round(cfg.phase1_fraction * cfg.iterations)
+    s1 = seconds_per_iteration.get(1, seconds_per_iteration.get(2, 0.0) / PHASE2_COST)
+    s2 = seconds_per_iteration.get(2, s1 * PHASE2_COST)
+    return max(switch - i, 0) * s1 + (cfg.iterations - max(i, switch)) * s2
+
+
 def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, device, start: int,
-          ckpt_path: Path, metrics) -> bool:
-    """Iterations start..cfg.iterations-1; returns False if stopped early by a signal."""
+          ckpt_path: Path, metrics, accuracy_sets: dict) -> bool:
+    """Iterations start..cfg.iterations-1; returns False if stopped early by a signal.
+    accuracy_sets maps a name ('train', 'val') to accuracy_batches, measured every eval_every."""
     pairs = transition_index(demos)
-    window_start, window_iterations, run_start = time.time(), 0, time.time()
+    run_start = time.time()
+    spent, counted = {1: 0.0, 2: 0.0}, {1: 0, 2: 0}  # seconds and iterations per phase, this process
+    warmup = round(cfg.warmup_fraction * cfg.iterations)
     with StopRequest() as stop:
         for i in range(start, cfg.iterations):
+            step_start = time.time()
             generator = seed_iteration(args.seed, i, d.rank)
             batch = to_device(sample_batch(pairs, demos, cfg, vocab, generator, d), device)
-            phase, lr = phase_of(i, cfg), cosine_lr(cfg.lr, i, cfg.iterations)
+            phase, lr = phase_of(i, cfg), lr_at(cfg.lr, i, cfg.iterations, warmup)
             losses = train_step(trainer, optimizer, batch, phase, lr)
-            done, window_iterations = i + 1, window_iterations + 1
+            done = i + 1
+            spent[phase] += time.time() - step_start
+            counted[phase] += 1
 
             if done % args.log_every == 0 or done == cfg.iterations:
                 losses = mean_over_ranks(losses, d)
                 if d.is_main:
-                    rate = window_iterations / max(time.time() - window_start, 1e-9)
+                    rates = {p: spent[p] / counted[p] for p in (1, 2) if counted[p]}
                     record = dict(iteration=done, iterations=cfg.iterations, phase=phase, lr=lr,
                                   **{f"loss_{k}": v for k, v in losses.items()},
                                   **{f"acc_{k}": v for k, v in model.action_accuracy(batch).items()},
-                                  it_per_s=rate, eta_s=(cfg.iterations - done) / rate,
+                                  it_per_s=1.0 / rates[phase], eta_s=eta_seconds(done, cfg, rates),
                                   elapsed_s=time.time() - run_start)
+                    if accuracy_sets and (done % args.eval_every == 0 or done == cfg.iterations):
+                        for name, batches in accuracy_sets.items():
+                            record.update({f"{name}_{k}": v for k, v in measure_accuracy(model, batches, device).items()})
                     metrics.write(json.dumps(record) + "\n")
                     print(progress_line(record), flush=True)
-                window_start, window_iterations = time.time(), 0
 
             stopping = stop.agreed(d, device)
             if d.is_main and (done % args.checkpoint_every == 0 or done == cfg.iterations or stopping):
@@ -599,6 +684,7 @@ def main(argv: list[str] | None = None) -> nn.Module:
     task_names = parse_tasks(args.tasks)
     cfg = make_config(args)
     check_args(args, cfg)
+    torch.set_num_threads(args.threads)
     vocab = sgf.Vocabulary(tasks.instruction_vocabulary())
     ckpt_path = prepare_out(args)
     d = setup_distributed(args.device)
@@ -624,6 +710,12 @@ def main(argv: list[str] | None = None) -> nn.Module:
 
     # -- data
     demos = load_demos(ensure_demos(args, cfg, task_names, d), cfg)
+    val_paths = ensure_demos(args, cfg, task_names, d, split="val", count=args.val_demos) if args.val_demos else {}
+    accuracy_sets = {}
+    if d.is_main:  # accuracy on un-augmented transitions, logged every --eval-every iterations
+        accuracy_sets["train"] = accuracy_batches(demos, cfg, vocab, limit=ACCURACY_TRANSITIONS)
+        if val_paths:
+            accuracy_sets["val"] = accuracy_batches(load_demos(val_paths, cfg), cfg, vocab)
     if d.is_main:
         print(f"{len(demos)} demos, {len(transition_index(demos))} transitions, tasks: {', '.join(task_names)}; "
               f"{sum(p.numel() for p in model.parameters()):,} parameters; device {device}, "
@@ -638,7 +730,8 @@ def main(argv: list[str] | None = None) -> nn.Module:
         metrics = open_metrics(ckpt_path.parent, start)
     trainer = wrap_for_training(model, device, d)
     try:
-        finished = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics)
+        finished = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics,
+                         accuracy_sets)
     finally:
         if metrics is not None:
             metrics.close()

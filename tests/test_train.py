@@ -108,10 +108,52 @@ def test_lamb_second_step_uses_bias_corrected_moments():
     assert float(w.detach()) == pytest.approx(before - 0.01 * (abs(before) / abs(r)) * r, rel=1e-12)
 
 
-def test_cosine_schedule_and_phases():
-    assert train.cosine_lr(5e-4, 0, 100) == 5e-4
-    assert train.cosine_lr(5e-4, 50, 100) == pytest.approx(2.5e-4)
-    assert train.cosine_lr(5e-4, 100, 100) == pytest.approx(0.0, abs=1e-20)
+def test_lamb_clamps_the_trust_ratio_and_its_plain_group_takes_adam_steps():
+    big = torch.nn.Parameter(torch.tensor([300.0, 400.0], dtype=torch.float64))  # ||w|| = 500
+    plain = torch.nn.Parameter(torch.tensor([3.0, 4.0], dtype=torch.float64))
+    big.grad = torch.tensor([1.0, -1.0], dtype=torch.float64)
+    plain.grad = torch.tensor([2.0, -0.5], dtype=torch.float64)
+    lr, eps = 0.01, 1e-6
+    train.Lamb([dict(params=[big]), dict(params=[plain], trust=False)], lr=lr, eps=eps, max_trust=10.0).step()
+    r = [1.0 / (1.0 + eps), -1.0 / (1.0 + eps)]  # first step: g / (|g| + eps)
+    assert big.detach().tolist() == pytest.approx([300.0 - lr * 10.0 * r[0], 400.0 - lr * 10.0 * r[1]], rel=1e-12)
+    assert plain.detach().tolist() == pytest.approx([3.0 - lr * 2.0 / (2.0 + eps), 4.0 + lr * 0.5 / (0.5 + eps)], rel=1e-12)
+
+
+def test_trust_ratio_covers_conv_and_linear_weights_only():
+    """Biases, norms, embeddings, positions, latents and f_predict's zero-initialised last layer
+    take plain steps; every parameter is in exactly one group."""
+    policy = train.sgf.ForesightPolicy(train.sgf.Config(), train.sgf.Vocabulary(["a b"]))
+    adapted, plain = train.trust_ratio_split(policy)
+    ids = lambda ps: {id(p) for p in ps}
+    assert ids(adapted).isdisjoint(ids(plain)) and len(adapted) + len(plain) == len(list(policy.parameters()))
+    assert all(p.ndim >= 2 for p in adapted)
+    for p in (policy.f_predict.mlp[-1].weight, policy.f_action.language.embed.weight, policy.f_action.latents,
+              policy.f_action.patch_position, policy.f_action.encode.norm_q.weight, policy.f_sem.stem[0].bias):
+        assert id(p) in ids(plain)
+    assert id(policy.f_sem.stem[0].weight) in ids(adapted) and id(policy.f_predict.mlp[0].weight) in ids(adapted)
+
+
+def test_zero_initialised_predictor_layer_grows_under_the_default_optimizer():
+    """Under a trust ratio on every tensor, f_predict's zero-initialised last layer stayed at norm
+    ~0.01 for a whole run; with it in the plain group, a steady gradient grows it at Adam's pace."""
+    cfg = train.sgf.Config()
+    policy = train.sgf.ForesightPolicy(cfg, train.sgf.Vocabulary(["a b"]))
+    opt = train.make_optimizer(policy, cfg)
+    w = policy.f_predict.mlp[-1].weight
+    for _ in range(200):
+        opt.zero_grad()
+        w.grad = torch.ones_like(w)
+        opt.step()
+    assert w.norm().item() > 0.5 * 200 * cfg.lr * math.sqrt(w.numel())  # ~ lr per element per step
+
+
+def test_schedule_warms_up_then_decays_and_phases():
+    assert train.lr_at(5e-4, 0, 100) == 5e-4
+    assert train.lr_at(5e-4, 50, 100) == pytest.approx(2.5e-4)
+    assert train.lr_at(5e-4, 100, 100) == pytest.approx(0.0, abs=1e-20)
+    assert [train.lr_at(1.0, i, 110, warmup=10) for i in (0, 4, 9)] == pytest.approx([0.1, 0.5, 1.0])
+    assert train.lr_at(1.0, 10, 110, warmup=10) == 1.0 and train.lr_at(1.0, 60, 110, warmup=10) == pytest.approx(0.5)
     cfg = train.sgf.Config(iterations=300_000, phase1_fraction=0.01)
     assert [train.phase_of(i, cfg) for i in (0, 2999, 3000)] == [1, 1, 2]  # paper: 3000 of 300k
 
