@@ -51,7 +51,8 @@ class Args:
     disturbance_prob: float = 0.1  # failure injection: probability of a nudge after a step
     perturbations: str = "all"  # Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'
     perturbation_episodes: int = 10  # episodes per Table 4 task and perturbation (seed 0 only)
-    val_episodes: int = 4  # validation episodes per task used to choose tau
+    val_episodes: int = 4  # clean validation episodes per task of the scripted expert, whose d sets tau
+    tau_quantile: float = 0.95  # tau = this quantile of d over those (correct) steps: no failure label is used
     sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
     sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
     oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
@@ -273,19 +274,25 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
     return out
 
 
-def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test", perturbation=None) -> list:
+CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
+
+
+def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test", perturbation=None,
+              injection: dict | None = None) -> list:
+    """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
+    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN."""
+    inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
     jobs = []
     for condition in conditions:
         for task in names:
             for s in seeds:
                 for i in range(episodes):
                     env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
-                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}|{args.slip_prob}|"
-                           f"{args.pose_noise}|{args.disturbance_prob}|{args.budget_factor}|{args.ignore_robot}")
+                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}|{inj['slip_prob']}|"
+                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}")
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
                                  "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
-                                 "checkpoint": args.checkpoint, "device": args.device, "slip_prob": args.slip_prob,
-                                 "pose_noise": args.pose_noise, "disturbance_prob": args.disturbance_prob,
+                                 "checkpoint": args.checkpoint, "device": args.device, **inj,
                                  "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot})
     return jobs
 
@@ -312,19 +319,12 @@ def precision_recall(flags, labels) -> tuple[float, float]:
     return float(precision), float(recall)
 
 
-def choose_tau(steps: list) -> float:
-    """The tau that maximises F1 of 'd > tau' against the ground-truth failures (validation)."""
-    d = np.array([s["d"] for s in steps])
-    y = np.array([s["failure"] for s in steps], dtype=bool)
-    if not y.any() or y.all():
-        return float(np.quantile(d, 0.9)) if len(d) else math.inf
-    best, best_f1 = math.inf, -1.0
-    for t in np.unique(d):
-        p, r = precision_recall(d > t, y)
-        f1 = 0.0 if (math.isnan(p) or p + r == 0) else 2 * p * r / (p + r)
-        if f1 > best_f1:
-            best, best_f1 = float(t), f1
-    return best
+def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
+    """The label-free threshold: the `quantile` of d over key-pose steps of clean episodes of the
+    scripted expert (which succeeds >= 95 % of the time), so that about 1 - quantile of correct
+    steps raise a false alarm. Nothing here reads a failure label."""
+    d = np.array([s[key] for s in steps], dtype=float)
+    return float(np.quantile(d, quantile)) if len(d) else math.inf
 
 
 def success_by(results: list, condition: str, names, seeds) -> dict:
@@ -478,18 +478,22 @@ def main(argv=None) -> dict:
     done = load_done(results_path)
     t0 = time.perf_counter()
 
-    # Choose tau on validation episodes (never on test): run without correction, record d and the
-    # injected ground truth, take the tau with the best F1.
-    tau = args.tau
+    # Choose tau without failure labels and never on test: the scripted expert's clean validation
+    # episodes (no injection, no correction) give d on steps that went as planned; tau is a high
+    # quantile of it. The model-free detector's threshold comes from the same steps.
+    tau, tau_free = args.tau, math.inf
     tau_source = "given by --tau"
-    if tau is None and args.val_episodes <= 0:
+    if args.val_episodes > 0:
+        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["expert-off"], None, args, split="val",
+                                 injection=CLEAN), args, results_path, done)
+        val_steps = [s for r in val for s in r["steps"]]
+        tau_free = choose_tau(val_steps, args.tau_quantile, key="d_free")
+        if tau is None:
+            tau = choose_tau(val_steps, args.tau_quantile)
+            tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
+                          f"{len(val)} clean validation episodes of the scripted expert")
+    if tau is None:
         tau, tau_source = cfg.tau, "the checkpoint's Config.tau"
-    elif tau is None:
-        uncorrected = ["off"] + (["expert-off"] if args.expert_actor else [])
-        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, uncorrected, None, args, split="val"),
-                       args, results_path, done)
-        tau = choose_tau([s for r in val for s in r["steps"]])
-        tau_source = f"best F1 of d > tau on {len(val)} validation episodes"
 
     detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
     if args.oracle:
@@ -516,7 +520,7 @@ def main(argv=None) -> dict:
                                       args, results_path, done)))
     wall = time.perf_counter() - t0
 
-    report = write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, perturbed, wall)
+    report = write_reports(args, names, seeds, conditions, tau, tau_free, tau_source, test, sweep, perturbed, wall)
     if args.figures:
         figs = []
         for task in [n for n in ("open_drawer", "turn_tap") if n in names] or names[:1]:
@@ -525,7 +529,7 @@ def main(argv=None) -> dict:
     return report
 
 
-def write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, perturbed, wall) -> dict:
+def write_reports(args, names, seeds, conditions, tau, tau_free, tau_source, test, sweep, perturbed, wall) -> dict:
     md, rows_csv = [], []
     md.append(f"# Evaluation of {args.checkpoint}\n")
     md.append(f"Test episodes: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
@@ -569,11 +573,9 @@ def write_reports(args, names, seeds, conditions, tau, tau_source, test, sweep, 
         d = [s["d"] for s in base]
         free = [s["d_free"] for s in base]
         p_f, r_f = precision_recall(np.array(d) > tau, y)
-        tau_free = choose_tau([{"d": s["d_free"], "failure": s["failure"]} for s in base])
         p_m, r_m = precision_recall(np.array(free) > tau_free, y)
-        det = [["foresight d (Eq. 8), d > tau", fmt(100 * p_f), fmt(100 * r_f), f"{auroc(d, y):.3f}"],
-               ["model-free: Chamfer(pre, post) (best-F1 threshold on test)", fmt(100 * p_m), fmt(100 * r_m), f"{auroc(free, y):.3f}"],
-               ["oracle: simulator truth", *(fmt(100 * v) for v in precision_recall(y, y)), f"{auroc(y, y):.3f}"]]
+        det = [["foresight d, d > tau", fmt(100 * p_f), fmt(100 * r_f), f"{auroc(d, y):.3f}"],
+               ["model-free: Chamfer(pre, post), same quantile rule", fmt(100 * p_m), fmt(100 * r_m), f"{auroc(free, y):.3f}"]]
         md.append(f"## Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
                   + markdown_table(["detector", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
         summary[prefix + "auroc"] = auroc(d, y)

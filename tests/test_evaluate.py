@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 import struct
 import subprocess
 import sys
@@ -57,11 +58,23 @@ def test_precision_recall_by_hand():
     assert (p, r) == (pytest.approx(2 / 3), pytest.approx(2 / 3))
 
 
-def test_choose_tau_separates_separable_scores():
-    steps = [{"d": d, "failure": d > 0.5} for d in (0.1, 0.2, 0.3, 0.7, 0.8, 0.9)]
-    tau = evaluate.choose_tau(steps)
-    assert 0.3 <= tau < 0.7
-    assert evaluate.precision_recall([s["d"] > tau for s in steps], [s["failure"] for s in steps]) == (1.0, 1.0)
+def test_choose_tau_is_the_quantile_of_d_over_clean_steps():
+    steps = [{"d": float(d), "d_free": float(10 * d)} for d in range(101)]  # d = 0..100
+    assert evaluate.choose_tau(steps, 0.95) == pytest.approx(95.0)
+    assert evaluate.choose_tau(steps, 0.5, key="d_free") == pytest.approx(500.0)
+    assert evaluate.choose_tau([], 0.95) == float("inf")  # no clean steps: never roll back
+
+
+@given(st.lists(st.floats(0.0, 1.0), min_size=1, max_size=40), st.randoms(use_true_random=False))
+def test_choose_tau_reads_no_failure_label(ds, rng):
+    """The label-free rule: shuffled (or absent) failure labels give the same tau."""
+    labels = [i % 3 == 0 for i in range(len(ds))]
+    shuffled = list(labels)
+    rng.shuffle(shuffled)
+    with_labels = [{"d": d, "failure": y} for d, y in zip(ds, labels)]
+    with_shuffled = [{"d": d, "failure": y} for d, y in zip(ds, shuffled)]
+    without = [{"d": d} for d in ds]
+    assert evaluate.choose_tau(with_labels, 0.9) == evaluate.choose_tau(with_shuffled, 0.9) == evaluate.choose_tau(without, 0.9)
 
 
 def test_failure_ground_truth():
@@ -166,9 +179,11 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
         assert image.shape[0] > 0 and image.std() > 0  # something was drawn
 
     episodes = (out / "episodes.jsonl").read_text().splitlines()
-    # validation (two actors without correction), test (six conditions x two seeds), the sweep (six
-    # taus x two corrected conditions) and the perturbation (two corrected conditions)
-    assert len(episodes) == 2 + 6 * 2 + 6 * 2 + 2
+    # validation (the scripted expert, clean, no correction), test (six conditions x two seeds), the
+    # sweep (six taus x two corrected conditions) and the perturbation (two corrected conditions)
+    assert len(episodes) == 1 + 6 * 2 + 6 * 2 + 2
+    val = [json.loads(line) for line in episodes if json.loads(line)["phase"] == "val"]
+    assert [r["condition"] for r in val] == ["expert-off"] and "|0.0|0.0|0.0|" in val[0]["key"]  # no injection
     second = run_evaluate(*argv)
     assert second.returncode == 0, second.stderr[-2000:]
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
