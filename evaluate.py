@@ -66,13 +66,21 @@ class Args:
     device: str = "cpu"
 
 
+def on_off(text: str) -> bool:
+    """'on' / 'off' (or true/false, yes/no, 1/0) -> bool; anything else is an error."""
+    value = {"on": True, "true": True, "yes": True, "1": True, "off": False, "false": False, "no": False,
+             "0": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return value
+
+
 def parse_args(argv=None) -> Args:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool",) or isinstance(f.default, bool):
-            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes", "on"), default=f.default,
-                           metavar="on|off")
+        if f.type in ("bool",) or isinstance(f.default, bool):  # --flag alone means on
+            p.add_argument(flag, type=on_off, nargs="?", const=True, default=f.default, metavar="on|off")
         elif f.name == "tau":
             p.add_argument(flag, type=float, default=None)
         else:

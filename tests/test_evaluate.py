@@ -218,3 +218,13 @@ def test_unknown_task_is_a_clear_error(checkpoint, tmp_path):
     r = run_evaluate("--checkpoint", str(checkpoint), "--tasks", "fly_to_the_moon", "--out", str(tmp_path / "e"))
     assert r.returncode != 0
     assert "unknown task" in r.stderr and "open_drawer" in r.stderr
+
+
+def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
+    """The README's main command passes --train-if-missing without a value."""
+    assert evaluate.parse_args(["--train-if-missing"]).train_if_missing is True
+    assert evaluate.parse_args(["--oracle", "off"]).oracle is False
+    assert evaluate.parse_args(["--figures", "on"]).figures is True
+    with pytest.raises(SystemExit) as e:
+        evaluate.parse_args(["--oracle", "maybe"])
+    assert e.value.code == 2 and "expected on or off" in capsys.readouterr().err
