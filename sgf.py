@@ -547,6 +547,39 @@ class Config:
     tau: float = 0.0004  # Chamfer threshold in m^2; chosen by a sweep on validation episodes
     max_rollbacks: int = 3  # per episode; Algorithm 1 itself rolls back at most once per step
 
+    def __post_init__(self):
+        """Refuse values no run can use, naming the field (a bad --set stops before anything runs)."""
+        positive = ("image_size", "n_views", "render_views", "voxel_resolution", "n_gaussians", "encoder_channels",
+                    "patch_size", "n_latents", "latent_dim", "n_heads", "max_tokens", "rotation_bins",
+                    "feature_dim", "n_semantic_classes", "hidden_dim", "batch_size", "iterations")
+        for name in positive:
+            value = getattr(self, name)
+            if type(value) is not int or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for f in self.__dataclass_fields__.values():
+            value = getattr(self, f.name)
+            if type(value) is float and not math.isfinite(value):
+                raise ValueError(f"{f.name} must be a finite number, got {value!r}")
+        for name in ("lr", "min_scale", "max_scale"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("phase1_fraction", "warmup_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
+        for name in ("depth", "max_rollbacks"):
+            if type(getattr(self, name)) is not int or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
+        if self.min_scale > self.max_scale:
+            raise ValueError(f"min_scale {self.min_scale} exceeds max_scale {self.max_scale}")
+        if self.render_views > self.n_views:
+            raise ValueError(f"render_views {self.render_views} exceeds n_views {self.n_views}")
+        if self.latent_dim % self.n_heads:
+            raise ValueError(f"latent_dim {self.latent_dim} is not a multiple of n_heads {self.n_heads}")
+        if self.optimizer not in ("lamb", "adamw"):
+            raise ValueError(f"optimizer must be 'lamb' or 'adamw', got {self.optimizer!r}")
+        if len(self.bounds) != 6 or not all(lo < hi for lo, hi in zip(self.bounds[:3], self.bounds[3:])):
+            raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {self.bounds!r}")
+
 
 # ----------------------------------------------------------------------------------------------
 # Language: a word vocabulary from the task templates (stand-in for CLIP, see README)

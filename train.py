@@ -144,21 +144,22 @@ def make_config(args: Args) -> sgf.Config:
             fail(f"--set {item!r}: {e}")
     if "iterations" in changes:
         fail("set the number of iterations with --iterations, not --set")
+    if args.iterations < 1:
+        fail(f"--iterations must be at least 1, got {args.iterations}")
     changes["iterations"] = args.iterations
-    return dataclasses.replace(cfg, **changes)
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ValueError as e:
+        fail(f"--set: {e}")
 
 
 def check_args(args: Args, cfg: sgf.Config) -> None:
     if args.demos_per_task < 1:
         fail(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
-    if args.iterations < 1:
-        fail(f"--iterations must be at least 1, got {args.iterations}")
     if args.log_every < 1 or args.checkpoint_every < 1:
         fail("--log-every and --checkpoint-every must be at least 1")
     if args.threads < 1:
         fail(f"--threads must be at least 1, got {args.threads}")
-    if cfg.optimizer not in ("lamb", "adamw"):
-        fail(f"--set optimizer={cfg.optimizer!r}: expected 'lamb' or 'adamw'")
     if args.device not in ("cpu", "cuda"):
         fail(f"--device must be 'cpu' or 'cuda', got {args.device!r}")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -524,6 +525,11 @@ def prepare_out(args: Args) -> Path:
     """Refuse to overwrite an earlier run unless asked to resume it."""
     out = Path(args.out)
     path = out / CHECKPOINT_NAME
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)  # the nearest folder that exists
+    if existing is not None and not existing.is_dir():
+        fail(f"--out {args.out}: {existing} is a file, not a folder")
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        fail(f"--out {args.out}: {existing} is not writable")
     if path.exists() and not args.resume:
         fail(f"{path} already exists; pass --resume to continue that run or --out for a new one")
     if args.resume and not path.is_file():

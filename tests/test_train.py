@@ -333,10 +333,22 @@ def test_cache_at_other_sizes_is_refused(cache, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("item, phrase", [("no_such_field=1", "KEY one of"), ("n_gaussians=1.5", "expected int"),
-                                          ("n_gaussians", "KEY=VALUE")])
+                                          ("n_gaussians", "KEY=VALUE"),
+                                          ("n_gaussians=-5", "n_gaussians must be a positive integer"),
+                                          ("lr=NaN", "lr must be a finite number"),
+                                          ("phase1_fraction=1.5", "phase1_fraction must lie in [0, 1]"),
+                                          ("optimizer=sgd", "optimizer must be 'lamb' or 'adamw'")])
 def test_bad_config_override_is_refused(cache, tmp_path, capsys, item, phrase):
     expect_refusal(tiny_argv(cache, tmp_path / "out") + ["--set", item], capsys, phrase)
     assert not (tmp_path / "out").exists()
+
+
+def test_out_that_is_a_file_or_under_a_file_is_refused(cache, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("keep me")
+    for out in (blocker, blocker / "run"):
+        expect_refusal(tiny_argv(cache, out), capsys, "is a file, not a folder")
+    assert blocker.read_text() == "keep me"
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message for a machine without CUDA")
