@@ -24,6 +24,7 @@ import sys
 import time
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -86,9 +87,58 @@ def parse_args(argv=None) -> Args:
         else:
             p.add_argument(flag, type=type(f.default), default=f.default)
     args = Args(**vars(p.parse_args(argv)))
-    if args.self_correction not in ("on", "off", "both"):
-        p.error("--self-correction must be on, off or both")
+    for problem in argument_problems(args):
+        p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
     return args
+
+
+def argument_problems(args: Args) -> list[str]:
+    """What is wrong with the arguments, one sentence each (empty when they can run)."""
+    problems = []
+    if args.self_correction not in ("on", "off", "both"):
+        problems.append(f"--self-correction must be on, off or both, got {args.self_correction!r}")
+    unknown = [t for t in args.tasks.split(",") if t and t not in tasks.TASK_NAMES]
+    if unknown:
+        problems.append(f"--tasks: unknown task(s) {', '.join(unknown)}; valid: {', '.join(tasks.TASK_NAMES)}")
+    seeds = [s.strip() for s in args.seeds.split(",")]
+    if not all(s.isdigit() for s in seeds):
+        problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
+    if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
+        problems.append(f"--tau must be a finite number >= 0 (m^2), got {args.tau}")
+    if not 0.0 < args.tau_quantile < 1.0:
+        problems.append(f"--tau-quantile must lie in (0, 1), got {args.tau_quantile}")
+    for name in ("episodes", "workers"):
+        if getattr(args, name) < 1:
+            problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
+    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes"):
+        if getattr(args, name) < 0:
+            problems.append(f"--{name.replace('_', '-')} must be at least 0, got {getattr(args, name)}")
+    for name in ("slip_prob", "disturbance_prob"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            problems.append(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(args, name)}")
+    if not (math.isfinite(args.pose_noise) and args.pose_noise >= 0):
+        problems.append(f"--pose-noise must be a finite number >= 0 (m), got {args.pose_noise}")
+    if not (math.isfinite(args.budget_factor) and args.budget_factor > 0):
+        problems.append(f"--budget-factor must be positive, got {args.budget_factor}")
+    bad = [q for q in args.perturbations.split(",") if q not in tasks.PERTURBATIONS]
+    if args.perturbations not in ("all", "none") and bad:
+        problems.append(f"--perturbations: unknown {', '.join(bad)}; valid: all, none or a list of "
+                        f"{', '.join(tasks.PERTURBATIONS)}")
+    if args.sweep not in ("auto", "none"):
+        try:
+            if not all(float(t) >= 0 for t in args.sweep.split(",")):
+                raise ValueError
+        except ValueError:
+            problems.append(f"--sweep must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
+    existing = next((q for q in (os.path.abspath(args.out), *Path(os.path.abspath(args.out)).parents)
+                     if os.path.exists(q)), None)
+    if existing is not None and not os.path.isdir(existing):
+        problems.append(f"--out {args.out}: {existing} is a file, not a folder")
+    elif existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        problems.append(f"--out {args.out}: {existing} is not writable")
+    if args.device not in ("cpu", "cuda"):
+        problems.append(f"--device must be cpu or cuda, got {args.device!r}")
+    return problems
 
 
 # ----------------------------------------------------------------------------------------------
@@ -476,10 +526,7 @@ def check_checkpoint(args: Args):
 def main(argv=None) -> dict:
     args = parse_args(argv)
     names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
-    unknown = [t for t in names if t not in tasks.TASK_NAMES]
-    if unknown:
-        raise SystemExit(f"error: unknown task(s) {unknown}; valid: {', '.join(tasks.TASK_NAMES)}")
-    seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
     os.makedirs(args.out, exist_ok=True)
     results_path = os.path.join(args.out, "episodes.jsonl")

@@ -228,3 +228,26 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     with pytest.raises(SystemExit) as e:
         evaluate.parse_args(["--oracle", "maybe"])
     assert e.value.code == 2 and "expected on or off" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, phrase", [
+    (["--seeds", "a,b"], "--seeds must be"), (["--seeds", ""], "--seeds must be"),
+    (["--tau", "-1"], "--tau must be"), (["--tau", "nan"], "--tau must be"),
+    (["--episodes", "0"], "--episodes must be at least 1"), (["--episodes", "-3"], "--episodes must be at least 1"),
+    (["--slip-prob", "2"], "--slip-prob is a probability"), (["--perturbations", "bogus"], "unknown bogus"),
+    (["--budget-factor", "0"], "--budget-factor must be positive"), (["--workers", "0"], "--workers must be"),
+    (["--tasks", "nope"], "unknown task(s) nope"), (["--tau-quantile", "1.5"], "--tau-quantile"),
+])
+def test_bad_arguments_get_one_error_line_and_exit_2(argv, phrase, capsys):
+    with pytest.raises(SystemExit) as e:
+        evaluate.parse_args(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and phrase in err and "Traceback" not in err
+
+
+def test_out_that_is_a_file_is_refused_before_anything_is_written(tmp_path, capsys):
+    blocker = tmp_path / "results"
+    blocker.write_text("keep me")
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(["--out", str(blocker / "eval")])
+    assert "is a file, not a folder" in capsys.readouterr().err and blocker.read_text() == "keep me"
