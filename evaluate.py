@@ -36,6 +36,13 @@ TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 # actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
 # followed blindly, re-planned from the live state after a rollback); detector "off" (never roll
 # back), "on" (the foresight, Algorithm 1) or "oracle" (the simulator's ground truth)
+DETECTORS = ("eq8", "visible-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
+DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers"}  # -> the key of each step's log
+TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points"}
+DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
+                 ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
+                 ("d_free", "model-free: Chamfer(pre, post) (m^2)"),
+                 ("visible_outliers_free", "model-free: visible outlier share(pre, post)"))
 CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 
 
@@ -59,6 +66,7 @@ class Args:
     oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
     expert_actor: bool = True  # also wrap the scripted expert's blind plan in the same detector
     ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
+    detector: str = "visible-outliers"  # d: 'eq8' (the paper's Chamfer) or 'visible-outliers' (sgf.visible_outlier_distance)
     budget_factor: float = 3.0  # key-pose budget per episode = factor x the expert's key poses (room to recover)
     workers: int = 2  # parallel episode processes
     figures: bool = True
@@ -138,6 +146,8 @@ def argument_problems(args: Args) -> list[str]:
         problems.append(f"--out {args.out}: {existing} is not writable")
     if args.device not in ("cpu", "cuda"):
         problems.append(f"--device must be cpu or cuda, got {args.device!r}")
+    if args.detector not in DETECTORS:
+        problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
     return problems
 
 
@@ -173,6 +183,11 @@ def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timeste
     if ignore_robot:
         batch["foresight_mask"] = batch["point_labels"] != ROBOT
     return batch
+
+
+def robot_pixels(obs: dict) -> torch.Tensor:
+    """[H,W] bool: the front camera's pixels that show the robot (what self-filtering knows)."""
+    return torch.as_tensor(obs["seg"][0].astype(np.int64)) == ROBOT
 
 
 def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool) -> torch.Tensor:
@@ -245,21 +260,27 @@ def run_episode(job: dict) -> dict:
 
             def execute(a):
                 o, info = env.step(to_env_action(a))
-                infos.append(info)
+                infos.append({**info, "observation": o})
                 return o
 
             def cloud_of(o):
                 return scene_cloud(o, env.cameras[0], job["ignore_robot"])
 
-            before = cloud_of(obs)
+            before, robot_before = cloud_of(obs), robot_pixels(obs)
+
+            def visible_outliers(P_tilde, P_plus, o_plus):
+                return sgf.visible_outlier_distance(P_tilde, P_plus, env.cameras[0], robot_before, robot_pixels(o_plus))
+
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
             tau = job["tau"] if (detector == "on" and allow) else math.inf
             try:
                 outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"]),
                                                    a_prev, execute, cloud_of, tau, generator,
-                                                   act=act if plan is not None else None)
+                                                   act=act if plan is not None else None,
+                                                   distance=visible_outliers if job["detector"] == "visible-outliers" else None)
             except StopIteration:  # the expert's plan is spent
                 break
+            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, infos[0]["observation"]
             events = list(infos[0].get("events", []))
             failure = is_failure(infos[0])
             rolled_back = outcome.rolled_back
@@ -268,7 +289,10 @@ def run_episode(job: dict) -> dict:
                 obs = execute(sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator))
                 rolled_back = True
             executed += len(infos)
-            log.append({"d": outcome.d, "d_free": float(sgf.chamfer_distance(before, outcome.observed_points)),
+            log.append({"d": outcome.d, "d_free": float(sgf.chamfer_distance(before, P_plus)),
+                        "eq8": float(sgf.chamfer_distance(P_tilde, P_plus)),
+                        "visible_outliers": float(visible_outliers(P_tilde, P_plus, after)),
+                        "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
                         "failure": failure, "events": [e.get("type") for e in events],
                         "rolled_back": rolled_back, "ok": bool(infos[0].get("ok", True))})
             if rolled_back:
@@ -347,11 +371,13 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
                 for i in range(episodes):
                     env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
                     key = (f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}|{inj['slip_prob']}|"
-                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}")
+                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}|"
+                           f"{args.detector}")
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
                                  "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
                                  "checkpoint": args.checkpoint, "device": args.device, **inj,
-                                 "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot})
+                                 "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot,
+                                 "detector": args.detector})
     return jobs
 
 
@@ -536,13 +562,12 @@ def main(argv=None) -> dict:
     # Choose tau without failure labels and never on test: the scripted expert's clean validation
     # episodes (no injection, no correction) give d on steps that went as planned; tau is a high
     # quantile of it. The model-free detector's threshold comes from the same steps.
-    tau, tau_free = args.tau, math.inf
+    tau, val_steps = args.tau, []
     tau_source = "given by --tau"
     if args.val_episodes > 0:
         val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["expert-off"], None, args, split="val",
                                  injection=CLEAN), args, results_path, done)
         val_steps = [s for r in val for s in r["steps"]]
-        tau_free = choose_tau(val_steps, args.tau_quantile, key="d_free")
         if tau is None:
             tau = choose_tau(val_steps, args.tau_quantile)
             tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
@@ -575,7 +600,7 @@ def main(argv=None) -> dict:
                                       args, results_path, done)))
     wall = time.perf_counter() - t0
 
-    report = write_reports(args, names, seeds, conditions, tau, tau_free, tau_source, test, sweep, perturbed, wall)
+    report = write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall)
     if args.figures:
         figs = []
         for task in [n for n in ("open_drawer", "turn_tap") if n in names] or names[:1]:
@@ -584,12 +609,13 @@ def main(argv=None) -> dict:
     return report
 
 
-def write_reports(args, names, seeds, conditions, tau, tau_free, tau_source, test, sweep, perturbed, wall) -> dict:
+def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall) -> dict:
     md, rows_csv = [], []
     md.append(f"# Evaluation of {args.checkpoint}\n")
     md.append(f"Test episodes: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
               f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
-              f"{args.budget_factor} x the expert's. tau = {tau:.3g} m^2 ({tau_source}).\n")
+              f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
+              f"({tau_source}).\n")
 
     # Table 1: success per task, with and without self-correction
     tables = {c: success_by(test, c, names, seeds) for c in conditions}
@@ -619,25 +645,28 @@ def write_reports(args, names, seeds, conditions, tau, tau_free, tau_source, tes
             md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
                       f"average success to {actor}.\n")
 
-    # Failure detection against the injected ground truth, on the uncorrected runs of each actor
+    # Failure detection against the injected ground truth, on the uncorrected runs of each actor.
+    # Every step logs each detector's d; each row's threshold is the same label-free quantile rule
+    # on the clean validation steps (the row of --detector is the tau Algorithm 1 used).
     for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
         base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
         if not base:
             continue
         y = [s["failure"] for s in base]
-        d = [s["d"] for s in base]
-        free = [s["d_free"] for s in base]
-        p_f, r_f = precision_recall(np.array(d) > tau, y)
-        p_m, r_m = precision_recall(np.array(free) > tau_free, y)
-        det = [["foresight d, d > tau", fmt(100 * p_f), fmt(100 * r_f), f"{auroc(d, y):.3f}"],
-               ["model-free: Chamfer(pre, post), same quantile rule", fmt(100 * p_m), fmt(100 * r_m), f"{auroc(free, y):.3f}"]]
+        det = []
+        for key, label in DETECTOR_ROWS:
+            scores = [s[key] for s in base]
+            threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
+            p, r = precision_recall(np.array(scores) > threshold, y)
+            det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
+                        fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
+            summary[f"{prefix}auroc_{key}"] = auroc(scores, y)
+            rows_csv.append({"table": "detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
+                             "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
+                             "auroc": det[-1][4]})
         md.append(f"## Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
-                  + markdown_table(["detector", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
-        summary[prefix + "auroc"] = auroc(d, y)
-        summary[prefix + "auroc_model_free"] = auroc(free, y)
-        for row in det:
-            rows_csv.append({"table": "detection", "condition": prefix + row[0], "task": "", "seed": "",
-                             "success": "", "precision": row[1], "recall": row[2], "auroc": row[3]})
+                  + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+        summary[prefix + "auroc"] = summary[f"{prefix}auroc_{DETECTOR_KEYS[args.detector]}"]
 
     # Table 5: the threshold sweep
     if sweep:
@@ -651,7 +680,7 @@ def write_reports(args, names, seeds, conditions, tau, tau_free, tau_source, tes
                 rows_csv.append({"table": "5", "condition": c, "task": "all", "seed": 0, "success": rate, "tau": t})
             rows.append(row)
         md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0)\n\n"
-                  + markdown_table(["tau (m^2)"] + swept, rows) + "\n")
+                  + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
 
     # Table 4: visual perturbations
     if perturbed:

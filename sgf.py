@@ -1214,6 +1214,68 @@ def collate(examples: list) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# Failure detection: Eq. (8) and a visibility-aware, robust variant of it
+# ----------------------------------------------------------------------------------------------
+
+OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off"
+ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
+
+
+def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
+    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
+    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
+    _check("points", points, (None, 3))
+    cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
+    z = cam[:, 2]
+    K = camera.K.to(points)
+    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
+    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
+
+
+def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
+                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
+    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
+    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
+    if hidden.shape != (camera.height, camera.width):
+        raise ValueError(f"hidden must be [{camera.height},{camera.width}], got {list(hidden.shape)}")
+    if dilation > 0:
+        hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
+    pixels = pixel_of(points, camera)
+    keep = pixels >= 0
+    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
+    return keep
+
+
+def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
+    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
+    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
+    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
+    empty, 1 when exactly one is."""
+    _check("x", x, (None, 3))
+    _check("y", y, (None, 3))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        return torch.tensor(float(x.shape[0] != y.shape[0]))
+    y = y.to(x)
+    x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
+    y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
+    return 0.5 * (x_far.float().mean() + y_far.float().mean())
+
+
+def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
+                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
+    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
+    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
+    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by the outlier share instead of Chamfer's mean of
+    squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
+    loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
+    table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
+    hidden = robot_before | robot_after  # [H,W]
+    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
+
+
+# ----------------------------------------------------------------------------------------------
 # Algorithm 1: foresight-driven failure detection and self-correction
 # ----------------------------------------------------------------------------------------------
 
@@ -1240,7 +1302,8 @@ def rollback_target(a_prev: dict, noise: float, bounds, generator: torch.Generat
 
 @torch.no_grad()
 def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute, observe_cloud,
-                         tau: float, generator: torch.Generator | None = None, act=None) -> StepOutcome:
+                         tau: float, generator: torch.Generator | None = None, act=None,
+                         distance=None) -> StepOutcome:
     """One key-pose step of Algorithm 1.
 
     policy: a ForesightPolicy; o: the pre-execution observation as a batch of one (collate of one
@@ -1251,7 +1314,8 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     quaternion [4], gripper_open, avoid_collisions; execute(action dict) -> raw observation;
     observe_cloud(raw observation) -> [P,3] world points; tau: the threshold on d. `act`, when
     given, replaces f_action in line 4 (act() -> the same dict as policy.decode, batch of one):
-    the scheme wraps any policy, as the paper says.
+    the scheme wraps any policy, as the paper says. `distance`, when given, replaces Eq. (8) in
+    line 14: distance(P_tilde, P_plus, o_plus) -> float (e.g. visible_outlier_distance).
     """
     # 1: Initialize previous action a^-  (the argument a_prev)
     # 2: Pre-execution observation o, p, q  (the argument o)
@@ -1278,8 +1342,11 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     if "foresight_mask" in o and bool(o["foresight_mask"][0].any()):  # e.g. the robot's own points
         P_tilde = P_tilde[o["foresight_mask"][0]]
     # 13: Failure detection and self-correction
-    # 14: Estimate distance d <- D(P~, P+)   (Eq. 8)
-    d = float(chamfer_distance(P_tilde, P_plus.to(P_tilde)))
+    # 14: Estimate distance d <- D(P~, P+)   (Eq. 8, or the variant given as `distance`)
+    if distance is None:
+        d = float(chamfer_distance(P_tilde, P_plus.to(P_tilde)))
+    else:
+        d = float(distance(P_tilde, P_plus.to(P_tilde), o_plus))
     rollback, observation = None, o_plus
     # 15: if d > tau then
     if d > tau:

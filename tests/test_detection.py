@@ -1,0 +1,134 @@
+"""Failure detection: pixel_of, visible_points, outlier_share and visible_outlier_distance (the
+visibility-aware, robust variant of Eq. 8), against hand-built scenes; and Algorithm 1 with a
+given `distance`: a perfect foresight never rolls back, a foresight that moved an object the
+observation left behind (or the reverse) does."""
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import sgf
+import synthetic
+
+SIZE = 16
+
+
+def camera() -> sgf.Camera:
+    return sgf.Camera.look_at((1.0, 0.0, 0.8), (0.45, 0.0, 0.0), fov_deg=60.0, width=SIZE, height=SIZE,
+                              dtype=torch.float64)
+
+
+def unproject(cam: sgf.Camera, r: float, c: float, depth: float) -> torch.Tensor:
+    """The world point at camera depth `depth` on image coordinates (c, r)."""
+    K = cam.K
+    x = torch.tensor([(c - K[0, 2]) / K[0, 0] * depth, (r - K[1, 2]) / K[1, 1] * depth, depth, 1.0], dtype=torch.float64)
+    return (cam.camera_to_world @ x)[:3]
+
+
+def test_pixel_of_inverts_unprojection_and_marks_points_off_the_image():
+    cam = camera()
+    pts = torch.stack([unproject(cam, r + 0.5, c + 0.5, 0.9) for r, c in ((0, 0), (3, 7), (15, 15))])
+    assert sgf.pixel_of(pts, cam).tolist() == [0, 3 * SIZE + 7, 15 * SIZE + 15]
+    off = torch.stack([unproject(cam, -2.0, 5.0, 0.9), unproject(cam, 5.0, SIZE + 1.0, 0.9),
+                       sgf.transform_points(cam.camera_to_world, torch.tensor([[0.0, 0.0, -0.5]], dtype=torch.float64))[0]])
+    assert sgf.pixel_of(off, cam).tolist() == [-1, -1, -1]
+
+
+def test_visible_points_drops_points_on_hidden_pixels_grown_by_the_dilation():
+    cam = camera()
+    pts = torch.stack([unproject(cam, r + 0.5, c + 0.5, 0.9) for r, c in ((8, 8), (8, 10), (8, 12), (0, 0))])
+    hidden = torch.zeros(SIZE, SIZE, dtype=torch.bool)
+    hidden[8, 8] = True
+    assert sgf.visible_points(pts, cam, hidden, dilation=0).tolist() == [False, True, True, True]
+    assert sgf.visible_points(pts, cam, hidden, dilation=2).tolist() == [False, False, True, True]
+    with pytest.raises(ValueError, match="hidden must be"):
+        sgf.visible_points(pts, cam, hidden[:4])
+
+
+def test_outlier_share_by_hand():
+    x = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    y = torch.tensor([[0.0, 0, 0.01], [1.0, 0, 0.01]])  # 1 cm above the first two points of x
+    # x -> y: 2 of 4 points farther than 1.5 cm; y -> x: none
+    assert sgf.outlier_share(x, y).item() == pytest.approx(0.5 * (2 / 4 + 0))
+    assert sgf.outlier_share(x, x).item() == 0.0
+    assert sgf.outlier_share(x, x + torch.tensor([0.0, 0.0, 0.02])).item() == 1.0
+    assert sgf.outlier_share(x[:0], y[:0]).item() == 0.0 and sgf.outlier_share(x, y[:0]).item() == 1.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.floats(0.0, 0.01))
+def test_outlier_share_ignores_motion_below_the_radius_and_is_symmetric(seed, shift):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    y = torch.rand(30, 3, generator=g, dtype=torch.float64)
+    assert sgf.outlier_share(x, y).item() == pytest.approx(sgf.outlier_share(y, x).item())
+    moved = x + torch.tensor([shift, 0.0, 0.0], dtype=torch.float64)
+    assert sgf.outlier_share(x, moved).item() == 0.0  # every point has its twin within 1 cm
+
+
+def table_and_box(cam: sgf.Camera, box_rows, box_cols, table_depth=1.0, box_depth=0.9) -> torch.Tensor:
+    """A cloud of one point per pixel: a far 'table' everywhere, nearer 'box' pixels in a block."""
+    pts = []
+    for r in range(SIZE):
+        for c in range(SIZE):
+            box = r in box_rows and c in box_cols
+            pts.append(unproject(cam, r + 0.5, c + 0.5, box_depth if box else table_depth))
+    return torch.stack(pts)
+
+
+def test_the_arm_revealing_the_table_costs_nothing_and_a_moved_object_costs_its_share():
+    cam = camera()
+    scene = table_and_box(cam, range(6, 10), range(6, 10))
+    arm_before = torch.zeros(SIZE, SIZE, dtype=torch.bool)
+    arm_before[:, 12:] = True  # the arm hid columns 12-15 before the action
+    arm_after = torch.zeros(SIZE, SIZE, dtype=torch.bool)  # and is gone after it
+    observed = scene
+    foresight = scene[sgf.visible_points(scene, cam, arm_before, dilation=0)]  # it never saw what the arm hid
+    assert sgf.chamfer_distance(foresight, observed) > 0  # Eq. (8) counts the revealed table
+    assert sgf.visible_outlier_distance(foresight, observed, cam, arm_before, arm_after).item() == 0.0
+    moved = table_and_box(cam, range(6, 10), range(1, 5))  # the box is elsewhere in the observation
+    d = sgf.visible_outlier_distance(foresight, moved, cam, arm_before, arm_after).item()
+    assert d > 0.05
+
+
+def setup_policy():
+    cfg = synthetic.tiny_config()
+    torch.manual_seed(0)
+    policy = sgf.ForesightPolicy(cfg, synthetic.vocabulary())
+    o = sgf.collate([sgf.make_example(synthetic.make_demo(), 0, cfg, synthetic.vocabulary())])
+    return policy, o
+
+
+@pytest.mark.parametrize("distance", [None, "outliers"])
+def test_perfect_foresight_is_zero_and_a_left_behind_object_rolls_back(distance):
+    """Both directions: the foresight moved an object the observation left where it was, and the
+    observation moved an object the foresight left behind; tau = the outlier share of a third of
+    the points (or, for Eq. 8, (1 cm)^2)."""
+    policy, o = setup_policy()
+    a, z = policy.act(o)
+    with torch.no_grad():
+        _, future = policy.foresee(z, o, a)
+    predicted = future["means"][0]
+    box = predicted[:, 2] > predicted[:, 2].median()  # the upper half of the points: "the object"
+    lifted = predicted.clone()
+    lifted[box] += torch.tensor([0.0, 0.0, 0.1])
+    fn = None if distance is None else (lambda P, Q, _: sgf.outlier_share(P, Q))
+    tau = 1e-4 if distance is None else 1 / 3
+
+    def step(cloud_after):
+        outcome = sgf.self_correcting_step(policy, o, {"position": torch.tensor([0.4, 0.0, 0.3]),
+                                                       "quaternion": torch.tensor([0.0, 1.0, 0.0, 0.0]),
+                                                       "gripper_open": True, "avoid_collisions": False},
+                                           lambda action: "obs", lambda obs: cloud_after, tau,
+                                           torch.Generator().manual_seed(0), distance=fn)
+        return outcome
+
+    perfect = step(predicted)
+    assert perfect.d == 0.0 and not perfect.rolled_back
+    assert step(lifted).rolled_back  # the observation moved what the foresight kept in place
+    with torch.no_grad():  # the foresight moved what the observation kept: swap the roles
+        policy.f_predict.mlp[-1].bias[1] = 5.0  # a free offset of 5 x 0.1 x span = 16 cm along x
+        _, far = policy.foresee(z, o, a)
+    assert (far["means"][0] - predicted).norm(dim=1).min() > 0.05
+    assert step(predicted).rolled_back
