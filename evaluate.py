@@ -64,6 +64,7 @@ class Args:
     sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
     sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
     oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
+    policy_actor: bool = True  # run the learned policy's conditions (off, on, oracle)
     expert_actor: bool = True  # also wrap the scripted expert's blind plan in the same detector
     ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
     detector: str = "visible-outliers"  # d: 'eq8' (the paper's Chamfer) or 'visible-outliers' (sgf.visible_outlier_distance)
@@ -146,6 +147,8 @@ def argument_problems(args: Args) -> list[str]:
         problems.append(f"--out {args.out}: {existing} is not writable")
     if args.device not in ("cpu", "cuda"):
         problems.append(f"--device must be cpu or cuda, got {args.device!r}")
+    if not (args.policy_actor or args.expert_actor):
+        problems.append("--policy-actor off and --expert-actor off leave nothing to run")
     if args.detector not in DETECTORS:
         problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
     return problems
@@ -370,7 +373,8 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
             for s in seeds:
                 for i in range(episodes):
                     env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
-                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{tau}|{perturbation}|{inj['slip_prob']}|"
+                    used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
+                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
                            f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}|"
                            f"{args.detector}")
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
@@ -578,7 +582,8 @@ def main(argv=None) -> dict:
     detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
     if args.oracle:
         detectors = detectors + ["oracle"]
-    conditions = detectors + ([f"expert-{d}" for d in detectors] if args.expert_actor else [])
+    conditions = ((detectors if args.policy_actor else [])
+                  + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
     test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args), args, results_path, done)
 
     sweep = []

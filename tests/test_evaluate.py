@@ -237,6 +237,7 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     (["--slip-prob", "2"], "--slip-prob is a probability"), (["--perturbations", "bogus"], "unknown bogus"),
     (["--budget-factor", "0"], "--budget-factor must be positive"), (["--workers", "0"], "--workers must be"),
     (["--tasks", "nope"], "unknown task(s) nope"), (["--tau-quantile", "1.5"], "--tau-quantile"),
+    (["--policy-actor", "off", "--expert-actor", "off"], "leave nothing to run"), (["--detector", "x"], "--detector"),
 ])
 def test_bad_arguments_get_one_error_line_and_exit_2(argv, phrase, capsys):
     with pytest.raises(SystemExit) as e:
