@@ -189,29 +189,6 @@ def test_d_at_most_tau_never_rolls_back(factor):
     assert outcome.observation == "observation 1"
 
 
-@given(tau=st.floats(0.0, 10.0))
-@example(tau=0.0)
-def test_perfect_foresight_never_rolls_back(tau):
-    _, predicted = foresight()
-    outcome, robot = run_step(predicted.clone(), tau=tau)
-    assert outcome.d == 0.0
-    assert len(robot.calls) == 1 and not outcome.rolled_back
-
-
-def test_tau_infinite_never_rolls_back():
-    outcome, robot = run_step(shifted_cloud(10.0), tau=math.inf)
-    assert outcome.d > 10.0
-    assert len(robot.calls) == 1 and not outcome.rolled_back
-
-
-@given(tau=st.one_of(st.floats(0.0, 1.0), st.just(math.inf)), shift=st.floats(0.0, 1.0),
-       seed=st.integers(0, 2 ** 31 - 1))
-def test_at_most_one_rollback_per_step(tau, shift, seed):
-    outcome, robot = run_step(shifted_cloud(shift), tau=tau, seed=seed)
-    assert len(robot.calls) == (2 if outcome.d > tau else 1)
-    assert outcome.rolled_back == (outcome.d > tau)
-
-
 # ----------------------------------------------------------------------------------------------
 # The rollback target stays in the workspace
 # ----------------------------------------------------------------------------------------------

@@ -258,8 +258,12 @@ def test_pose_noise_and_disturbance_are_recorded():
 
 
 def test_injection_off_by_default_and_reproducible():
+    plain = tasks.make("stack_blocks", **FAST)
+    assert all(not i["events"] for seed in (7, 8, 9) for i in run_expert(plain, seed)[1])
+    plain.close()
     env = tasks.make("stack_blocks", slip_prob=0.3, pose_noise=0.005, **FAST)
     runs = [run_expert(env, 7) for _ in range(2)]
+    assert any(i["events"] for i in runs[0][1])  # injection does act on this seed
     assert [i["events"] for i in runs[0][1]] == [i["events"] for i in runs[1][1]]
     env.close()
 
