@@ -48,7 +48,8 @@ import tasks
 DEFAULT_ITERATIONS = 8000
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
-CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "config", "vocab", "args")
+CHECKPOINT_KEYS = ("model", "iteration", "config", "vocab", "args")  # plus "optimizer" in a resumable one
+WEIGHTS_NAME = "weights.pt"  # the same without the optimiser state: what evaluate.py needs, a third of the size
 EXIT_INTERRUPTED = 130  # the shell's code for "stopped by SIGINT"
 
 
@@ -78,6 +79,8 @@ class Args:
                           "anything else runs (2 threads under load: 3.2 -> 0.24 it/s)")
     log_every: int = arg(50, "iterations between progress lines and metrics.jsonl records")
     checkpoint_every: int = arg(250, "iterations between checkpoints (one is always written at the end)")
+    stop_at: int = arg(0, "stop after this many iterations with a resumable checkpoint, as Ctrl-C does "
+                          "(0: run to --iterations); the schedule stays that of --iterations")
     val_demos: int = arg(2, "held-out validation demos per task whose action accuracy is logged (0: none)")
     eval_every: int = arg(500, "iterations between accuracy measurements on training and validation transitions")
     overrides: list = arg([], "override a sgf.Config field, e.g. --set n_gaussians=512 (repeatable)",
@@ -156,6 +159,8 @@ def make_config(args: Args) -> sgf.Config:
 def check_args(args: Args, cfg: sgf.Config) -> None:
     if args.demos_per_task < 1:
         fail(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
+    if args.stop_at < 0:
+        fail(f"--stop-at must be at least 0, got {args.stop_at}")
     if args.log_every < 1 or args.checkpoint_every < 1:
         fail("--log-every and --checkpoint-every must be at least 1")
     if args.threads < 1:
@@ -471,6 +476,14 @@ def save_checkpoint(path: Path, model, optimizer, iteration: int, cfg, vocab, ar
     atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
+def export_weights(checkpoint: Path, weights: Path) -> None:
+    """Write the checkpoint without its optimiser state (weights only, loadable by
+    load_checkpoint and evaluate.py, not resumable)."""
+    payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    payload.pop("optimizer", None)
+    atomic_write(weights, lambda tmp: torch.save(payload, tmp))
+
+
 def load_checkpoint(path, device="cpu"):
     """(model, cfg, vocab, payload) from a train.py checkpoint; FileNotFoundError if it is missing,
     ValueError if it is unreadable, incomplete or does not fit this sgf.ForesightPolicy."""
@@ -640,7 +653,8 @@ def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict) -> float:
 
 def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, device, start: int,
           ckpt_path: Path, metrics, accuracy_sets: dict) -> bool:
-    """Iterations start..cfg.iterations-1; returns False if stopped early by a signal.
+    """Iterations start..cfg.iterations-1; returns 'finished', 'stopped' (--stop-at) or
+    'interrupted' (a signal).
     accuracy_sets maps a name ('train', 'val') to accuracy_batches, measured every eval_every."""
     pairs = transition_index(demos)
     run_start = time.time()
@@ -672,15 +686,16 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
                     metrics.write(json.dumps(record) + "\n")
                     print(progress_line(record), flush=True)
 
-            stopping = stop.agreed(d, device)
+            interrupted = stop.agreed(d, device)
+            stopping = interrupted or done == args.stop_at
             if d.is_main and (done % args.checkpoint_every == 0 or done == cfg.iterations or stopping):
                 save_checkpoint(ckpt_path, model, optimizer, done, cfg, vocab, args)
             if stopping:
                 if d.is_main:
                     print(f"stopped at iteration {done}; checkpoint written to {ckpt_path} "
                           f"(continue with --resume)", flush=True)
-                return False
-    return True
+                return "interrupted" if interrupted else "stopped"
+    return "finished"
 
 
 def main(argv: list[str] | None = None) -> nn.Module:
@@ -707,6 +722,8 @@ def main(argv: list[str] | None = None) -> nn.Module:
         except (FileNotFoundError, ValueError) as e:
             fail(f"--resume: {e}")
         check_resume_matches(payload, cfg, vocab, args, ckpt_path)
+        if "optimizer" not in payload:
+            fail(f"--resume: {ckpt_path} holds weights only (no optimiser state); it cannot be resumed")
         optimizer = make_optimizer(model, cfg)
         optimizer.load_state_dict(payload["optimizer"])
         start = int(payload["iteration"])
@@ -736,15 +753,19 @@ def main(argv: list[str] | None = None) -> nn.Module:
         metrics = open_metrics(ckpt_path.parent, start)
     trainer = wrap_for_training(model, device, d)
     try:
-        finished = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics,
-                         accuracy_sets)
+        outcome = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics,
+                        accuracy_sets)
     finally:
         if metrics is not None:
             metrics.close()
         if d.enabled:
             dist.destroy_process_group()
-    if not finished:
+    if outcome == "interrupted":
         raise SystemExit(EXIT_INTERRUPTED)
+    if outcome == "finished" and d.is_main:
+        export_weights(ckpt_path, ckpt_path.parent / WEIGHTS_NAME)
+        print(f"done: {ckpt_path} (resumable) and {ckpt_path.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
+              flush=True)
     return model
 
 

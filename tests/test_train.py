@@ -261,7 +261,12 @@ def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_pa
     run = subprocess.run([sys.executable, str(ROOT / "train.py"), *tiny_argv(cache, out, 4)],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert run.returncode == 0, run.stderr
-    assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl"}
+    assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl", "weights.pt"}
+    weights = torch.load(out / "weights.pt", weights_only=True)
+    assert "optimizer" not in weights and weights["iteration"] == 4
+    model, _, _, _ = train.load_checkpoint(out / "weights.pt")  # what evaluate.py loads
+    full, _, _, _ = train.load_checkpoint(out / "checkpoint.pt")
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), full.state_dict().values()))
     assert "phase 2" in run.stdout and "it/s" in run.stdout and "ETA" in run.stdout
     assert json.loads((out / "config.json").read_text())["config"]["iterations"] == 4
     assert losses(out) == losses(finished_run)  # a fresh process repeats the in-process run bitwise
@@ -276,6 +281,18 @@ def test_unknown_task_lists_the_valid_names(cache, tmp_path, capsys):
     argv[argv.index(TASK)] = "no_such_task"
     expect_refusal(argv, capsys, "no_such_task", *tasks.TASK_NAMES)
     assert not (tmp_path / "out").exists()
+
+
+def test_stop_at_ends_early_with_a_resumable_checkpoint_and_the_full_schedule(cache, tmp_path):
+    """--stop-at 2 of 4 iterations writes the checkpoint at 2 (exit 0); --resume then finishes
+    the 4-iteration run exactly as one uninterrupted run."""
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    train.main(tiny_argv(cache, whole, 4))
+    train.main(tiny_argv(cache, split, 4, "--stop-at", "2"))
+    assert torch.load(split / "checkpoint.pt", weights_only=True)["iteration"] == 2
+    assert not (split / "weights.pt").exists()  # written only by a finished run
+    train.main(tiny_argv(cache, split, 4, "--resume"))
+    assert losses(split) == losses(whole)
 
 
 def test_resume_without_a_checkpoint_is_refused(cache, tmp_path, capsys):
@@ -322,7 +339,7 @@ def test_existing_run_is_not_overwritten_without_resume(cache, finished_run, cap
 def test_empty_demo_folder_is_refused(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(tasks, "generate_demos", lambda *args, **kwargs: {"kept": 0, "dropped": 2})
     (tmp_path / "cache" / TASK).mkdir(parents=True)
-    expect_refusal(tiny_argv(tmp_path / "cache", tmp_path / "out"), capsys, "no demos", TASK)
+    expect_refusal(tiny_argv(tmp_path / "cache", tmp_path / "out"), capsys, "no train demos", TASK)
     assert not (tmp_path / "out").exists()
 
 
