@@ -5,7 +5,8 @@ and category), Table 3 (without / with self-correction), Table 4 (visual perturb
 (the threshold tau) and the quality of failure detection against the injected ground truth, and
 writes the Fig. 4 / Fig. 5 style figures as PNG.
 
-    python evaluate.py --checkpoint runs/default/checkpoint.pt --out runs/default/eval
+    python evaluate.py                                   # the committed reference run, the paper's protocol
+    python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
 
 Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
 """
@@ -48,30 +49,30 @@ CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 
 @dataclass
 class Args:
-    checkpoint: str = "runs/default/checkpoint.pt"  # a train.py checkpoint
+    checkpoint: str = "reference/weights.pt"  # a train.py checkpoint or weights.pt (the committed reference run)
     tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
     episodes: int = 25  # test episodes per task and seed (paper: 25)
     seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
     tau: float | None = None  # threshold on d (m^2); None: chosen on validation episodes
     self_correction: str = "both"  # on | off | both
-    slip_prob: float = 0.3  # failure injection: probability that a grasp slips
+    slip_prob: float = 0.0  # failure injection (off: the paper's protocol): probability that a grasp slips
     pose_noise: float = 0.0  # failure injection: sigma of the commanded position noise, metres
-    disturbance_prob: float = 0.1  # failure injection: probability of a nudge after a step
+    disturbance_prob: float = 0.0  # failure injection: probability of a nudge after a step (e.g. 0.1)
     perturbations: str = "all"  # Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'
     perturbation_episodes: int = 10  # episodes per Table 4 task and perturbation (seed 0 only)
     val_episodes: int = 4  # clean validation episodes per task of the scripted expert, whose d sets tau
     tau_quantile: float = 0.95  # tau = this quantile of d over those (correct) steps: no failure label is used
     sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
     sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
-    oracle: bool = True  # also run the ground-truth detector (the ceiling for self-correction)
+    oracle: bool = False  # also run the ground-truth detector (the ceiling; it sees only injected failures)
     policy_actor: bool = True  # run the learned policy's conditions (off, on, oracle)
-    expert_actor: bool = True  # also wrap the scripted expert's blind plan in the same detector
+    expert_actor: bool = False  # also wrap the scripted expert's blind plan in the same detector
     ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
     detector: str = "visible-outliers"  # d: 'eq8' (the paper's Chamfer) or 'visible-outliers' (sgf.visible_outlier_distance)
     budget_factor: float = 3.0  # key-pose budget per episode = factor x the expert's key poses (room to recover)
     workers: int = 2  # parallel episode processes
     figures: bool = True
-    out: str = "runs/default/eval"
+    out: str = "runs/reference/eval"
     train_if_missing: bool = False  # train the default policy first when the checkpoint is absent
     device: str = "cpu"
 
@@ -542,8 +543,14 @@ def check_checkpoint(args: Args):
     if not os.path.exists(args.checkpoint):
         if args.train_if_missing:
             import train
-            print(f"no checkpoint at {args.checkpoint}: training the default policy first", file=sys.stderr)
-            train.main(["--out", os.path.dirname(args.checkpoint) or "."])
+            folder = os.path.dirname(args.checkpoint) or "."
+            partial = os.path.exists(os.path.join(folder, train.CHECKPOINT_NAME))  # an interrupted run: go on with it
+            print(f"no checkpoint at {args.checkpoint}: {'resuming' if partial else 'running'} the default training "
+                  f"in {folder} first", file=sys.stderr)
+            train.main(["--out", folder] + (["--resume"] if partial else []))
+            if not os.path.exists(args.checkpoint):
+                raise SystemExit(f"evaluate.py: error: training in {folder} did not write {args.checkpoint} "
+                                 f"(it writes {train.CHECKPOINT_NAME} and {train.WEIGHTS_NAME})")
         else:
             raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist "
                              f"(train one with `python train.py`, or pass --train-if-missing)")

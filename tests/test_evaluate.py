@@ -154,7 +154,8 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     out = tmp_path / "eval"
     argv = ["--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0,1",
             "--val-episodes", "1", "--sweep", "auto", "--sweep-episodes", "1", "--perturbations", "light_color",
-            "--perturbation-episodes", "1", "--slip-prob", "0.5", "--workers", "1", "--out", str(out)]
+            "--perturbation-episodes", "1", "--slip-prob", "0.5", "--oracle", "--expert-actor", "--workers", "1",
+            "--out", str(out)]
     first = run_evaluate(*argv)
     assert first.returncode == 0, first.stderr[-2000:]
 
@@ -252,3 +253,12 @@ def test_out_that_is_a_file_is_refused_before_anything_is_written(tmp_path, caps
     with pytest.raises(SystemExit):
         evaluate.parse_args(["--out", str(blocker / "eval")])
     assert "is a file, not a folder" in capsys.readouterr().err and blocker.read_text() == "keep me"
+
+
+def test_the_default_protocol_is_the_papers():
+    """No failure injection, 25 test episodes x 3 seeds, the learned policy with and without
+    self-correction; the committed reference run."""
+    a = evaluate.parse_args([])
+    assert (a.slip_prob, a.disturbance_prob, a.pose_noise) == (0.0, 0.0, 0.0)
+    assert (a.episodes, a.seeds, a.self_correction) == (25, "0,1,2", "both")
+    assert a.checkpoint == "reference/weights.pt" and (ROOT / a.checkpoint).is_file()
