@@ -1,0 +1,60 @@
+"""The committed reference run (reference/): its weights load as evaluate.py loads them, its
+config is what `python train.py` uses today, and the default command's first 100 iterations
+repeat its metrics.jsonl exactly, so the checkpoint is what the default command produces."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+import sgf
+import train
+
+ROOT = Path(__file__).resolve().parent.parent
+REFERENCE = ROOT / "reference"
+TIMING = ("it_per_s", "eta_s", "elapsed_s")
+MAX_WEIGHTS_BYTES = 10 * 2 ** 20
+
+
+def records(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_weights_are_weights_only_small_and_load_for_evaluation():
+    path = REFERENCE / train.WEIGHTS_NAME
+    assert path.stat().st_size <= MAX_WEIGHTS_BYTES
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    assert "optimizer" not in payload and payload["iteration"] == payload["config"]["iterations"]
+    model, cfg, _, _ = train.load_checkpoint(path)
+    assert isinstance(model, sgf.ForesightPolicy) and cfg.iterations == train.DEFAULT_ITERATIONS
+
+
+def test_config_is_the_default_command_of_today():
+    """config.json records sgf.Config() and train.py's default arguments (the paths aside)."""
+    saved = json.loads((REFERENCE / "config.json").read_text())
+    want = json.loads(json.dumps(dataclasses.asdict(train.make_config(train.parse_args([])))))
+    assert saved["config"] == want
+    defaults = dataclasses.asdict(train.parse_args([]))
+    for key in train.RUN_DEFINING_ARGS + ("threads", "val_demos", "eval_every", "log_every"):
+        assert saved["args"][key] == defaults[key], key
+    assert records(REFERENCE / "metrics.jsonl")[-1]["iteration"] == train.DEFAULT_ITERATIONS
+
+
+def test_default_command_repeats_the_first_100_iterations(tmp_path):
+    """`python train.py` stopped after 100 iterations (same demos, same thread count): every
+    loss and accuracy logged so far equals the reference run's, bit for bit."""
+    out = tmp_path / "default"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    run = subprocess.run([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
+    assert run.returncode == 0, run.stderr[-3000:]
+    got = [{k: v for k, v in r.items() if k not in TIMING} for r in records(out / "metrics.jsonl")]
+    want = [{k: v for k, v in r.items() if k not in TIMING} for r in records(REFERENCE / "metrics.jsonl")
+            if r["iteration"] <= 100]
+    assert len(got) == len(want) == 2
+    assert got == want
