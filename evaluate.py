@@ -40,6 +40,7 @@ TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 DETECTORS = ("eq8", "visible-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers"}  # -> the key of each step's log
 TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points"}
+VISIBLE_OUTLIERS_TAU = 0.095  # without validation episodes: the quantile rule's value for reference/ (105 clean steps)
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
                  ("d_free", "model-free: Chamfer(pre, post) (m^2)"),
@@ -583,8 +584,10 @@ def main(argv=None) -> dict:
             tau = choose_tau(val_steps, args.tau_quantile)
             tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
                           f"{len(val)} clean validation episodes of the scripted expert")
-    if tau is None:
+    if tau is None and args.detector == "eq8":
         tau, tau_source = cfg.tau, "the checkpoint's Config.tau"
+    elif tau is None:
+        tau, tau_source = VISIBLE_OUTLIERS_TAU, "the reference run's value of the quantile rule"
 
     detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
     if args.oracle:
