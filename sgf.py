@@ -1256,11 +1256,11 @@ def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADI
     _check("x", x, (None, 3))
     _check("y", y, (None, 3))
     if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]))
+        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype)
     y = y.to(x)
     x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
     y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.float().mean() + y_far.float().mean())
+    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
 
 
 def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,

@@ -80,34 +80,9 @@ def chamfer_or_missing(x: torch.Tensor, y: torch.Tensor, missing: float = MISSIN
     return float(sgf.chamfer_distance(x, y.to(x)))
 
 
-def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_M) -> float:
-    """Robust d': the share of points whose nearest neighbour in the other cloud is farther than
-    `radius`, the mean of the two directions (x -> y, y -> x); in [0, 1]. Unlike the Chamfer mean
-    of squares, a few far points (a revealed patch of table) weigh no more than their share.
-    Both empty: 0; one empty: 1 (every point of the other has no neighbour)."""
-    _check_cloud("x", x)
-    _check_cloud("y", y)
-    if len(x) == 0 or len(y) == 0:
-        return 0.0 if len(x) == len(y) else 1.0
-    y = y.to(x)
-    x_far = ((x - y[sgf._nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
-    y_far = ((y - x[sgf._nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.sum().item() / len(x) + y_far.sum().item() / len(y))
-
-
-def pixel_of(points: torch.Tensor, camera: sgf.Camera) -> torch.Tensor:
-    """World points [N,3] -> [N] row-major pixel index in `camera` (world_to_camera, then K), or
-    -1 where a point lies behind the near plane or outside the image. Pixel (r, c) spans
-    [c, c+1) x [r, r+1) in image coordinates (its centre at c+.5, r+.5)."""
-    _check_cloud("points", points)
-    cam = sgf.transform_points(camera.world_to_camera.to(points), points)  # [N,3] camera frame
-    z = cam[:, 2]
-    front = z > sgf.NEAR_Z
-    K = camera.K.to(points)
-    uv = cam[:, :2] / z.clamp_min(sgf.NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2] image coordinates
-    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
-    inside = front & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
-    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
+def _share(x: torch.Tensor, y: torch.Tensor) -> float:
+    """sgf.outlier_share at OUTLIER_M, as a float."""
+    return float(sgf.outlier_share(x, y, OUTLIER_M))
 
 
 def dilate(mask: torch.Tensor, pixels: int = ROBOT_DILATION_PX) -> torch.Tensor:
@@ -250,16 +225,16 @@ def measure_step(pre: LabelledCloud, post: LabelledCloud, current: torch.Tensor,
          "hidden_share": post.robot.reshape(-1)[pre.pixels].float().mean().item()}
 
     # visibility: drop what the arm hides after the step and what it revealed
-    t_visible = on_visible_pixels(pixel_of(P_tilde, camera), dilate(post.robot))  # foresight on the post arm
+    t_visible = on_visible_pixels(sgf.pixel_of(P_tilde, camera), dilate(post.robot))  # foresight on the post arm
     post_visible = on_visible_pixels(post.pixels, dilate(pre.robot))  # post points where the pre arm was
     pre_visible = on_visible_pixels(pre.pixels, dilate(post.robot))
     r["visible"] = chamfer_or_missing(P_tilde[t_visible], P_plus[post_visible])
     r["free_visible"] = chamfer_or_missing(pre.points[pre_visible], P_plus[post_visible])
-    r["outliers_visible"] = outlier_share(P_tilde[t_visible], P_plus[post_visible])
-    r["outliers_objects"] = outlier_share(P_tilde[t_objects], post.points[post_obj])
+    r["outliers_visible"] = _share(P_tilde[t_visible], P_plus[post_visible])
+    r["outliers_objects"] = _share(P_tilde[t_objects], post.points[post_obj])
     r["objects_visible"] = chamfer_or_missing(P_tilde[t_objects & t_visible], P_plus[post_obj & post_visible])
-    r["outliers_objects_visible"] = outlier_share(P_tilde[t_objects & t_visible], P_plus[post_obj & post_visible])
-    r["free_outliers_objects_visible"] = outlier_share(pre.points[pre_obj & pre_visible],
+    r["outliers_objects_visible"] = _share(P_tilde[t_objects & t_visible], P_plus[post_obj & post_visible])
+    r["free_outliers_objects_visible"] = _share(pre.points[pre_obj & pre_visible],
                                                        P_plus[post_obj & post_visible])
     r["visible_kept"] = 0.5 * (t_visible.float().mean().item() + post_visible.float().mean().item())
     r["sgf_visible_outliers"] = float(sgf.visible_outlier_distance(P_tilde, P_plus, camera, pre.robot, post.robot))
@@ -268,7 +243,7 @@ def measure_step(pre: LabelledCloud, post: LabelledCloud, current: torch.Tensor,
     # the simulator's counterfactual: the same step index of the same seed without injection
     if clean_post is not None:
         r["cf_objects"] = chamfer_or_missing(post.points[post_obj], clean_post.points[clean_post.objects])
-        r["cf_outliers_objects"] = outlier_share(post.points[post_obj], clean_post.points[clean_post.objects])
+        r["cf_outliers_objects"] = _share(post.points[post_obj], clean_post.points[clean_post.objects])
     return r
 
 

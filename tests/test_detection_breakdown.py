@@ -36,17 +36,17 @@ clouds = dict(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 12), m=st.integ
 @given(**clouds)
 def test_outlier_share_matches_loop_and_is_symmetric(seed, n, m):
     x, y = cloud(seed, n), cloud(seed + 1, m) + 0.01
-    ours = db.outlier_share(x, y, 0.03)
+    ours = float(sgf.outlier_share(x, y, 0.03))
     assert ours == pytest.approx(outlier_share_loop(x, y, 0.03), abs=1e-12)
-    assert ours == pytest.approx(db.outlier_share(y, x, 0.03), abs=1e-12)
+    assert ours == pytest.approx(float(sgf.outlier_share(y, x, 0.03)), abs=1e-12)
     assert 0.0 <= ours <= 1.0
 
 
 def test_outlier_share_bounds():
     x = cloud(0, 10)
-    assert db.outlier_share(x, x) == 0.0
-    assert db.outlier_share(x, x + 1.0) == 1.0
-    assert db.outlier_share(x[:0], x[:0]) == 0.0 and db.outlier_share(x, x[:0]) == 1.0
+    assert float(sgf.outlier_share(x, x)) == 0.0
+    assert float(sgf.outlier_share(x, x + 1.0)) == 1.0
+    assert float(sgf.outlier_share(x[:0], x[:0])) == 0.0 and float(sgf.outlier_share(x, x[:0])) == 1.0
 
 
 @given(**clouds)
@@ -68,14 +68,14 @@ def test_pixel_of_inverts_depth_to_points(seed):
     cam = camera()
     depth = torch.from_numpy(np.random.default_rng(seed).uniform(0.3, 2.0, (8, 8)))
     points = sgf.depth_to_points(depth, cam)  # [64,3], row-major pixel order
-    assert torch.equal(db.pixel_of(points, cam), torch.arange(64))
+    assert torch.equal(sgf.pixel_of(points, cam), torch.arange(64))
 
 
 def test_pixel_of_behind_or_outside_is_minus_one():
     cam = camera()
     behind = torch.tensor([[2.0, 0.0, 0.6]], dtype=D)  # beyond the eye, looking away from it
     aside = sgf.transform_points(cam.camera_to_world, torch.tensor([[10.0, 0.0, 1.0]], dtype=D))
-    assert db.pixel_of(torch.cat([behind, aside]), cam).tolist() == [-1, -1]
+    assert sgf.pixel_of(torch.cat([behind, aside]), cam).tolist() == [-1, -1]
 
 
 def test_dilate_grows_a_square_clipped_at_the_border():
