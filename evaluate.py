@@ -294,9 +294,11 @@ def run_episode(job: dict) -> dict:
                 obs = execute(sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator))
                 rolled_back = True
             executed += len(infos)
+            # every detector's d on this step; the one Algorithm 1 used is outcome.d already
             log.append({"d": outcome.d, "d_free": float(sgf.chamfer_distance(before, P_plus)),
-                        "eq8": float(sgf.chamfer_distance(P_tilde, P_plus)),
-                        "visible_outliers": float(visible_outliers(P_tilde, P_plus, after)),
+                        "eq8": outcome.d if job["detector"] == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
+                        "visible_outliers": (outcome.d if job["detector"] == "visible-outliers"
+                                             else float(visible_outliers(P_tilde, P_plus, after))),
                         "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
                         "failure": failure, "events": [e.get("type") for e in events],
                         "rolled_back": rolled_back, "ok": bool(infos[0].get("ok", True))})
