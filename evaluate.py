@@ -32,6 +32,7 @@ import torch
 
 import sgf
 import tasks
+import train
 
 TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 # actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
@@ -141,12 +142,9 @@ def argument_problems(args: Args) -> list[str]:
                 raise ValueError
         except ValueError:
             problems.append(f"--sweep must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
-    existing = next((q for q in (os.path.abspath(args.out), *Path(os.path.abspath(args.out)).parents)
-                     if os.path.exists(q)), None)
-    if existing is not None and not os.path.isdir(existing):
-        problems.append(f"--out {args.out}: {existing} is a file, not a folder")
-    elif existing is not None and not os.access(existing, os.W_OK | os.X_OK):
-        problems.append(f"--out {args.out}: {existing} is not writable")
+    problem = train.out_folder_problem(Path(args.out))
+    if problem:
+        problems.append(f"--out {args.out}: {problem}")
     if args.device not in ("cpu", "cuda"):
         problems.append(f"--device must be cpu or cuda, got {args.device!r}")
     if not (args.policy_actor or args.expert_actor):
@@ -166,7 +164,6 @@ _MODEL = None  # per worker process: (model, cfg, vocab)
 def _load_model(checkpoint: str, device: str):
     global _MODEL
     if _MODEL is None:
-        import train  # the checkpoint format lives with the code that writes it
         torch.set_num_threads(1)
         model, cfg, vocab, _ = train.load_checkpoint(checkpoint, device=device)
         model.eval()
@@ -545,7 +542,6 @@ def write_figures(args: Args, task: str, out_dir: str) -> list:
 def check_checkpoint(args: Args):
     if not os.path.exists(args.checkpoint):
         if args.train_if_missing:
-            import train
             folder = os.path.dirname(args.checkpoint) or "."
             partial = os.path.exists(os.path.join(folder, train.CHECKPOINT_NAME))  # an interrupted run: go on with it
             print(f"no checkpoint at {args.checkpoint}: {'resuming' if partial else 'running'} the default training "

@@ -892,11 +892,15 @@ def translation_target(index: torch.Tensor, R: int, sigma: float) -> torch.Tenso
     return F.softmax(-logp.flatten(1), -1)  # [B,R^3]
 
 
+def bin_distance(a: torch.Tensor, b: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """Circular distance between rotation bin indices (bin n_bins - 1 is next to bin 0)."""
+    d = (a - b).remainder(n_bins)
+    return torch.minimum(d, n_bins - d)
+
+
 def rotation_target(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Tensor:
     """[B,3] bin indices -> [B,3,n_bins]: a circular Gaussian of `sigma` bins (one-hot at 0)."""
-    c = torch.arange(n_bins, device=bins.device)
-    d = (c - bins[..., None]).remainder(n_bins)
-    d = torch.minimum(d, n_bins - d).float()  # circular distance in bins, [B,3,n_bins]
+    d = bin_distance(torch.arange(n_bins, device=bins.device), bins[..., None], n_bins).float()  # [B,3,n_bins]
     if sigma <= 0:
         return (d == 0).float()
     return F.softmax(-d ** 2 / (2 * sigma ** 2), -1)
@@ -1058,9 +1062,7 @@ class ForesightPolicy(nn.Module):
     def action_accuracy(self, batch: dict) -> dict:
         z, logits = self(batch, teacher=True)
         a = self.decode(logits)
-        nb = self.cfg.rotation_bins
-        bin_error = (a["rot_bins"] - batch["rot_bins"]).remainder(nb)
-        bin_error = torch.minimum(bin_error, nb - bin_error)  # circular, [B,3]
+        bin_error = bin_distance(a["rot_bins"], batch["rot_bins"], self.cfg.rotation_bins)  # [B,3]
         return {"trans": (a["trans_index"] == batch["trans_index"]).all(1).float().mean().item(),
                 "trans_1": ((a["trans_index"] - batch["trans_index"]).abs() <= 1).all(1).float().mean().item(),
                 "rot": (a["rot_bins"] == batch["rot_bins"]).all(1).float().mean().item(),

@@ -534,15 +534,25 @@ def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path
               flush=True)
 
 
+def out_folder_problem(out: Path) -> str | None:
+    """Why `out` cannot become an output folder (the nearest part of it that exists is a file,
+    or is not writable), or None."""
+    out = Path(os.path.abspath(out))
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        return f"{existing} is a file, not a folder"
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
+
+
 def prepare_out(args: Args) -> Path:
     """Refuse to overwrite an earlier run unless asked to resume it."""
     out = Path(args.out)
     path = out / CHECKPOINT_NAME
-    existing = next((p for p in (out, *out.parents) if p.exists()), None)  # the nearest folder that exists
-    if existing is not None and not existing.is_dir():
-        fail(f"--out {args.out}: {existing} is a file, not a folder")
-    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
-        fail(f"--out {args.out}: {existing} is not writable")
+    problem = out_folder_problem(out)
+    if problem:
+        fail(f"--out {args.out}: {problem}")
     if path.exists() and not args.resume:
         fail(f"{path} already exists; pass --resume to continue that run or --out for a new one")
     if args.resume and not path.is_file():
