@@ -237,7 +237,7 @@ def run_episode(job: dict) -> dict:
     budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
         job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
     env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
-                     pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"])
+                     pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"], max_steps=budget)
     start = time.perf_counter()
     try:
         obs = env.reset(job["env_seed"], perturbation=job["perturbation"])

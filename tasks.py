@@ -94,6 +94,9 @@ ARM_FORCE = 240.0  # N m, stiffer than the real arm so carried tools do not sag
 FINGER_OPEN, FINGER_FORCE = 0.04, 40.0  # m per finger (the URDF limit), N
 FINGERTIP_BELOW_EE = 0.0126  # m: the fingertips reach this far below the end-effector frame (measured)
 SAFE_Z = 0.26  # m: avoid_collisions moves rise to this height (above every fixture and a carried block) first
+VERTICAL_MOVE_TOLERANCE = 0.01  # m sideways: a move straight up or down has nothing to cross over
+VERTICAL_MOVE_ANGLE = math.radians(5.0)  # ... if it does not turn the hand either
+PREGRASP_RISE = 0.05  # m: the open hand stops this far above a grasp pose, clear of the object's top
 WAYPOINT_STEP = 0.02  # m between IK waypoints on a straight line (DESIGN.md)
 FREE_WAYPOINT_STEP = 0.05  # m: rising to and crossing at SAFE_Z, where nothing is in the way
 IK_REFINEMENTS = 2  # IK calls per waypoint, each seeded with the last solution
@@ -153,6 +156,21 @@ def _closing_yaw(direction_xy) -> float:
     """The gripper yaw whose closing axis is parallel to `direction_xy` (wrapped to a half turn)."""
     dx, dy = direction_xy
     return _half_turn(math.atan2(dx, -dy))
+
+
+def _ee_yaw(env) -> float:
+    """The yaw of the (top-down) hand now: top_down(yaw) has its y axis at (sin yaw, -cos yaw)."""
+    R = np.array(env.p.getMatrixFromQuaternion(env.robot.ee_pose()[1])).reshape(3, 3)
+    return math.atan2(R[0, 1], -R[1, 1])
+
+
+def _hand_at(env, position, yaw: float, gripper_open: bool) -> bool:
+    """The hand already stands at the key pose (position, top_down(yaw), gripper_open), as step()
+    judges a key pose reached: a plan made after a rollback skips it instead of spending the budget."""
+    pos, orn = env.robot.ee_pose()
+    turn = 2 * math.acos(min(1.0, abs(float(np.dot(orn, _xyzw(top_down(yaw)))))))
+    return (env.robot.gripper_open == gripper_open and turn < REACH_ANGLE_TOLERANCE
+            and float(np.linalg.norm(pos - np.asarray(position))) < REACH_TOLERANCE)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -611,10 +629,13 @@ class _Env:
 
     def _path(self, position, orn_xyzw, avoid_collisions: bool):
         """Segments (position, orientation, waypoint step) of a move: straight, or up to SAFE_Z,
-        across, down."""
-        if not avoid_collisions:
-            return [(position, orn_xyzw, WAYPOINT_STEP)]
+        across, down. A move straight up or down that keeps the hand's orientation (a grasp below
+        its pre-grasp, a rollback from the grasp to the pre-grasp) has nothing to cross: straight."""
         start, start_orn = self.robot.ee_pose()
+        sideways = float(np.linalg.norm(np.subtract(position[:2], start[:2])))
+        turn = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, orn_xyzw)))))
+        if not avoid_collisions or (sideways < VERTICAL_MOVE_TOLERANCE and turn < VERTICAL_MOVE_ANGLE):
+            return [(position, orn_xyzw, WAYPOINT_STEP)]
         high = max(SAFE_Z, position[2])
         path = []
         if start[2] < high - 1e-3:
@@ -787,7 +808,7 @@ class Task:
     reading the live state before each one; `success` is the goal test."""
     name = ""
     n_variations = 1
-    max_steps = 15  # keyframes an episode may take (the expert needs fewer)
+    max_steps = 15  # keyframes an episode may take: 3x the expert's longest plan (evaluate.py's budget)
 
     def __init__(self):
         self.state = {}
@@ -843,9 +864,28 @@ def _target_link(rgba) -> Link:
     return _box_link((TARGET_SIZE, TARGET_SIZE, TARGET_HEIGHT), rgba, 0.0, "target")
 
 
+def _grasp(env, body: int, grasp_pose):
+    """Key poses that grasp `body`: open PREGRASP_RISE above the grasp, then close at it; none when
+    the hand already holds it. Returns the hand's yaw (`yaw = yield from _grasp(...)`).
+
+    grasp_pose() -> ((x, y, z), yaw), read from the live state before each key pose (a nudge after
+    the pre-grasp moves the grasp with it). Rolling back a grasp (Algorithm 1 line 16) returns the
+    hand to the pre-grasp with its gripper open: the object is put down where it lay instead of
+    dropped from wherever the hand came from; and a hand that arrives closed (after a rollback to
+    a closed key pose) opens above the object, not on it."""
+    if env.held() == body:
+        return _ee_yaw(env)
+    (x, y, z), yaw = grasp_pose()
+    if not _hand_at(env, (x, y, z + PREGRASP_RISE), yaw, True):  # a rolled-back grasp leaves it there
+        yield Action((x, y, z + PREGRASP_RISE), top_down(yaw), True, True)
+    (x, y, z), yaw = grasp_pose()
+    yield Action((x, y, z), top_down(yaw), False, True)
+    return yaw
+
+
 class StackBlocks(Task):
     """Stack n blocks of the named colour on the target square (RLBench stack_blocks)."""
-    name, n_variations, max_steps = "stack_blocks", 2 * len(COLOR_NAMES), 12
+    name, n_variations, max_steps = "stack_blocks", 2 * len(COLOR_NAMES), 27
     N_DISTRACTORS = 2
     PLACE_CLEARANCE = 0.008  # m: a block is released this far above its resting height
 
@@ -873,15 +913,34 @@ class StackBlocks(Task):
         self.state["blocks"], self.state["n"] = blocks[:n], n
         return self.instruction(rng, variation)
 
+    def _rests_on(self, env, block: int, below: int | None) -> bool:
+        """`block` stands on `below` (None: on the target), as success() requires."""
+        p = env.position(block)
+        if below is None:
+            return bool(np.linalg.norm(p[:2] - env.position(self.state["target"])[:2]) <= TARGET_SIZE / 2
+                        and p[2] < BLOCK)
+        q = env.position(below)
+        return bool(np.linalg.norm(p[:2] - q[:2]) <= 0.03 and 0.04 < p[2] - q[2] < 0.06)
+
+    def _tower(self, env) -> list:
+        """The named blocks already stacked on the target, bottom up (a held one is not)."""
+        tower = []
+        while True:
+            below = tower[-1] if tower else None
+            on = [b for b in self.state["blocks"]
+                  if b not in tower and b != env.held() and self._rests_on(env, b, below)]
+            if not on:
+                return tower
+            tower.append(on[0])
+
     def expert(self, env):
-        blocks = self.state["blocks"]
-        for i, block in enumerate(blocks):
-            p = env.position(block)
-            yaw = _quarter_turn(env.yaw(block))
-            yield Action(tuple(p), top_down(yaw), False, True)
-            base = env.position(self.state["target"] if i == 0 else blocks[i - 1])
-            z = TARGET_HEIGHT + BLOCK / 2 + i * BLOCK + self.PLACE_CLEARANCE
+        tower = self._tower(env)  # a plan made after a rollback goes on from the live tower
+        for block in [b for b in self.state["blocks"] if b not in tower]:
+            yaw = yield from _grasp(env, block, lambda: (tuple(env.position(block)), _quarter_turn(env.yaw(block))))
+            base = env.position(tower[-1] if tower else self.state["target"])
+            z = TARGET_HEIGHT + BLOCK / 2 + len(tower) * BLOCK + self.PLACE_CLEARANCE
             yield Action((base[0], base[1], z), top_down(yaw), True, True)
+            tower.append(block)
 
     def success(self, env):
         if env.held() is not None:
@@ -897,7 +956,7 @@ class StackBlocks(Task):
 
 class CloseJar(Task):
     """Put the lid on the jar of the named colour (RLBench close_jar; placing stands in for screwing)."""
-    name, n_variations, max_steps = "close_jar", len(COLOR_NAMES), 8
+    name, n_variations, max_steps = "close_jar", len(COLOR_NAMES), 12
     JAR_RADIUS, JAR_HEIGHT = 0.035, 0.08
     LID_RADIUS, LID_THICKNESS, KNOB = 0.042, 0.016, (0.025, 0.025, 0.04)
     LID_BOTTOM = -0.02  # m: the lid's frame sits 2 cm above its bottom face
@@ -932,9 +991,11 @@ class CloseJar(Task):
 
     def expert(self, env):
         lid = self.state["lid"]
-        p = env.position(lid)
-        yaw = _quarter_turn(env.yaw(lid))
-        yield Action((p[0], p[1], p[2] + self._knob_centre()), top_down(yaw), False, True)
+
+        def grasp_pose():
+            p = env.position(lid)
+            return (p[0], p[1], p[2] + self._knob_centre()), _quarter_turn(env.yaw(lid))
+        yaw = yield from _grasp(env, lid, grasp_pose)
         grip = env.ee_position()[2] - env.position(lid)[2]  # end effector above the lid frame
         jar = env.position(self.state["jar"])
         z = self.JAR_HEIGHT - self.LID_BOTTOM + grip + self.PLACE_CLEARANCE
@@ -953,7 +1014,7 @@ class OpenDrawer(Task):
 
     Left and right are the robot's (+y is left). The gripper hooks its closed fingers behind the
     handle bar and pulls."""
-    name, n_variations, max_steps = "open_drawer", 3, 8
+    name, n_variations, max_steps = "open_drawer", 3, 9
     DRAWERS = ("left", "middle", "right")
     PITCH = 0.185  # m between drawer centres (y)
     CAB_DEPTH, CAB_HEIGHT = 0.2, 0.105
@@ -1008,13 +1069,29 @@ class OpenDrawer(Task):
         self._build_cabinet(env, rng)
         return self.instruction(rng, variation)
 
+    def _hooked(self, env, face) -> bool:
+        """The closed fingers are behind the handle bar: between the bar and the drawer's face,
+        between the handle's side arms (at +-5 cm), at the bar's height (2 cm)."""
+        e = env.ee_position() - face
+        return (not env.robot.gripper_open and 0.0 < e[0] < self.HANDLE_REACH and abs(e[1]) < 0.04
+                and abs(e[2]) < 0.02)
+
     def _open_expert(self, env, k: int):
+        """Hook the closed fingers behind drawer k's handle and pull, from the live state: nothing
+        if the drawer is open, only the pull if the fingers are hooked already (a rollback of the
+        pull pushes the drawer shut and leaves them there)."""
+        opened = self._opened(env, k)
+        if opened > self.OPEN:
+            return
         body = self.state["cabinet"]
         face = env.position(body, env.link(body, f"handle{k}"))  # the handle frame sits on the face
         x, y = face[0] + self.HOOK_GAP, face[1]
-        yield Action((x, y, SAFE_Z), top_down(0.0), False, True)  # close the fingers up high
-        yield Action((x, y, self.DRAWER_Z), top_down(0.0), False, False)
-        yield Action((x + self.PULL, y, self.DRAWER_Z), top_down(0.0), False, False)
+        if not self._hooked(env, face):
+            if not _hand_at(env, (x, y, SAFE_Z), 0.0, False):
+                yield Action((x, y, SAFE_Z), top_down(0.0), False, True)  # close the fingers up high
+            yield Action((x, y, self.DRAWER_Z), top_down(0.0), False, False)
+        closed_x = face[0] - opened  # drawers slide along world x; the pull ends alike from one left ajar
+        yield Action((closed_x + self.HOOK_GAP + self.PULL, y, self.DRAWER_Z), top_down(0.0), False, False)
 
     def expert(self, env):
         yield from self._open_expert(env, env.variation)
@@ -1030,7 +1107,7 @@ class OpenDrawer(Task):
 class PutItemInDrawer(OpenDrawer):
     """Open the named drawer, then put the item from the cabinet's top into it (RLBench
     put_item_in_drawer)."""
-    name, n_variations, max_steps = "put_item_in_drawer", 3, 12
+    name, n_variations, max_steps = "put_item_in_drawer", 3, 21
     ITEM = 0.04  # m cube
     BEHIND_FRONT = 0.04  # m: the item goes this far behind the drawer's front, in the pulled-out part
 
@@ -1051,13 +1128,17 @@ class PutItemInDrawer(OpenDrawer):
 
     def expert(self, env):
         k = env.variation
-        yield from self._open_expert(env, k)
-        item = self.state["item"]
-        p = env.position(item)
-        yaw = _quarter_turn(env.yaw(item))
-        yield Action((p[0], p[1], SAFE_Z), top_down(yaw), True, True)  # open up high, over the item
-        yield Action(tuple(p), top_down(yaw), False, False)
         body = self.state["cabinet"]
+        face = env.position(body, env.link(body, f"handle{k}"))
+        pulling = self._opened(env, k) <= self.OPEN or self._hooked(env, face)
+        yield from self._open_expert(env, k)
+        if pulling:
+            # straight up out of the handle, so that a rollback of the next move comes back up
+            # here instead of along a straight line into the handle
+            e = env.ee_position()
+            yield Action((e[0], e[1], SAFE_Z), top_down(0.0), False, False)
+        item = self.state["item"]
+        yield from _grasp(env, item, lambda: (tuple(env.position(item)), _quarter_turn(env.yaw(item))))
         drawer = env.position(body, env.link(body, f"drawer{k}"))  # where the drawer is now
         bottom = drawer[2] - self.DRAWER[2] / 2 + 0.01
         grip = env.ee_position()[2] - env.position(item)[2]
@@ -1073,7 +1154,7 @@ class PutItemInDrawer(OpenDrawer):
 
 class TurnTap(Task):
     """Turn the named tap a quarter turn by pushing its lever round (RLBench turn_tap)."""
-    name, n_variations, max_steps = "turn_tap", 2, 10
+    name, n_variations, max_steps = "turn_tap", 2, 15
     SIDES = ("left", "right")  # the robot's left is +y
     STEM_HEIGHT, LEVER_LENGTH = 0.12, 0.11
     LEVER_Z = 0.135  # m: height of the lever's axis and centre line
@@ -1126,7 +1207,7 @@ class TurnTap(Task):
 
 class PushButtons(Task):
     """Push the named buttons in order (RLBench push_buttons): 1-3 presses, 20 first colours."""
-    name, n_variations, max_steps = "push_buttons", 3 * len(COLOR_NAMES), 10
+    name, n_variations, max_steps = "push_buttons", 3 * len(COLOR_NAMES), 15
     N_BUTTONS = 3
     HOUSING = (0.07, 0.07, 0.02)
     CAP = (0.05, 0.05, 0.02)
@@ -1172,23 +1253,36 @@ class PushButtons(Task):
             elif q > self.RELEASED:
                 self.state["down"].discard(color)
 
+    def _pressed_in_order(self) -> int:
+        """How many buttons of the sequence have been pressed in order, as RLBench's
+        ConditionSet(order_matters=True) counts: a press of the next one advances, any other press
+        neither advances nor undoes (a rollback to a press pose presses that button again)."""
+        n, sequence = 0, self.state["sequence"]
+        for color in self.state["presses"]:
+            if n < len(sequence) and color == sequence[n]:
+                n += 1
+        return n
+
     def expert(self, env):
         top = self.HOUSING[2] + self.CAP[2]
-        first = env.position(self.state["buttons"][self.state["sequence"][0]])
-        yield Action((first[0], first[1], SAFE_Z), top_down(0.0), False, True)  # close the fingers
-        for color in self.state["sequence"]:
+        todo = self.state["sequence"][self._pressed_in_order():]  # after a rollback: the rest
+        if todo and env.robot.gripper_open:
+            first = env.position(self.state["buttons"][todo[0]])
+            yield Action((first[0], first[1], SAFE_Z), top_down(0.0), False, True)  # close the fingers
+        for color in todo:
             b = env.position(self.state["buttons"][color])
             yield Action((b[0], b[1], top - self.PRESS_DEPTH + FINGERTIP_BELOW_EE), top_down(0.0), False, True)
-        yield Action((b[0], b[1], top + 0.1), top_down(0.0), False, False)
+        x, y = (b[0], b[1]) if todo else env.ee_position()[:2]  # let go of a button still held down
+        yield Action((x, y, top + 0.1), top_down(0.0), False, False)
 
     def success(self, env):
-        return self.state["presses"] == self.state["sequence"] and not self.state["down"]
+        return self._pressed_in_order() == len(self.state["sequence"]) and not self.state["down"]
 
 
 class SlideBlockToTarget(Task):
     """Push the block onto the target of the named colour with the closed gripper (RLBench
     slide_block_to_color_target)."""
-    name, n_variations, max_steps = "slide_block_to_target", 4, 8
+    name, n_variations, max_steps = "slide_block_to_target", 4, 12
     TARGET_COLORS = ("green", "blue", "yellow", "magenta")
     RADIUS = 0.16  # m from the block to each target
     PUSHER = 0.02  # m: half the closed fingers' width along the push
@@ -1226,6 +1320,8 @@ class SlideBlockToTarget(Task):
         z = BLOCK / 2
         for stop_short in (self.SHORT, 0.0):  # a long push, then a short one re-aimed from behind
             block, target, d = self._push_line(env)
+            if np.linalg.norm(target - block) <= 2 * stop_short:
+                continue  # the long push would not move it (a rollback moved the hand back, not the block)
             yaw = _closing_yaw((-d[1], d[0]))  # the closing axis across the push: the wider face leads
             start = block - d * (contact + self.GAP)
             yield Action((*start, z), top_down(yaw), False, True)
@@ -1241,8 +1337,7 @@ def _tool_key_pose(env, tool: int, tool_yaw: float, point_local, point_world, to
     """End-effector (position, yaw) that puts the held tool's local point `point_local` (xy) at
     `point_world` (xy) with the tool turned to `tool_yaw` and its frame at height `tool_z`."""
     grip = env.to_local(tool, env.ee_position())  # where the hand holds the tool, in its frame
-    R = np.array(env.p.getMatrixFromQuaternion(env.robot.ee_pose()[1])).reshape(3, 3)
-    ee_yaw = math.atan2(R[0, 1], -R[1, 1])  # top_down(yaw) has its y axis at (sin yaw, -cos yaw)
+    ee_yaw = _ee_yaw(env)
     turn = math.atan2(math.sin(tool_yaw - env.yaw(tool)), math.cos(tool_yaw - env.yaw(tool)))
     c, s = math.cos(tool_yaw), math.sin(tool_yaw)
     rot = np.array([[c, -s], [s, c]])
@@ -1254,7 +1349,7 @@ def _tool_key_pose(env, tool: int, tool_yaw: float, point_local, point_world, to
 class ReachAndDrag(Task):
     """Grasp the stick and drag the cube onto the target of the named colour (RLBench
     reach_and_drag). The stick is held across the drag direction, like a rake."""
-    name, n_variations, max_steps = "reach_and_drag", len(COLOR_NAMES), 8
+    name, n_variations, max_steps = "reach_and_drag", len(COLOR_NAMES), 12
     STICK = (0.02, 0.3, 0.025)  # m: lying along its local y
     GRIP_Z = 0.02  # m: end-effector height that grips the stick lying on the table
     DRAG_Z = 0.025  # m: lifts the held stick 5 mm off the table
@@ -1305,13 +1400,23 @@ class ReachAndDrag(Task):
         end = 1.0 if along[0] < 0 else -1.0
         return tool_yaw - stick_yaw, end
 
-    def expert(self, env):
-        stick = self.state["stick"]
-        s, ys = env.position(stick), env.yaw(stick)
+    def _grip(self, env) -> tuple:
+        """The grasp ((x, y, z), yaw) on the stick as it lies, and its _drag_plan (turn, end)."""
+        s, ys = env.position(self.state["stick"]), env.yaw(self.state["stick"])
         grip_yaw = _closing_yaw((math.cos(ys), math.sin(ys)))
         turn, end = self._drag_plan(env, grip_yaw, ys)
         grip = s[:2] + end * self.GRIP_ALONG * np.array([-math.sin(ys), math.cos(ys)])
-        yield Action((*grip, self.GRIP_Z), top_down(grip_yaw), False, True)
+        return ((*grip, self.GRIP_Z), grip_yaw), turn, end
+
+    def expert(self, env):
+        stick = self.state["stick"]
+        ys = env.yaw(stick)
+        if env.held() == stick:  # a rollback left it in the hand: drag with the end that is held
+            turn, _ = self._drag_plan(env, _ee_yaw(env), ys)
+            end = 1.0 if env.to_local(stick, env.ee_position())[1] > 0 else -1.0
+        else:
+            _, turn, end = self._grip(env)
+            yield from _grasp(env, stick, lambda: self._grip(env)[0])
         contact = (0.0, -end * self.CONTACT_ALONG)  # the cube meets the stick here, far from the fingers
         reach = BLOCK / 2 + self.STICK[0] / 2
         z = self.DRAG_Z - (self.GRIP_Z - self.STICK[2] / 2)
@@ -1329,7 +1434,7 @@ class ReachAndDrag(Task):
 
 class SweepToDustpan(Task):
     """Grasp the broom and sweep the dirt into the named dustpan (RLBench sweep_to_dustpan)."""
-    name, n_variations, max_steps = "sweep_to_dustpan", 2, 8
+    name, n_variations, max_steps = "sweep_to_dustpan", 2, 12
     SIZES = ("small", "large")
     PAN_INNER = ((0.08, 0.15), (0.1, 0.2))  # m: depth (local x) and width (local y) inside the walls
     WALL = (0.01, 0.03)  # m: thickness, height
@@ -1381,9 +1486,12 @@ class SweepToDustpan(Task):
 
     def expert(self, env):
         broom = self.state["broom"]
-        b, yb = env.position(broom), env.yaw(broom)
-        grip = b[:2] + self.GRIP_X * np.array([math.cos(yb), math.sin(yb)])
-        yield Action((*grip, self.GRIP_Z), top_down(_closing_yaw((-math.sin(yb), math.cos(yb)))), False, True)
+
+        def grasp_pose():
+            b, yb = env.position(broom), env.yaw(broom)
+            grip = b[:2] + self.GRIP_X * np.array([math.cos(yb), math.sin(yb)])
+            return (*grip, self.GRIP_Z), _closing_yaw((-math.sin(yb), math.cos(yb)))
+        yield from _grasp(env, broom, grasp_pose)  # none if the broom is held already
         dirt = np.mean([env.position(d)[:2] for d in self.state["dirt"]], 0)
         pan = env.position(self.state["pan"])[:2]
         d = (pan - dirt) / np.linalg.norm(pan - dirt)
@@ -1406,7 +1514,7 @@ class SweepToDustpan(Task):
 
 class MeatOffGrill(Task):
     """Take the named piece of meat off the grill and put it on the plate (RLBench meat_off_grill)."""
-    name, n_variations, max_steps = "meat_off_grill", 2, 8
+    name, n_variations, max_steps = "meat_off_grill", 2, 12
     MEATS = ("chicken", "steak")
     MEAT_SIZE = {"chicken": (0.045, 0.07, 0.035), "steak": (0.05, 0.085, 0.022)}  # narrow side along x
     MEAT_COLOR = {"chicken": (0.85, 0.65, 0.35, 1.0), "steak": (0.5, 0.12, 0.1, 1.0)}
@@ -1443,10 +1551,12 @@ class MeatOffGrill(Task):
 
     def expert(self, env):
         meat = self.state["meat"]
-        p, ym = env.position(meat), env.yaw(meat)
-        yaw = _closing_yaw((math.cos(ym), math.sin(ym)))  # close across the narrow side
-        z = max(p[2], self.state["grill_top"] + FINGERTIP_BELOW_EE + 0.003)  # fingertips clear the bars
-        yield Action((p[0], p[1], z), top_down(yaw), False, True)
+
+        def grasp_pose():
+            p, ym = env.position(meat), env.yaw(meat)
+            z = max(p[2], self.state["grill_top"] + FINGERTIP_BELOW_EE + 0.003)  # fingertips clear the bars
+            return (p[0], p[1], z), _closing_yaw((math.cos(ym), math.sin(ym)))  # close across the narrow side
+        yaw = yield from _grasp(env, meat, grasp_pose)
         grip = env.ee_position()[2] - env.position(meat)[2]
         plate = env.position(self.state["plate"])
         z = self.PLATE[2] + self.state["size"][2] / 2 + grip + 0.01

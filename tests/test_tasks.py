@@ -203,7 +203,7 @@ def test_slip_injection_makes_the_expert_fail_and_is_recorded():
 def test_slip_is_recoverable_by_retrying():
     env = tasks.make("meat_off_grill", slip_prob=1.0, **FAST)
     env.reset(0)
-    grasp = next(env.expert())
+    grasp = next(a for a in env.expert() if not a.gripper_open)  # the first closing key pose
     _, info = env.step(grasp)
     assert [e["type"] for e in info["events"]] == ["slip"] and env.held() is None
     env.slip_prob = 0.0
@@ -216,7 +216,7 @@ def test_slip_is_recoverable_by_retrying():
 def test_a_slip_leaves_the_hand_closed_on_nothing_and_a_closing_pose_grasps_again():
     env = tasks.make("meat_off_grill", slip_prob=1.0, **FAST)
     env.reset(0)
-    grasp = next(env.expert())
+    grasp = next(a for a in env.expert() if not a.gripper_open)  # the first closing key pose
     obs, info = env.step(grasp)
     assert info["grasp_lost"] and env.held() is None
     assert obs["proprio"][0] == 0.0  # the controller still believes the hand is closed
@@ -232,7 +232,7 @@ def test_a_slip_leaves_the_hand_closed_on_nothing_and_a_closing_pose_grasps_agai
 def test_a_step_that_carried_a_lost_object_is_labelled_even_if_it_ends_with_a_release():
     env = tasks.make("meat_off_grill", slip_prob=1.0, **FAST)
     env.reset(0)
-    grasp = next(env.expert())
+    grasp = next(a for a in env.expert() if not a.gripper_open)  # the first closing key pose
     env.step(grasp)
     carry_and_release = tasks.Action(np.add(grasp.position, (0.05, 0, 0.1)), grasp.quaternion, True, True)
     _, info = env.step(carry_and_release)
