@@ -522,6 +522,8 @@ class Config:
     hidden_dim: int = 64
     min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
     max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
+    max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point (a voxel let the
+    # colour loss spread 89 % of them to the bound, 2 cm off the surface: docs/learning_probes.md)
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0
@@ -560,7 +562,7 @@ class Config:
             value = getattr(self, f.name)
             if type(value) is float and not math.isfinite(value):
                 raise ValueError(f"{f.name} must be a finite number, got {value!r}")
-        for name in ("lr", "min_scale", "max_scale"):
+        for name in ("lr", "min_scale", "max_scale", "max_offset"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("phase1_fraction", "warmup_fraction"):
@@ -759,8 +761,7 @@ class GaussianRegressor(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         self.cfg = cfg
-        voxel = (cfg.bounds[3] - cfg.bounds[0]) / cfg.voxel_resolution
-        self.max_offset = voxel  # a Gaussian stays within a voxel of its point
+        self.max_offset = cfg.max_offset  # a Gaussian stays within max_offset of its point
         self.mlp = nn.Sequential(nn.Linear(cfg.encoder_channels + 6, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, 3 + 3 + 4 + 3 + 1 + cfg.feature_dim))
