@@ -42,6 +42,7 @@ DETECTORS = ("eq8", "visible-outliers")  # the d that Algorithm 1 thresholds, se
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers"}  # -> the key of each step's log
 TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points"}
 VISIBLE_OUTLIERS_TAU = 0.095  # without validation episodes: the quantile rule's value for reference/ (105 clean steps)
+ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
                  ("d_free", "model-free: Chamfer(pre, post) (m^2)"),
@@ -274,12 +275,17 @@ def run_episode(job: dict) -> dict:
                 return sgf.visible_outlier_distance(P_tilde, P_plus, env.cameras[0], robot_before, robot_pixels(o_plus))
 
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            tau = job["tau"] if (detector == "on" and allow) else math.inf
+            if detector == "oracle":  # the simulator's truth as line 14's d: 1 on a failed step, else 0
+                line14, used = (lambda P_tilde, P_plus, o_plus: float(is_failure(infos[0]))), "oracle"
+            elif job["detector"] == "visible-outliers":
+                line14, used = visible_outliers, "visible-outliers"
+            else:
+                line14, used = None, "eq8"  # Eq. (8) itself
+            tau = (ORACLE_TAU if detector == "oracle" else job["tau"]) if (detector != "off" and allow) else math.inf
             try:
                 outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"]),
                                                    a_prev, execute, cloud_of, tau, generator,
-                                                   act=act if plan is not None else None,
-                                                   distance=visible_outliers if job["detector"] == "visible-outliers" else None)
+                                                   act=act if plan is not None else None, distance=line14)
             except StopIteration:  # the expert's plan is spent
                 break
             P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, infos[0]["observation"]
@@ -287,14 +293,11 @@ def run_episode(job: dict) -> dict:
             failure = is_failure(infos[0])
             rolled_back = outcome.rolled_back
             obs = outcome.observation
-            if detector == "oracle" and allow and failure:  # Algorithm 1 lines 15-16 on the truth
-                obs = execute(sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator))
-                rolled_back = True
             executed += len(infos)
             # every detector's d on this step; the one Algorithm 1 used is outcome.d already
             log.append({"d": outcome.d, "d_free": float(sgf.chamfer_distance(before, P_plus)),
-                        "eq8": outcome.d if job["detector"] == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
-                        "visible_outliers": (outcome.d if job["detector"] == "visible-outliers"
+                        "eq8": outcome.d if used == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
+                        "visible_outliers": (outcome.d if used == "visible-outliers"
                                              else float(visible_outliers(P_tilde, P_plus, after))),
                         "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
                         "failure": failure, "events": [e.get("type") for e in events],

@@ -1,0 +1,140 @@
+"""Algorithm 1 after the rollback, in evaluate.run_episode's closed loop: a rolled-back step keeps
+a^- and the timestep, the next step starts from the same pose; a kept step advances both; the
+per-episode cap on rollbacks holds; the scripted expert re-plans after each rollback; and the
+oracle condition rolls back through the same sgf.self_correcting_step as the foresight does."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import evaluate
+import sgf
+import tasks
+import train
+
+TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5"]
+TASK = "open_drawer"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    threads = torch.get_num_threads()
+    argv = ["--tasks", TASK, "--demos-per-task", "1", "--iterations", "2", "--val-demos", "0",
+            "--cache", str(tmp_path_factory.mktemp("demos")), "--out", str(out), "--workers", "1"]
+    for item in TINY:
+        argv += ["--set", item]
+    train.main(argv)
+    torch.set_num_threads(threads)
+    return str(out / "checkpoint.pt")
+
+
+def job(checkpoint, condition, tau=-1.0, disturbance_prob=0.0, task=TASK, env_seed=tasks.SPLIT_SEEDS["test"]):
+    return {"key": "k", "phase": "test", "condition": condition, "task": task, "seed": 0, "episode": 0,
+            "env_seed": env_seed, "tau": tau, "perturbation": None, "checkpoint": checkpoint, "device": "cpu",
+            "slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": disturbance_prob, "budget_factor": 3.0,
+            "ignore_robot": True, "detector": "visible-outliers"}
+
+
+@pytest.fixture
+def recorded(monkeypatch):
+    """Run run_episode with every call of Algorithm 1's step, its a^-, timestep and outcome, and
+    every expert plan recorded."""
+    calls, timesteps, plans = [], [], []
+    step, policy_input, make = sgf.self_correcting_step, evaluate.policy_input, tasks.make
+
+    def recording_step(policy, o, a_prev, *args, **kwargs):
+        outcome = step(policy, o, a_prev, *args, **kwargs)
+        calls.append({"a_prev": {k: torch.as_tensor(v).clone() for k, v in a_prev.items()}, "outcome": outcome})
+        return outcome
+
+    def recording_input(obs, env, cfg, vocab, timestep, ignore_robot):
+        timesteps.append(timestep)
+        return policy_input(obs, env, cfg, vocab, timestep, ignore_robot)
+
+    def counting_make(*args, **kwargs):
+        env = make(*args, **kwargs)
+        expert = env.expert
+
+        def counted_expert():
+            plans.append(1)
+            return expert()
+        env.expert = counted_expert
+        return env
+
+    monkeypatch.setattr(sgf, "self_correcting_step", recording_step)
+    monkeypatch.setattr(evaluate, "policy_input", recording_input)
+    monkeypatch.setattr(tasks, "make", counting_make)
+    monkeypatch.setattr(evaluate, "_MODEL", None)
+    evaluate.expert_keyframes.cache_clear()  # so that every run counts the plan at reset once
+    return calls, timesteps, plans
+
+
+def same(a: dict, b: dict) -> bool:
+    return all(torch.equal(torch.as_tensor(a[k]).float(), torch.as_tensor(b[k]).float())
+               for k in ("position", "quaternion", "gripper_open", "avoid_collisions"))
+
+
+def test_a_rollback_keeps_a_prev_and_the_timestep_and_a_kept_step_advances_both(checkpoint, recorded):
+    calls, timesteps, _ = recorded
+    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=-1.0))  # fires while it may
+    flags = [c["outcome"].rolled_back for c in calls]
+    assert any(flags) and not all(flags), flags  # both branches ran
+    for i in range(len(calls) - 1):
+        if flags[i]:
+            assert same(calls[i + 1]["a_prev"], calls[i]["a_prev"]), i
+            assert timesteps[i + 1] == timesteps[i], i
+        else:
+            assert same(calls[i + 1]["a_prev"], calls[i]["outcome"].action), i
+            assert timesteps[i + 1] == timesteps[i] + 1, i
+    assert result["rollbacks"] == sum(flags)
+    assert [s["rolled_back"] for s in result["steps"]] == flags
+
+
+def test_rollbacks_stop_at_the_cap_and_each_costs_a_key_pose(checkpoint, recorded):
+    calls, _, _ = recorded
+    cap = train.load_checkpoint(checkpoint)[1].max_rollbacks
+    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=-1.0))
+    assert result["rollbacks"] == cap
+    assert sum(c["outcome"].rolled_back for c in calls) == cap
+    assert result["key_poses"] == len(calls) + cap  # a rolled-back step executes a and a^- + eps
+    assert result["key_poses"] <= result["budget"]
+
+
+def test_the_expert_replans_after_every_rollback(checkpoint, recorded):
+    calls, _, plans = recorded
+    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=-1.0))
+    assert result["rollbacks"] > 0
+    assert len(plans) == 1 + result["rollbacks"] + 1  # + 1: expert_keyframes counts the plan at reset
+
+
+def test_no_rollback_without_the_detector_firing(checkpoint, recorded):
+    calls, _, plans = recorded
+    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=np.inf))
+    assert result["rollbacks"] == 0 and not any(c["outcome"].rolled_back for c in calls)
+    assert result["success"]  # the clean expert plan, untouched
+
+
+def test_the_oracle_rolls_back_through_algorithm_1_exactly_on_failed_steps(checkpoint, recorded):
+    calls, _, _ = recorded
+    result = evaluate.run_episode(job(checkpoint, "expert-oracle", disturbance_prob=1.0, task="slide_block_to_target"))
+    steps = result["steps"]
+    assert any(s["failure"] for s in steps)
+    allowed = 0
+    for call, s in zip(calls, steps):
+        assert s["rolled_back"] == call["outcome"].rolled_back  # the loop adds no rollback of its own
+        if call["outcome"].rolled_back:
+            assert s["failure"]
+            allowed += 1
+    assert allowed == result["rollbacks"] > 0
+    first_failure = next(i for i, s in enumerate(steps) if s["failure"])
+    assert steps[first_failure]["rolled_back"]  # nothing used up the cap before it
+
+
+def test_the_oracle_never_rolls_back_a_clean_run(checkpoint, recorded):
+    calls, _, _ = recorded
+    result = evaluate.run_episode(job(checkpoint, "expert-oracle"))
+    assert len(calls) > 0 and not any(s["failure"] for s in result["steps"])
+    assert result["rollbacks"] == 0 and result["success"]
