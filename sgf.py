@@ -19,6 +19,20 @@ The pieces, in the order this file defines them (each section uses only those ab
   augmentation;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper.
 
+Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
+  Eq. (1)      Omega = f_reg(z)                  class GaussianRegressor
+  Eq. (2)-(3)  alpha-blended colour and feature  def render_gaussians
+  Eq. (4)      l_cur                             def current_scene_loss (psi: SegmentationFeatures)
+  Eq. (5)-(6)  Omega+ = f_predict(Omega, a)      class ForesightPredictor
+  Eq. (7)      l_pre                             def foresight_loss
+  Eq. (8)      d = D(mu+, P)                     def chamfer_distance
+  Algorithm 1  detect and roll back              def self_correcting_step (its lines numbered 1-17)
+  Eq. (9)      z = f_sem(o)                      class VoxelEncoder (o: def voxelize)
+  Eq. (10)     a = f_action(z, q, p)             class ActionTransformer (l_action: def action_loss)
+  Eq. (11)     l_total, two phases               def total_loss, ForesightPolicy.losses
+Names: the paper's f_cur / f_pre in Algorithm 1 are f_reg / f_predict here; in Algorithm 1, o is
+the observation and d the distance, as in the paper.
+
 References: Kerbl et al. 2023, "3D Gaussian Splatting for Real-Time Radiance Field Rendering"
 (3DGS); Zwicker et al. 2002, "EWA Splatting" (EWA); Jaegle et al. 2021, "Perceiver IO";
 Shridhar et al. 2022, "Perceiver-Actor" (PerAct).
@@ -44,6 +58,9 @@ NEAR_Z = 0.01  # 3DGS: Gaussians at camera z <= 0.01 are dropped
 FRUSTUM_CLAMP = 1.3  # 3DGS: x/z, y/z clamped to 1.3 x the half field of view when forming J
 ROTATION_BINS = 72  # PerAct: 72 bins of 5 degrees per Euler axis
 ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
+SCALE_START_LOGIT = -2.0  # f_reg: sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
+OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly opaque
+RESIDUAL_SCALE = 0.1  # f_predict: its free offset spans a tenth of the half workspace
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,6 +299,16 @@ def voxel_to_point(index: torch.Tensor, bounds, resolution: int, dtype=torch.flo
     return b[0] + (index.to(dtype) + 0.5) * (b[1] - b[0]) / resolution
 
 
+
+def flat_voxel_index(ijk: torch.Tensor, R: int) -> torch.Tensor:
+    """Voxel indices [...,3] (x, y, z) -> flat indices [...] in the order of an [R,R,R] grid."""
+    return (ijk[..., 0] * R + ijk[..., 1]) * R + ijk[..., 2]
+
+
+def voxel_index_of(flat: torch.Tensor, R: int) -> torch.Tensor:
+    """Flat indices [...] -> voxel indices [...,3]; the inverse of flat_voxel_index."""
+    return torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)
+
 def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
     """Points [P,3] with colours [P,3] -> PerAct's voxel grid [10,R,R,R] (axes x, y, z).
 
@@ -296,7 +323,7 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
     keep = in_bounds(points, bounds)
     p, c = points[keep], colors[keep].to(points.dtype)
     ijk = point_to_voxel(p, bounds, R)  # [P',3]
-    flat = (ijk[:, 0] * R + ijk[:, 1]) * R + ijk[:, 2]  # [P']
+    flat = flat_voxel_index(ijk, R)  # [P']
     sums = torch.zeros(R ** 3, 7, dtype=points.dtype, device=points.device)
     sums.index_add_(0, flat, torch.cat([p, c, torch.ones_like(p[:, :1])], 1))  # xyz, rgb, count
     count = sums[:, 6:7]
@@ -539,7 +566,7 @@ class Config:
     warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine
     weight_decay: float = 1e-6
     batch_size: int = 2
-    iterations: int = 10000
+    iterations: int = 8000  # paper: 300000; train.py's default run
     phase1_fraction: float = 0.5  # paper: 3000 / 300000; here half: the action loss needs the steps, phase-1 steps cost half
     # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
     aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y (z would lift the table out); PerAct-scale 0.08 fits nothing in this budget
@@ -726,7 +753,7 @@ class ActionTransformer(nn.Module):
         heatmap = (local_logits + voxel).flatten(1)  # [B,R^3]
         if trans_index is None:
             flat = heatmap.argmax(1)
-            trans_index = torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)
+            trans_index = voxel_index_of(flat, R)
         i, j, k = trans_index.unbind(-1)  # [B] each
         batch = torch.arange(B, device=z.device)
         patch = ((i // p) * g + j // p) * g + k // p
@@ -777,10 +804,10 @@ class GaussianRegressor(nn.Module):
         c = colors.clamp(0.02, 0.98)
         return {
             "means": points + self.max_offset * torch.tanh(offset),  # mu_i
-            "scales": cfg.min_scale + (cfg.max_scale - cfg.min_scale) * torch.sigmoid(scale - 2.0),
+            "scales": cfg.min_scale + (cfg.max_scale - cfg.min_scale) * torch.sigmoid(scale + SCALE_START_LOGIT),
             "quats": quat_normalize(identity + rot),  # r_i
             "colors": torch.sigmoid(torch.log(c / (1 - c)) + color),  # c_i, starts at the pixel's
-            "opacities": torch.sigmoid(opacity[..., 0] + 2.0),  # alpha_i
+            "opacities": torch.sigmoid(opacity[..., 0] + OPACITY_START_LOGIT),  # alpha_i
             "features": h,  # h_i
         }
 
@@ -831,7 +858,9 @@ class ForesightPredictor(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         self.cfg = cfg
-        n_in = 3 + 3 + 1 + cfg.feature_dim + 7 + 1 + 7 + 1 + 3 + 3
+        n_in = (3 + 3 + 1 + cfg.feature_dim  # the Gaussian: position, colour, opacity, feature h
+                + 7 + 1 + 7 + 1  # the gripper's pose and open flag now, and the action a's
+                + 3 + 3)  # the Gaussian's position relative to the gripper now and to a
         self.mlp = nn.Sequential(nn.Linear(n_in, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, 1 + 3 + 4))
@@ -859,7 +888,7 @@ class ForesightPredictor(nn.Module):
         q_rel = quat_multiply(qa, quat_conjugate(q0))  # [B,4] the gripper's rotation
         R_rel = quat_to_matrix(q_rel)  # [B,3,3]
         follow = (mu - p0[:, None]) @ R_rel.transpose(1, 2) + pa[:, None]  # [B,N,3]
-        delta_mu = m * (follow - mu) + delta * span * 0.1
+        delta_mu = m * (follow - mu) + delta * span * RESIDUAL_SCALE
         identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device)
         q_follow = torch.where((q_rel[:, :1] < 0), -q_rel, q_rel)[:, None]  # shortest arc, [B,1,4]
         delta_r = quat_multiply(quat_normalize((1 - m) * identity + m * q_follow), quat_normalize(identity + rho))
@@ -885,8 +914,7 @@ def translation_target(index: torch.Tensor, R: int, sigma: float) -> torch.Tenso
     """[B,3] voxel indices -> [B,R^3] target: a 3D Gaussian of `sigma` voxels around the index,
     normalised (RVT's smoothed heatmap); one-hot when sigma is 0 (PerAct)."""
     if sigma <= 0:
-        flat = (index[:, 0] * R + index[:, 1]) * R + index[:, 2]
-        return F.one_hot(flat, R ** 3).float()
+        return F.one_hot(flat_voxel_index(index, R), R ** 3).float()
     grid = torch.arange(R, device=index.device, dtype=torch.float32)
     sq = [(grid[None] - index[:, a, None]) ** 2 / (2 * sigma ** 2) for a in range(3)]  # [B,R] per axis
     logp = sq[0][:, :, None, None] + sq[1][:, None, :, None] + sq[2][:, None, None, :]  # [B,R,R,R]
@@ -915,7 +943,8 @@ def action_loss(logits: dict, batch: dict, cfg: Config) -> dict:
     terms = {
         "trans": soft_cross_entropy(logits["translation"], translation_target(batch["trans_index"], R, cfg.trans_sigma)),
         "rot": soft_cross_entropy(rot.flatten(0, 1),
-                                  rotation_target(batch["rot_bins"], rot.shape[-1], cfg.rot_sigma).flatten(0, 1)) * 3,
+                                  rotation_target(batch["rot_bins"], rot.shape[-1], cfg.rot_sigma).flatten(0, 1))
+        * 3,  # the mean over B x 3 Euler axes, times 3: summed over the axes as PerAct does
         "grip": F.cross_entropy(logits["gripper"], batch["grip"]),
         "coll": F.cross_entropy(logits["collision"], batch["coll"]),
     }
@@ -1045,7 +1074,7 @@ class ForesightPolicy(nn.Module):
         """Logits -> a key pose: the heatmap's voxel centre, the rotation bins' centres, flags."""
         R = self.cfg.voxel_resolution
         flat = logits["translation"].argmax(1)
-        index = torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)  # [B,3]
+        index = voxel_index_of(flat, R)  # [B,3]
         bins = logits["rotation"].argmax(-1)  # [B,3]
         return {"trans_index": index, "rot_bins": bins,
                 "position": voxel_to_point(index, self.cfg.bounds, R, dtype=logits["translation"].dtype),

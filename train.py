@@ -41,11 +41,10 @@ import torch.nn as nn
 import sgf
 import tasks
 
-# The default run (ten tasks x 20 demos, default Config, 2 cores) must finish within 60 minutes.
-# Measured on this machine: generating the 200 demos takes ~50 s; a phase-2 iteration costs
-# ~0.3 s on two threads of an idle machine and ~0.45 s on one thread (two threads are far slower
-# when anything else runs). 6000 iterations are ~30-45 minutes; the README's results used them.
-DEFAULT_ITERATIONS = 8000
+# The default run: ten tasks x 20 demos and sgf.Config's iterations (its one source). Measured on
+# this machine, one thread: generating the 200 demos takes ~50 s, a phase-1 step 0.28-0.5 s and a
+# phase-2 step 0.6-0.9 s (docs/learning_probes.md, "Cost of an iteration").
+DEFAULT_ITERATIONS = sgf.Config.iterations
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "iteration", "config", "vocab", "args")  # plus "optimizer" in a resumable one
