@@ -1056,10 +1056,12 @@ class ForesightPolicy(nn.Module):
         return current, future
 
     def losses(self, batch: dict, phase: int) -> dict:
-        """Phase 1: l_action only. Phase 2: Eq. (11) with the expert's action driving f_predict."""
+        """Phase 1: l_action only. Phase 2: Eq. (11) with the expert's action driving f_predict;
+        with lambda_cur = lambda_pre = 0 it is l_action alone (the PerAct-style baseline), and the
+        Gaussians are not rendered at all."""
         z, logits = self(batch)
         terms = action_loss(logits, batch, self.cfg)
-        if phase == 1:
+        if phase == 1 or (self.cfg.lambda_cur == 0 and self.cfg.lambda_pre == 0):  # or PerAct-style
             terms["total"] = terms["action"]
             return terms
         expert = {"position": batch["action_position"], "quaternion": batch["action_quaternion"],

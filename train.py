@@ -71,6 +71,11 @@ class Args:
     seed: int = arg(0, "seeds model initialisation and every iteration's data and augmentation")
     out: str = arg("runs/default", "folder for checkpoint.pt, config.json and metrics.jsonl")
     resume: bool = arg(False, "continue from OUT/checkpoint.pt; the flags must match the original run")
+    branch_from: str = arg("", "start this run from CHECKPOINT's phase-1 state (weights, optimiser, iteration) "
+                               "instead of iteration 0; only phase 2's loss weights may differ, so the result "
+                               "is the run from scratch, bit for bit (e.g. the PerAct-style baseline "
+                               "--set lambda_cur=0 --set lambda_pre=0 from the reference's iteration 4000)",
+                           metavar="CHECKPOINT")
     device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
     cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
     workers: int = arg(2, "processes for demo generation")
@@ -512,6 +517,29 @@ def comparable(d: dict) -> dict:
 
 
 RUN_DEFINING_ARGS = ("tasks", "demos_per_task", "seed")
+PHASE2_ONLY_FIELDS = ("lambda_cur", "lambda_pre", "lambda_sem", "lambda_p")  # no effect on phase 1
+
+
+def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: str) -> None:
+    """--branch-from: the checkpoint is this run's own phase 1, so that branching from it gives
+    the run from scratch exactly: same Config but phase 2's loss weights, same vocabulary, tasks,
+    demos and seed, and an iteration inside phase 1."""
+    saved_cfg, want_cfg = comparable(payload["config"]), comparable(dataclasses.asdict(cfg))
+    diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
+             for k in sorted(set(saved_cfg) | set(want_cfg))
+             if saved_cfg.get(k) != want_cfg.get(k) and k not in PHASE2_ONLY_FIELDS]
+    diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"
+              for k in RUN_DEFINING_ARGS if payload["args"].get(k) != getattr(args, k)]
+    if list(payload["vocab"]) != list(vocab.words):
+        diffs.append("instruction vocabulary differs from tasks.instruction_vocabulary()")
+    if diffs:
+        fail(f"--branch-from {path}: it was trained with other settings than phase 2's loss weights:\n  "
+             + "\n  ".join(diffs))
+    if "optimizer" not in payload:
+        fail(f"--branch-from {path}: it holds weights only (no optimiser state)")
+    if int(payload["iteration"]) > round(cfg.phase1_fraction * cfg.iterations):
+        fail(f"--branch-from {path}: its iteration {payload['iteration']} is past phase 1 "
+             f"(which ends at {round(cfg.phase1_fraction * cfg.iterations)})")
 
 
 def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path: Path) -> None:
@@ -556,6 +584,8 @@ def prepare_out(args: Args) -> Path:
         fail(f"{path} already exists; pass --resume to continue that run or --out for a new one")
     if args.resume and not path.is_file():
         fail(f"--resume: no checkpoint at {path}")
+    if args.resume and args.branch_from:
+        fail("--resume and --branch-from: give one (--resume continues OUT's own run)")
     return path
 
 
@@ -733,6 +763,17 @@ def main(argv: list[str] | None = None) -> nn.Module:
         check_resume_matches(payload, cfg, vocab, args, ckpt_path)
         if "optimizer" not in payload:
             fail(f"--resume: {ckpt_path} holds weights only (no optimiser state); it cannot be resumed")
+        optimizer = make_optimizer(model, cfg)
+        optimizer.load_state_dict(payload["optimizer"])
+        start = int(payload["iteration"])
+    elif args.branch_from:
+        try:
+            model, _, _, payload = load_checkpoint(args.branch_from, device)
+        except (FileNotFoundError, ValueError) as e:
+            fail(f"--branch-from: {e}")
+        check_branch_point(payload, cfg, vocab, args, args.branch_from)
+        model = sgf.ForesightPolicy(cfg, vocab).to(device)  # this run's Config (its loss weights)
+        model.load_state_dict(payload["model"])
         optimizer = make_optimizer(model, cfg)
         optimizer.load_state_dict(payload["optimizer"])
         start = int(payload["iteration"])

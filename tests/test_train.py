@@ -210,6 +210,41 @@ def test_resume_after_crash_and_ctrl_c_equals_uninterrupted_run(cache, tmp_path,
         assert torch.equal(a, b), name
 
 
+BASELINE = ["--set", "lambda_cur=0", "--set", "lambda_pre=0"]  # PerAct-style: l_action only
+
+
+def test_branching_from_phase_1_equals_the_run_from_scratch(cache, tmp_path):
+    """The PerAct-style baseline branched from the full model's phase-1 checkpoint is the
+    baseline trained from scratch, bit for bit; its phase 2 is l_action alone."""
+    n = 6  # TINY: phase 1 is iterations 1-3
+    straight = train.main(tiny_argv(cache, tmp_path / "straight", n, *BASELINE))
+    train.main(tiny_argv(cache, tmp_path / "full", n, "--stop-at", "3"))
+    branched = train.main(tiny_argv(cache, tmp_path / "branch", n, *BASELINE,
+                                    "--branch-from", str(tmp_path / "full" / "checkpoint.pt")))
+    assert losses(tmp_path / "branch") == losses(tmp_path / "straight")[3:]
+    assert all("cur" not in r and "pre" not in r for r in losses(tmp_path / "straight"))
+    for (name, a), b in zip(straight.state_dict().items(), branched.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("extra, phrase", [
+    (["--set", "n_gaussians=64"], "n_gaussians"),  # not only phase 2's loss weights
+    (["--seed", "4"], "--seed"),
+])
+def test_branching_from_another_run_is_refused(cache, finished_run, tmp_path, capsys, extra, phrase):
+    argv = tiny_argv(cache, tmp_path / "b", 4, *BASELINE, "--branch-from", str(finished_run / "checkpoint.pt"))
+    with pytest.raises(SystemExit) as stop:
+        train.main(argv + extra)
+    assert stop.value.code == 2 and phrase in capsys.readouterr().err
+
+
+def test_branching_from_past_phase_1_is_refused(cache, finished_run, tmp_path, capsys):
+    argv = tiny_argv(cache, tmp_path / "b", 4, *BASELINE, "--branch-from", str(finished_run / "checkpoint.pt"))
+    with pytest.raises(SystemExit) as stop:
+        train.main(argv)
+    assert stop.value.code == 2 and "past phase 1" in capsys.readouterr().err
+
+
 def test_load_checkpoint_restores_the_trained_model(finished_run):
     model, cfg, vocab, payload = train.load_checkpoint(finished_run / "checkpoint.pt")
     assert payload["iteration"] == cfg.iterations == 4
