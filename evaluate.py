@@ -53,6 +53,7 @@ CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 @dataclass
 class Args:
     checkpoint: str = "reference/weights.pt"  # a train.py checkpoint or weights.pt (the committed reference run)
+    baselines: str = ""  # more rows: comma-separated NAME=CHECKPOINT, each run without self-correction (e.g. peract=runs/peract/weights.pt)
     tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
     episodes: int = 25  # test episodes per task and seed (paper: 25)
     seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
@@ -150,6 +151,12 @@ def argument_problems(args: Args) -> list[str]:
         problems.append(f"--device must be cpu or cuda, got {args.device!r}")
     if not (args.policy_actor or args.expert_actor):
         problems.append("--policy-actor off and --expert-actor off leave nothing to run")
+    try:
+        for name, path in parse_baselines(args.baselines):
+            if not os.path.isfile(path):
+                problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
+    except ValueError as e:
+        problems.append(f"--baselines: {e}")
     if args.detector not in DETECTORS:
         problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
     return problems
@@ -159,17 +166,30 @@ def argument_problems(args: Args) -> list[str]:
 # One episode: the policy in the loop, Algorithm 1 at every key pose
 # ----------------------------------------------------------------------------------------------
 
-_MODEL = None  # per worker process: (model, cfg, vocab)
+_MODELS = {}  # per worker process: checkpoint path -> (model, cfg, vocab)
 
 
 def _load_model(checkpoint: str, device: str):
-    global _MODEL
-    if _MODEL is None:
+    if checkpoint not in _MODELS:
         torch.set_num_threads(1)
         model, cfg, vocab, _ = train.load_checkpoint(checkpoint, device=device)
         model.eval()
-        _MODEL = (model, cfg, vocab)
-    return _MODEL
+        _MODELS[checkpoint] = (model, cfg, vocab)
+    return _MODELS[checkpoint]
+
+
+def parse_baselines(text: str) -> list[tuple[str, str]]:
+    """'name=path,name2=path2' -> [(name, path), ...]; ValueError says what is wrong."""
+    pairs = []
+    for item in [t for t in text.split(",") if t.strip()]:
+        name, sep, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if not sep or not name or not path:
+            raise ValueError(f"expected NAME=CHECKPOINT, got {item!r}")
+        if name == "expert" or "|" in name or name in [n for n, _ in pairs]:
+            raise ValueError(f"baseline name {name!r} is reserved or given twice")
+        pairs.append((name, path))
+    return pairs
 
 
 ROBOT = tasks.SEMANTIC_CLASSES.index("robot")
@@ -367,9 +387,10 @@ CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
 
 
 def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test", perturbation=None,
-              injection: dict | None = None) -> list:
+              injection: dict | None = None, checkpoint: str | None = None) -> list:
     """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
-    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN."""
+    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN; `checkpoint`
+    replaces --checkpoint (a baseline's row)."""
     inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
     jobs = []
     for condition in conditions:
@@ -380,10 +401,10 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
                     used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
                     key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
                            f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}|"
-                           f"{args.detector}")
+                           f"{args.detector}" + (f"|{checkpoint}" if checkpoint else ""))
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
                                  "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
-                                 "checkpoint": args.checkpoint, "device": args.device, **inj,
+                                 "checkpoint": checkpoint or args.checkpoint, "device": args.device, **inj,
                                  "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot,
                                  "detector": args.detector})
     return jobs
@@ -567,6 +588,12 @@ def main(argv=None) -> dict:
     names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
+    baselines = parse_baselines(args.baselines)
+    for name, path in baselines:
+        try:
+            _load_model(path, args.device)
+        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
     os.makedirs(args.out, exist_ok=True)
     results_path = os.path.join(args.out, "episodes.jsonl")
     done = load_done(results_path)
@@ -595,7 +622,13 @@ def main(argv=None) -> dict:
         detectors = detectors + ["oracle"]
     conditions = ((detectors if args.policy_actor else [])
                   + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
-    test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args), args, results_path, done)
+    rows = conditions + [f"{name}-off" for name, _ in baselines]  # every row of Tables 1, 3 and 4
+
+    def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
+        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [f"{name}-off"],
+                                                                 tau, args, perturbation=perturbation, checkpoint=path)]
+    test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
+                    + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
 
     sweep = []
     corrected = [c for c in conditions if c.endswith("on")]
@@ -610,13 +643,15 @@ def main(argv=None) -> dict:
     perts = [] if args.perturbations == "none" else (
         list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
     p_tasks = [t for t in TABLE4_TASKS if t in names]
+    policy_rows = [c for c in conditions if not c.startswith("expert-") and c != "oracle"] or conditions[:1]
     for p in perts:
         perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
-                                                corrected or conditions[:1], tau, args, perturbation=p),
+                                                policy_rows, tau, args, perturbation=p)
+                                      + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p),
                                       args, results_path, done)))
     wall = time.perf_counter() - t0
 
-    report = write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall)
+    report = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall)
     if args.figures:
         figs = []
         for task in [n for n in ("open_drawer", "turn_tap") if n in names] or names[:1]:
@@ -686,7 +721,7 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
 
     # Table 5: the threshold sweep
     if sweep:
-        swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=CONDITIONS.index)
+        swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=conditions.index)
         rows = []
         for t, rs in sweep:
             row = [f"{t:.3g}"]
@@ -702,7 +737,11 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     if perturbed:
         rows = []
         cols = sorted({(r["condition"], r["task"]) for _, rs in perturbed for r in rs},
-                      key=lambda ct: (CONDITIONS.index(ct[0]), ct[1]))
+                      key=lambda ct: (ct[1], conditions.index(ct[0])))
+        row = ["none (Table 1's test episodes)"]
+        for c, t in cols:  # the unperturbed cell, for reference
+            row.append(fmt(100.0 * np.mean([r["success"] for r in test if r["task"] == t and r["condition"] == c])))
+        rows.append(row)
         for p, rs in perturbed:
             row = [p]
             for c, t in cols:
@@ -710,7 +749,8 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
                 row.append(fmt(rate))
                 rows_csv.append({"table": "4", "condition": f"{c} {p}", "task": t, "seed": 0, "success": rate})
             rows.append(row)
-        md.append("## Table 4: success (%) under visual perturbations, with self-correction\n\n"
+        md.append(f"## Table 4: success (%) under visual perturbations ({args.perturbation_episodes} episodes per cell, "
+                  f"seed 0)\n\n"
                   + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
 
     n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)

@@ -67,7 +67,7 @@ def recorded(monkeypatch):
     monkeypatch.setattr(sgf, "self_correcting_step", recording_step)
     monkeypatch.setattr(evaluate, "policy_input", recording_input)
     monkeypatch.setattr(tasks, "make", counting_make)
-    monkeypatch.setattr(evaluate, "_MODEL", None)
+    monkeypatch.setattr(evaluate, "_MODELS", {})
     evaluate.expert_keyframes.cache_clear()  # so that every run counts the plan at reset once
     return calls, timesteps, plans
 

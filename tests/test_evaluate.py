@@ -239,6 +239,8 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     (["--budget-factor", "0"], "--budget-factor must be positive"), (["--workers", "0"], "--workers must be"),
     (["--tasks", "nope"], "unknown task(s) nope"), (["--tau-quantile", "1.5"], "--tau-quantile"),
     (["--policy-actor", "off", "--expert-actor", "off"], "leave nothing to run"), (["--detector", "x"], "--detector"),
+    (["--baselines", "peract"], "expected NAME=CHECKPOINT"), (["--baselines", "p=/no/such.pt"], "does not exist"),
+    (["--baselines", "expert=README.md"], "reserved"), (["--baselines", "a=README.md,a=README.md"], "given twice"),
 ])
 def test_bad_arguments_get_one_error_line_and_exit_2(argv, phrase, capsys):
     with pytest.raises(SystemExit) as e:
@@ -262,3 +264,23 @@ def test_the_default_protocol_is_the_papers():
     assert (a.slip_prob, a.disturbance_prob, a.pose_noise) == (0.0, 0.0, 0.0)
     assert (a.episodes, a.seeds, a.self_correction) == (25, "0,1,2", "both")
     assert a.checkpoint == "reference/weights.pt" and (ROOT / a.checkpoint).is_file()
+
+
+def test_baselines_are_rows_of_tables_1_3_and_4(checkpoint, tmp_path):
+    """A second checkpoint given as a baseline runs without self-correction beside the main
+    conditions, in Table 1, Table 3 and every Table 4 cell, including the unperturbed one."""
+    out = tmp_path / "eval"
+    first = run_evaluate("--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}", "--tasks", TASK,
+                         "--episodes", "1", "--seeds", "0", "--val-episodes", "0", "--tau", "0.1", "--sweep", "none",
+                         "--perturbations", "light_color", "--perturbation-episodes", "1", "--workers", "1",
+                         "--figures", "off", "--out", str(out))
+    assert first.returncode == 0, first.stderr[-2000:]
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    by_phase = {(r["phase"], r["condition"]) for r in records}
+    assert {("test", "off"), ("test", "on"), ("test", "peract-off"), ("perturb", "off"), ("perturb", "on"),
+            ("perturb", "peract-off")} <= by_phase
+    tables = parse_markdown_tables((out / "results.md").read_text())
+    table1, table3, table4 = tables[0], tables[1], tables[-1]
+    assert [r[0] for r in table1[2:]] == ["off", "on", "peract-off"]
+    assert [r[0] for r in table3[2:]] == ["off", "on", "peract-off"]
+    assert f"{TASK} (peract-off)" in table4[0] and table4[2][0].startswith("none") and table4[3][0] == "light_color"
