@@ -78,7 +78,11 @@ class Args:
     figures: bool = True
     out: str = "runs/reference/eval"
     train_if_missing: bool = False  # train the default policy first when the checkpoint is absent
+    quick: bool = False  # the same tables in about 10 minutes: the QUICK episode counts, out .../eval_quick
     device: str = "cpu"
+
+
+QUICK = {"episodes": 3, "val_episodes": 2, "sweep_episodes": 1, "perturbation_episodes": 2}  # --quick
 
 
 def on_off(text: str) -> bool:
@@ -101,6 +105,12 @@ def parse_args(argv=None) -> Args:
         else:
             p.add_argument(flag, type=type(f.default), default=f.default)
     args = Args(**vars(p.parse_args(argv)))
+    if args.quick:  # the counts the command line left at their defaults, and the default folder
+        for name, value in QUICK.items():
+            if getattr(args, name) == getattr(Args, name):
+                setattr(args, name, value)
+        if args.out == Args.out:
+            args.out = Args.out + "_quick"
     for problem in argument_problems(args):
         p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
     return args

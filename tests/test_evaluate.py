@@ -284,3 +284,12 @@ def test_baselines_are_rows_of_tables_1_3_and_4(checkpoint, tmp_path):
     assert [r[0] for r in table1[2:]] == ["off", "on", "peract-off"]
     assert [r[0] for r in table3[2:]] == ["off", "on", "peract-off"]
     assert f"{TASK} (peract-off)" in table4[0] and table4[2][0].startswith("none") and table4[3][0] == "light_color"
+
+
+def test_quick_protocol_keeps_the_tables_with_fewer_episodes():
+    a = evaluate.parse_args(["--quick"])
+    assert (a.episodes, a.val_episodes, a.sweep_episodes, a.perturbation_episodes) == (3, 2, 1, 2)
+    assert a.seeds == "0,1,2" and a.perturbations == "all" and a.sweep == "auto" and a.self_correction == "both"
+    assert a.out == "runs/reference/eval_quick"  # the full protocol's report is not overwritten
+    b = evaluate.parse_args(["--quick", "--episodes", "5", "--out", "x"])
+    assert b.episodes == 5 and b.out == "x"
