@@ -26,6 +26,7 @@ Shridhar et al. 2022, "Perceiver-Actor" (PerAct).
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 import torch
@@ -50,15 +51,43 @@ ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
 # Input checks: every public function says which argument is wrong
 # ----------------------------------------------------------------------------------------------
 
-def _check(name: str, x: torch.Tensor, shape: tuple, finite: bool = True) -> None:
-    """Raise ValueError unless `x` is a tensor of `shape` (None = any size) with finite values."""
+def _check(name: str, x: torch.Tensor, shape: tuple, finite: bool = True, floating: bool = False,
+           like: tuple | None = None) -> None:
+    """Raise ValueError unless `x` is a tensor of `shape` (None = any size; a leading ... = any
+    leading dimensions) with finite values; `floating`: of a floating-point dtype; `like` = (name,
+    tensor): of that tensor's dtype and device (torch would fail later without naming either)."""
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if x.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
-        want = "[" + ",".join("*" if s is None else str(s) for s in shape) + "]"
+    any_lead = shape[:1] == (...,)  # (..., 3): any leading dimensions, then 3
+    dims = shape[1:] if any_lead else shape
+    rank_ok = x.dim() >= len(dims) if any_lead else x.dim() == len(dims)
+    sizes_ok = all(s is None or s == d for s, d in zip(dims, x.shape[x.dim() - len(dims):]))
+    if not (rank_ok and sizes_ok):
+        want = "[" + ",".join("..." if s is ... else "*" if s is None else str(s) for s in shape) + "]"
         raise ValueError(f"{name} must have shape {want}, got {list(x.shape)}")
+    if floating and not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor (e.g. {name}.float()), got {x.dtype}")
+    if like is not None and (x.dtype != like[1].dtype or x.device != like[1].device):
+        raise ValueError(f"{name} is {x.dtype} on {x.device} but {like[0]} is {like[1].dtype} on "
+                         f"{like[1].device}; pass them alike (e.g. {name}.to({like[0]}))")
     if finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _check_camera(camera) -> None:
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be an sgf.Camera, got {type(camera).__name__}")
+
+
+def _check_resolution(resolution) -> int:
+    """The voxel grid's R as an int: 2.7 is refused, not truncated to 2."""
+    try:
+        R = operator.index(resolution)  # int or numpy integer; not a float, not a string
+    except TypeError:
+        R = None
+    if R is None or isinstance(resolution, bool) or R <= 0:
+        raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
+    return R
 
 
 def _as_bounds(bounds, like: torch.Tensor) -> torch.Tensor:
@@ -172,8 +201,8 @@ class Camera:
     height: int
 
     def __post_init__(self):
-        _check("K", self.K, (3, 3))
-        _check("world_to_camera", self.world_to_camera, (4, 4))
+        _check("K", self.K, (3, 3), floating=True)
+        _check("world_to_camera", self.world_to_camera, (4, 4), like=("K", self.K))
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"width and height must be positive, got {self.width}x{self.height}")
         self.width, self.height = int(self.width), int(self.height)
@@ -229,6 +258,8 @@ class Camera:
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply a [4,4] rigid transform to [N,3] points."""
+    _check("points", points, (None, 3), finite=False, floating=True)  # on the hot path: no sync
+    _check("T", T, (4, 4), finite=False, like=("points", points))
     return points @ T[:3, :3].T + T[:3, 3]
 
 
@@ -244,7 +275,8 @@ def pybullet_depth_to_metric(depth_buffer: torch.Tensor, projection_matrix) -> t
 
 def depth_to_points(depth: torch.Tensor, camera: Camera) -> torch.Tensor:
     """Unproject a camera-z depth image [H,W] to world points [H*W,3], row-major pixel order."""
-    _check("depth", depth, (camera.height, camera.width))
+    _check_camera(camera)
+    _check("depth", depth, (camera.height, camera.width), floating=True)
     H, W = depth.shape
     r, c = torch.meshgrid(torch.arange(H, dtype=depth.dtype, device=depth.device),
                           torch.arange(W, dtype=depth.dtype, device=depth.device), indexing="ij")
@@ -257,7 +289,7 @@ def depth_to_points(depth: torch.Tensor, camera: Camera) -> torch.Tensor:
 
 def in_bounds(points: torch.Tensor, bounds) -> torch.Tensor:
     """[N,3] -> [N] bool: min <= p < max on every axis."""
-    _check("points", points, (None, 3))
+    _check("points", points, (None, 3), floating=True)  # integer points would round the bounds
     b = _as_bounds(bounds, points)
     return ((points >= b[0]) & (points < b[1])).all(-1)
 
@@ -271,15 +303,21 @@ VOXEL_CHANNELS = 10  # mean xyz (3), mean rgb (3), normalised voxel index (3), o
 
 def point_to_voxel(points: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
     """[...,3] world points -> [...,3] long voxel indices (clamped into the grid)."""
+    _check("points", points, (..., 3), floating=True)
+    R = _check_resolution(resolution)
     b = _as_bounds(bounds, points)
-    idx = torch.floor((points - b[0]) / (b[1] - b[0]) * resolution).long()
-    return idx.clamp(0, resolution - 1)
+    idx = torch.floor((points - b[0]) / (b[1] - b[0]) * R).long()
+    return idx.clamp(0, R - 1)
 
 
 def voxel_to_point(index: torch.Tensor, bounds, resolution: int, dtype=torch.float32) -> torch.Tensor:
     """[...,3] voxel indices -> [...,3] world points at the voxel centres."""
+    _check("index", index, (..., 3))
+    if index.is_floating_point() or index.dtype == torch.bool:
+        raise ValueError(f"index must hold integer voxel indices (e.g. from point_to_voxel), got {index.dtype}")
+    R = _check_resolution(resolution)
     b = _as_bounds(bounds, torch.empty(0, dtype=dtype, device=index.device))
-    return b[0] + (index.to(dtype) + 0.5) * (b[1] - b[0]) / resolution
+    return b[0] + (index.to(dtype) + 0.5) * (b[1] - b[0]) / R
 
 
 def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
@@ -288,13 +326,11 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
     Channels: mean xyz of the points in each voxel, their mean rgb, the voxel's index divided by
     R-1 (on every voxel, occupied or not), occupancy. Points outside `bounds` are ignored.
     """
-    _check("points", points, (None, 3))
-    _check("colors", colors, (points.shape[0], 3))
-    if int(resolution) <= 0:
-        raise ValueError(f"resolution must be positive, got {resolution}")
-    R = int(resolution)
+    _check("points", points, (None, 3), floating=True)
+    _check("colors", colors, (points.shape[0], 3), like=("points", points))
+    R = _check_resolution(resolution)
     keep = in_bounds(points, bounds)
-    p, c = points[keep], colors[keep].to(points.dtype)
+    p, c = points[keep], colors[keep]
     ijk = point_to_voxel(p, bounds, R)  # [P',3]
     flat = (ijk[:, 0] * R + ijk[:, 1]) * R + ijk[:, 2]  # [P']
     sums = torch.zeros(R ** 3, 7, dtype=points.dtype, device=points.device)
@@ -328,6 +364,8 @@ def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
 
 def project_gaussians(means: torch.Tensor, Sigma: torch.Tensor, camera: Camera):
     """World Gaussians -> camera z [N], pixel means [N,2] and 2D covariances [N,2,2] (EWA)."""
+    _check_camera(camera)
+    _check("Sigma", Sigma, (means.shape[0], 3, 3), finite=False, like=("means", means))  # means: in transform_points
     T = camera.world_to_camera.to(means)
     K = camera.K.to(means)
     W = T[:3, :3]
@@ -349,14 +387,14 @@ def project_gaussians(means: torch.Tensor, Sigma: torch.Tensor, camera: Camera):
 
 
 def _check_gaussians(means, quats, scales, opacities, colors, features):
-    _check("means", means, (None, 3))
-    N = means.shape[0]
-    _check("quats", quats, (N, 4))
-    _check("scales", scales, (N, 3))
-    _check("opacities", opacities, (N,))
-    _check("colors", colors, (N, None))
+    _check("means", means, (None, 3), floating=True)
+    N, like = means.shape[0], ("means", means)
+    _check("quats", quats, (N, 4), like=like)
+    _check("scales", scales, (N, 3), like=like)
+    _check("opacities", opacities, (N,), like=like)
+    _check("colors", colors, (N, None), like=like)
     if features is not None:
-        _check("features", features, (N, None))
+        _check("features", features, (N, None), like=like)
     if N and not bool((scales > 0).all()):
         raise ValueError("scales must be positive (they are standard deviations)")
     if N and not bool(((opacities >= 0) & (opacities <= 1)).all()):
@@ -483,8 +521,8 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
     O(chunk) rather than O(N M).
     """
-    _check("x", x, (None, 3))
-    _check("y", y, (None, 3))
+    _check("x", x, (None, 3), floating=True)
+    _check("y", y, (None, 3), like=("x", x))
     if x.shape[0] == 0 or y.shape[0] == 0:
         raise ValueError(f"chamfer_distance needs non-empty clouds, got x {list(x.shape)} and y {list(y.shape)}")
     x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
@@ -1117,10 +1155,12 @@ def subsample(n: int, count: int) -> torch.Tensor:
 
 def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
     """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds, and
-    the [H*W] mask of the pixels they came from."""
+    the [H*W] mask of the pixels they came from. Every input may be an array of any dtype: the
+    work is float32, as the model's."""
     cam = Camera(K=torch.as_tensor(K, dtype=torch.float32), world_to_camera=torch.as_tensor(T, dtype=torch.float32),
                  width=depth.shape[1], height=depth.shape[0])
-    points = transform_points(aug, depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
+    points = transform_points(torch.as_tensor(aug, dtype=torch.float32),
+                              depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
     colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
     keep = in_bounds(points, bounds)
     return points[keep], colors[keep], keep
@@ -1128,7 +1168,9 @@ def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
 
 def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> torch.Tensor:
     """Depth [V,H,W] of V cameras (K [V,3,3], world_to_camera [V,4,4]) -> [V,H,W] bool: the pixels
-    whose point, moved by `aug` [4,4], lies inside the workspace (what the Gaussians can explain)."""
+    whose point, moved by `aug` [4,4], lies inside the workspace (what the Gaussians can explain).
+    Computed in float32, whatever the inputs' dtype."""
+    aug = torch.as_tensor(aug, dtype=torch.float32)
     masks = []
     for d, k, t in zip(depth, K, world_to_camera):
         cam = Camera(K=torch.as_tensor(k, dtype=torch.float32), world_to_camera=torch.as_tensor(t, dtype=torch.float32),
@@ -1145,7 +1187,7 @@ def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, t
     (K [3,3], world_to_camera [4,4]), proprio [3], gripper pose [7], the keyframe counter and the
     instruction. `aug` [4,4] moves the whole scene rigidly (SE(3) augmentation). With the front
     segmentation `seg` [H,W], each point (and so each Gaussian) keeps its pixel's label."""
-    aug = torch.eye(4) if aug is None else aug
+    aug = torch.eye(4) if aug is None else torch.as_tensor(aug, dtype=torch.float32)  # float32, as front_cloud
     points, colors, keep = front_cloud(depth, rgb, K, world_to_camera, cfg.bounds, aug)
     pick = subsample(points.shape[0], cfg.n_gaussians)
     labels = torch.zeros(points.shape[0], dtype=torch.long) if seg is None else \
@@ -1227,7 +1269,8 @@ ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the
 def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
     """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
     [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
-    _check("points", points, (None, 3))
+    _check_camera(camera)
+    _check("points", points, (None, 3), floating=True)
     cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
     z = cam[:, 2]
     K = camera.K.to(points)
@@ -1237,12 +1280,18 @@ def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
     return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
 
 
+def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
+    _check(name, mask, (camera.height, camera.width))
+    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
+        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
+
+
 def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
                    dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
     """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
     [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
-    if hidden.shape != (camera.height, camera.width):
-        raise ValueError(f"hidden must be [{camera.height},{camera.width}], got {list(hidden.shape)}")
+    _check_camera(camera)
+    _check_mask("hidden", hidden, camera)
     if dilation > 0:
         hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
     pixels = pixel_of(points, camera)
@@ -1256,11 +1305,10 @@ def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADI
     averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
     mean of squares: a few far points weigh no more than their share. 0 when both clouds are
     empty, 1 when exactly one is."""
-    _check("x", x, (None, 3))
-    _check("y", y, (None, 3))
+    _check("x", x, (None, 3), floating=True)
+    _check("y", y, (None, 3), like=("x", x))
     if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype)
-    y = y.to(x)
+        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
     x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
     y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
     return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
@@ -1274,6 +1322,9 @@ def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera
     squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
     loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
     table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
+    _check_camera(camera)
+    _check_mask("robot_before", robot_before, camera)
+    _check_mask("robot_after", robot_after, camera)
     hidden = robot_before | robot_after  # [H,W]
     return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
 

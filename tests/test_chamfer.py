@@ -106,6 +106,9 @@ def test_large_clouds_16384():
     (torch.zeros(4), torch.zeros(4, 3), "x"),
     (torch.tensor([[0.0, float("nan"), 0]]), torch.zeros(4, 3), "x"),
     (torch.zeros(4, 3), torch.tensor([[0.0, 0, float("inf")]]), "y"),
+    (torch.zeros(4, 3), torch.zeros(4, 3, dtype=torch.float64), "y"),  # float32 against float64
+    (torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, 3), "y"),
+    (torch.zeros(4, 3, dtype=torch.long), torch.zeros(4, 3, dtype=torch.long), "x"),  # integer clouds
 ])
 def test_bad_input(x, y, name):
     with pytest.raises(ValueError, match=rf"\b{name}\b"):

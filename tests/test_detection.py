@@ -42,8 +42,27 @@ def test_visible_points_drops_points_on_hidden_pixels_grown_by_the_dilation():
     hidden[8, 8] = True
     assert sgf.visible_points(pts, cam, hidden, dilation=0).tolist() == [False, True, True, True]
     assert sgf.visible_points(pts, cam, hidden, dilation=2).tolist() == [False, False, True, True]
-    with pytest.raises(ValueError, match="hidden must be"):
+    with pytest.raises(ValueError, match="hidden must have shape"):
         sgf.visible_points(pts, cam, hidden[:4])
+
+
+@pytest.mark.parametrize("call,name", [
+    (lambda c, p, m: sgf.pixel_of(p, None), "camera"),
+    (lambda c, p, m: sgf.pixel_of(p.long(), c), "points"),
+    (lambda c, p, m: sgf.visible_points(p, None, m), "camera"),
+    (lambda c, p, m: sgf.visible_points(p, c, m.long(), dilation=0), "hidden"),  # ~1 = -2 would count as hidden
+    (lambda c, p, m: sgf.outlier_share(p, p.float()), "y"),  # float64 against float32
+    (lambda c, p, m: sgf.outlier_share(p.long(), p.long()), "x"),
+    (lambda c, p, m: sgf.visible_outlier_distance(p, p, c, None, m), "robot_before"),
+    (lambda c, p, m: sgf.visible_outlier_distance(p, p, c, m, m[:4]), "robot_after"),
+    (lambda c, p, m: sgf.visible_outlier_distance(p, p.float(), c, m, m), "y"),
+])
+def test_bad_clouds_cameras_and_masks_are_refused_by_name(call, name):
+    cam = camera()
+    points = torch.stack([unproject(cam, 8.5, 8.5, 0.9), unproject(cam, 2.5, 3.5, 0.8)])  # float64
+    mask = torch.zeros(SIZE, SIZE, dtype=torch.bool)
+    with pytest.raises(ValueError, match=rf"^{name}\b"):
+        call(cam, points, mask)
 
 
 def test_outlier_share_by_hand():

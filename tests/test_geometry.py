@@ -382,6 +382,46 @@ def test_voxelize_bad_input(args, name):
         sgf.voxelize(**call)
 
 
+UNIT = ((0, 0, 0), (1, 1, 1))
+CLOUD = torch.rand(5, 3, generator=torch.Generator().manual_seed(0))  # float32
+CAM8 = sgf.Camera.look_at((1.0, 0.0, 0.8), (0.45, 0.0, 0.0), width=8, height=8)  # float32
+
+
+@pytest.mark.parametrize("call,name", [
+    (lambda: sgf.voxelize(CLOUD, CLOUD.double(), UNIT, 4), "colors"),  # float64 colours, float32 points
+    (lambda: sgf.voxelize(CLOUD.long(), CLOUD.long(), UNIT, 4), "points"),  # an integer cloud
+    (lambda: sgf.voxelize(CLOUD, CLOUD, UNIT, 2.7), "resolution"),  # was silently 2
+    (lambda: sgf.voxelize(CLOUD, CLOUD, UNIT, "4"), "resolution"),
+    (lambda: sgf.voxelize(CLOUD, CLOUD, UNIT, True), "resolution"),
+    (lambda: sgf.point_to_voxel(CLOUD, UNIT, 2.7), "resolution"),
+    (lambda: sgf.point_to_voxel(CLOUD.long(), UNIT, 4), "points"),  # the bounds would round to integers
+    (lambda: sgf.point_to_voxel(CLOUD[:, :2], UNIT, 4), "points"),
+    (lambda: sgf.voxel_to_point(torch.zeros(5, 3, dtype=torch.long), UNIT, 2.7), "resolution"),
+    (lambda: sgf.voxel_to_point(CLOUD, UNIT, 4), "index"),  # points where indices belong
+    (lambda: sgf.in_bounds(CLOUD.long(), UNIT), "points"),
+    (lambda: sgf.depth_to_points(torch.ones(8, 8), None), "camera"),
+    (lambda: sgf.depth_to_points(torch.ones(8, 8, dtype=torch.long), CAM8), "depth"),
+    (lambda: sgf.transform_points(torch.eye(4, dtype=D), CLOUD), "T"),
+    (lambda: sgf.transform_points(torch.eye(4), CLOUD.long()), "points"),
+    (lambda: sgf.project_gaussians(CLOUD, torch.eye(3).expand(5, 3, 3), None), "camera"),
+    (lambda: sgf.project_gaussians(CLOUD, torch.eye(3, dtype=D).expand(5, 3, 3), CAM8), "Sigma"),
+    (lambda: sgf.Camera(K=torch.eye(3, dtype=torch.long), world_to_camera=torch.eye(4), width=8, height=8), "K"),
+    (lambda: sgf.Camera(K=torch.eye(3), world_to_camera=torch.eye(4, dtype=D), width=8, height=8), "world_to_camera"),
+])
+def test_bad_clouds_cameras_and_resolutions_are_refused_by_name(call, name):
+    with pytest.raises(ValueError, match=rf"^{name}\b"):  # the message opens with the argument's name
+        call()
+
+
+def test_front_cloud_works_in_float32_whatever_the_inputs_dtype():
+    depth = np.full((8, 8), 0.9)  # float64, as is the aug below
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    args = (depth, rgb, CAM8.K.double().numpy(), CAM8.world_to_camera.double().numpy(), ((-5,) * 3, (5,) * 3))
+    p64, c64, keep64 = sgf.front_cloud(*args, torch.eye(4, dtype=D))
+    p32, c32, keep32 = sgf.front_cloud(*args, torch.eye(4))
+    assert p64.dtype == torch.float32 and torch.equal(p64, p32) and torch.equal(keep64, keep32)
+
+
 @pytest.mark.parametrize("fn", [sgf.in_bounds, lambda p, b: sgf.point_to_voxel(p, b, 4)])
 def test_bounds_checked_everywhere(fn):
     with pytest.raises(ValueError, match="bounds"):

@@ -422,6 +422,12 @@ def small_scene():
     ("scales", lambda s: poke(s["scales"], 1, -0.1)),
     ("opacities", lambda s: poke(s["opacities"], 1, 1.5)),
     ("opacities", lambda s: poke(s["opacities"], 1, -0.01)),
+    ("means", lambda s: s["means"].long()),  # an integer cloud
+    ("quats", lambda s: s["quats"].float()),  # the scene is float64: one float32 argument among them
+    ("scales", lambda s: s["scales"].float()),
+    ("opacities", lambda s: s["opacities"].float()),
+    ("colors", lambda s: s["colors"].float()),
+    ("features", lambda s: s["features"].float()),
 ])
 def test_bad_input_raises_naming_the_argument(name, bad):
     scene = small_scene()
