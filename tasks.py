@@ -395,6 +395,13 @@ class _Env:
             views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
         return views
 
+    def _require(self, call: str) -> None:
+        """A clear error for a call the environment's life does not allow yet, or any more."""
+        if self.p is None:
+            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
+        if self.robot is None and call != "reset":
+            raise RuntimeError(f"call reset() before {call}()")
+
     def close(self) -> None:
         if self.p is not None:
             self.p.disconnect()
@@ -482,6 +489,7 @@ class _Env:
     # reset ------------------------------------------------------------------------------------
     def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
         """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
+        self._require("reset")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {seed!r}")
         if perturbation is not None and perturbation not in PERTURBATIONS:
@@ -552,6 +560,7 @@ class _Env:
     # observation ------------------------------------------------------------------------------
     def render(self):
         """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
+        self._require("render")
         H = W = self.image_size
         rgbs, depths, segs = [], [], []
         for view, proj in self._views:
@@ -569,6 +578,7 @@ class _Env:
         return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
 
     def observe(self) -> dict:
+        self._require("observe")
         rgb, depth, seg = self.render()
         points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
         keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
@@ -716,7 +726,9 @@ class _Env:
     def step(self, action) -> tuple:
         """Execute one key pose: move (straight, or via SAFE_Z when avoid_collisions), then open or
         close the gripper, wait for the scene to settle. Never raises on a bad action: it returns
-        info['ok'] = False with the reason in info['error']."""
+        info['ok'] = False with the reason in info['error'] (a step before reset() or after close()
+        is a RuntimeError)."""
+        self._require("step")
         info = {"ok": False, "error": None, "events": [], "success": False, "timestep": self.timestep}
         try:
             position = np.asarray(action.position, np.float64).reshape(-1)
@@ -792,10 +804,12 @@ class _Env:
 
     def success(self) -> bool:
         """The paper's reward 1.0: the task's goal condition holds and nothing is held."""
+        self._require("success")
         return bool(self.task.success(self))
 
     def expert(self) -> Iterator[Action]:
         """Keyframe actions planned from the live simulator state, one at a time."""
+        self._require("expert")
         return self.task.expert(self)
 
 

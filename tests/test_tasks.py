@@ -296,6 +296,36 @@ def test_malformed_actions_are_failed_steps(envs):
     assert env.success()
 
 
+LIFECYCLE_CALLS = {
+    "reset": lambda env: env.reset(0),
+    "step": lambda env: env.step(tasks.Action((0.4, 0.0, 0.2), tasks.top_down(0.0), True, True)),
+    "observe": lambda env: env.observe(),
+    "render": lambda env: env.render(),
+    "success": lambda env: env.success(),
+    "expert": lambda env: env.expert(),
+}
+
+
+@pytest.mark.parametrize("call", ["step", "observe", "render", "success", "expert"])
+def test_a_call_before_reset_says_to_reset_first(call):
+    env = tasks.make("open_drawer", **FAST)
+    try:
+        with pytest.raises(RuntimeError, match=rf"^call reset\(\) before {call}\(\)$"):
+            LIFECYCLE_CALLS[call](env)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("call", LIFECYCLE_CALLS)
+def test_a_call_after_close_says_to_make_a_new_environment(call):
+    env = tasks.make("open_drawer", **FAST)
+    env.reset(0)
+    env.close()
+    env.close()  # closing twice is harmless
+    with pytest.raises(RuntimeError, match=rf"^{call}\(\): the environment is closed; make a new one"):
+        LIFECYCLE_CALLS[call](env)
+
+
 def test_unreachable_pose_is_reported():
     env = tasks.make("stack_blocks", **FAST)
     env.reset(0)
