@@ -26,6 +26,8 @@ import string
 import sys
 import tempfile
 import time
+import zipfile
+import zlib
 from typing import Iterator, NamedTuple
 
 import numpy as np
@@ -1660,8 +1662,22 @@ def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> di
     }
 
 
+DEMO_KEYS = ("rgb", "depth", "seg", "proprio", "gripper_pose", "timestep", "action_position", "action_quaternion",
+             "action_gripper_open", "action_avoid_collisions", "intrinsics", "world_to_camera", "instruction", "task",
+             "variation", "seed")  # what run_expert_episode stores
+
+
 def demo_path(cache_dir: str, task: str, split: str, seed: int) -> str:
     return os.path.join(cache_dir, task, f"{split}_{seed:06d}.npz")
+
+
+class BrokenDemo(ValueError):
+    """A cached demo that cannot be read: empty, cut short by a kill or a full disk, overwritten."""
+
+    def __init__(self, path: str, reason: str):
+        self.path, self.reason = path, reason
+        super().__init__(f"{path} is not a readable demo ({reason}); delete it: train.py and "
+                         f"tasks.generate_demos write the missing demos again")
 
 
 def _demo_worker(job) -> tuple:
@@ -1707,9 +1723,14 @@ def generate_demos(task_names, n_per_task: int, cache_dir: str, split: str = "tr
                     and next_index[name] < max_tries:
                 seed = SPLIT_SEEDS[split] + next_index[name]
                 next_index[name] += 1
-                if not overwrite and os.path.exists(demo_path(cache_dir, name, split, seed)):
-                    c["skipped"] += 1
-                    continue
+                path = demo_path(cache_dir, name, split, seed)
+                if not overwrite and os.path.exists(path):
+                    problem = demo_problem(path)
+                    if problem is None:
+                        c["skipped"] += 1
+                        continue
+                    print(f"\n{path} is not a readable demo ({problem}); generating it again", file=sys.stderr)
+                    os.remove(path)  # if the expert fails on this seed now, no broken file stays behind
                 jobs.append((name, seed, split, cache_dir, image_size, n_views))
         return jobs
 
@@ -1753,11 +1774,28 @@ def list_demos(cache_dir: str, task_names, split: str = "train") -> list:
 
 
 def load_demo(path: str) -> dict:
-    """A cached demo as a dict of arrays; `instruction` and `task` as str, `variation` and `seed` as int."""
-    with np.load(path) as data:
-        demo = {k: data[k] for k in data.files}
+    """A cached demo as a dict of arrays; `instruction` and `task` as str, `variation` and `seed` as
+    int. A file that cannot be read raises BrokenDemo, naming it."""
+    try:
+        with np.load(path) as data:
+            demo = {k: data[k] for k in data.files}  # reading each array checks its CRC
+    except (EOFError, ValueError, zipfile.BadZipFile, zlib.error) as e:
+        complete = zipfile.is_zipfile(path)  # the archive's index sits at its end: a cut file has none
+        raise BrokenDemo(path, str(e) if complete else "empty, cut short or not an .npz file") from None
+    missing = [k for k in DEMO_KEYS if k not in demo]
+    if missing:
+        raise BrokenDemo(path, f"it has no {', '.join(missing)}")
     for k in ("instruction", "task"):
         demo[k] = str(demo[k])
     for k in ("variation", "seed"):
         demo[k] = int(demo[k])
     return demo
+
+
+def demo_problem(path: str) -> str | None:
+    """Why the cached demo at `path` cannot be read (it is read in full), or None if it can."""
+    try:
+        load_demo(path)
+    except BrokenDemo as e:
+        return e.reason
+    return None

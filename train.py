@@ -251,10 +251,11 @@ def demo_paths(args: Args, task_names: list[str], split: str = "train", count: i
 
 def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, split: str = "train",
                  count: int | None = None) -> dict[str, list[str]]:
-    """Rank 0 generates the demos the cache lacks; every rank then lists the same files."""
+    """Rank 0 generates the demos the cache lacks or cannot read; every rank then lists the same files."""
     count = args.demos_per_task if count is None else count
     if d.is_main:
-        short = [t for t, paths in demo_paths(args, task_names, split, count).items() if len(paths) < count]
+        short = [t for t, paths in demo_paths(args, task_names, split, count).items()
+                 if len(paths) < count or any(tasks.demo_problem(p) for p in paths)]  # generate_demos names each broken file
         if short:
             print(f"generating {split} demos for {', '.join(short)} into {args.cache} ...", flush=True)
             start, threads = time.time(), torch.get_num_threads()
@@ -279,7 +280,10 @@ def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, sp
 def load_demos(paths: dict[str, list[str]], cfg: sgf.Config) -> list[dict]:
     demos = []
     for path in (p for task in sorted(paths) for p in paths[task]):
-        demos.append(tasks.load_demo(path))
+        try:
+            demos.append(tasks.load_demo(path))
+        except tasks.BrokenDemo as e:  # one generate_demos could not write again (its name is not a seed's)
+            fail(str(e))
         check_demo_fits(demos[-1], cfg, path)
     return demos
 

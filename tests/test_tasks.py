@@ -1,6 +1,7 @@
 """Tests of tasks.py: the PyBullet suite, its experts, failure injection, perturbations, demos."""
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -392,6 +393,57 @@ def test_generate_load_and_skip_demos(tmp_path):
     again = tasks.generate_demos(["open_drawer"], 2, cache, split="val", workers=1, image_size=16, n_views=2)
     assert again["kept"] == 0 and again["skipped"] == 2
     assert not any(".tmp" in f for f in os.listdir(os.path.join(cache, "open_drawer")))
+
+
+def cut(data: bytes) -> bytes:
+    return data[: len(data) // 2]  # a kill or a full disk mid-write
+
+
+def flip_a_byte(data: bytes) -> bytes:
+    broken = bytearray(data)
+    broken[len(data) // 3] ^= 0xFF
+    return bytes(broken)
+
+
+def without_seg(data: bytes) -> bytes:
+    import io
+    with np.load(io.BytesIO(data)) as d:
+        arrays = {k: d[k] for k in d.files if k != "seg"}
+    out = io.BytesIO()
+    np.savez_compressed(out, **arrays)
+    return out.getvalue()
+
+
+BROKEN_DEMOS = {"empty": lambda data: b"", "cut": cut, "garbage": lambda data: b"not an npz file" * 8,
+                "flipped byte": flip_a_byte, "missing key": without_seg}
+
+
+@pytest.fixture(scope="module")
+def one_demo(tmp_path_factory):
+    """The bytes and arrays of one tiny validation demo."""
+    cache = str(tmp_path_factory.mktemp("demo"))
+    tasks.generate_demos(["open_drawer"], 1, cache, split="val", workers=1, image_size=16, n_views=1)
+    path = tasks.list_demos(cache, ["open_drawer"], "val")[0]
+    return open(path, "rb").read(), tasks.load_demo(path)
+
+
+@pytest.mark.parametrize("kind", BROKEN_DEMOS)
+def test_a_broken_cached_demo_is_named_and_generated_again(kind, one_demo, tmp_path, capsys):
+    data, demo = one_demo
+    path = tasks.demo_path(str(tmp_path), "open_drawer", "val", tasks.SPLIT_SEEDS["val"])
+    os.makedirs(os.path.dirname(path))
+    with open(path, "wb") as f:
+        f.write(BROKEN_DEMOS[kind](data))
+    with pytest.raises(tasks.BrokenDemo, match=rf"^{re.escape(path)} is not a readable demo \(.+\); delete it"):
+        tasks.load_demo(path)
+    assert tasks.demo_problem(path) is not None
+
+    counts = tasks.generate_demos(["open_drawer"], 1, str(tmp_path), split="val", workers=1, image_size=16, n_views=1)
+    assert counts["kept"] == 1 and counts["skipped"] == 0
+    assert f"{path} is not a readable demo" in capsys.readouterr().err  # named, then written again
+    again = tasks.load_demo(path)
+    assert tasks.demo_problem(path) is None
+    assert all(np.array_equal(again[k], demo[k]) for k in tasks.DEMO_KEYS)
 
 
 def test_split_seeds_never_overlap():

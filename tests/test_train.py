@@ -6,12 +6,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
@@ -341,6 +343,31 @@ def test_empty_demo_folder_is_refused(tmp_path, capsys, monkeypatch):
     (tmp_path / "cache" / TASK).mkdir(parents=True)
     expect_refusal(tiny_argv(tmp_path / "cache", tmp_path / "out"), capsys, "no train demos", TASK)
     assert not (tmp_path / "out").exists()
+
+
+def copy_with_a_cut_demo(cache: Path, to: Path) -> tuple[Path, dict]:
+    """A copy of the cache whose first training demo lost its second half; and that demo."""
+    shutil.copytree(cache, to)
+    path = Path(tasks.list_demos(str(to), [TASK], "train")[0])
+    demo = tasks.load_demo(str(path))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return path, demo
+
+
+def test_a_cut_demo_in_the_cache_is_named_and_generated_again(cache, tmp_path, capsys):
+    path, demo = copy_with_a_cut_demo(cache, tmp_path / "cache")
+    train.main(tiny_argv(tmp_path / "cache", tmp_path / "out", 2, "--val-demos", "0"))
+    assert f"{path} is not a readable demo (empty, cut short or not an .npz file); generating it again" \
+        in capsys.readouterr().err
+    assert all(np.array_equal(tasks.load_demo(str(path))[k], demo[k]) for k in tasks.DEMO_KEYS)
+
+
+def test_a_broken_demo_that_is_not_generated_again_is_refused_naming_it(cache, tmp_path, capsys, monkeypatch):
+    path, _ = copy_with_a_cut_demo(cache, tmp_path / "cache")
+    monkeypatch.setattr(tasks, "generate_demos", lambda *args, **kwargs: {})
+    err = expect_refusal(tiny_argv(tmp_path / "cache", tmp_path / "out", 2, "--val-demos", "0"), capsys,
+                         f"train.py: error: {path} is not a readable demo", "delete it")
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
 
 
 def test_cache_at_other_sizes_is_refused(cache, tmp_path, capsys):
