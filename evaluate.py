@@ -320,15 +320,34 @@ def run_episode(job: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 def load_done(path: str) -> dict:
+    """The finished episodes of OUT/episodes.jsonl by key. A last line cut short by an interrupted
+    run is reported and cut off the file (its episode runs again), and the file is left ending in a
+    newline, so that the next record starts on a line of its own; other unreadable lines are
+    reported and skipped."""
     done = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError:  # a line cut by an interruption: run it again
-                    continue
-                done[r["key"]] = r
+    if not os.path.exists(path):
+        return done
+    with open(path, "rb") as f:
+        lines = f.read().splitlines(keepends=True)
+    unreadable = []
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+            done[record["key"]] = record
+        except (ValueError, KeyError, TypeError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            unreadable.append(number)
+    if unreadable and unreadable[-1] == len(lines) and not lines[-1].endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(sum(len(line) for line in lines[:-1]))
+        print(f"{path}: dropped its last line, cut short by an interrupted run (that episode runs again)",
+              file=sys.stderr)
+        unreadable.pop()
+    elif lines and not lines[-1].endswith(b"\n"):  # a whole record whose newline was never written
+        with open(path, "ab") as f:
+            f.write(b"\n")
+    if unreadable:
+        print(f"{path}: skipped unreadable line(s) {', '.join(map(str, unreadable))} (those episodes run again)",
+              file=sys.stderr)
     return done
 
 

@@ -117,6 +117,41 @@ def test_png_round_trip(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
+# The resume log, OUT/episodes.jsonl
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cut, reported", [
+    (lambda text: text[:-10], True),  # the last record cut inside
+    (lambda text: text[:-1], False),  # a whole record whose newline was never written
+    (lambda text: text + '{"key": "k', True),  # a fourth record cut just after it began
+    (lambda text: text, False),  # nothing wrong
+], ids=["cut inside a record", "newline missing", "cut after a record began", "intact"])
+def test_a_cut_last_line_of_the_resume_log_is_dropped_once_and_appending_starts_a_fresh_line(
+        cut, reported, tmp_path, capsys, monkeypatch):
+    path = tmp_path / "episodes.jsonl"
+    text = "".join(json.dumps({"key": f"k{i}", "success": True}) + "\n" for i in range(3))
+    path.write_text(cut(text))
+    done = evaluate.load_done(str(path))
+    err = capsys.readouterr().err
+    assert (f"{path}: dropped its last line" in err) == reported and len(err.splitlines()) == int(reported)
+
+    monkeypatch.setattr(evaluate, "run_episode", lambda job: {"key": job["key"], "success": False})
+    jobs = [{"key": f"k{i}", "phase": "test"} for i in range(4)]
+    evaluate.run_jobs(jobs, evaluate.Args(workers=1), str(path), done)
+    keys = [json.loads(line)["key"] for line in path.read_text().splitlines()]  # every line parses
+    assert sorted(keys) == ["k0", "k1", "k2", "k3"]  # each episode once: only the lost one ran again
+    capsys.readouterr()
+    assert set(evaluate.load_done(str(path))) == {"k0", "k1", "k2", "k3"} and capsys.readouterr().err == ""
+
+
+def test_an_unreadable_line_inside_the_resume_log_is_reported_and_skipped(tmp_path, capsys):
+    path = tmp_path / "episodes.jsonl"
+    path.write_text('{"key": "k0"}\nnot json\n{"key": "k2"}\n')
+    assert set(evaluate.load_done(str(path))) == {"k0", "k2"}
+    assert capsys.readouterr().err.strip() == f"{path}: skipped unreadable line(s) 2 (those episodes run again)"
+
+
+# ----------------------------------------------------------------------------------------------
 # The script on a tiny checkpoint
 # ----------------------------------------------------------------------------------------------
 
