@@ -9,6 +9,7 @@ writes the Fig. 4 / Fig. 5 style figures as PNG.
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
 
 Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
+Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import signal
 import struct
 import sys
 import time
@@ -358,8 +360,7 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
         return out
     start = time.perf_counter()
     with open(results_path, "a") as f:
-        ctx = mp.get_context("spawn")
-        pool = ctx.Pool(args.workers) if args.workers > 1 else None
+        pool = start_workers(args.workers) if args.workers > 1 else None
         try:
             it = pool.imap_unordered(run_episode, todo) if pool else map(run_episode, todo)
             for n, r in enumerate(it, 1):
@@ -373,10 +374,25 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
                       f"eta {(len(todo) - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
         finally:
             if pool:
-                pool.close()
+                pool.terminate()  # idle after the last result; on Ctrl-C it cancels the running episodes
                 pool.join()
     print(file=sys.stderr)
     return out
+
+
+def start_workers(n: int):
+    """n spawned episode processes that leave Ctrl-C to this one: a terminal sends SIGINT to every
+    process of the group, and a worker that died of it would print a traceback and be replaced."""
+    default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
+    try:
+        return mp.get_context("spawn").Pool(n, initializer=ignore_interrupts)
+    finally:
+        signal.signal(signal.SIGINT, default)
+
+
+def ignore_interrupts() -> None:
+    """The pool's initializer, for a worker it starts later in place of one that died."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
@@ -580,6 +596,23 @@ def check_checkpoint(args: Args):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        return run_evaluation(args)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
+              f"the same command continues from there", file=sys.stderr, flush=True)
+        raise SystemExit(train.EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def interrupt(signum, frame):
+    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
+def run_evaluation(args: Args) -> dict:
     names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)

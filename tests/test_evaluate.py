@@ -6,9 +6,12 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import os
+import signal
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 
@@ -223,6 +226,47 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     second = run_evaluate(*argv)
     assert second.returncode == 0, second.stderr[-2000:]
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
+
+
+@pytest.mark.parametrize("stop", ["Ctrl-C", "SIGTERM"])
+def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_resumes(stop, checkpoint, tmp_path):
+    """Ctrl-C in a terminal reaches evaluate.py and its workers (one process group); SIGTERM (kill,
+    a scheduler) reaches evaluate.py alone. Either way: the running episodes are cancelled, no
+    traceback, one line saying how to go on, exit 130 at once; the rerun runs only what is left."""
+    out = tmp_path / "eval"
+    log = out / "episodes.jsonl"
+    argv = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(checkpoint), "--tasks", TASK,
+            "--episodes", "6", "--seeds", "0", "--self-correction", "off", "--val-episodes", "0", "--sweep", "none",
+            "--perturbations", "none", "--figures", "off", "--workers", "2", "--out", str(out)]
+    run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while run.poll() is None and time.monotonic() < deadline and not (log.exists() and "\n" in log.read_text()):
+            time.sleep(0.05)
+        assert run.poll() is None and log.exists(), "the run ended before it recorded an episode"
+        if stop == "Ctrl-C":
+            os.killpg(run.pid, signal.SIGINT)
+        else:
+            run.send_signal(signal.SIGTERM)
+        sent = time.monotonic()
+        _, err = run.communicate(timeout=10)
+        waited = time.monotonic() - sent
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.communicate()
+    assert run.returncode == 130 and waited < 10, err[-2000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-2000:]
+    assert err.strip().splitlines()[-1] == (f"interrupted: every finished episode is kept in {log}; "
+                                            f"the same command continues from there")
+    kept = log.read_text().splitlines()
+    assert 1 <= len(kept) < 6  # the finished ones, and not the rest of the queue
+    if stop == "Ctrl-C":
+        again = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert again.returncode == 0, again.stderr[-2000:]
+        lines = log.read_text().splitlines()
+        assert lines[:len(kept)] == kept and len({json.loads(line)["key"] for line in lines}) == len(lines) == 6
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
