@@ -51,34 +51,40 @@ DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
 CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 
 
+arg = train.arg  # a dataclass field that carries its --help text
+
+
 @dataclass
 class Args:
-    checkpoint: str = "reference/weights.pt"  # a train.py checkpoint or weights.pt (the committed reference run)
-    tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
-    episodes: int = 25  # test episodes per task and seed (paper: 25)
-    seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
-    tau: float | None = None  # threshold on d (m^2); None: chosen on validation episodes
-    self_correction: str = "both"  # on | off | both
-    slip_prob: float = 0.0  # failure injection (off: the paper's protocol): probability that a grasp slips
-    pose_noise: float = 0.0  # failure injection: sigma of the commanded position noise, metres
-    disturbance_prob: float = 0.0  # failure injection: probability of a nudge after a step (e.g. 0.1)
-    perturbations: str = "all"  # Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'
-    perturbation_episodes: int = 10  # episodes per Table 4 task and perturbation (seed 0 only)
-    val_episodes: int = 4  # clean validation episodes per task of the scripted expert, whose d sets tau
-    tau_quantile: float = 0.95  # tau = this quantile of d over those (correct) steps: no failure label is used
-    sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
-    sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
-    oracle: bool = False  # also run the ground-truth detector (the ceiling; it sees only injected failures)
-    policy_actor: bool = True  # run the learned policy's conditions (off, on, oracle)
-    expert_actor: bool = False  # also wrap the scripted expert's blind plan in the same detector
-    ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
-    detector: str = "visible-outliers"  # d: 'eq8' (the paper's Chamfer) or 'visible-outliers' (sgf.visible_outlier_distance)
-    budget_factor: float = 3.0  # key-pose budget per episode = factor x the expert's key poses (room to recover)
-    workers: int = 2  # parallel episode processes
-    figures: bool = True
-    out: str = "runs/reference/eval"
-    train_if_missing: bool = False  # train the default policy first when the checkpoint is absent
-    device: str = "cpu"
+    checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
+                          "committed reference run")
+    tasks: str = arg("", "comma-separated task names; empty: all of tasks.TASK_NAMES")
+    episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
+    seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
+    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers); "
+                                  "None: chosen on the validation episodes")
+    self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
+    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips")
+    pose_noise: float = arg(0.0, "failure injection: sigma of the commanded position noise, m")
+    disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
+    perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
+    perturbation_episodes: int = arg(10, "episodes per Table 4 task and perturbation (seed 0 only)")
+    val_episodes: int = arg(4, "clean validation episodes per task of the scripted expert, whose d sets tau")
+    tau_quantile: float = arg(0.95, "tau = this quantile of d over those (correct) steps: no failure label is used")
+    sweep: str = arg("auto", "Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'")
+    sweep_episodes: int = arg(4, "episodes per task for each swept tau (seed 0 only)")
+    oracle: bool = arg(False, "also run the ground-truth detector (the ceiling; it sees only injected failures)")
+    policy_actor: bool = arg(True, "run the learned policy's conditions (off, on, oracle)")
+    expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
+    ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
+    detector: str = arg("visible-outliers", "d: 'eq8' (the paper's Chamfer) or 'visible-outliers' "
+                                            "(sgf.visible_outlier_distance)")
+    budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
+    workers: int = arg(2, "parallel episode processes")
+    figures: bool = arg(True, "write the Fig. 4 / Fig. 5 style PNGs")
+    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv")
+    train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
+    device: str = arg("cpu", "'cpu' or 'cuda'")
 
 
 def on_off(text: str) -> bool:
@@ -91,15 +97,17 @@ def on_off(text: str) -> bool:
 
 
 def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
+        flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"]
         if f.type in ("bool",) or isinstance(f.default, bool):  # --flag alone means on
-            p.add_argument(flag, type=on_off, nargs="?", const=True, default=f.default, metavar="on|off")
+            p.add_argument(flag, type=on_off, nargs="?", const=True, default=f.default, metavar="on|off",
+                           help=help + "; the flag alone means on")
         elif f.name == "tau":
-            p.add_argument(flag, type=float, default=None)
+            p.add_argument(flag, type=float, default=None, help=help)
         else:
-            p.add_argument(flag, type=type(f.default), default=f.default)
+            p.add_argument(flag, type=type(f.default), default=f.default, help=help)
     args = Args(**vars(p.parse_args(argv)))
     for problem in argument_problems(args):
         p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written

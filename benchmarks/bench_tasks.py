@@ -41,10 +41,10 @@ def render_ms_per_view(name: str, repeats: int = 50) -> float:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=50)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=50, help="expert episodes per task for the success rate")
     parser.add_argument("--demos", type=int, default=4, help="demos per task for the throughput run")
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=2, help="processes for the demo throughput run")
     args = parser.parse_args()
 
     print(f"| task | category | variations | expert success ({args.seeds} seeds) | s/episode | keyframes | render ms/view |")

@@ -43,10 +43,10 @@ def backward(*outputs):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--cache", default="cache/demos")
-    p.add_argument("--repeats", type=int, default=10)
-    p.add_argument("--threads", type=int, default=2)
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--cache", default="cache/demos", help="demo cache; one demo per task is generated into it when missing")
+    p.add_argument("--repeats", type=int, default=10, help="timed runs per part (the median is reported)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

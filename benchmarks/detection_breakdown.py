@@ -383,7 +383,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--slip-prob", type=float, default=0.3, help="failure injection: a grasp slips")
     p.add_argument("--disturbance-prob", type=float, default=0.1, help="failure injection: an object is nudged")
     p.add_argument("--pose-noise", type=float, default=0.0, help="failure injection: position noise sigma, m")
-    p.add_argument("--out", default="", help="JSON of the per-step records; default: next to the checkpoint")
+    p.add_argument("--out", default="", help="JSON of the per-step records; empty: next to the checkpoint")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     args = p.parse_args(argv)
     args.task_names = [t for t in args.tasks.split(",") if t]

@@ -112,14 +112,14 @@ def once_after(j: int):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--seeds", type=int, default=10, help="test seeds per task")
-    parser.add_argument("--tasks", default="", help="comma-separated task names (default: all ten)")
+    parser.add_argument("--tasks", default="", help="comma-separated task names; empty: all ten")
     parser.add_argument("--random-position", action="store_true",
                         help="one random rollback position j per seed instead of every j")
     parser.add_argument("--alarm-prob", type=float, default=None,
                         help="instead of one rollback: a false alarm after each step with this probability "
-                             "(up to Config.max_rollbacks per episode)")
+                             "(up to Config.max_rollbacks per episode); None: one forced rollback")
     parser.add_argument("--keep-gripper", action="store_true",
                         help="simulate a rollback that keeps the hand's gripper state instead of a_prev's")
     parser.add_argument("--budget-factor", type=float, default=3.0, help="key-pose budget / the expert's key poses")

@@ -50,9 +50,9 @@ def object_moved(demo: dict, k: int) -> bool:
 
 @torch.no_grad()
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", default="runs/default/checkpoint.pt")
-    p.add_argument("--cache", default="cache/demos")
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--checkpoint", default="runs/default/checkpoint.pt", help="a train.py checkpoint or weights.pt")
+    p.add_argument("--cache", default="cache/demos", help="demo cache; the validation demos are generated into it when missing")
     p.add_argument("--val-demos", type=int, default=5, help="validation demos per task")
     args = p.parse_args(argv)
     torch.set_num_threads(2)

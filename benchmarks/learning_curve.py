@@ -94,9 +94,9 @@ def plot(records: list[dict], success: list[tuple[int, float]], iterations: int)
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--run", default="runs/default", help="a train.py output folder holding metrics.jsonl")
-    p.add_argument("--success", default="", help="closed-loop success of snapshots, ITERATION=PERCENT,...")
+    p.add_argument("--success", default="", help="closed-loop success of snapshots, ITERATION=PERCENT,...; empty: none drawn")
     p.add_argument("--out", default="docs/learning_curve.png", help="the PNG to write")
     args = p.parse_args(argv)
     path = os.path.join(args.run, "metrics.jsonl")

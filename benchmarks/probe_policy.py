@@ -29,12 +29,12 @@ TARGET = 0.95
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="open_drawer", choices=tasks.TASK_NAMES)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--task", default="open_drawer", choices=tasks.TASK_NAMES, help="the one task to fit")
     p.add_argument("--demos", type=int, default=10, help="training demos")
     p.add_argument("--val-demos", type=int, default=3, help="held-out validation demos")
-    p.add_argument("--iterations", type=int, default=1500)
-    p.add_argument("--cache", default="cache/demos")
+    p.add_argument("--iterations", type=int, default=1500, help="training iterations, all in phase 1 (l_action)")
+    p.add_argument("--cache", default="cache/demos", help="demo cache; missing demos are generated into it")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="a sgf.Config change on top of the default recipe (repeatable)")
     args = p.parse_args(argv)
