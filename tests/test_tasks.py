@@ -381,6 +381,7 @@ def test_generate_load_and_skip_demos(tmp_path):
     assert [os.path.basename(p) for p in paths] == ["val_100000.npz", "val_100001.npz"]
     assert tasks.list_demos(cache, ["open_drawer"], "train") == []
     demo = tasks.load_demo(paths[0])
+    assert set(demo) == set(tasks.DEMO_KEYS)  # what load_demo requires is what a demo holds
     K = len(demo["action_position"])
     assert demo["rgb"].shape == (K + 1, 3, 16, 16, 3) and demo["depth"].shape == (K + 1, 3, 16, 16)
     assert demo["seg"].dtype == np.int16 and demo["timestep"].tolist() == list(range(K + 1))
