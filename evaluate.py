@@ -9,6 +9,7 @@ writes the Fig. 4 / Fig. 5 style figures as PNG.
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
 
 Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
+Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import signal
 import struct
 import sys
 import time
@@ -50,36 +52,43 @@ DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
 CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 
 
+arg = train.arg  # a dataclass field that carries its --help text
+
+
 @dataclass
 class Args:
-    checkpoint: str = "reference/weights.pt"  # a train.py checkpoint or weights.pt (the committed reference run)
-    baselines: str = ""  # more rows: comma-separated NAME=CHECKPOINT, each run without self-correction (e.g. peract=runs/peract/weights.pt)
-    tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
-    episodes: int = 25  # test episodes per task and seed (paper: 25)
-    seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
-    tau: float | None = None  # threshold on d (m^2); None: chosen on validation episodes
-    self_correction: str = "both"  # on | off | both
-    slip_prob: float = 0.0  # failure injection (off: the paper's protocol): probability that a grasp slips
-    pose_noise: float = 0.0  # failure injection: sigma of the commanded position noise, metres
-    disturbance_prob: float = 0.0  # failure injection: probability of a nudge after a step (e.g. 0.1)
-    perturbations: str = "all"  # Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'
-    perturbation_episodes: int = 10  # episodes per Table 4 task and perturbation (seed 0 only)
-    val_episodes: int = 4  # clean validation episodes per task of the scripted expert, whose d sets tau
-    tau_quantile: float = 0.95  # tau = this quantile of d over those (correct) steps: no failure label is used
-    sweep: str = "auto"  # Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'
-    sweep_episodes: int = 4  # episodes per task for each swept tau (seed 0 only)
-    oracle: bool = False  # also run the ground-truth detector (the ceiling; it sees only injected failures)
-    policy_actor: bool = True  # run the learned policy's conditions (off, on, oracle)
-    expert_actor: bool = False  # also wrap the scripted expert's blind plan in the same detector
-    ignore_robot: bool = True  # d compares the scene without the robot's own body (self-filtering)
-    detector: str = "visible-outliers"  # d: 'eq8' (the paper's Chamfer) or 'visible-outliers' (sgf.visible_outlier_distance)
-    budget_factor: float = 3.0  # key-pose budget per episode = factor x the expert's key poses (room to recover)
-    workers: int = 2  # parallel episode processes
-    figures: bool = True
-    out: str = "runs/reference/eval"
-    train_if_missing: bool = False  # train the default policy first when the checkpoint is absent
-    quick: bool = False  # the same tables in about 10 minutes: the QUICK episode counts, out .../eval_quick
-    device: str = "cpu"
+    checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
+                          "committed reference run")
+    baselines: str = arg("", "more rows: comma-separated NAME=CHECKPOINT, each run without self-correction "
+                             "(e.g. peract=runs/peract/weights.pt)")
+    tasks: str = arg("", "comma-separated task names; empty: all of tasks.TASK_NAMES")
+    episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
+    seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
+    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers); "
+                                  "None: chosen on the validation episodes")
+    self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
+    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips")
+    pose_noise: float = arg(0.0, "failure injection: sigma of the commanded position noise, m")
+    disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
+    perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
+    perturbation_episodes: int = arg(10, "episodes per Table 4 task and perturbation (seed 0 only)")
+    val_episodes: int = arg(4, "clean validation episodes per task of the scripted expert, whose d sets tau")
+    tau_quantile: float = arg(0.95, "tau = this quantile of d over those (correct) steps: no failure label is used")
+    sweep: str = arg("auto", "Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'")
+    sweep_episodes: int = arg(4, "episodes per task for each swept tau (seed 0 only)")
+    oracle: bool = arg(False, "also run the ground-truth detector (the ceiling; it sees only injected failures)")
+    policy_actor: bool = arg(True, "run the learned policy's conditions (off, on, oracle)")
+    expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
+    ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
+    detector: str = arg("visible-outliers", "d: 'eq8' (the paper's Chamfer) or 'visible-outliers' "
+                                            "(sgf.visible_outlier_distance)")
+    budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
+    workers: int = arg(2, "parallel episode processes")
+    figures: bool = arg(True, "write the Fig. 4 / Fig. 5 style PNGs")
+    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv")
+    train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
+    quick: bool = arg(False, "the same tables in about 10 minutes: the QUICK episode counts, into OUT_quick")
+    device: str = arg("cpu", "'cpu' or 'cuda'")
 
 
 QUICK = {"episodes": 3, "val_episodes": 2, "sweep_episodes": 1, "perturbation_episodes": 2}  # --quick
@@ -95,15 +104,17 @@ def on_off(text: str) -> bool:
 
 
 def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
+        flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"]
         if f.type in ("bool",) or isinstance(f.default, bool):  # --flag alone means on
-            p.add_argument(flag, type=on_off, nargs="?", const=True, default=f.default, metavar="on|off")
+            p.add_argument(flag, type=on_off, nargs="?", const=True, default=f.default, metavar="on|off",
+                           help=help + "; the flag alone means on")
         elif f.name == "tau":
-            p.add_argument(flag, type=float, default=None)
+            p.add_argument(flag, type=float, default=None, help=help)
         else:
-            p.add_argument(flag, type=type(f.default), default=f.default)
+            p.add_argument(flag, type=type(f.default), default=f.default, help=help)
     args = Args(**vars(p.parse_args(argv)))
     if args.quick:  # the counts the command line left at their defaults, and the default folder
         for name, value in QUICK.items():
@@ -353,15 +364,34 @@ def run_episode(job: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 def load_done(path: str) -> dict:
+    """The finished episodes of OUT/episodes.jsonl by key. A last line cut short by an interrupted
+    run is reported and cut off the file (its episode runs again), and the file is left ending in a
+    newline, so that the next record starts on a line of its own; other unreadable lines are
+    reported and skipped."""
     done = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError:  # a line cut by an interruption: run it again
-                    continue
-                done[r["key"]] = r
+    if not os.path.exists(path):
+        return done
+    with open(path, "rb") as f:
+        lines = f.read().splitlines(keepends=True)
+    unreadable = []
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+            done[record["key"]] = record
+        except (ValueError, KeyError, TypeError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            unreadable.append(number)
+    if unreadable and unreadable[-1] == len(lines) and not lines[-1].endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(sum(len(line) for line in lines[:-1]))
+        print(f"{path}: dropped its last line, cut short by an interrupted run (that episode runs again)",
+              file=sys.stderr)
+        unreadable.pop()
+    elif lines and not lines[-1].endswith(b"\n"):  # a whole record whose newline was never written
+        with open(path, "ab") as f:
+            f.write(b"\n")
+    if unreadable:
+        print(f"{path}: skipped unreadable line(s) {', '.join(map(str, unreadable))} (those episodes run again)",
+              file=sys.stderr)
     return done
 
 
@@ -372,8 +402,7 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
         return out
     start = time.perf_counter()
     with open(results_path, "a") as f:
-        ctx = mp.get_context("spawn")
-        pool = ctx.Pool(args.workers) if args.workers > 1 else None
+        pool = start_workers(args.workers) if args.workers > 1 else None
         try:
             it = pool.imap_unordered(run_episode, todo) if pool else map(run_episode, todo)
             for n, r in enumerate(it, 1):
@@ -387,10 +416,25 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
                       f"eta {(len(todo) - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
         finally:
             if pool:
-                pool.close()
+                pool.terminate()  # idle after the last result; on Ctrl-C it cancels the running episodes
                 pool.join()
     print(file=sys.stderr)
     return out
+
+
+def start_workers(n: int):
+    """n spawned episode processes that leave Ctrl-C to this one: a terminal sends SIGINT to every
+    process of the group, and a worker that died of it would print a traceback and be replaced."""
+    default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
+    try:
+        return mp.get_context("spawn").Pool(n, initializer=ignore_interrupts)
+    finally:
+        signal.signal(signal.SIGINT, default)
+
+
+def ignore_interrupts() -> None:
+    """The pool's initializer, for a worker it starts later in place of one that died."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
@@ -595,6 +639,23 @@ def check_checkpoint(args: Args):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        return run_evaluation(args)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
+              f"the same command continues from there", file=sys.stderr, flush=True)
+        raise SystemExit(train.EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def interrupt(signum, frame):
+    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
+def run_evaluation(args: Args) -> dict:
     names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)

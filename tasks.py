@@ -26,6 +26,8 @@ import string
 import sys
 import tempfile
 import time
+import zipfile
+import zlib
 from typing import Iterator, NamedTuple
 
 import numpy as np
@@ -395,6 +397,13 @@ class _Env:
             views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
         return views
 
+    def _require(self, call: str) -> None:
+        """A clear error for a call the environment's life does not allow yet, or any more."""
+        if self.p is None:
+            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
+        if self.robot is None and call != "reset":
+            raise RuntimeError(f"call reset() before {call}()")
+
     def close(self) -> None:
         if self.p is not None:
             self.p.disconnect()
@@ -482,6 +491,7 @@ class _Env:
     # reset ------------------------------------------------------------------------------------
     def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
         """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
+        self._require("reset")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {seed!r}")
         if perturbation is not None and perturbation not in PERTURBATIONS:
@@ -552,6 +562,7 @@ class _Env:
     # observation ------------------------------------------------------------------------------
     def render(self):
         """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
+        self._require("render")
         H = W = self.image_size
         rgbs, depths, segs = [], [], []
         for view, proj in self._views:
@@ -569,6 +580,7 @@ class _Env:
         return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
 
     def observe(self) -> dict:
+        self._require("observe")
         rgb, depth, seg = self.render()
         points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
         keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
@@ -716,7 +728,9 @@ class _Env:
     def step(self, action) -> tuple:
         """Execute one key pose: move (straight, or via SAFE_Z when avoid_collisions), then open or
         close the gripper, wait for the scene to settle. Never raises on a bad action: it returns
-        info['ok'] = False with the reason in info['error']."""
+        info['ok'] = False with the reason in info['error'] (a step before reset() or after close()
+        is a RuntimeError)."""
+        self._require("step")
         info = {"ok": False, "error": None, "events": [], "success": False, "timestep": self.timestep}
         try:
             position = np.asarray(action.position, np.float64).reshape(-1)
@@ -792,10 +806,12 @@ class _Env:
 
     def success(self) -> bool:
         """The paper's reward 1.0: the task's goal condition holds and nothing is held."""
+        self._require("success")
         return bool(self.task.success(self))
 
     def expert(self) -> Iterator[Action]:
         """Keyframe actions planned from the live simulator state, one at a time."""
+        self._require("expert")
         return self.task.expert(self)
 
 
@@ -1646,8 +1662,22 @@ def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> di
     }
 
 
+DEMO_KEYS = ("rgb", "depth", "seg", "proprio", "gripper_pose", "timestep", "action_position", "action_quaternion",
+             "action_gripper_open", "action_avoid_collisions", "intrinsics", "world_to_camera", "instruction", "task",
+             "variation", "seed")  # what run_expert_episode stores
+
+
 def demo_path(cache_dir: str, task: str, split: str, seed: int) -> str:
     return os.path.join(cache_dir, task, f"{split}_{seed:06d}.npz")
+
+
+class BrokenDemo(ValueError):
+    """A cached demo that cannot be read: empty, cut short by a kill or a full disk, overwritten."""
+
+    def __init__(self, path: str, reason: str):
+        self.path, self.reason = path, reason
+        super().__init__(f"{path} is not a readable demo ({reason}); delete it: train.py and "
+                         f"tasks.generate_demos write the missing demos again")
 
 
 def _demo_worker(job) -> tuple:
@@ -1693,9 +1723,14 @@ def generate_demos(task_names, n_per_task: int, cache_dir: str, split: str = "tr
                     and next_index[name] < max_tries:
                 seed = SPLIT_SEEDS[split] + next_index[name]
                 next_index[name] += 1
-                if not overwrite and os.path.exists(demo_path(cache_dir, name, split, seed)):
-                    c["skipped"] += 1
-                    continue
+                path = demo_path(cache_dir, name, split, seed)
+                if not overwrite and os.path.exists(path):
+                    problem = demo_problem(path)
+                    if problem is None:
+                        c["skipped"] += 1
+                        continue
+                    print(f"\n{path} is not a readable demo ({problem}); generating it again", file=sys.stderr)
+                    os.remove(path)  # if the expert fails on this seed now, no broken file stays behind
                 jobs.append((name, seed, split, cache_dir, image_size, n_views))
         return jobs
 
@@ -1739,11 +1774,28 @@ def list_demos(cache_dir: str, task_names, split: str = "train") -> list:
 
 
 def load_demo(path: str) -> dict:
-    """A cached demo as a dict of arrays; `instruction` and `task` as str, `variation` and `seed` as int."""
-    with np.load(path) as data:
-        demo = {k: data[k] for k in data.files}
+    """A cached demo as a dict of arrays; `instruction` and `task` as str, `variation` and `seed` as
+    int. A file that cannot be read raises BrokenDemo, naming it."""
+    try:
+        with np.load(path) as data:
+            demo = {k: data[k] for k in data.files}  # reading each array checks its CRC
+    except (EOFError, ValueError, zipfile.BadZipFile, zlib.error) as e:
+        complete = zipfile.is_zipfile(path)  # the archive's index sits at its end: a cut file has none
+        raise BrokenDemo(path, str(e) if complete else "empty, cut short or not an .npz file") from None
+    missing = [k for k in DEMO_KEYS if k not in demo]
+    if missing:
+        raise BrokenDemo(path, f"it has no {', '.join(missing)}")
     for k in ("instruction", "task"):
         demo[k] = str(demo[k])
     for k in ("variation", "seed"):
         demo[k] = int(demo[k])
     return demo
+
+
+def demo_problem(path: str) -> str | None:
+    """Why the cached demo at `path` cannot be read (it is read in full), or None if it can."""
+    try:
+        load_demo(path)
+    except BrokenDemo as e:
+        return e.reason
+    return None

@@ -6,9 +6,12 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import os
+import signal
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 
@@ -117,6 +120,41 @@ def test_png_round_trip(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
+# The resume log, OUT/episodes.jsonl
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cut, reported", [
+    (lambda text: text[:-10], True),  # the last record cut inside
+    (lambda text: text[:-1], False),  # a whole record whose newline was never written
+    (lambda text: text + '{"key": "k', True),  # a fourth record cut just after it began
+    (lambda text: text, False),  # nothing wrong
+], ids=["cut inside a record", "newline missing", "cut after a record began", "intact"])
+def test_a_cut_last_line_of_the_resume_log_is_dropped_once_and_appending_starts_a_fresh_line(
+        cut, reported, tmp_path, capsys, monkeypatch):
+    path = tmp_path / "episodes.jsonl"
+    text = "".join(json.dumps({"key": f"k{i}", "success": True}) + "\n" for i in range(3))
+    path.write_text(cut(text))
+    done = evaluate.load_done(str(path))
+    err = capsys.readouterr().err
+    assert (f"{path}: dropped its last line" in err) == reported and len(err.splitlines()) == int(reported)
+
+    monkeypatch.setattr(evaluate, "run_episode", lambda job: {"key": job["key"], "success": False})
+    jobs = [{"key": f"k{i}", "phase": "test"} for i in range(4)]
+    evaluate.run_jobs(jobs, evaluate.Args(workers=1), str(path), done)
+    keys = [json.loads(line)["key"] for line in path.read_text().splitlines()]  # every line parses
+    assert sorted(keys) == ["k0", "k1", "k2", "k3"]  # each episode once: only the lost one ran again
+    capsys.readouterr()
+    assert set(evaluate.load_done(str(path))) == {"k0", "k1", "k2", "k3"} and capsys.readouterr().err == ""
+
+
+def test_an_unreadable_line_inside_the_resume_log_is_reported_and_skipped(tmp_path, capsys):
+    path = tmp_path / "episodes.jsonl"
+    path.write_text('{"key": "k0"}\nnot json\n{"key": "k2"}\n')
+    assert set(evaluate.load_done(str(path))) == {"k0", "k2"}
+    assert capsys.readouterr().err.strip() == f"{path}: skipped unreadable line(s) 2 (those episodes run again)"
+
+
+# ----------------------------------------------------------------------------------------------
 # The script on a tiny checkpoint
 # ----------------------------------------------------------------------------------------------
 
@@ -188,6 +226,47 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     second = run_evaluate(*argv)
     assert second.returncode == 0, second.stderr[-2000:]
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
+
+
+@pytest.mark.parametrize("stop", ["Ctrl-C", "SIGTERM"])
+def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_resumes(stop, checkpoint, tmp_path):
+    """Ctrl-C in a terminal reaches evaluate.py and its workers (one process group); SIGTERM (kill,
+    a scheduler) reaches evaluate.py alone. Either way: the running episodes are cancelled, no
+    traceback, one line saying how to go on, exit 130 at once; the rerun runs only what is left."""
+    out = tmp_path / "eval"
+    log = out / "episodes.jsonl"
+    argv = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(checkpoint), "--tasks", TASK,
+            "--episodes", "6", "--seeds", "0", "--self-correction", "off", "--val-episodes", "0", "--sweep", "none",
+            "--perturbations", "none", "--figures", "off", "--workers", "2", "--out", str(out)]
+    run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while run.poll() is None and time.monotonic() < deadline and not (log.exists() and "\n" in log.read_text()):
+            time.sleep(0.05)
+        assert run.poll() is None and log.exists(), "the run ended before it recorded an episode"
+        if stop == "Ctrl-C":
+            os.killpg(run.pid, signal.SIGINT)
+        else:
+            run.send_signal(signal.SIGTERM)
+        sent = time.monotonic()
+        _, err = run.communicate(timeout=10)
+        waited = time.monotonic() - sent
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.communicate()
+    assert run.returncode == 130 and waited < 10, err[-2000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-2000:]
+    assert err.strip().splitlines()[-1] == (f"interrupted: every finished episode is kept in {log}; "
+                                            f"the same command continues from there")
+    kept = log.read_text().splitlines()
+    assert 1 <= len(kept) < 6  # the finished ones, and not the rest of the queue
+    if stop == "Ctrl-C":
+        again = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert again.returncode == 0, again.stderr[-2000:]
+        lines = log.read_text().splitlines()
+        assert lines[:len(kept)] == kept and len({json.loads(line)["key"] for line in lines}) == len(lines) == 6
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):

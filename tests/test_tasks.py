@@ -1,6 +1,7 @@
 """Tests of tasks.py: the PyBullet suite, its experts, failure injection, perturbations, demos."""
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -296,6 +297,36 @@ def test_malformed_actions_are_failed_steps(envs):
     assert env.success()
 
 
+LIFECYCLE_CALLS = {
+    "reset": lambda env: env.reset(0),
+    "step": lambda env: env.step(tasks.Action((0.4, 0.0, 0.2), tasks.top_down(0.0), True, True)),
+    "observe": lambda env: env.observe(),
+    "render": lambda env: env.render(),
+    "success": lambda env: env.success(),
+    "expert": lambda env: env.expert(),
+}
+
+
+@pytest.mark.parametrize("call", ["step", "observe", "render", "success", "expert"])
+def test_a_call_before_reset_says_to_reset_first(call):
+    env = tasks.make("open_drawer", **FAST)
+    try:
+        with pytest.raises(RuntimeError, match=rf"^call reset\(\) before {call}\(\)$"):
+            LIFECYCLE_CALLS[call](env)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("call", LIFECYCLE_CALLS)
+def test_a_call_after_close_says_to_make_a_new_environment(call):
+    env = tasks.make("open_drawer", **FAST)
+    env.reset(0)
+    env.close()
+    env.close()  # closing twice is harmless
+    with pytest.raises(RuntimeError, match=rf"^{call}\(\): the environment is closed; make a new one"):
+        LIFECYCLE_CALLS[call](env)
+
+
 def test_unreachable_pose_is_reported():
     env = tasks.make("stack_blocks", **FAST)
     env.reset(0)
@@ -350,6 +381,7 @@ def test_generate_load_and_skip_demos(tmp_path):
     assert [os.path.basename(p) for p in paths] == ["val_100000.npz", "val_100001.npz"]
     assert tasks.list_demos(cache, ["open_drawer"], "train") == []
     demo = tasks.load_demo(paths[0])
+    assert set(demo) == set(tasks.DEMO_KEYS)  # what load_demo requires is what a demo holds
     K = len(demo["action_position"])
     assert demo["rgb"].shape == (K + 1, 3, 16, 16, 3) and demo["depth"].shape == (K + 1, 3, 16, 16)
     assert demo["seg"].dtype == np.int16 and demo["timestep"].tolist() == list(range(K + 1))
@@ -362,6 +394,57 @@ def test_generate_load_and_skip_demos(tmp_path):
     again = tasks.generate_demos(["open_drawer"], 2, cache, split="val", workers=1, image_size=16, n_views=2)
     assert again["kept"] == 0 and again["skipped"] == 2
     assert not any(".tmp" in f for f in os.listdir(os.path.join(cache, "open_drawer")))
+
+
+def cut(data: bytes) -> bytes:
+    return data[: len(data) // 2]  # a kill or a full disk mid-write
+
+
+def flip_a_byte(data: bytes) -> bytes:
+    broken = bytearray(data)
+    broken[len(data) // 3] ^= 0xFF
+    return bytes(broken)
+
+
+def without_seg(data: bytes) -> bytes:
+    import io
+    with np.load(io.BytesIO(data)) as d:
+        arrays = {k: d[k] for k in d.files if k != "seg"}
+    out = io.BytesIO()
+    np.savez_compressed(out, **arrays)
+    return out.getvalue()
+
+
+BROKEN_DEMOS = {"empty": lambda data: b"", "cut": cut, "garbage": lambda data: b"not an npz file" * 8,
+                "flipped byte": flip_a_byte, "missing key": without_seg}
+
+
+@pytest.fixture(scope="module")
+def one_demo(tmp_path_factory):
+    """The bytes and arrays of one tiny validation demo."""
+    cache = str(tmp_path_factory.mktemp("demo"))
+    tasks.generate_demos(["open_drawer"], 1, cache, split="val", workers=1, image_size=16, n_views=1)
+    path = tasks.list_demos(cache, ["open_drawer"], "val")[0]
+    return open(path, "rb").read(), tasks.load_demo(path)
+
+
+@pytest.mark.parametrize("kind", BROKEN_DEMOS)
+def test_a_broken_cached_demo_is_named_and_generated_again(kind, one_demo, tmp_path, capsys):
+    data, demo = one_demo
+    path = tasks.demo_path(str(tmp_path), "open_drawer", "val", tasks.SPLIT_SEEDS["val"])
+    os.makedirs(os.path.dirname(path))
+    with open(path, "wb") as f:
+        f.write(BROKEN_DEMOS[kind](data))
+    with pytest.raises(tasks.BrokenDemo, match=rf"^{re.escape(path)} is not a readable demo \(.+\); delete it"):
+        tasks.load_demo(path)
+    assert tasks.demo_problem(path) is not None
+
+    counts = tasks.generate_demos(["open_drawer"], 1, str(tmp_path), split="val", workers=1, image_size=16, n_views=1)
+    assert counts["kept"] == 1 and counts["skipped"] == 0
+    assert f"{path} is not a readable demo" in capsys.readouterr().err  # named, then written again
+    again = tasks.load_demo(path)
+    assert tasks.demo_problem(path) is None
+    assert all(np.array_equal(again[k], demo[k]) for k in tasks.DEMO_KEYS)
 
 
 def test_split_seeds_never_overlap():
