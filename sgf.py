@@ -611,7 +611,8 @@ class Config:
     aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
     # Algorithm 1
     rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
-    tau: float = 0.0004  # Chamfer threshold in m^2; chosen by a sweep on validation episodes
+    tau: float = 0.0004  # Eq. (8)'s threshold, m^2; evaluate.py reads it only for --detector eq8 with
+    # --val-episodes 0 (otherwise tau is the label-free quantile rule on validation episodes)
     max_rollbacks: int = 3  # per episode; Algorithm 1 itself rolls back at most once per step
 
     def __post_init__(self):
