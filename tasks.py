@@ -1,12 +1,13 @@
-"""tasks: a PyBullet tabletop suite standing in for RLBench (the paper's ten tasks, Table 1).
+"""tasks: a PyBullet tabletop suite standing in for RLBench (the paper's ten tasks of Table 1
+and the six HiveFormer tasks of Table 2).
 
 A Franka Panda (from `pybullet_data`, drawn with its collision meshes) in front of a table, a
-front RGB-D camera and M supervision cameras (each an `sgf.Camera`), ten tasks built from
+front RGB-D camera and M supervision cameras (each an `sgf.Camera`), sixteen tasks built from
 primitive shapes with language variations, scripted expert keyframe demos, success checks,
 failure injection (grasp slip, pose noise, disturbances) and Colosseum-style visual perturbations.
 
 Read it top to bottom: constants and the action, the URDF builder, the robot, the environment
-(reset, observation, step, failure injection), the ten tasks, then demo generation.
+(reset, observation, step, failure injection), the ten tasks, Table 2's six, then demo generation.
 
     env = tasks.make("stack_blocks")
     obs = env.reset(seed=0)
@@ -40,6 +41,9 @@ import sgf
 TASK_NAMES = ("close_jar", "open_drawer", "sweep_to_dustpan", "meat_off_grill", "turn_tap",
               "slide_block_to_target", "put_item_in_drawer", "reach_and_drag", "push_buttons",
               "stack_blocks")
+# HiveFormer's six, Table 2; TASK_NAMES stays Table 1's ten (a trained reference depends on it)
+TABLE2_TASK_NAMES = ("basketball_in_hoop", "change_clock", "phone_on_base", "put_rubbish_in_bin", "stack_wine",
+                     "turn_oven_on")
 CATEGORIES = {  # the paper's Table 1 groups
     "close_jar": "Screw", "open_drawer": "Occlusion", "sweep_to_dustpan": "Tools",
     "meat_off_grill": "Planning", "turn_tap": "Motion", "slide_block_to_target": "Tools",
@@ -50,7 +54,10 @@ PERTURBATIONS = ("light_color", "object_color", "object_texture", "table_color")
 SPLIT_SEEDS = {"train": 0, "val": 100_000, "test": 200_000}  # episode i of split s: seed s + i
 SEMANTIC_CLASSES = ("background", "table", "robot", "block", "target", "drawer", "handle", "jar",
                     "lid", "tap", "button", "broom", "dustpan", "dirt", "meat", "grill", "stick",
-                    "item", "cabinet")
+                    "item", "cabinet",
+                    # Table 2's objects, appended so that the ids above keep their meaning; each
+                    # new task reuses "handle", "target" and "item" where they fit
+                    "ball", "hoop", "clock", "phone", "bin", "bottle", "rack", "oven")
 
 # The table top is the plane z = 0 and the robot's base stands on it at the origin. The workspace
 # is a 0.64 m cube (32^3 voxels of 2 cm) in front of the robot; zmin sits half a voxel below the
@@ -179,7 +186,7 @@ def _hand_at(env, position, yaw: float, gripper_open: bool) -> bool:
 
 @dataclasses.dataclass
 class Shape:
-    kind: str  # "box" (size = full extents xyz) or "cylinder" (size = (radius, length))
+    kind: str  # "box" (size = full extents xyz), "cylinder" (size = (radius, length)) or "sphere" ((radius,))
     size: tuple
     xyz: tuple = (0.0, 0.0, 0.0)
     rgba: tuple = GREY
@@ -202,6 +209,8 @@ class Link:
 def _geometry(shape: Shape) -> str:
     if shape.kind == "box":
         return '<box size="%.5f %.5f %.5f"/>' % tuple(shape.size)
+    if shape.kind == "sphere":
+        return '<sphere radius="%.5f"/>' % tuple(shape.size)
     return '<cylinder radius="%.5f" length="%.5f"/>' % tuple(shape.size)
 
 
@@ -218,6 +227,8 @@ def _inertia(shapes, mass: float) -> str:
 def _half_extents(shape: Shape) -> np.ndarray:
     if shape.kind == "box":
         return np.array(shape.size) / 2
+    if shape.kind == "sphere":
+        return np.full(3, shape.size[0])
     r, h = shape.size
     return np.array([r, r, h / 2])
 
@@ -358,7 +369,7 @@ class _Env:
             raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
         self.task = task
         self.name = task.name
-        self.category = CATEGORIES[task.name]
+        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
         self.n_variations = task.n_variations
         self.image_size, self.n_views = int(image_size), int(n_views)
         self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
@@ -1570,17 +1581,474 @@ class MeatOffGrill(Task):
 
 
 # ----------------------------------------------------------------------------------------------
+# Table 2: HiveFormer's six tasks, built from the same parts
+# ----------------------------------------------------------------------------------------------
+
+def _wrap(angle: float) -> float:
+    """An angle in radians wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _placing_yaw(env, body: int, goal_yaw: float) -> float:
+    """The yaw to turn a held `body` (symmetric under a half turn) to, goal_yaw or goal_yaw + pi,
+    whichever keeps the hand's yaw nearer zero (the wrist's range ends a little past +-pi/2)."""
+    hand = _ee_yaw(env)
+    return min((goal_yaw, goal_yaw + math.pi), key=lambda y: abs(hand + _wrap(y - env.yaw(body))))
+
+
+class BasketballInHoop(Task):
+    """Drop the ball of the named colour through the hoop (RLBench basketball_in_hoop).
+
+    The hoop's net is closed at the bottom, so a ball that went through stays in it: the success
+    check reads a state (the ball inside the net), not the moment it passed the rim."""
+    name, n_variations, max_steps = "basketball_in_hoop", 4, 9
+    BALL_COLORS = ("orange", "red", "blue", "green")
+    BALL_RADIUS, BALL_MASS = 0.03, 0.05  # m, kg
+    ROLLING_FRICTION = 0.002  # a ball rolling at 0.2 m/s stops within 3 cm (without: 26 cm and still rolling)
+    RIM_HEIGHT = 0.16  # m: the rim's top; a carried ball crosses at SAFE_Z 7 cm above it
+    RIM_DEPTH = 0.015  # m: the rim is the top of the net's walls, in its own colour
+    NET_INNER, NET_DEPTH, WALL = 0.1, 0.07, 0.008  # m: the square net's inside, rim top to floor, wall
+    POLE = (0.02, 0.02)  # m: the pole's cross-section, standing behind the net
+    POLE_BEHIND = 0.1  # m from the net's centre to the pole, away from the robot
+    DROP_CLEARANCE = 0.015  # m between the ball's bottom and the rim's top when it is let go
+    HOOP_COLOR, RIM_COLOR, NET_COLOR = (0.3, 0.3, 0.35, 1.0), (0.9, 0.35, 0.1, 1.0), (0.92, 0.92, 0.92, 1.0)
+
+    def templates(self, variation):
+        c = self.BALL_COLORS[variation]
+        return [f"put the {c} ball in the hoop", f"drop the {c} ball through the hoop",
+                f"pick up the {c} basketball and drop it into the net",
+                f"score a basket with the {c} ball"]
+
+    def _hoop(self) -> list:
+        h, d, w, n = self.RIM_HEIGHT, self.NET_DEPTH, self.WALL, self.NET_INNER
+        floor = h - d  # the net's floor (top face)
+        shapes = [Shape("box", (n + 2 * w, n + 2 * w, w), (0, 0, floor - w / 2), self.NET_COLOR)]
+        for z0, z1, rgba in ((floor - w, h - self.RIM_DEPTH, self.NET_COLOR), (h - self.RIM_DEPTH, h, self.RIM_COLOR)):
+            for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                size = (w, n + 2 * w, z1 - z0) if sx else (n, w, z1 - z0)
+                shapes.append(Shape("box", size, (sx * (n + w) / 2, sy * (n + w) / 2, (z0 + z1) / 2), rgba))
+        px, arm = self.POLE_BEHIND, self.POLE_BEHIND - n / 2 - w
+        shapes += [Shape("box", (*self.POLE, h), (px, 0, h / 2), self.HOOP_COLOR),
+                   Shape("box", (0.08, 0.08, 0.01), (px, 0, 0.005), self.HOOP_COLOR),
+                   Shape("box", (arm, 0.02, 0.02), (px - arm / 2, 0, h - 0.01), self.HOOP_COLOR)]
+        return [Link("base", shapes, 0.0, "hoop")]
+
+    def build(self, env, rng, variation):
+        color = self.BALL_COLORS[variation]
+        others = [c for c in self.BALL_COLORS if c != color]
+        side = 1 if rng.random() < 0.5 else -1
+        xy = np.array([rng.uniform(0.52, 0.56), side * rng.uniform(0.06, 0.16)])
+        facing = math.atan2(xy[1], xy[0]) + rng.uniform(-0.2, 0.2)  # the pole behind, away from the robot
+        self.state["hoop"] = env.add("hoop", self._hoop(), (*xy, 0.0), facing, fixed=True)
+        balls = []  # on the other side, where the hoop does not hide them from the front camera
+        y = sorted((-side * 0.02, -side * 0.22))
+        spots = _sample_positions(rng, 2, (0.3, y[0]), (0.44, y[1]), 0.1)
+        for i, (c, spot) in enumerate(zip((color, others[int(rng.integers(len(others)))]), spots)):
+            ball = Link("base", [Shape("sphere", (self.BALL_RADIUS,), rgba=_rgba(c))], self.BALL_MASS, "ball")
+            body = env.add(f"ball{i}", [ball], (*spot, self.BALL_RADIUS), graspable=True, recolorable=False)
+            env.p.changeDynamics(body, -1, rollingFriction=self.ROLLING_FRICTION,
+                                 spinningFriction=self.ROLLING_FRICTION)
+            balls.append(body)
+        self.state["ball"] = balls[0]
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        ball = self.state["ball"]
+        yaw = yield from _grasp(env, ball, lambda: (tuple(env.position(ball)), 0.0))  # a ball has no sides
+        grip = env.ee_position() - env.position(ball)  # where the hand holds it: the ball goes over the net
+        net = env.position(self.state["hoop"])
+        z = self.RIM_HEIGHT + self.DROP_CLEARANCE + self.BALL_RADIUS + grip[2]
+        yield Action((net[0] + grip[0], net[1] + grip[1], z), top_down(yaw), True, True)
+
+    def success(self, env):
+        local = env.to_local(self.state["hoop"], env.position(self.state["ball"]))
+        return bool(env.held() is None and np.all(np.abs(local[:2]) < self.NET_INNER / 2)
+                    and self.RIM_HEIGHT - self.NET_DEPTH < local[2] < self.RIM_HEIGHT)
+
+
+class ChangeClock(Task):
+    """Turn the clock's hand to the named hour (RLBench change_clock). The clock lies face up;
+    its hand turns about a hinge at the centre and the closed fingers push it round, as turn_tap
+    pushes its lever; the success check is the hand pointing at the hour (within half an hour)."""
+    name, n_variations, max_steps = "change_clock", 4, 21
+    HOURS = ("twelve", "three", "six", "nine")  # a quarter turn apart, clockwise from twelve
+    DIAL_RADIUS, DIAL_HEIGHT = 0.09, 0.02  # m
+    HAND = (0.075, 0.012, 0.012)  # m: length from the hinge, width, height
+    HAND_LIFT = 0.018  # m: the hand's underside above the dial: the fingertips stay clear of the dial
+    HUB_RADIUS = 0.012
+    PUSH_RADIUS = 0.05  # m from the hinge where the fingers push
+    PUSHER_HALF_WIDTH = 0.0145  # m: half the closed fingers' thickness across the closing axis (measured)
+    START_BEHIND = 1.2  # rad: the fingers come down this far behind the hand, clear of it at any yaw
+    MAX_CHORD = math.radians(50.0)  # keyframes along the arc at most this far apart
+    START_OFFSET = (math.radians(60.0), math.radians(120.0))  # the hand starts this far from the hour
+    TOLERANCE = math.radians(15.0)  # half an hour: the hand points at the named hour, not a neighbour
+    FRICTION = 0.5  # N m at the hinge: the hand stays where the fingers leave it
+    DIAL_COLOR, MARK_COLOR, TWELVE_COLOR = (0.95, 0.93, 0.85, 1.0), DARK, (0.85, 0.1, 0.1, 1.0)
+
+    def templates(self, variation):
+        h = self.HOURS[variation]
+        return [f"change the clock to show {h} o'clock", f"set the clock to {h} o'clock",
+                f"turn the hand of the clock to {h}", f"make the clock say {h} o'clock"]
+
+    def _clock(self) -> list:
+        r, hd = self.DIAL_RADIUS, self.DIAL_HEIGHT
+        dial = [Shape("cylinder", (r, hd), (0, 0, hd / 2), self.DIAL_COLOR)]
+        for k in range(4):  # drawn hour marks at 12, 3, 6 and 9 (twelve in red); nothing to catch a finger
+            a = -k * math.pi / 2
+            size = (0.014, 0.006, 0.001) if k % 2 == 0 else (0.006, 0.014, 0.001)
+            dial.append(Shape("box", size, (0.8 * r * math.cos(a), 0.8 * r * math.sin(a), hd + 0.0005),
+                              self.TWELVE_COLOR if k == 0 else self.MARK_COLOR, collide=False))
+        length, _, height = self.HAND
+        top = self.HAND_LIFT + height
+        hand = [Shape("cylinder", (self.HUB_RADIUS, top), (0, 0, top / 2), DARK),
+                Shape("box", self.HAND, (length / 2, 0, self.HAND_LIFT + height / 2), DARK)]
+        return [Link("base", dial, 0.0, "clock"),
+                Link("hand", hand, 0.05, "handle", "revolute", "base", (0, 0, hd), (0, 0, 1),
+                     (-4 * math.pi, 4 * math.pi))]  # a clock's hand goes round and round
+
+    def build(self, env, rng, variation):
+        xy = (rng.uniform(0.44, 0.52), rng.uniform(-0.1, 0.1))
+        body = env.add("clock", self._clock(), (*xy, 0.0), rng.uniform(-0.4, 0.4), fixed=True, disturbable=True)
+        env.joint_friction(body, 0, self.FRICTION)
+        side = 1 if rng.random() < 0.5 else -1
+        env.p.resetJointState(body, 0, self._hour_angle(variation) + side * rng.uniform(*self.START_OFFSET))
+        self.state["clock"] = body
+        return self.instruction(rng, variation)
+
+    def _hour_angle(self, variation: int) -> float:
+        """The hinge angle at which the hand points at the named hour: twelve is the clock's +x,
+        the hours run clockwise seen from above."""
+        return -variation * math.pi / 2
+
+    def _error(self, env) -> float:
+        """How far the hand must still turn (radians, + counterclockwise) to point at the hour."""
+        return _wrap(self._hour_angle(env.variation) - env.joint_position(self.state["clock"], 0))
+
+    def expert(self, env):
+        clock = self.state["clock"]
+        error = self._error(env)  # from the live hand: after a rollback, the rest of the turn
+        if abs(error) < self.TOLERANCE:
+            return
+        s = 1.0 if error > 0 else -1.0
+        now = env.yaw(clock) + env.joint_position(clock, 0)  # the hand's direction in the world
+        lead = (self.PUSHER_HALF_WIDTH + self.HAND[1] / 2) / self.PUSH_RADIUS  # rad: the hand leads the fingers
+        start, end = now - s * self.START_BEHIND, now + error - s * lead
+        n = max(1, math.ceil(abs(end - start) / self.MAX_CHORD))
+        yaw = _half_turn(end + math.pi / 2)  # the closing axis along the hand at the end: the fingers' flat pushes it
+        z = self.DIAL_HEIGHT + self.HAND_LIFT + self.HAND[2] / 2
+
+        def on_arc(a):
+            c = env.position(clock)  # live: a nudged clock moves the arc with it
+            return (c[0] + self.PUSH_RADIUS * math.cos(a), c[1] + self.PUSH_RADIUS * math.sin(a))
+        if env.robot.gripper_open:  # close the fingers up high: open, they would come down on the hand
+            yield Action((*on_arc(start), SAFE_Z), top_down(yaw), False, True)
+        for k in range(n + 1):
+            a = start + (end - start) * k / n
+            yield Action((*on_arc(a), z), top_down(yaw), False, k == 0)
+        yield Action((*on_arc(end), z + 0.1), top_down(yaw), False, False)
+
+    def success(self, env):
+        return abs(self._error(env)) < self.TOLERANCE
+
+
+class PhoneOnBase(Task):
+    """Put the phone on the base of the named colour, lined up with it (RLBench phone_on_base)."""
+    name, n_variations, max_steps = "phone_on_base", 4, 9
+    BASE_COLORS = ("red", "blue", "green", "yellow")
+    PHONE = (0.045, 0.09, 0.022)  # m: narrow side along its local x, lying flat
+    BASE = (0.075, 0.125, 0.012)  # m: a pad a little larger than the phone
+    PLACE_CLEARANCE = 0.002  # m: let go this far above the pad (from 6 mm it spun by up to 22 deg as the fingers opened)
+    CENTRED, ALIGNED = 0.02, math.radians(30.0)  # m, rad: on the base, lined up with it (success; placed: < 14 deg)
+    PHONE_COLOR = (0.12, 0.12, 0.14, 1.0)
+
+    def templates(self, variation):
+        c = self.BASE_COLORS[variation]
+        return [f"put the phone on the {c} base", f"put the phone on the {c} stand",
+                f"grasping the phone, put it on the {c} base", f"put the phone back on the {c} base"]
+
+    def build(self, env, rng, variation):
+        color = self.BASE_COLORS[variation]
+        others = [c for c in self.BASE_COLORS if c != color]
+        spots = _sample_positions(rng, 3, (0.36, -0.2), (0.58, 0.2), 0.16)
+        bases = []
+        for i, (c, xy) in enumerate(zip((color, others[int(rng.integers(len(others)))]), spots)):
+            bases.append(env.add(f"base{i}", [_box_link(self.BASE, _rgba(c), 0.0, "target")], (*xy, self.BASE[2] / 2),
+                                 rng.uniform(-0.5, 0.5), fixed=True, recolorable=False))
+        self.state["base"] = bases[0]
+        self.state["phone"] = env.add("phone", [_box_link(self.PHONE, self.PHONE_COLOR, 0.1, "phone")],
+                                      (*spots[2], self.PHONE[2] / 2), rng.uniform(-math.pi, math.pi), graspable=True)
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        phone = self.state["phone"]
+
+        def grasp_pose():
+            p, yp = env.position(phone), env.yaw(phone)
+            z = max(p[2], FINGERTIP_BELOW_EE + 0.003)  # the fingertips stay clear of the table
+            return (p[0], p[1], z), _closing_yaw((math.cos(yp), math.sin(yp)))  # across the narrow side
+        yield from _grasp(env, phone, grasp_pose)
+        base = self.state["base"]
+        z = self.BASE[2] + self.PHONE[2] / 2 + self.PLACE_CLEARANCE
+        pos, yaw = _tool_key_pose(env, phone, _placing_yaw(env, phone, env.yaw(base)), (0.0, 0.0),
+                                  env.position(base)[:2], z)
+        yield Action(pos, top_down(yaw), True, True)
+
+    def success(self, env):
+        phone, base = self.state["phone"], self.state["base"]
+        local = env.to_local(base, env.position(phone))
+        turned = abs(_half_turn(env.yaw(phone) - env.yaw(base)))
+        return bool(env.held() is None and np.linalg.norm(local[:2]) < self.CENTRED and turned < self.ALIGNED
+                    and self.BASE[2] / 2 < local[2] < self.BASE[2] / 2 + self.PHONE[2] and env.tilt(phone) < 0.2)
+
+
+class PutRubbishInBin(Task):
+    """Put the named piece of rubbish in the bin, leaving the others (RLBench put_rubbish_in_bin,
+    whose tomatoes are here the other two pieces)."""
+    name, n_variations, max_steps = "put_rubbish_in_bin", 3, 9
+    RUBBISH = ("crumpled paper", "empty can", "juice box")
+    PAPER_RADIUS = 0.025  # m: a ball of paper
+    CAN = (0.022, 0.075)  # m: radius, height, standing
+    CARTON = (0.035, 0.05, 0.07)  # m: narrow side along its local x, standing
+    GRASP_BELOW_TOP = 0.02  # m: a standing piece is held this far below its top, the palm above it
+    BIN_INNER, BIN_HEIGHT, BIN_WALL = 0.14, 0.08, 0.008  # m
+    DROP_CLEARANCE = 0.015  # m between the piece's bottom and the rim when it is let go
+    COLORS = {"crumpled paper": (0.9, 0.9, 0.84, 1.0), "empty can": (0.75, 0.1, 0.1, 1.0),
+              "juice box": (0.95, 0.7, 0.1, 1.0)}
+    BIN_COLOR = (0.25, 0.45, 0.35, 1.0)
+
+    def templates(self, variation):
+        r = self.RUBBISH[variation]
+        return [f"put the {r} in the bin", f"drop the {r} into the bin", f"throw the {r} away",
+                f"pick up the {r} and leave it in the trash can",
+                f"throw away the {r}, leaving any other objects alone"]
+
+    def _piece(self, kind: str) -> tuple:
+        """(link, height) of a piece of rubbish; its frame is at its centre."""
+        if kind == "crumpled paper":
+            shape = Shape("sphere", (self.PAPER_RADIUS,), rgba=self.COLORS[kind])
+            return Link("base", [shape], 0.02, "item"), 2 * self.PAPER_RADIUS
+        if kind == "empty can":
+            return Link("base", [Shape("cylinder", self.CAN, rgba=self.COLORS[kind])], 0.03, "item"), self.CAN[1]
+        return _box_link(self.CARTON, self.COLORS[kind], 0.05, "item"), self.CARTON[2]
+
+    def _bin(self) -> list:
+        n, h, w = self.BIN_INNER, self.BIN_HEIGHT, self.BIN_WALL
+        shapes = [Shape("box", (n + 2 * w, n + 2 * w, w), (0, 0, w / 2), self.BIN_COLOR)]
+        for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            size = (w, n + 2 * w, h) if sx else (n, w, h)
+            shapes.append(Shape("box", size, (sx * (n + w) / 2, sy * (n + w) / 2, h / 2), self.BIN_COLOR))
+        return [Link("base", shapes, 0.0, "bin")]
+
+    def build(self, env, rng, variation):
+        side = 1 if rng.random() < 0.5 else -1
+        bin_xy = np.array([rng.uniform(0.56, 0.6), side * rng.uniform(0.08, 0.14)])
+        self.state["bin"] = env.add("bin", self._bin(), (*bin_xy, 0.0), rng.uniform(-0.3, 0.3), fixed=True)
+        # the pieces on the other side, where the bin does not hide them from the front camera
+        y = sorted((-side * 0.02, -side * 0.24))
+        spots = _sample_positions(rng, len(self.RUBBISH), (0.3, y[0]), (0.46, y[1]), 0.09)
+        pieces, heights = [], []
+        for kind, xy in zip(self.RUBBISH, spots):
+            link, height = self._piece(kind)
+            body = env.add(kind.replace(" ", "_"), [link], (*xy, height / 2), rng.uniform(-math.pi, math.pi),
+                           graspable=True)
+            if kind == "crumpled paper":
+                env.p.changeDynamics(body, -1, rollingFriction=BasketballInHoop.ROLLING_FRICTION,
+                                     spinningFriction=BasketballInHoop.ROLLING_FRICTION)
+            pieces.append(body)
+            heights.append(height)
+        self.state["piece"], self.state["height"] = pieces[variation], heights[variation]
+        return self.instruction(rng, variation)
+
+    def expert(self, env):
+        piece, height, kind = self.state["piece"], self.state["height"], self.RUBBISH[env.variation]
+
+        def grasp_pose():
+            p = env.position(piece)
+            if kind == "crumpled paper":
+                return (p[0], p[1], max(p[2], FINGERTIP_BELOW_EE + 0.003)), 0.0
+            yaw = 0.0 if kind == "empty can" else _closing_yaw((math.cos(env.yaw(piece)), math.sin(env.yaw(piece))))
+            return (p[0], p[1], p[2] + height / 2 - self.GRASP_BELOW_TOP), yaw
+        yaw = yield from _grasp(env, piece, grasp_pose)
+        grip = env.ee_position() - env.position(piece)
+        b = env.position(self.state["bin"])
+        z = self.BIN_HEIGHT + self.DROP_CLEARANCE + height / 2 + grip[2]
+        yield Action((b[0] + grip[0], b[1] + grip[1], z), top_down(yaw), True, True)
+
+    def success(self, env):
+        local = env.to_local(self.state["bin"], env.position(self.state["piece"]))
+        inside = np.all(np.abs(local[:2]) < self.BIN_INNER / 2) and local[2] < self.BIN_HEIGHT
+        return bool(env.held() is None and inside)
+
+
+class StackWine(Task):
+    """Put the wine bottle in the named slot of the wine rack (RLBench stack_wine). The bottle
+    goes in upright, into a crate-like rack, so a top-down grasp by the neck places it."""
+    name, n_variations, max_steps = "stack_wine", 3, 9
+    SLOTS = ("left", "middle", "right")  # the robot's left is +y
+    BODY, NECK = (0.03, 0.11), (0.012, 0.05)  # m: radius, height of the bottle's body and neck
+    FRAME_ABOVE_BOTTOM = 0.04  # m: the bottle's frame (its centre of mass: a full bottle is bottom-heavy)
+    GRASP_BELOW_TOP = 0.02  # m: the fingers close on the neck this far below its top, the palm above it
+    CELL, PLATE, WALL = (0.08, 0.01, 0.01)  # m: a slot's inside, the rack's floor and wall thickness
+    WALL_HEIGHT = 0.05  # m above the floor; a carried bottle crosses at SAFE_Z 5 cm above the walls
+    PLACE_CLEARANCE = 0.005  # m: the bottle is let go this far above the rack's floor
+    BOTTLE_COLOR, RACK_COLOR = (0.15, 0.35, 0.15, 1.0), (0.6, 0.42, 0.25, 1.0)
+
+    def templates(self, variation):
+        s = self.SLOTS[variation]
+        return [f"put the wine bottle in the {s} slot of the rack", f"stack the wine in the {s} slot",
+                f"place the bottle of wine in the {s} compartment of the wine rack",
+                f"grasp the bottle and put it away in the {s} slot"]
+
+    def _bottle(self) -> Link:
+        (r, h), (rn, hn), f = self.BODY, self.NECK, self.FRAME_ABOVE_BOTTOM
+        return Link("base", [Shape("cylinder", (r, h), (0, 0, h / 2 - f), self.BOTTLE_COLOR),
+                             Shape("cylinder", (rn, hn), (0, 0, h + hn / 2 - f), self.BOTTLE_COLOR)], 0.3, "bottle")
+
+    def _slot_y(self, k: int) -> float:
+        return (1 - k) * (self.CELL + self.WALL)
+
+    def _rack(self) -> list:
+        c, p, w, h = self.CELL, self.PLATE, self.WALL, self.WALL_HEIGHT
+        length = 3 * c + 4 * w
+        shapes = [Shape("box", (c + 2 * w, length, p), (0, 0, p / 2), self.RACK_COLOR)]
+        shapes += [Shape("box", (w, length, h), (sx * (c + w) / 2, 0, p + h / 2), self.RACK_COLOR) for sx in (1, -1)]
+        shapes += [Shape("box", (c, w, h), (0, y * (c + w), p + h / 2), self.RACK_COLOR)
+                   for y in (-1.5, -0.5, 0.5, 1.5)]
+        return [Link("base", shapes, 0.0, "rack")]
+
+    def build(self, env, rng, variation):
+        side = 1 if rng.random() < 0.5 else -1
+        rack_xy = (rng.uniform(0.5, 0.55), side * rng.uniform(0.06, 0.1))
+        self.state["rack"] = env.add("rack", self._rack(), (*rack_xy, 0.0), rng.uniform(-0.2, 0.2), fixed=True)
+        bottle_xy = (rng.uniform(0.34, 0.44), -side * rng.uniform(0.12, 0.2))
+        self.state["bottle"] = env.add("bottle", [self._bottle()], (*bottle_xy, self.FRAME_ABOVE_BOTTOM),
+                                       graspable=True)
+        return self.instruction(rng, variation)
+
+    def _slot(self, env, k: int) -> np.ndarray:
+        rack = self.state["rack"]
+        y = env.yaw(rack)
+        return env.position(rack)[:2] + self._slot_y(k) * np.array([-math.sin(y), math.cos(y)])
+
+    def expert(self, env):
+        bottle, rack = self.state["bottle"], self.state["rack"]
+        neck = self.BODY[1] + self.NECK[1] - self.FRAME_ABOVE_BOTTOM - self.GRASP_BELOW_TOP
+
+        def grasp_pose():
+            p = env.position(bottle)
+            return (p[0], p[1], p[2] + neck), _half_turn(env.yaw(rack))  # the hand lined up with the rack
+        yaw = yield from _grasp(env, bottle, grasp_pose)
+        grip = env.ee_position() - env.position(bottle)
+        slot = self._slot(env, env.variation)
+        z = self.PLATE + self.PLACE_CLEARANCE + self.FRAME_ABOVE_BOTTOM + grip[2]
+        yield Action((slot[0] + grip[0], slot[1] + grip[1], z), top_down(yaw), True, True)
+
+    def success(self, env):
+        bottle, rack = self.state["bottle"], self.state["rack"]
+        local = env.to_local(rack, env.position(bottle))
+        in_slot = abs(local[0]) < self.CELL / 2 and abs(local[1] - self._slot_y(env.variation)) < self.CELL / 2
+        standing = local[2] - self.FRAME_ABOVE_BOTTOM < self.PLATE + 0.01 and env.tilt(bottle) < 0.25
+        return bool(env.held() is None and in_slot and standing)
+
+
+class TurnOvenOn(Task):
+    """Turn the named knob of the oven a quarter turn to on (RLBench turn_oven_on): the fingers
+    close on the knob's grip and the wrist turns about the knob's hinge."""
+    name, n_variations, max_steps = "turn_oven_on", 3, 12
+    KNOBS = ("left", "middle", "right")  # the robot's left is +y
+    OVEN = (0.2, 0.3, 0.1)  # m: depth (x), width (y), height; the knobs stand on its top, in front
+    KNOB_X, KNOB_PITCH = -0.065, 0.1  # m: the knobs' row in the oven's frame
+    HUB, GRIP = (0.022, 0.012), (0.045, 0.012, 0.025)  # m: the knob's base (radius, height), its grip bar
+    GRASP_Z = 0.028  # m above the oven's top: the fingers close on the grip bar, the fingertips 3 mm above the hub
+    ON = math.radians(60.0)  # of the hinge's quarter turn: on (success)
+    FRICTION = 0.3  # N m at the hinge
+    OVEN_COLOR, DOOR_COLOR, KNOB_COLOR = (0.85, 0.85, 0.87, 1.0), (0.15, 0.15, 0.18, 1.0), (0.25, 0.25, 0.28, 1.0)
+
+    def templates(self, variation):
+        k = self.KNOBS[variation]
+        return [f"turn on the oven with the {k} knob", f"turn the {k} knob of the oven on",
+                f"grip the {k} oven knob and turn it", f"switch the oven on using its {k} knob"]
+
+    def _oven(self) -> list:
+        d, w, h = self.OVEN
+        body = [Shape("box", self.OVEN, (0, 0, h / 2), self.OVEN_COLOR),
+                Shape("box", (0.004, w * 0.8, h * 0.6), (-d / 2 - 0.002, 0, h * 0.4), self.DOOR_COLOR, collide=False)]
+        links = [Link("base", body, 0.0, "oven")]
+        (r, hh), gh = self.HUB, self.GRIP[2]
+        for k in range(len(self.KNOBS)):
+            knob = [Shape("cylinder", (r, hh), (0, 0, hh / 2), self.KNOB_COLOR),
+                    Shape("box", self.GRIP, (0, 0, hh + gh / 2), self.KNOB_COLOR)]
+            links.append(Link(f"knob{k}", knob, 0.02, "handle", "revolute", "base",
+                              (self.KNOB_X, (1 - k) * self.KNOB_PITCH, h), (0, 0, 1), (0.0, math.pi / 2)))
+        return links
+
+    def build(self, env, rng, variation):
+        xy = (rng.uniform(0.56, 0.6), rng.uniform(-0.06, 0.06))
+        body = env.add("oven", self._oven(), (*xy, 0.0), rng.uniform(-0.2, 0.2), fixed=True, disturbable=True)
+        for k in range(len(self.KNOBS)):
+            env.joint_friction(body, env.link(body, f"knob{k}"), self.FRICTION)
+        self.state["oven"] = body
+        return self.instruction(rng, variation)
+
+    def _turned(self, env) -> float:
+        oven = self.state["oven"]
+        return env.joint_position(oven, env.link(oven, f"knob{env.variation}"))
+
+    def _holding_grip(self, env, grasp_pos, grip_yaw: float) -> bool:
+        """The closed fingers are on the knob's grip bar, across it (a rollback of the turn can leave them there)."""
+        turned = abs(_half_turn(_ee_yaw(env) - grip_yaw))
+        return (not env.robot.gripper_open and turned < REACH_ANGLE_TOLERANCE
+                and float(np.linalg.norm(env.ee_position() - grasp_pos)) < REACH_TOLERANCE / 2)
+
+    def expert(self, env):
+        if self._turned(env) > self.ON:
+            return
+        oven = self.state["oven"]
+        knob = env.link(oven, f"knob{env.variation}")
+        pos = env.position(oven, knob) + (0.0, 0.0, self.GRASP_Z)
+        grip_yaw = env.yaw(oven, knob)  # the bar lies along the knob's x: the closing axis is across it
+        if not self._holding_grip(env, pos, grip_yaw):
+            if not _hand_at(env, pos + (0.0, 0.0, PREGRASP_RISE), grip_yaw, True):
+                yield Action(tuple(pos + (0.0, 0.0, PREGRASP_RISE)), top_down(grip_yaw), True, True)
+            yield Action(tuple(pos), top_down(grip_yaw), False, True)
+        on = env.yaw(oven) + math.pi / 2  # the bar's direction at the hinge's upper limit
+        yield Action(tuple(pos), top_down(on), False, False)
+        yield Action(tuple(pos), top_down(on), True, False)
+
+    def success(self, env):
+        return self._turned(env) > self.ON
+
+
+# ----------------------------------------------------------------------------------------------
 # The suite: make(), the instruction vocabulary
 # ----------------------------------------------------------------------------------------------
 
 TASKS = {cls.name: cls for cls in (CloseJar, OpenDrawer, SweepToDustpan, MeatOffGrill, TurnTap,
                                     SlideBlockToTarget, PutItemInDrawer, ReachAndDrag, PushButtons,
-                                    StackBlocks)}
+                                    StackBlocks, BasketballInHoop, ChangeClock, PhoneOnBase, PutRubbishInBin,
+                                    StackWine, TurnOvenOn)}
+TASK_SPECS = {"all": TASK_NAMES, "": TASK_NAMES, "table2": TABLE2_TASK_NAMES,
+              "all16": TASK_NAMES + TABLE2_TASK_NAMES}  # what a --tasks value may name besides a list
 
 
 def _check_task(name: str) -> None:
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASK_NAMES)}")
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASK_NAMES + TABLE2_TASK_NAMES)}")
+
+
+def resolve_tasks(spec: str) -> list:
+    """The task names a --tasks value stands for: 'all' or '' -> Table 1's ten, 'table2' -> Table
+    2's six, 'all16' -> all sixteen, else a comma-separated list of names (ValueError lists the
+    valid specs and names)."""
+    spec = spec.strip()
+    if spec in TASK_SPECS:
+        return list(TASK_SPECS[spec])
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    unknown = [n for n in names if n not in TASKS]
+    if unknown or not names:
+        raise ValueError(f"unknown task(s) {', '.join(unknown) or repr(spec)}; valid: all, table2, all16 or "
+                         f"comma-separated names of {', '.join(TASK_NAMES + TABLE2_TASK_NAMES)}")
+    return names
 
 
 def make(name: str, *, image_size: int = 64, n_views: int = 4, gui: bool = False, slip_prob: float = 0.0,
@@ -1599,10 +2067,11 @@ def _words(text: str) -> list:
     return text.lower().translate(str.maketrans("", "", string.punctuation)).split()
 
 
-def instruction_vocabulary() -> list:
-    """Every word any instruction template can produce, lower-case, punctuation stripped, sorted."""
+def instruction_vocabulary(task_names=TASK_NAMES) -> list:
+    """Every word any instruction template of these tasks can produce, lower-case, punctuation
+    stripped, sorted. The default, Table 1's ten, is the vocabulary of the reference run."""
     words = set()
-    for name in TASK_NAMES:
+    for name in task_names:
         task = TASKS[name]()
         for v in range(task.n_variations):
             for t in task.templates(v):
