@@ -54,7 +54,7 @@ CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 class Args:
     checkpoint: str = "reference/weights.pt"  # a train.py checkpoint or weights.pt (the committed reference run)
     baselines: str = ""  # more rows: comma-separated NAME=CHECKPOINT, each run without self-correction (e.g. peract=runs/peract/weights.pt)
-    tasks: str = ""  # comma-separated task names; empty: all of tasks.TASK_NAMES
+    tasks: str = ""  # comma-separated task names, 'table2' or 'all16'; empty or 'all': Table 1's ten (tasks.TASK_NAMES)
     episodes: int = 25  # test episodes per task and seed (paper: 25)
     seeds: str = "0,1,2"  # evaluation seeds (paper: 3)
     tau: float | None = None  # threshold on d (m^2); None: chosen on validation episodes
@@ -111,9 +111,10 @@ def argument_problems(args: Args) -> list[str]:
     problems = []
     if args.self_correction not in ("on", "off", "both"):
         problems.append(f"--self-correction must be on, off or both, got {args.self_correction!r}")
-    unknown = [t for t in args.tasks.split(",") if t and t not in tasks.TASK_NAMES]
-    if unknown:
-        problems.append(f"--tasks: unknown task(s) {', '.join(unknown)}; valid: {', '.join(tasks.TASK_NAMES)}")
+    try:
+        tasks.resolve_tasks(args.tasks)
+    except ValueError as e:
+        problems.append(f"--tasks: {e}")
     seeds = [s.strip() for s in args.seeds.split(",")]
     if not all(s.isdigit() for s in seeds):
         problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
@@ -454,7 +455,8 @@ def success_by(results: list, condition: str, names, seeds) -> dict:
 def categories_of(table: dict) -> dict:
     groups = {}
     for task, rates in table.items():
-        groups.setdefault(tasks.CATEGORIES[task], []).append(np.nanmean(rates))
+        if task in tasks.CATEGORIES:  # Table 2's tasks have no category
+            groups.setdefault(tasks.CATEGORIES[task], []).append(np.nanmean(rates))
     return {c: float(np.mean(v)) for c, v in groups.items()}
 
 
@@ -563,6 +565,12 @@ def write_figures(args: Args, task: str, out_dir: str) -> list:
 # The evaluation
 # ----------------------------------------------------------------------------------------------
 
+def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
+    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
+    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
+    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
+
+
 def check_checkpoint(args: Args):
     if not os.path.exists(args.checkpoint):
         if args.train_if_missing:
@@ -585,9 +593,13 @@ def check_checkpoint(args: Args):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
+    names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
+    unknown = unknown_words(names, vocab)
+    if unknown:
+        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
+              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
     baselines = parse_baselines(args.baselines)
     for name, path in baselines:
         try:

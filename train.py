@@ -65,7 +65,8 @@ def arg(default, help: str, **argparse_options):
 
 @dataclass
 class Args:
-    tasks: str = arg("all", "comma-separated task names, or 'all' for every name in tasks.TASK_NAMES")
+    tasks: str = arg("all", "comma-separated task names, 'all' (Table 1's ten, tasks.TASK_NAMES), 'table2' "
+                            "(Table 2's six) or 'all16'")
     demos_per_task: int = arg(20, "expert demos per task (paper: 20)")
     iterations: int = arg(DEFAULT_ITERATIONS, "optimiser steps in all, both phases (paper: 300000)")
     seed: int = arg(0, "seeds model initialisation and every iteration's data and augmentation")
@@ -113,11 +114,10 @@ def fail(message: str) -> None:
 
 
 def parse_tasks(spec: str) -> list[str]:
-    names = list(tasks.TASK_NAMES) if spec == "all" else [s.strip() for s in spec.split(",") if s.strip()]
-    unknown = [n for n in names if n not in tasks.TASK_NAMES]
-    if unknown or not names:
-        fail(f"unknown task(s) {unknown or [spec]}; valid names: {', '.join(tasks.TASK_NAMES)}")
-    return names
+    try:
+        return tasks.resolve_tasks(spec)
+    except ValueError as e:
+        fail(str(e))
 
 
 def parse_override_value(text: str, current):
@@ -745,7 +745,10 @@ def main(argv: list[str] | None = None) -> nn.Module:
     cfg = make_config(args)
     check_args(args, cfg)
     torch.set_num_threads(args.threads)
-    vocab = sgf.Vocabulary(tasks.instruction_vocabulary())
+    # Table 1's words always (the vocabulary of the reference run and of any run on the ten), plus
+    # those of the Table 2 tasks this run trains on
+    vocab = sgf.Vocabulary(tasks.instruction_vocabulary(
+        tasks.TASK_NAMES + tuple(n for n in task_names if n not in tasks.TASK_NAMES)))
     ckpt_path = prepare_out(args)
     d = setup_distributed(args.device)
     if cfg.batch_size % d.world_size:
