@@ -1,6 +1,6 @@
 """Benchmark of tasks.py: expert success per task, demo throughput, render time per view.
 
-    python benchmarks/bench_tasks.py [--seeds 50] [--demos 4] [--workers 2]
+    python benchmarks/bench_tasks.py [--seeds 50] [--demos 4] [--workers 2] [--tasks table2]
 
 Prints a markdown table. Targets (issue 3): expert success >= 95% on every task over 50 seeds.
 """
@@ -45,22 +45,27 @@ def main():
     parser.add_argument("--seeds", type=int, default=50)
     parser.add_argument("--demos", type=int, default=4, help="demos per task for the throughput run")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--tasks", default="all", help="all (Table 1's ten), table2, all16 or comma-separated names")
     args = parser.parse_args()
+    try:
+        names = tasks.resolve_tasks(args.tasks)
+    except ValueError as e:
+        parser.error(str(e))
 
     print(f"| task | category | variations | expert success ({args.seeds} seeds) | s/episode | keyframes | render ms/view |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     total = 0
-    for name in tasks.TASK_NAMES:
+    for name in names:
         ok, seconds, keyframes = expert_success(name, args.seeds)
         total += ok
         n_var = tasks.TASKS[name].n_variations
-        print(f"| {name} | {tasks.CATEGORIES[name]} | {n_var} | {ok}/{args.seeds} ({100 * ok / args.seeds:.0f}%) | "
+        print(f"| {name} | {tasks.CATEGORIES.get(name, '-')} | {n_var} | {ok}/{args.seeds} ({100 * ok / args.seeds:.0f}%) | "
               f"{seconds:.2f} | {keyframes:.1f} | {render_ms_per_view(name):.2f} |", flush=True)
-    print(f"\nall tasks: {total}/{args.seeds * len(tasks.TASK_NAMES)}; "
-          f"variations: {sum(t.n_variations for t in tasks.TASKS.values())}")
+    print(f"\nall tasks: {total}/{args.seeds * len(names)}; "
+          f"variations: {sum(tasks.TASKS[n].n_variations for n in names)}")
 
     with tempfile.TemporaryDirectory() as cache:
-        result = tasks.generate_demos(tasks.TASK_NAMES, args.demos, cache, workers=args.workers)
+        result = tasks.generate_demos(names, args.demos, cache, workers=args.workers)
     rate = result["transitions"] / result["seconds"]
     print(f"demo generation: {result['transitions']} keyframe transitions (4 supervision views, 64x64) in "
           f"{result['seconds']:.1f} s with {args.workers} workers: {rate:.1f} transitions/s; "

@@ -114,7 +114,7 @@ def once_after(j: int):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10, help="test seeds per task")
-    parser.add_argument("--tasks", default="", help="comma-separated task names (default: all ten)")
+    parser.add_argument("--tasks", default="", help="comma-separated task names, table2 or all16 (default: Table 1's ten)")
     parser.add_argument("--random-position", action="store_true",
                         help="one random rollback position j per seed instead of every j")
     parser.add_argument("--alarm-prob", type=float, default=None,
@@ -125,7 +125,10 @@ def main():
     parser.add_argument("--budget-factor", type=float, default=3.0, help="key-pose budget / the expert's key poses")
     parser.add_argument("--verbose", action="store_true", help="print every failed episode")
     args = parser.parse_args()
-    names = [n for n in args.tasks.split(",") if n] or list(tasks.TASK_NAMES)
+    try:
+        names = tasks.resolve_tasks(args.tasks)
+    except ValueError as e:
+        parser.error(str(e))
     cfg = sgf.Config()
     rng = np.random.default_rng(0)
     mode = (f"false alarms with probability {args.alarm_prob} per step" if args.alarm_prob is not None
