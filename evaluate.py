@@ -665,7 +665,7 @@ def interrupt(signum, frame):
 
 
 def run_evaluation(args: Args) -> dict:
-    names = [t for t in args.tasks.split(",") if t] or list(tasks.TASK_NAMES)
+    names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
     unknown = unknown_words(names, vocab)
