@@ -1,13 +1,14 @@
 """Speed and memory of the renderer and the Chamfer distance against their plain baselines.
 
-    python benchmarks/bench_foundations.py          # the whole table (a few minutes on 2 cores)
+    python benchmarks/bench_foundations.py                 # the whole table (a few minutes on 2 cores)
+    python benchmarks/bench_foundations.py --threads 1 --only sgf   # sgf's rows only, one thread
 
 Renderer: sgf.render_gaussians vs tests/oracles.render_dense (every Gaussian against every
 pixel) on a tabletop-like scene: a table top and three boxes covered with Gaussians (scales
 3-12 mm, opacities 0.5-1), seen by a 64x64 camera 0.8 m away looking down at 45 degrees.
 Chamfer: sgf.chamfer_distance vs a torch.cdist one (the full N x M distance matrix).
 
-Each case runs in a fresh subprocess with torch.set_num_threads(2). Memory is the process's
+Each case runs in a fresh subprocess with torch.set_num_threads(--threads, default 2). Memory is the process's
 peak resident set size during one forward+backward minus its resident size just before
 (Linux: the high-water mark is reset through /proc/self/clear_refs, read back as VmHWM), so it
 counts everything the call allocates, torch's allocator included. Times are the median of a few
@@ -15,6 +16,7 @@ runs after one warm-up; "fwd" builds the autograd graph as training does.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -83,11 +85,11 @@ def _vm(key: str) -> float:
     raise RuntimeError(key)
 
 
-def run_case(kind: str, impl: str, size: int) -> dict:
+def run_case(kind: str, impl: str, size: int, threads: int) -> dict:
     import gc
 
     import torch
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     import oracles
     import sgf
 
@@ -144,13 +146,15 @@ def run_case(kind: str, impl: str, size: int) -> dict:
 # The table
 # ----------------------------------------------------------------------------------------------
 
-def main():
+def main(threads: int, only: str | None):
     cases = [("render", impl, n) for n in RENDER_SIZES for impl in ("sgf", "dense")]
     cases += [("chamfer", impl, n) for n in CHAMFER_SIZES for impl in ("sgf", "cdist")]
+    cases = [c for c in cases if only is None or only in c]
     results = {}
     print(f"{'case':8} {'impl':6} {'size':>6} {'fwd ms':>10} {'fwd+bwd ms':>11} {'peak extra MB':>14}")
     for kind, impl, size in cases:
-        proc = subprocess.run([sys.executable, __file__, "--case", kind, impl, str(size)],
+        proc = subprocess.run([sys.executable, __file__, "--threads", str(threads), "--case", kind, impl,
+                               str(size)],
                               capture_output=True, text=True)
         if proc.returncode != 0:
             print(f"{kind:8} {impl:6} {size:>6} failed: {proc.stderr.strip().splitlines()[-1:]}")
@@ -161,7 +165,7 @@ def main():
               flush=True)
     print()
     print("memory: peak RSS during one fwd+bwd minus RSS just before, fresh process per case "
-          "(/proc/self/clear_refs + VmHWM); times: median after a warm-up, 2 threads")
+          f"(/proc/self/clear_refs + VmHWM); times: median after a warm-up, {threads} thread(s)")
     for n in RENDER_SIZES:
         if ("render", "sgf", n) in results and ("render", "dense", n) in results:
             s = results["render", "dense", n]["fwdbwd_ms"] / results["render", "sgf", n]["fwdbwd_ms"]
@@ -177,7 +181,16 @@ def main():
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 5 and sys.argv[1] == "--case":
-        print(json.dumps(run_case(sys.argv[2], sys.argv[3], int(sys.argv[4]))))
+    parser = argparse.ArgumentParser(description="Speed and memory of sgf's renderer and Chamfer "
+                                     "distance against their dense baselines.")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads per case (default 2)")
+    parser.add_argument("--only", choices=["render", "chamfer", "sgf", "dense", "cdist"],
+                        help="run only the cases of one kind or one implementation")
+    parser.add_argument("--case", nargs=3, metavar=("KIND", "IMPL", "SIZE"),
+                        help="run one case in this process and print it as JSON (used internally)")
+    args = parser.parse_args()
+    if args.case:
+        kind, impl, size = args.case
+        print(json.dumps(run_case(kind, impl, int(size), args.threads)))
     else:
-        main()
+        main(args.threads, args.only)
