@@ -40,7 +40,7 @@ MAX_ALPHA = 0.99  # 3DGS forward.cu: alpha = min(0.99, ...)
 MIN_ALPHA = 1.0 / 255.0  # 3DGS: a contribution below 1/255 is skipped
 MIN_TRANSMITTANCE = 1e-4  # 3DGS: a pixel stops before transmittance would fall below this
 EWA_LOWPASS = 0.3  # 3DGS: low-pass filter added to the 2D covariance, in px^2 (EWA Eq. 31)
-NEAR_Z = 0.01  # 3DGS: Gaussians at camera z <= 0.01 are dropped
+NEAR_Z = 0.01  # gsplat's near_plane: camera z <= 0.01 is dropped (the 3DGS rasteriser culls z <= 0.2)
 FRUSTUM_CLAMP = 1.3  # 3DGS: x/z, y/z clamped to 1.3 x the half field of view when forming J
 ROTATION_BINS = 72  # PerAct: 72 bins of 5 degrees per Euler axis
 ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
