@@ -317,8 +317,15 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
 #
 # Speed: a Gaussian can only reach pixels where its alpha is >= 1/255, i.e. where its Mahalanobis
 # distance is <= sqrt(2 ln(255 o)) <= 3.33. We enumerate exactly those (Gaussian, pixel) pairs
-# from each Gaussian's bounding box, sort them once by (pixel, depth) and blend each pixel's list
-# with segmented sums. Cost follows the number of overlaps, not N x pixels.
+# from each Gaussian's bounding box and sort them once by (pixel, depth): each pixel's list of
+# pairs, front to back, is then contiguous. Cost follows the number of overlaps, not N x pixels.
+#
+# Eq. (2) on those lists, for pixel p with Gaussians i = 0, 1, ... front to back:
+#   T_i = prod_{j<i} (1 - alpha_j)  each list is one row of a [pixels, longest list + 1] grid that
+#                                   starts with a 1; cumprod along the row gives T_i from p's own
+#                                   pairs alone (no other pixel's pair enters it: nothing drifts);
+#   w_i = alpha_i T_i               per pair, set to 0 from the pair that takes T below 1e-4 on;
+#   C_p = sum_i c_i w_i             a segmented sum: index_add of every pair into its pixel.
 
 def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     """Sigma = R S S^T R^T (3DGS Eq. 6) from [N,4] quaternions and [N,3] standard deviations."""
@@ -379,9 +386,10 @@ def _overlaps(uv: torch.Tensor, Sigma2d: torch.Tensor, opacities: torch.Tensor, 
         count = size[:, 0] * size[:, 1]  # [N]
         gid = torch.repeat_interleave(torch.arange(uv.shape[0], device=uv.device), count)  # [P]
         start = torch.cumsum(count, 0) - count
-        local = torch.arange(gid.shape[0], device=uv.device) - start[gid]
-        col = lo[gid, 0].long() + local % size[gid, 0]
-        row = lo[gid, 1].long() + local // size[gid, 0]
+        local = torch.arange(gid.shape[0], device=uv.device) - start[gid]  # [P] place in the box
+        box_width = size[gid, 0]
+        col = lo[:, 0].long()[gid] + local % box_width
+        row = lo[:, 1].long()[gid] + local // box_width
         return gid, row * width + col
 
 
@@ -400,51 +408,54 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
     C = colors.shape[1]
     dtype, device = means.dtype, means.device
 
-    # Drop Gaussians at camera z <= 0.01 (3DGS in_frustum); sort the rest once, front to back.
+    # Drop Gaussians at camera z <= NEAR_Z; sort the rest once, front to back.
     z_all = transform_points(camera.world_to_camera.to(means), means.detach())[:, 2]
     keep = torch.nonzero(z_all > NEAR_Z).squeeze(1)  # [N']
     keep = keep[torch.argsort(z_all[keep], stable=True)]  # from here on, index = depth rank
     z, uv, Sigma2d = project_gaussians(means[keep], covariance_3d(quats[keep], scales[keep]), camera)
-    o = opacities[keep].to(dtype)
+    opacity = opacities[keep].to(dtype)  # [N']
     values = [colors[keep].to(dtype), z[:, None]]  # everything is blended with the same weights
     if features is not None:
         values.append(features[keep].to(dtype))
     values = torch.cat(values, 1)  # [N', C+1+F]
 
     # Exact overlaps, then the alpha of each pair: Eq. (2)'s omega, with 3DGS's cap and skip.
-    gid, pix = _overlaps(uv.detach(), Sigma2d.detach(), o.detach(), W, H)  # [P], [P]
-    conic = torch.linalg.inv(Sigma2d)  # [N',2,2]
+    gid, pix = _overlaps(uv.detach(), Sigma2d.detach(), opacity.detach(), W, H)  # [P], [P]
+    conic = torch.linalg.inv(Sigma2d).reshape(-1, 4)[:, [0, 1, 3]]  # [N',3]: Sigma'^-1's a, b, c
+    pair = torch.cat([uv, conic, opacity[:, None]], 1).index_select(0, gid)  # [N',6] -> [P,6]
     centre = torch.stack([(pix % W).to(dtype) + 0.5, (pix // W).to(dtype) + 0.5], -1)  # [P,2]
-    d = centre - uv[gid]  # [P,2]
-    cg = conic[gid]  # [P,2,2]
-    power = -0.5 * (cg[:, 0, 0] * d[:, 0] ** 2 + (cg[:, 0, 1] + cg[:, 1, 0]) * d[:, 0] * d[:, 1]
-                    + cg[:, 1, 1] * d[:, 1] ** 2)
-    alpha = torch.clamp(o[gid] * torch.exp(power), max=MAX_ALPHA)  # [P]
-    visible = alpha.detach() >= MIN_ALPHA  # a skipped pair changes nothing, so drop it here
-    gid, pix, alpha = gid[visible], pix[visible], alpha[visible]
+    dx, dy = (centre - pair[:, :2]).unbind(1)  # [P] each
+    power = -0.5 * (pair[:, 2] * dx * dx + 2 * pair[:, 3] * dx * dy + pair[:, 4] * dy * dy)
+    alpha = torch.clamp(pair[:, 5] * torch.exp(power), max=MAX_ALPHA)  # [P]
 
-    # Group the pairs by pixel, each pixel's list in depth order (gid is the depth rank).
-    by_pixel = torch.argsort(pix * max(keep.shape[0], 1) + gid)
-    gid, pix, alpha = gid[by_pixel], pix[by_pixel], alpha[by_pixel]
+    # Drop the skipped pairs (alpha < 1/255 changes nothing) and group the rest by pixel; a
+    # stable sort keeps each pixel's list in depth order, as _overlaps lists the pairs Gaussian
+    # by Gaussian (gid is the depth rank).
+    visible = torch.nonzero(alpha.detach() >= MIN_ALPHA).squeeze(1)  # [P']
+    pix, by_pixel = torch.sort(pix[visible], stable=True)
+    order = visible[by_pixel]  # [P']
+    gid, alpha = gid[order], alpha[order]
 
-    # Transmittance in front of each pair, T_i = prod_{j<i} (1 - alpha_j) over the same pixel, as
-    # a segmented sum of logs (float64: the running sum spans all pixels).
-    log_keep = torch.log1p(-alpha.double())  # [P]
-    before = torch.cumsum(log_keep, 0) - log_keep  # exclusive running sum over all pairs
-    first = torch.ones_like(pix, dtype=torch.bool)
-    first[1:] = pix[1:] != pix[:-1]
-    seg_start = torch.cummax(torch.where(first, torch.arange(pix.shape[0], device=device), 0), 0).values
-    T_before = torch.exp(before - before[seg_start]).to(dtype)  # [P]
-    T_after = T_before * (1 - alpha)
+    # Transmittance per pixel: pixel list k is row k of the grid, its i-th pair sits in slot
+    # k x row_length + i + 1 (slot k x row_length holds the 1), padding holds 1 - alpha = 1.
+    pixels, row, length = torch.unique_consecutive(pix, return_inverse=True, return_counts=True)  # [K],[P'],[K]
+    row_length = int(length.max()) + 1 if pix.shape[0] else 1
+    first_pair = torch.cumsum(length, 0) - length  # [K] where each pixel's list starts in pix
+    slot = torch.arange(pix.shape[0], device=device) - first_pair[row] + row * row_length  # [P']
+    one_minus_alpha = torch.ones(pixels.shape[0] * row_length, dtype=dtype, device=device)
+    one_minus_alpha = one_minus_alpha.index_copy(0, slot + 1, 1 - alpha)  # [K*L]
+    T = torch.cumprod(one_minus_alpha.reshape(-1, row_length), 1).reshape(-1)  # [K,L] -> [K*L]
+    T_before = T.index_select(0, slot)  # [P'] prod_{j<i} (1 - alpha_j)
+    T_after = T_before * (1 - alpha)  # = T at slot + 1, the product the loop computes next
     # A pixel stops before the Gaussian that would bring T below 1e-4: T only falls along a
     # pixel's list, so masking every pair past that point is the same as stopping.
     weight = alpha * T_before * (T_after.detach() >= MIN_TRANSMITTANCE)  # Eq. (2): omega_i prod (1 - omega_j)
 
     out = torch.zeros(H * W, values.shape[1], dtype=dtype, device=device)
     out = out.index_add(0, pix, weight[:, None] * values[gid])  # [H*W, C+1+F], Eq. (2)-(3)
-    acc = torch.zeros(H * W, dtype=dtype, device=device).index_add(0, pix, weight)  # [H*W]
+    alpha_sum = torch.zeros(H * W, dtype=dtype, device=device).index_add(0, pix, weight)  # [H*W]
     out = out.reshape(H, W, -1)  # [H*W,C+1+F] -> [H,W,C+1+F]
-    result = {"rgb": out[..., :C], "depth": out[..., C], "alpha": acc.reshape(H, W)}
+    result = {"rgb": out[..., :C], "depth": out[..., C], "alpha": alpha_sum.reshape(H, W)}
     if features is not None:
         result["features"] = out[..., C + 1:]
     return result

@@ -303,6 +303,47 @@ def test_gaussians_behind_the_camera_contribute_nothing(seed, n, H, W, C, F, z_b
     assert_close(render(both), render(scene), 0.0)
 
 
+def pixel_scene(pixels, opacities, sigma_px, zs, size=32):
+    """Gaussians centred on the given (row, col) pixel centres of an identity-pose camera, round
+    with `sigma_px` px standard deviation; colour = one-hot of the Gaussian's index mod 3."""
+    f = float(size)
+    K = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]], dtype=torch.float64)
+    camera = sgf.Camera(K=K, world_to_camera=torch.eye(4, dtype=torch.float64), width=size, height=size)
+    rc = torch.tensor(pixels, dtype=torch.float64).reshape(-1, 2)
+    z = torch.tensor(zs, dtype=torch.float64)
+    n = z.shape[0]
+    means = torch.stack([(rc[:, 1] + 0.5 - size / 2) / f * z, (rc[:, 0] + 0.5 - size / 2) / f * z, z], 1)
+    return dict(means=means, quats=torch.tensor([[1.0, 0, 0, 0]] * n, dtype=torch.float64),
+                scales=(torch.tensor(sigma_px, dtype=torch.float64) * z / f)[:, None].repeat(1, 3),
+                opacities=torch.tensor(opacities, dtype=torch.float64),
+                colors=torch.eye(3, dtype=torch.float64)[torch.arange(n) % 3], camera=camera,
+                features=None)
+
+
+def join(a, b):
+    return {k: (a[k] if k == "camera" or a[k] is None else torch.cat([a[k], b[k]])) for k in a}
+
+
+@settings(deadline=None, max_examples=10)
+@given(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 160))
+@example(seed=0, n=80)  # a running sum of log(1 - alpha) over the whole image dropped the second
+@example(seed=1, n=40)  # Gaussian here (and changed the pixel's last bits for most n)
+def test_far_gaussians_do_not_change_a_pixel(seed, n):
+    """Two opacity-1 Gaussians on pixel (20, 20), both capped at 0.99, leave T = 0.01 * 0.01 =
+    1.0000000000000018e-4 >= 1e-4 (float64), so the second one is blended. n faint Gaussians in
+    rows 0-5 reach no further than row 8: pixel (20, 20) must not change, bit for bit."""
+    pair = pixel_scene([(20, 20), (20, 20)], [1.0, 1.0], [0.8, 0.8], [1.0, 2.0])
+    rng = np.random.default_rng(seed)
+    faint = pixel_scene(np.stack([rng.integers(0, 6, n), rng.integers(0, 32, n)], 1),
+                        rng.uniform(0.01, 0.3, n), rng.uniform(0.3, 0.8, n), rng.uniform(0.5, 3.0, n))
+    alone, together = render(pair), render(join(pair, faint))
+    for k in ("rgb", "alpha", "depth"):
+        assert torch.equal(alone[k][20, 20], together[k][20, 20]), k
+    # both Gaussians are blended, as in the per-pixel loop
+    assert alone["rgb"][20, 20, 1].item() == pytest.approx(0.01 * 0.99, abs=1e-12)
+    assert alone["alpha"][20, 20].item() == oracles.render_loop(**pair)["alpha"][20, 20].item()
+
+
 def test_gaussian_exactly_at_near_plane_is_dropped():
     # identity camera: camera z is exactly 0.01 (dropped) or 0.0101 (kept)
     dropped = render(on_axis([0.01, 1.0], [0.9, 0.5], [[1, 0, 0], [0, 1, 0]], scale=0.001))
