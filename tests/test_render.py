@@ -426,6 +426,58 @@ def test_float32_agrees_with_float64(seed):
     assert means.grad is not None and means.grad.dtype == torch.float32
 
 
+def tabletop_scene(seed, n, size, dtype=torch.float64):
+    """n Gaussians on a 0.6 m table top and on the sides and tops of three random boxes (scales
+    3-12 mm, opacities 0.5-1), seen from 0.8 m at about 45 degrees, as in bench_foundations.py."""
+    rng = np.random.default_rng(seed)
+    faces = [(np.array([-0.3, -0.3, 0.0]), np.array([0.6, 0, 0]), np.array([0, 0.6, 0]))]
+    for _ in range(3):
+        h = rng.uniform(0.02, 0.06, 3)  # half extents
+        lo = np.append(rng.uniform(-0.2, 0.2, 2) - h[:2], 0.0)
+        ex, ey, ez = np.diag(2 * h)
+        faces += [(lo + ez, ex, ey), (lo, ex, ez), (lo + ey, ex, ez), (lo, ey, ez), (lo + ex, ey, ez)]
+    area = np.array([np.linalg.norm(np.cross(a, b)) for _, a, b in faces])
+    k = rng.choice(len(faces), n, p=area / area.sum())
+    on_face = rng.random((n, 2))  # [n,2] place on the face, in edge lengths
+    means = np.stack([faces[i][0] + s * faces[i][1] + t * faces[i][2] for i, (s, t) in zip(k, on_face)])
+    d = 0.8 / math.sqrt(2)
+    eye = np.array([0.0, -d, d]) + rng.uniform(-0.05, 0.05, 3)
+    camera = sgf.Camera.look_at(tuple(eye), (0.0, 0.0, 0.0), fov_deg=60.0, width=size, height=size,
+                                dtype=dtype)
+    t = lambda a: torch.tensor(a, dtype=dtype)
+    return dict(means=t(means), quats=t(rng.normal(size=(n, 4))), scales=t(rng.uniform(0.003, 0.012, (n, 3))),
+                opacities=t(rng.uniform(0.5, 1.0, n)), colors=t(rng.uniform(0, 1, (n, 3))), camera=camera,
+                features=None)
+
+
+def depth_rank(scene):
+    """Each Gaussian's place in the renderer's front-to-back order (a stable sort of camera z)."""
+    order = torch.argsort(camera_z(scene), stable=True)
+    return torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0]))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 8])
+def test_float32_agrees_with_float64_on_a_tabletop(seed):
+    """64 x 64, 2048 Gaussians, ~50k overlapping pairs: float32 is within 1e-5 of float64.
+
+    Gaussians whose depths differ by less than float32 resolves can be blended in the other
+    order, which moves their pixels' colours by up to alpha in any float32 renderer (seeds 0
+    and 8: two Gaussians 1e-8 m apart); those pixels are left out, and they are few."""
+    scene = tabletop_scene(seed, 2048, 64)
+    scene32 = dict(scene, camera=scene["camera"].to(dtype=torch.float32),
+                   **{k: scene[k].to(torch.float32) for k in ("means", "quats", "scales", "opacities", "colors")})
+    with torch.no_grad():
+        out64, out32 = render(scene), render(scene32)
+        reordered = torch.nonzero(depth_rank(scene) != depth_rank(scene32)).squeeze(1)
+        left_out = render(subset(scene, reordered))["alpha"] > 0
+    assert out64["alpha"].max() > 0.99  # the table covers the image
+    assert left_out.sum() <= 64
+    for k in ("rgb", "alpha"):
+        err = (out32[k].double() - out64[k]).abs()
+        err = err.amax(-1) if k == "rgb" else err
+        assert err[~left_out].max() <= 1e-5, f"{k}: {err[~left_out].max():.3g}"
+
+
 # ----------------------------------------------------------------------------------------------
 # Bad input
 # ----------------------------------------------------------------------------------------------
