@@ -7,7 +7,7 @@ The pieces, in the order this file defines them (each section uses only those ab
   convention, built from PyBullet's matrices), depth -> world point clouds, the voxel grid;
 - render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
   the original 3DGS rasteriser (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
-- chamfer_distance: Eq. (8), exact and memory-bounded;
+- chamfer_distance: Eq. (8), exact and memory-bounded (a uniform grid picks the pairs to compare);
 - Config: every size, the paper's value beside the CPU default;
 - Vocabulary + LanguageEncoder: the instruction q (a stand-in for CLIP);
 - VoxelEncoder: f_sem, Eq. (9);
@@ -465,11 +465,24 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
 # Chamfer distance: Eq. (8)
 # ----------------------------------------------------------------------------------------------
 
+# Speed: the nearest of M points is found in a uniform grid of cells of side h (points sorted by
+# cell). Every point outside the block of (2r+1)^3 cells around a query's cell is at least
+# `margin` away: the query's distance to the grid's cells beyond the block's faces (>= r h from
+# inside the grid). So if the nearest point inside the block is closer than that, it is the
+# nearest of all; queries that find nothing that close try a wider block, then the plain scan.
+# Exact either way: the grid only decides which points to compare.
+
 CHAMFER_CHUNK_ELEMENTS = 2 ** 22  # ~16 MB of float32 distances per nearest-neighbour chunk
+CHAMFER_GRID_MIN_PAIRS = 2 ** 21  # below N x M = 1448^2 the scan is as fast as the grid (measured)
+CHAMFER_CELL_OCCUPANCY = 1.5  # target points in a point's cell (measured: 1 to 2 are equally fast)
+CHAMFER_RINGS = (1, 2, 4, 8)  # block half-widths r, in cells, tried before the scan
+CHAMFER_CELLS_PER_POINT = 64  # at most this many cells (with the padding) per point of y
+CHAMFER_GRID_MAX_SHARE = 0.1  # a block may hold this share of y (a pair costs ~10x a scanned one)
 
 
-def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """For each row of x [N,3] the index of its nearest row of y [M,3], in chunks of x.
+def _nearest_scan(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """For each row of x [N,3] the index of its nearest row of y [M,3], scanning all of y in
+    chunks of x.
 
     One distance buffer is reused for every chunk: allocating a fresh [chunk, M] block each time
     lets the C allocator's heap grow towards N x M (measured: 1.1 GB at 16384 points)."""
@@ -488,11 +501,129 @@ def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         return index
 
 
+def _cell_grid(y: torch.Tensor, pad: int):
+    """A grid for the float64 cloud y [M,3], `pad` empty cells around it: (origin [3], cell side
+    h, interior cells per axis G [3]) with about CHAMFER_CELL_OCCUPANCY points in a point's
+    cell, or None where a grid would not beat the scan (all points in one spot, or most in a few
+    cells: a tight cluster beside a far outlier, a few points repeated many times)."""
+    M = y.shape[0]
+    origin, extent = y.min(0).values, y.max(0).values - y.min(0).values
+    if float(extent.max()) == 0.0:
+        return None
+    max_cells = max(CHAMFER_CELLS_PER_POINT * M, (2 * pad + 2) ** 3)
+    h = float(extent.max()) / M ** (1 / 3)  # one point per cell if y filled its bounding cube
+    for step in range(6):  # occupancy grows as h^3 in a volume, h^2 on a surface: a few steps
+        while math.prod(math.floor(e / h) + 1 + 2 * pad for e in extent.tolist()) > max_cells:
+            h *= 1.25
+        G = torch.floor(extent / h).long() + 1  # [3]
+        cell = torch.minimum(torch.floor((y - origin) / h).long(), G - 1)  # [M,3]
+        counts = torch.unique((cell[:, 0] * G[1] + cell[:, 1]) * G[2] + cell[:, 2], return_counts=True)[1]
+        occupancy = float((counts.double() ** 2).sum()) / M  # mean size of a point's own cell
+        if step == 5 or abs(math.log(occupancy / CHAMFER_CELL_OCCUPANCY)) < 0.15:
+            break
+        h *= (CHAMFER_CELL_OCCUPANCY / occupancy) ** (1 / 3)
+    if 27 * occupancy > CHAMFER_GRID_MAX_SHARE * M:  # a typical block would hold too much of y
+        return None
+    return origin, h, G
+
+
+def _nearest_in_blocks(x, cell, r, padded, cell_start, sorted_y, by_cell):
+    """For queries x [3,Q] (one row per axis) in padded cells `cell` [Q,3]: the squared distance
+    to, and index of, the nearest y in the (2r+1)^3 cells around each (inf and M where the block
+    is empty or holds more than CHAMFER_GRID_MAX_SHARE of y). The 2r+1 cells along the last axis
+    have consecutive ids, so a block is (2r+1)^2 runs of sorted_y [3,M]; candidates are taken in
+    chunks of about CHAMFER_CHUNK_ELEMENTS / 4 (axis-major rows: a [3,n] difference sums ~3x
+    faster than an [n,3] one)."""
+    Q, M, device = x.shape[1], sorted_y.shape[1], x.device
+    offset = torch.arange(-r, r + 1, device=device)
+    di, dj = (o.reshape(1, -1) for o in torch.meshgrid(offset, offset, indexing="ij"))  # [1,B] each
+    run = ((cell[:, :1] + di) * padded[1] + cell[:, 1:2] + dj) * padded[2] + cell[:, 2:]  # [Q,B]
+    run_start = torch.take(cell_start, run - r)  # [Q,B] first point of the run's first cell
+    run_length = torch.take(cell_start, run + r + 1) - run_start  # [Q,B]
+    affordable = run_length.sum(1) <= CHAMFER_GRID_MAX_SHARE * M  # [Q] others are left to the scan
+    run_length = run_length * affordable[:, None]
+    per_query = run_length.sum(1)  # [Q] candidates
+    best = torch.full((Q,), math.inf, dtype=x.dtype, device=device)
+    best_index = torch.full((Q,), M, dtype=torch.long, device=device)
+    before = torch.cumsum(per_query, 0) - per_query  # [Q] candidates of the queries before
+    first = 0
+    while first < Q:
+        last = max(first + 1, int(torch.searchsorted(before, before[first] + CHAMFER_CHUNK_ELEMENTS // 4)))
+        lengths = run_length[first:last].reshape(-1)  # [q*B]
+        n = int(lengths.sum())
+        run_of = torch.repeat_interleave(lengths, output_size=n)  # [n] each candidate's run
+        run_first = torch.cumsum(lengths, 0) - lengths  # [q*B] the run's first candidate
+        shift = run_start[first:last].reshape(-1) - run_first  # [q*B] sorted_y index - candidate index
+        position = torch.arange(n, device=device) + shift[run_of]  # [n] into sorted_y
+        owner = torch.repeat_interleave(per_query[first:last], output_size=n)  # [n] query, 0..q-1
+        diff = x[:, first:last].index_select(1, owner).sub_(sorted_y.index_select(1, position))  # [3,n]
+        d = diff.mul_(diff).sum(0)  # [n]
+        chunk_best = torch.full((last - first,), math.inf, dtype=x.dtype, device=device)
+        chunk_best.scatter_reduce_(0, owner, d, "amin")  # [q]
+        is_best = torch.nonzero(d == chunk_best.index_select(0, owner)).squeeze(1)
+        best_index[first:last].scatter_reduce_(0, owner[is_best], by_cell[position[is_best]], "amin")  # ties: lowest
+        best[first:last] = chunk_best
+        first = last
+    return best, best_index
+
+
+def _nearest_grid(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """_nearest_scan's answer for x [N,3], y [M,3] from a grid over y (see above); ties go to
+    the lowest index of y, as in a loop. Falls back to the scan where the grid cannot help."""
+    pad = max(CHAMFER_RINGS)  # empty cells around the grid: every block stays inside it
+    x64, y64 = x.detach().double(), y.detach().double()  # cell arithmetic in float64
+    grid = _cell_grid(y64, pad)
+    if grid is None:
+        return _nearest_scan(x, y)
+    origin, h, G = grid
+    with torch.no_grad():
+        # y sorted by cell; the points of cell c are sorted_y[:, cell_start[c]:cell_start[c + 1]]
+        padded = G + 2 * pad  # [3]
+        cell_of_y = torch.minimum(torch.floor((y64 - origin) / h).long(), G - 1) + pad  # [M,3]
+        cell_id = (cell_of_y[:, 0] * padded[1] + cell_of_y[:, 1]) * padded[2] + cell_of_y[:, 2]  # [M]
+        by_cell = torch.sort(cell_id, stable=True).indices  # [M]
+        sorted_y = y.detach()[by_cell].T.contiguous()  # [3,M]
+        cell_start = torch.zeros(int(padded.prod()) + 1, dtype=torch.long, device=y.device)
+        cell_start[1:] = torch.cumsum(torch.bincount(cell_id, minlength=int(padded.prod())), 0)
+        # each query's cell, clamped into the grid (a query outside it searches the border), and
+        # its distance to the grid's box along each axis (0 inside)
+        cell_of_x = torch.minimum(torch.floor((x64 - origin) / h).clamp(min=0).long(), G - 1)  # [N,3]
+        outside = (origin - x64).clamp(min=0) + (x64 - (origin + G * h)).clamp(min=0)  # [N,3]
+
+        index = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
+        todo = torch.arange(x.shape[0], device=x.device)
+        for r in CHAMFER_RINGS:
+            best, best_index = _nearest_in_blocks(x.detach()[todo].T.contiguous(), cell_of_x[todo] + pad, r,
+                                                  padded, cell_start, sorted_y, by_cell)
+            # margin^2: squared distance from the query to the grid's cells beyond each face of
+            # the block (inf where there are none); every point outside the block is that far
+            cell, query, outside2 = cell_of_x[todo], x64[todo], outside[todo] ** 2  # [Q,3] each
+            below = torch.where(cell - r >= 1, query - (origin + (cell - r) * h), math.inf)
+            above = torch.where(cell + r <= G - 2, origin + (cell + r + 1) * h - query, math.inf)
+            beyond_face2 = torch.minimum(below, above) ** 2 + outside2.sum(1, keepdim=True) - outside2  # [Q,3]
+            margin2 = beyond_face2.amin(1)  # [Q]
+            found = best.double() * (1 + 1e-6) < margin2  # [Q]; 1e-6: rounding of best
+            index[todo[found]] = best_index[found]
+            todo = todo[~found]
+            if todo.numel() == 0:
+                return index
+        index[todo] = _nearest_scan(x[todo], y)
+        return index
+
+
+def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """For each row of x [N,3] the index of its nearest row of y [M,3]: the grid for large
+    clouds, the scan for small ones."""
+    if x.shape[0] * y.shape[0] < CHAMFER_GRID_MIN_PAIRS:
+        return _nearest_scan(x, y)
+    return _nearest_grid(x, y)
+
+
 def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
 
     Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
-    O(chunk) rather than O(N M).
+    O(chunk + N + M) rather than O(N M).
     """
     _check("x", x, (None, 3))
     _check("y", y, (None, 3))

@@ -1,8 +1,11 @@
-"""sgf.chamfer_distance, Eq. (8), against the O(NM) loop and its properties."""
+"""sgf.chamfer_distance, Eq. (8), against the O(NM) loop and its properties; its grid search
+against the brute-force scan on ordinary and awkward clouds."""
+import math
+
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 import oracles
 import sgf
@@ -96,6 +99,76 @@ def test_large_clouds_16384():
     d.backward()
     assert x.grad.shape == x.shape and torch.isfinite(x.grad).all()
     assert d.item() == pytest.approx(chunked_reference(x.detach().double(), y.double()), rel=1e-4)
+
+
+# ----------------------------------------------------------------------------------------------
+# The grid search (sgf._nearest_grid) against the brute-force scan
+# ----------------------------------------------------------------------------------------------
+
+KINDS = ("gaussian", "uniform", "clusters", "plane", "line", "lattice", "duplicates", "outlier", "identical")
+
+
+def awkward_cloud(rng, kind, n):
+    """[n,3] float64: ordinary clouds and the ones a uniform grid finds hard (tight clusters, zero
+    extent along some axes, exact ties on cell-sized lattices, a far outlier, one repeated point)."""
+    if kind == "gaussian":
+        p = rng.normal(size=(n, 3))
+    elif kind == "uniform":
+        p = rng.uniform(-1, 1, (n, 3))
+    elif kind == "clusters":
+        p = rng.normal(size=(4, 3))[rng.integers(0, 4, n)] + 1e-3 * rng.normal(size=(n, 3))
+    elif kind == "plane":
+        p = np.concatenate([rng.uniform(-1, 1, (n, 2)), np.zeros((n, 1))], 1)
+    elif kind == "line":
+        p = np.outer(rng.uniform(-1, 1, n), [0.0, 1.0, 0.0])
+    elif kind == "lattice":
+        p = rng.integers(-3, 4, (n, 3)).astype(np.float64) * 0.25
+    elif kind == "duplicates":
+        p = rng.normal(size=(3, 3))[rng.integers(0, 3, n)]
+    elif kind == "outlier":
+        p = 1e-3 * rng.normal(size=(n, 3))
+        p[rng.integers(n)] = [1e4, -2e4, 5e3]
+    else:
+        p = np.tile(rng.normal(size=(1, 3)), (n, 1))
+    return torch.from_numpy(p + rng.normal(size=3))
+
+
+def brute_force_nearest(x, y):
+    """Squared distance to, and index of, the nearest y of each x; ties go to the lowest index."""
+    return ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1).min(1)
+
+
+@settings(deadline=None, max_examples=50)
+@given(seed=st.integers(0, 2 ** 32 - 1), kind_x=st.sampled_from(KINDS), kind_y=st.sampled_from(KINDS),
+       n=st.integers(1, 200), m=st.integers(1, 200))
+@example(seed=0, kind_x="lattice", kind_y="lattice", n=200, m=200)  # ties, points on cell faces
+@example(seed=1, kind_x="gaussian", kind_y="plane", n=200, m=200)  # zero extent along z
+def test_grid_search_matches_brute_force(seed, kind_x, kind_y, n, m):
+    rng = np.random.default_rng(seed)
+    x, y = awkward_cloud(rng, kind_x, n), awkward_cloud(rng, kind_y, m)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sgf, "CHAMFER_GRID_MAX_SHARE", math.inf)  # search the grid even where a scan is cheaper
+        index = sgf._nearest_grid(x, y)
+    assert torch.equal(index, brute_force_nearest(x, y).indices)
+
+
+@pytest.mark.parametrize("kind_x,kind_y", [("gaussian", "gaussian"), ("uniform", "clusters"),
+                                           ("plane", "gaussian"), ("line", "plane"), ("lattice", "lattice"),
+                                           ("duplicates", "uniform"), ("outlier", "gaussian"),
+                                           ("identical", "clusters")])
+def test_grid_chamfer_matches_scan_value_and_gradient(kind_x, kind_y):
+    """2500 x 2500 points: chamfer_distance takes the grid path (or its fallback) and gives the
+    value and gradients of the nearest pairs the brute-force scan finds."""
+    rng = np.random.default_rng(7)
+    x = awkward_cloud(rng, kind_x, 2500).requires_grad_(True)
+    y = awkward_cloud(rng, kind_y, 2500).requires_grad_(True)
+    assert x.shape[0] * y.shape[0] >= sgf.CHAMFER_GRID_MIN_PAIRS
+    ours = sgf.chamfer_distance(x, y)
+    gx, gy = torch.autograd.grad(ours, (x, y))
+    ref = ((x - y[sgf._nearest_scan(x, y)]) ** 2).sum(1).mean() + ((y - x[sgf._nearest_scan(y, x)]) ** 2).sum(1).mean()
+    rx, ry = torch.autograd.grad(ref, (x, y))
+    assert ours.item() == pytest.approx(ref.item(), rel=1e-12, abs=1e-300)
+    assert torch.allclose(gx, rx, atol=1e-12) and torch.allclose(gy, ry, atol=1e-12)
 
 
 @pytest.mark.parametrize("x,y,name", [
