@@ -6,13 +6,14 @@
 Renderer: sgf.render_gaussians vs tests/oracles.render_dense (every Gaussian against every
 pixel) on a tabletop-like scene: a table top and three boxes covered with Gaussians (scales
 3-12 mm, opacities 0.5-1), seen by a 64x64 camera 0.8 m away looking down at 45 degrees.
-Chamfer: sgf.chamfer_distance vs a torch.cdist one (the full N x M distance matrix).
+Chamfer: sgf.chamfer_distance (its grid search) vs the chunked scan it falls back on
+(sgf._nearest_scan for every point) and a torch.cdist one (the full N x M distance matrix).
 
-Each case runs in a fresh subprocess with torch.set_num_threads(--threads, default 2). Memory is the process's
-peak resident set size during one forward+backward minus its resident size just before
-(Linux: the high-water mark is reset through /proc/self/clear_refs, read back as VmHWM), so it
-counts everything the call allocates, torch's allocator included. Times are the median of a few
-runs after one warm-up; "fwd" builds the autograd graph as training does.
+Each case runs in a fresh subprocess with torch.set_num_threads(--threads, default 2). Memory
+is the process's peak resident set size during one forward+backward minus its resident size just
+before (Linux: the high-water mark is reset through /proc/self/clear_refs, read back as VmHWM),
+so it counts everything the call allocates, torch's allocator included. Times are the median of
+a few runs after one warm-up; "fwd" builds the autograd graph as training does.
 """
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 RENDER_SIZES = (512, 2048, 8192)
 CHAMFER_SIZES = (1024, 4096, 16384)
 TARGET_RENDER_SPEEDUP = 15.0  # fwd+bwd at N = 2048, sgf vs dense
-TARGET_CHAMFER_MB = 300.0  # extra memory at 16384 points
+TARGET_CHAMFER_MB = 100.0  # extra memory at 16384 points
+TARGET_CHAMFER_MS = 150.0  # fwd+bwd at 16384 points, one thread
 
 
 # ----------------------------------------------------------------------------------------------
@@ -111,6 +113,9 @@ def run_case(kind: str, impl: str, size: int, threads: int) -> dict:
         def forward():
             if impl == "sgf":
                 return sgf.chamfer_distance(x, y)
+            if impl == "scan":
+                return (((x - y[sgf._nearest_scan(x, y)]) ** 2).sum(1).mean()
+                        + ((y - x[sgf._nearest_scan(y, x)]) ** 2).sum(1).mean())
             d2 = torch.cdist(x, y) ** 2  # [N,M]
             return d2.min(1).values.mean() + d2.min(0).values.mean()
 
@@ -148,7 +153,7 @@ def run_case(kind: str, impl: str, size: int, threads: int) -> dict:
 
 def main(threads: int, only: str | None):
     cases = [("render", impl, n) for n in RENDER_SIZES for impl in ("sgf", "dense")]
-    cases += [("chamfer", impl, n) for n in CHAMFER_SIZES for impl in ("sgf", "cdist")]
+    cases += [("chamfer", impl, n) for n in CHAMFER_SIZES for impl in ("sgf", "scan", "cdist")]
     cases = [c for c in cases if only is None or only in c]
     results = {}
     print(f"{'case':8} {'impl':6} {'size':>6} {'fwd ms':>10} {'fwd+bwd ms':>11} {'peak extra MB':>14}")
@@ -178,13 +183,16 @@ def main(threads: int, only: str | None):
         ok = "met" if r["peak_mb"] < TARGET_CHAMFER_MB else "NOT met"
         print(f"chamfer extra memory at 16384 points: {r['peak_mb']:.0f} MB "
               f"(target < {TARGET_CHAMFER_MB:.0f} MB: {ok})")
+        ok = "met" if r["fwdbwd_ms"] <= TARGET_CHAMFER_MS else "NOT met"
+        note = f" (target <= {TARGET_CHAMFER_MS:.0f} ms at 1 thread: {ok})" if threads == 1 else ""
+        print(f"chamfer fwd+bwd at 16384 points: {r['fwdbwd_ms']:.0f} ms{note}")
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Speed and memory of sgf's renderer and Chamfer "
                                      "distance against their dense baselines.")
     parser.add_argument("--threads", type=int, default=2, help="torch threads per case (default 2)")
-    parser.add_argument("--only", choices=["render", "chamfer", "sgf", "dense", "cdist"],
+    parser.add_argument("--only", choices=["render", "chamfer", "sgf", "dense", "scan", "cdist"],
                         help="run only the cases of one kind or one implementation")
     parser.add_argument("--case", nargs=3, metavar=("KIND", "IMPL", "SIZE"),
                         help="run one case in this process and print it as JSON (used internally)")
