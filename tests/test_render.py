@@ -303,6 +303,47 @@ def test_gaussians_behind_the_camera_contribute_nothing(seed, n, H, W, C, F, z_b
     assert_close(render(both), render(scene), 0.0)
 
 
+def pixel_scene(pixels, opacities, sigma_px, zs, size=32):
+    """Gaussians centred on the given (row, col) pixel centres of an identity-pose camera, round
+    with `sigma_px` px standard deviation; colour = one-hot of the Gaussian's index mod 3."""
+    f = float(size)
+    K = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]], dtype=torch.float64)
+    camera = sgf.Camera(K=K, world_to_camera=torch.eye(4, dtype=torch.float64), width=size, height=size)
+    rc = torch.tensor(pixels, dtype=torch.float64).reshape(-1, 2)
+    z = torch.tensor(zs, dtype=torch.float64)
+    n = z.shape[0]
+    means = torch.stack([(rc[:, 1] + 0.5 - size / 2) / f * z, (rc[:, 0] + 0.5 - size / 2) / f * z, z], 1)
+    return dict(means=means, quats=torch.tensor([[1.0, 0, 0, 0]] * n, dtype=torch.float64),
+                scales=(torch.tensor(sigma_px, dtype=torch.float64) * z / f)[:, None].repeat(1, 3),
+                opacities=torch.tensor(opacities, dtype=torch.float64),
+                colors=torch.eye(3, dtype=torch.float64)[torch.arange(n) % 3], camera=camera,
+                features=None)
+
+
+def join(a, b):
+    return {k: (a[k] if k == "camera" or a[k] is None else torch.cat([a[k], b[k]])) for k in a}
+
+
+@settings(deadline=None, max_examples=10)
+@given(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 160))
+@example(seed=0, n=80)  # a running sum of log(1 - alpha) over the whole image dropped the second
+@example(seed=1, n=40)  # Gaussian here (and changed the pixel's last bits for most n)
+def test_far_gaussians_do_not_change_a_pixel(seed, n):
+    """Two opacity-1 Gaussians on pixel (20, 20), both capped at 0.99, leave T = 0.01 * 0.01 =
+    1.0000000000000018e-4 >= 1e-4 (float64), so the second one is blended. n faint Gaussians in
+    rows 0-5 reach no further than row 8: pixel (20, 20) must not change, bit for bit."""
+    pair = pixel_scene([(20, 20), (20, 20)], [1.0, 1.0], [0.8, 0.8], [1.0, 2.0])
+    rng = np.random.default_rng(seed)
+    faint = pixel_scene(np.stack([rng.integers(0, 6, n), rng.integers(0, 32, n)], 1),
+                        rng.uniform(0.01, 0.3, n), rng.uniform(0.3, 0.8, n), rng.uniform(0.5, 3.0, n))
+    alone, together = render(pair), render(join(pair, faint))
+    for k in ("rgb", "alpha", "depth"):
+        assert torch.equal(alone[k][20, 20], together[k][20, 20]), k
+    # both Gaussians are blended, as in the per-pixel loop
+    assert alone["rgb"][20, 20, 1].item() == pytest.approx(0.01 * 0.99, abs=1e-12)
+    assert alone["alpha"][20, 20].item() == oracles.render_loop(**pair)["alpha"][20, 20].item()
+
+
 def test_gaussian_exactly_at_near_plane_is_dropped():
     # identity camera: camera z is exactly 0.01 (dropped) or 0.0101 (kept)
     dropped = render(on_axis([0.01, 1.0], [0.9, 0.5], [[1, 0, 0], [0, 1, 0]], scale=0.001))
@@ -383,6 +424,58 @@ def test_float32_agrees_with_float64(seed):
     means = scene32["means"].clone().requires_grad_(True)
     render(dict(scene32, means=means))["alpha"].sum().backward()
     assert means.grad is not None and means.grad.dtype == torch.float32
+
+
+def tabletop_scene(seed, n, size, dtype=torch.float64):
+    """n Gaussians on a 0.6 m table top and on the sides and tops of three random boxes (scales
+    3-12 mm, opacities 0.5-1), seen from 0.8 m at about 45 degrees, as in bench_foundations.py."""
+    rng = np.random.default_rng(seed)
+    faces = [(np.array([-0.3, -0.3, 0.0]), np.array([0.6, 0, 0]), np.array([0, 0.6, 0]))]
+    for _ in range(3):
+        h = rng.uniform(0.02, 0.06, 3)  # half extents
+        lo = np.append(rng.uniform(-0.2, 0.2, 2) - h[:2], 0.0)
+        ex, ey, ez = np.diag(2 * h)
+        faces += [(lo + ez, ex, ey), (lo, ex, ez), (lo + ey, ex, ez), (lo, ey, ez), (lo + ex, ey, ez)]
+    area = np.array([np.linalg.norm(np.cross(a, b)) for _, a, b in faces])
+    k = rng.choice(len(faces), n, p=area / area.sum())
+    on_face = rng.random((n, 2))  # [n,2] place on the face, in edge lengths
+    means = np.stack([faces[i][0] + s * faces[i][1] + t * faces[i][2] for i, (s, t) in zip(k, on_face)])
+    d = 0.8 / math.sqrt(2)
+    eye = np.array([0.0, -d, d]) + rng.uniform(-0.05, 0.05, 3)
+    camera = sgf.Camera.look_at(tuple(eye), (0.0, 0.0, 0.0), fov_deg=60.0, width=size, height=size,
+                                dtype=dtype)
+    t = lambda a: torch.tensor(a, dtype=dtype)
+    return dict(means=t(means), quats=t(rng.normal(size=(n, 4))), scales=t(rng.uniform(0.003, 0.012, (n, 3))),
+                opacities=t(rng.uniform(0.5, 1.0, n)), colors=t(rng.uniform(0, 1, (n, 3))), camera=camera,
+                features=None)
+
+
+def depth_rank(scene):
+    """Each Gaussian's place in the renderer's front-to-back order (a stable sort of camera z)."""
+    order = torch.argsort(camera_z(scene), stable=True)
+    return torch.empty_like(order).scatter_(0, order, torch.arange(order.shape[0]))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 8])
+def test_float32_agrees_with_float64_on_a_tabletop(seed):
+    """64 x 64, 2048 Gaussians, ~50k overlapping pairs: float32 is within 1e-5 of float64.
+
+    Gaussians whose depths differ by less than float32 resolves can be blended in the other
+    order, which moves their pixels' colours by up to alpha in any float32 renderer (seeds 0
+    and 8: two Gaussians 1e-8 m apart); those pixels are left out, and they are few."""
+    scene = tabletop_scene(seed, 2048, 64)
+    scene32 = dict(scene, camera=scene["camera"].to(dtype=torch.float32),
+                   **{k: scene[k].to(torch.float32) for k in ("means", "quats", "scales", "opacities", "colors")})
+    with torch.no_grad():
+        out64, out32 = render(scene), render(scene32)
+        reordered = torch.nonzero(depth_rank(scene) != depth_rank(scene32)).squeeze(1)
+        left_out = render(subset(scene, reordered))["alpha"] > 0
+    assert out64["alpha"].max() > 0.99  # the table covers the image
+    assert left_out.sum() <= 64
+    for k in ("rgb", "alpha"):
+        err = (out32[k].double() - out64[k]).abs()
+        err = err.amax(-1) if k == "rgb" else err
+        assert err[~left_out].max() <= 1e-5, f"{k}: {err[~left_out].max():.3g}"
 
 
 # ----------------------------------------------------------------------------------------------
