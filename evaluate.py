@@ -575,7 +575,40 @@ def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int) -> 
     return img
 
 
-def write_figures(args: Args, task: str, out_dir: str) -> list:
+FIG4_TASKS = ("stack_blocks", "close_jar")  # the paper's Fig. 4
+FIG5_TASKS = ("open_drawer", "turn_tap")  # the paper's Fig. 5
+CAPTIONS = {
+    "fig4": "Fig. 4, {task}: at the first key pose of test episode 0, left to right: the observed view "
+            "(supervision camera 1), the current Gaussians rendered into it, the foresight rendered into it, "
+            "and the view observed after the action.",
+    "fig5": "Fig. 5, {task}: the same step seen from the front camera: the foresight's means (red), the "
+            "observed next cloud (blue), and both together; the robot's own points are left out of both.",
+    "table5": "Table 5 as a curve: average success (y, 0-100 %) of each self-correcting condition against tau "
+              "(x, the swept values left to right, evenly spaced); one line per condition, in the colours "
+              "blue, red, green, orange in the order of the Table 5 columns.",
+}
+
+
+def curve_image(xs: list, series: list, size=(160, 240)) -> np.ndarray:
+    """Lines through (x index, y in [0, 100]) on a white canvas with a grey frame; no text."""
+    h, w = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[[0, -1], :] = 160
+    img[:, [0, -1]] = 160
+    colours = [(40, 80, 220), (220, 40, 40), (40, 160, 60), (240, 150, 20)]
+    for ys, col in zip(series, colours):
+        pts = [(int(8 + (w - 16) * i / max(len(xs) - 1, 1)), int(h - 8 - (h - 16) * y / 100.0))
+               for i, y in enumerate(ys)]
+        for (u0, v0), (u1, v1) in zip(pts, pts[1:]):
+            for t in np.linspace(0.0, 1.0, 4 * max(abs(u1 - u0), abs(v1 - v0), 1)):
+                u, v = int(round(u0 + t * (u1 - u0))), int(round(v0 + t * (v1 - v0)))
+                img[max(v - 1, 0):v + 1, max(u - 1, 0):u + 1] = col
+        for u, v in pts:
+            img[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3] = col
+    return img
+
+
+def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -> list:
     """Run one clean episode of `task` and draw, at its first key pose: the observed supervision
     view before and after, the current Gaussians and the foresight rendered into it (Fig. 4), and
     the foresight's means against the observed next cloud (Fig. 5)."""
@@ -600,7 +633,8 @@ def write_figures(args: Args, task: str, out_dir: str) -> list:
         gap = np.full((cfg.image_size, 2, 3), 255, np.uint8)
         fig4 = upscale(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], 1), 4)
         p4 = os.path.join(out_dir, f"fig4_{task}.png")
-        write_png(p4, fig4)
+        if "fig4" in kinds:
+            write_png(p4, fig4)
         size = 4 * cfg.image_size
         front = env.cameras[0]
         predicted = g1["means"][batch["foresight_mask"][0]] if "foresight_mask" in batch else g1["means"]
@@ -610,8 +644,9 @@ def write_figures(args: Args, task: str, out_dir: str) -> list:
                                scatter_image([observed], [(40, 80, 220)], front, size), gap,
                                scatter_image([observed, predicted], [(40, 80, 220), (220, 40, 40)], front, size)], 1)
         p5 = os.path.join(out_dir, f"fig5_{task}.png")
-        write_png(p5, fig5)
-        return [p4, p5]
+        if "fig5" in kinds:
+            write_png(p5, fig5)
+        return [p for p, k in ((p4, "fig4"), (p5, "fig5")) if k in kinds]
     finally:
         env.close()
 
@@ -738,9 +773,22 @@ def run_evaluation(args: Args) -> dict:
     report = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall)
     if args.figures:
         figs = []
-        for task in [n for n in ("open_drawer", "turn_tap") if n in names] or names[:1]:
-            figs += write_figures(args, task, args.out)
-        print("figures: " + ", ".join(figs))
+        for task in names:
+            kinds = [k for k, chosen in (("fig4", FIG4_TASKS), ("fig5", FIG5_TASKS)) if task in chosen]
+            if not kinds and task == names[0] and not set(names) & set(FIG4_TASKS + FIG5_TASKS):
+                kinds = ["fig4", "fig5"]  # none of the paper's figure tasks: draw the first task's
+            figs += [(k, task, p) for k, p in zip(kinds, write_figures(args, task, args.out, kinds))] if kinds else []
+        if sweep:
+            swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=rows.index)
+            series = [[100.0 * np.mean([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep]
+                      for c in swept]
+            path = os.path.join(args.out, "table5_curve.png")
+            write_png(path, curve_image([t for t, _ in sweep], series))
+            figs.append(("table5", "", path))
+        with open(os.path.join(args.out, "results.md"), "a") as f:
+            f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {CAPTIONS[k].format(task=t)}\n"
+                                                  for k, t, p in figs))
+        print("figures: " + ", ".join(p for _, _, p in figs))
     return report
 
 

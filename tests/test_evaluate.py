@@ -213,9 +213,12 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
     assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
 
-    for name in (f"fig4_{TASK}.png", f"fig5_{TASK}.png"):
+    for name in (f"fig5_{TASK}.png", "table5_curve.png"):  # open_drawer is one of Fig. 5's tasks, not Fig. 4's
         image = read_png(out / name)
         assert image.shape[0] > 0 and image.std() > 0  # something was drawn
+    assert not (out / f"fig4_{TASK}.png").exists()
+    figures = (out / "results.md").read_text().split("## Figures", 1)[1]
+    assert f"`fig5_{TASK}.png`: Fig. 5, {TASK}:" in figures and "`table5_curve.png`: Table 5 as a curve" in figures
 
     episodes = (out / "episodes.jsonl").read_text().splitlines()
     # validation (the scripted expert, clean, no correction), test (six conditions x two seeds), the
