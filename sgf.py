@@ -745,6 +745,8 @@ class Config:
     lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords
     warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine
     weight_decay: float = 1e-6
+    grad_clip: float = 1.0  # global gradient norm clip (0: none); without it a loss spike at iteration ~2100
+    # of one run (grip 0.01 -> 3.0) left the rotation, gripper and collision heads constant for good
     batch_size: int = 2
     iterations: int = 8000  # paper: 300000; train.py's default run
     phase1_fraction: float = 0.5  # paper: 3000 / 300000; here half: the action loss needs the steps, phase-1 steps cost half
@@ -773,6 +775,8 @@ class Config:
         for name in ("lr", "min_scale", "max_scale", "max_offset"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if self.grad_clip < 0:
+            raise ValueError(f"grad_clip must be >= 0 (0: no clipping), got {self.grad_clip!r}")
         for name in ("phase1_fraction", "warmup_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")

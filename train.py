@@ -457,12 +457,15 @@ def wrap_for_training(model: nn.Module, device: torch.device, d: Dist) -> nn.Mod
         find_unused_parameters=True)
 
 
-def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, phase: int, lr: float) -> dict:
+def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, phase: int, lr: float,
+               grad_clip: float = 0.0) -> dict:
     for group in optimizer.param_groups:
         group["lr"] = lr
     optimizer.zero_grad(set_to_none=True)
     losses = trainer(batch, phase)
     losses["total"].backward()
+    if grad_clip > 0:  # a spike's gradient would otherwise dominate LAMB's / Adam's moments for many steps
+        nn.utils.clip_grad_norm_([p for g in optimizer.param_groups for p in g["params"]], grad_clip)
     optimizer.step()
     return {k: v.detach() for k, v in losses.items()}
 
@@ -710,7 +713,7 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
             generator = seed_iteration(args.seed, i, d.rank)
             batch = to_device(sample_batch(pairs, demos, cfg, vocab, generator, d), device)
             phase, lr = phase_of(i, cfg), lr_at(cfg.lr, i, cfg.iterations, warmup)
-            losses = train_step(trainer, optimizer, batch, phase, lr)
+            losses = train_step(trainer, optimizer, batch, phase, lr, cfg.grad_clip)
             done = i + 1
             spent[phase] += time.time() - step_start
             counted[phase] += 1

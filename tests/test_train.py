@@ -434,3 +434,14 @@ def test_out_that_is_a_file_or_under_a_file_is_refused(cache, tmp_path, capsys):
 def test_cuda_without_a_gpu_is_refused(cache, tmp_path, capsys):
     expect_refusal(tiny_argv(cache, tmp_path / "out") + ["--device", "cuda"], capsys, "cuda")
     assert not (tmp_path / "out").exists()
+
+
+def test_train_step_clips_the_global_gradient_norm():
+    """With grad_clip c, one SGD step moves the parameters by lr x c when the gradient is larger."""
+    w = torch.nn.Parameter(torch.zeros(4))
+    target = torch.tensor([30.0, 40.0, 0.0, 0.0])  # the gradient of -w.target is -target, norm 50
+    opt = torch.optim.SGD([w], lr=0.1)
+    train.train_step(lambda batch, phase: {"total": -(w * target).sum()}, opt, None, 1, 0.1, grad_clip=2.0)
+    assert float(w.detach().norm()) == pytest.approx(0.1 * 2.0)
+    train.train_step(lambda batch, phase: {"total": -(w * target).sum()}, opt, None, 1, 0.1)  # no clip
+    assert float((w.detach() - torch.tensor([0.12, 0.16, 0, 0])).norm()) == pytest.approx(0.1 * 50.0)
