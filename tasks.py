@@ -354,7 +354,60 @@ def _stdout_silenced():
         os.close(saved)
 
 
-class _Env:
+class _Observation:
+    """The cameras and what they see: the front camera then the supervision ring, rendered by
+    PyBullet's tiny renderer as RGB, metric depth and semantic classes, with the hand's state. Uses
+    the env's p, robot, image_size, n_views, _light_color and _seg_lut."""
+
+    def _camera_matrices(self):
+        """OpenGL (view, projection) of the front camera then the supervision ring."""
+        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
+        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
+        cx, cy, cz = WORKSPACE_CENTRE
+        for k in range(self.n_views):
+            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
+            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
+                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
+            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
+        return views
+
+    def render(self):
+        """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
+        self._require("render")
+        H = W = self.image_size
+        rgbs, depths, segs = [], [], []
+        for view, proj in self._views:
+            _, _, px, dbuf, sbuf = self.p.getCameraImage(
+                W, H, view, proj, renderer=self.p.ER_TINY_RENDERER, shadow=0,
+                flags=self.p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+                lightDirection=LIGHT_DIRECTION, lightColor=self._light_color)
+            rgbs.append(np.asarray(px, np.uint8).reshape(H, W, 4)[..., :3])
+            dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
+            depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
+            raw = np.asarray(sbuf, np.int64).reshape(H, W)
+            values, inverse = np.unique(raw, return_inverse=True)
+            classes = np.array([self._seg_lut.get(int(v), 0) for v in values], np.int16)
+            segs.append(classes[inverse].reshape(H, W))
+        return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
+
+    def observe(self) -> dict:
+        self._require("observe")
+        rgb, depth, seg = self.render()
+        points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
+        keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
+        colors = rgb[0].reshape(-1, 3)[keep.numpy()].astype(np.float32) / 255.0
+        pos, orn = self.robot.ee_pose()
+        return {
+            "rgb": rgb, "depth": depth, "seg": seg,
+            "points": points[keep].numpy().astype(np.float32), "colors": colors,
+            "proprio": np.array([float(self.robot.gripper_open), *self.robot.fingers()], np.float32),
+            "timestep": int(self.timestep),
+            "gripper_pose": np.array([*pos, *_wxyz(orn)], np.float32),
+            "instruction": self.instruction,
+        }
+
+
+class _Env(_Observation):
     """One PyBullet world running one task; built by `make`."""
 
     def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
@@ -389,24 +442,13 @@ class _Env:
         self.instruction = None
 
     # plumbing ---------------------------------------------------------------------------------
+
     def _write(self, name: str, text: str) -> str:
         self._urdf_count += 1
         path = os.path.join(self._tmpdir, f"{name}_{self._urdf_count}.urdf")
         with open(path, "w") as f:
             f.write(text)
         return path
-
-    def _camera_matrices(self):
-        """OpenGL (view, projection) of the front camera then the supervision ring."""
-        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
-        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
-        cx, cy, cz = WORKSPACE_CENTRE
-        for k in range(self.n_views):
-            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
-            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
-                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
-            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
-        return views
 
     def _require(self, call: str) -> None:
         """A clear error for a call the environment's life does not allow yet, or any more."""
@@ -428,6 +470,7 @@ class _Env:
             pass
 
     # scene building (used by the tasks) -------------------------------------------------------
+
     def add(self, name: str, links: list, position, yaw: float = 0.0, *, fixed: bool = False,
             graspable: bool = False, disturbable: bool | None = None, recolorable: bool = True) -> int:
         """Load a URDF built from `links` at `position` turned by `yaw`; returns the body id.
@@ -500,6 +543,7 @@ class _Env:
         return self.robot.ee_pose()[0]
 
     # reset ------------------------------------------------------------------------------------
+
     def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
         """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
         self._require("reset")
@@ -570,43 +614,8 @@ class _Env:
                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
         return path
 
-    # observation ------------------------------------------------------------------------------
-    def render(self):
-        """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
-        self._require("render")
-        H = W = self.image_size
-        rgbs, depths, segs = [], [], []
-        for view, proj in self._views:
-            _, _, px, dbuf, sbuf = self.p.getCameraImage(
-                W, H, view, proj, renderer=self.p.ER_TINY_RENDERER, shadow=0,
-                flags=self.p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
-                lightDirection=LIGHT_DIRECTION, lightColor=self._light_color)
-            rgbs.append(np.asarray(px, np.uint8).reshape(H, W, 4)[..., :3])
-            dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
-            depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
-            raw = np.asarray(sbuf, np.int64).reshape(H, W)
-            values, inverse = np.unique(raw, return_inverse=True)
-            classes = np.array([self._seg_lut.get(int(v), 0) for v in values], np.int16)
-            segs.append(classes[inverse].reshape(H, W))
-        return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
-
-    def observe(self) -> dict:
-        self._require("observe")
-        rgb, depth, seg = self.render()
-        points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
-        keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
-        colors = rgb[0].reshape(-1, 3)[keep.numpy()].astype(np.float32) / 255.0
-        pos, orn = self.robot.ee_pose()
-        return {
-            "rgb": rgb, "depth": depth, "seg": seg,
-            "points": points[keep].numpy().astype(np.float32), "colors": colors,
-            "proprio": np.array([float(self.robot.gripper_open), *self.robot.fingers()], np.float32),
-            "timestep": int(self.timestep),
-            "gripper_pose": np.array([*pos, *_wxyz(orn)], np.float32),
-            "instruction": self.instruction,
-        }
-
     # simulation -------------------------------------------------------------------------------
+
     def _substep(self) -> None:
         self.p.stepSimulation()
         self.task.on_substep(self)
@@ -719,7 +728,6 @@ class _Env:
         self.robot.set_fingers(FINGER_OPEN)
         self.grasp_lost = True
 
-
     def _disturb(self, events: list) -> None:
         held = self.held()
         candidates = [b for b in self.disturbable if b != held]
@@ -736,6 +744,7 @@ class _Env:
         self._settle()
 
     # the step ---------------------------------------------------------------------------------
+
     def step(self, action) -> tuple:
         """Execute one key pose: move (straight, or via SAFE_Z when avoid_collisions), then open or
         close the gripper, wait for the scene to settle. Never raises on a bad action: it returns
