@@ -407,41 +407,11 @@ class _Observation:
         }
 
 
-class _Env(_Observation):
-    """One PyBullet world running one task; built by `make`."""
-
-    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
-                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
-                 max_steps: int | None = None):
-        import pybullet
-        from pybullet_utils import bullet_client
-        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value}")
-        if pose_noise < 0:
-            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
-        if image_size <= 0 or n_views < 0:
-            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
-        self.task = task
-        self.name = task.name
-        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
-        self.n_variations = task.n_variations
-        self.image_size, self.n_views = int(image_size), int(n_views)
-        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
-        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
-        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
-            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
-        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
-        self._urdf_count = 0
-        self._panda_path = self._write("panda", _panda_urdf_text())
-        self._views = self._camera_matrices()
-        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
-                        for v, pr in self._views]
-        self.robot = None
-        self.variation = None
-        self.instruction = None
-
-    # plumbing ---------------------------------------------------------------------------------
+class _Scene:
+    """Building the world and asking where things are (reset builds the table and the robot, the
+    tasks the rest). Every body is loaded from a URDF that build_urdf writes into the env's
+    temporary folder, and recorded for segmentation, grasping, disturbance and recolouring. Uses the
+    env's p, robot, _tmpdir and _panda_path."""
 
     def _write(self, name: str, text: str) -> str:
         self._urdf_count += 1
@@ -450,26 +420,19 @@ class _Env(_Observation):
             f.write(text)
         return path
 
-    def _require(self, call: str) -> None:
-        """A clear error for a call the environment's life does not allow yet, or any more."""
-        if self.p is None:
-            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
-        if self.robot is None and call != "reset":
-            raise RuntimeError(f"call reset() before {call}()")
-
-    def close(self) -> None:
-        if self.p is not None:
-            self.p.disconnect()
-            self.p = None
-        shutil.rmtree(self._tmpdir, ignore_errors=True)
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    # scene building (used by the tasks) -------------------------------------------------------
+    def _table_and_robot(self) -> None:
+        """An empty world with gravity, the table and the Panda at home; the body records reset."""
+        p = self.p
+        p.resetSimulation()
+        p.setGravity(0, 0, -9.81)
+        self.bodies, self._semantic, self._recolorable = {}, {}, []
+        self.graspable, self.disturbable, self._free = [], [], []
+        tx, ty, tz = TABLE_SIZE
+        self.add("table", [Link("base", [Shape("box", TABLE_SIZE, rgba=TABLE_COLOR)], 0.0, "table")],
+                 (tx / 2 - 0.3, 0.0, -tz / 2), fixed=True, disturbable=False, recolorable=False)
+        self.robot = Robot(p, self._panda_path)
+        for j in range(-1, p.getNumJoints(self.robot.id)):
+            self._semantic[(self.robot.id, j)] = SEMANTIC_CLASSES.index("robot")
 
     def add(self, name: str, links: list, position, yaw: float = 0.0, *, fixed: bool = False,
             graspable: bool = False, disturbable: bool | None = None, recolorable: bool = True) -> int:
@@ -504,6 +467,9 @@ class _Env(_Observation):
             if self.p.getJointInfo(body, j)[12].decode() == name:
                 return j
         raise KeyError(name)
+
+    def _name(self, body: int) -> str:
+        return next((n for n, b in self.bodies.items() if b == body), str(body))
 
     def joint_friction(self, body: int, joint: int, force: float) -> None:
         """A velocity motor with target 0 and a small force acts as joint friction."""
@@ -542,6 +508,62 @@ class _Env(_Observation):
     def ee_position(self) -> np.ndarray:
         return self.robot.ee_pose()[0]
 
+
+class _Env(_Observation, _Scene):
+    """One PyBullet world running one task; built by `make`."""
+
+    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
+                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
+                 max_steps: int | None = None):
+        import pybullet
+        from pybullet_utils import bullet_client
+        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if pose_noise < 0:
+            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
+        if image_size <= 0 or n_views < 0:
+            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
+        self.task = task
+        self.name = task.name
+        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
+        self.n_variations = task.n_variations
+        self.image_size, self.n_views = int(image_size), int(n_views)
+        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
+        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
+        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
+            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
+        self._urdf_count = 0
+        self._panda_path = self._write("panda", _panda_urdf_text())
+        self._views = self._camera_matrices()
+        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
+                        for v, pr in self._views]
+        self.robot = None
+        self.variation = None
+        self.instruction = None
+
+    # plumbing ---------------------------------------------------------------------------------
+
+    def _require(self, call: str) -> None:
+        """A clear error for a call the environment's life does not allow yet, or any more."""
+        if self.p is None:
+            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
+        if self.robot is None and call != "reset":
+            raise RuntimeError(f"call reset() before {call}()")
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.disconnect()
+            self.p = None
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
     # reset ------------------------------------------------------------------------------------
 
     def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
@@ -557,18 +579,8 @@ class _Env(_Observation):
         if not 0 <= int(variation) < self.n_variations:
             raise ValueError(f"{self.name} has variations 0..{self.n_variations - 1}, got {variation}")
         self.variation, self.seed, self.perturbation = int(variation), seed, perturbation
-        p = self.p
-        p.resetSimulation()
-        p.setGravity(0, 0, -9.81)
-        self.bodies, self._semantic, self._recolorable = {}, {}, []
-        self.graspable, self.disturbable, self._free = [], [], []
+        self._table_and_robot()
         self._light_color = LIGHT_COLOR
-        tx, ty, tz = TABLE_SIZE
-        self.add("table", [Link("base", [Shape("box", TABLE_SIZE, rgba=TABLE_COLOR)], 0.0, "table")],
-                 (tx / 2 - 0.3, 0.0, -tz / 2), fixed=True, disturbable=False, recolorable=False)
-        self.robot = Robot(p, self._panda_path)
-        for j in range(-1, p.getNumJoints(self.robot.id)):
-            self._semantic[(self.robot.id, j)] = SEMANTIC_CLASSES.index("robot")
         self.task.state = {}
         self.instruction = self.task.build(self, np.random.default_rng([seed, 0]), self.variation)
         self._settle()
@@ -675,9 +687,6 @@ class _Env(_Observation):
         path.append(((position[0], position[1], high), orn_xyzw, FREE_WAYPOINT_STEP))
         path.append((position, orn_xyzw, WAYPOINT_STEP))
         return path
-
-    def _name(self, body: int) -> str:
-        return next((n for n, b in self.bodies.items() if b == body), str(body))
 
     def _close_gripper(self, events: list) -> None:
         robot = self.robot
