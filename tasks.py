@@ -509,7 +509,121 @@ class _Scene:
         return self.robot.ee_pose()[0]
 
 
-class _Env(_Observation, _Scene):
+class _Motion:
+    """Moving the arm: 240 Hz substeps (each calls the task's on_substep), straight Cartesian lines
+    through IK waypoints, the path of a key pose (straight, or over SAFE_Z), settling. Uses the
+    env's p, robot, task and _free; _line calls _slip when the plan says so."""
+
+    def _substep(self) -> None:
+        self.p.stepSimulation()
+        self.task.on_substep(self)
+
+    def _settle(self) -> None:
+        """Step until every free body has come to rest (at least SETTLE_MIN steps)."""
+        for i in range(SETTLE_MAX):
+            self._substep()
+            if i >= SETTLE_MIN and all(np.linalg.norm(self.p.getBaseVelocity(b)[0]) < SETTLE_SPEED for b in self._free):
+                return
+
+    def _path(self, position, orn_xyzw, avoid_collisions: bool):
+        """Segments (position, orientation, waypoint step) of a move: straight, or up to SAFE_Z,
+        across, down. A move straight up or down that keeps the hand's orientation (a grasp below
+        its pre-grasp, a rollback from the grasp to the pre-grasp) has nothing to cross: straight."""
+        start, start_orn = self.robot.ee_pose()
+        sideways = float(np.linalg.norm(np.subtract(position[:2], start[:2])))
+        turn = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, orn_xyzw)))))
+        if not avoid_collisions or (sideways < VERTICAL_MOVE_TOLERANCE and turn < VERTICAL_MOVE_ANGLE):
+            return [(position, orn_xyzw, WAYPOINT_STEP)]
+        high = max(SAFE_Z, position[2])
+        path = []
+        if start[2] < high - 1e-3:
+            path.append(((start[0], start[1], high), start_orn, FREE_WAYPOINT_STEP))
+        path.append(((position[0], position[1], high), orn_xyzw, FREE_WAYPOINT_STEP))
+        path.append((position, orn_xyzw, WAYPOINT_STEP))
+        return path
+
+    def _line(self, target_pos, target_orn, plan: dict, step: float = WAYPOINT_STEP) -> bool:
+        """Move the end effector along a straight line (slerping orientation) through IK waypoints
+        `step` apart; False if IK broke down. `plan` carries the slip schedule across segments."""
+        robot = self.robot
+        start_pos, start_orn = robot.ee_pose()
+        dist = float(np.linalg.norm(np.asarray(target_pos) - start_pos))
+        angle = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, target_orn)))))
+        n = max(1, math.ceil(dist / step), math.ceil(angle / math.radians(10.0)))
+        q = None
+        for i in range(1, n + 1):
+            t = i / n
+            pos = start_pos + t * (np.asarray(target_pos) - start_pos)
+            orn = self.p.getQuaternionSlerp(start_orn, target_orn, t)
+            q = robot.ik(pos, orn, q)
+            if not np.all(np.isfinite(q)):
+                return False
+            robot.hold_targets(q)
+            for _ in range(WAYPOINT_MAX_SUBSTEPS):
+                self._substep()
+                if np.abs(robot.joints()[:7] - q[:7]).max() < 2 * ARRIVED_ERROR:
+                    break
+            plan["done"] += 1
+            if plan["slip_at"] is not None and plan["done"] >= plan["slip_at"] and robot.held is not None:
+                plan["events"].append({"type": "slip", "phase": "move", "body": self._name(robot.held[0])})
+                self._slip()
+                plan["slip_at"] = None
+        for _ in range(FINAL_MAX_SUBSTEPS):  # the joint-space "arrived" test at the key pose
+            self._substep()
+            if np.abs(robot.joints()[:7] - q[:7]).max() < ARRIVED_ERROR and robot.arm_speed() < ARRIVED_SPEED:
+                break
+        return True
+
+
+class _Gripper:
+    """Closing and opening the hand: a grasp attaches what both fingers touch with a fixed
+    constraint, as RLBench parents a grasped object to the gripper. Uses the env's p, robot and
+    graspable; _close_gripper may call _slip."""
+
+    def _wait_fingers(self) -> None:
+        for i in range(120):
+            self._substep()
+            if i >= 10 and max(abs(s[1]) for s in self.p.getJointStates(self.robot.id, FINGER_JOINTS)) < 0.005:
+                break
+
+    def _close_gripper(self, events: list) -> None:
+        robot = self.robot
+        robot.gripper_open = False
+        robot.set_fingers(0.0)
+        self._wait_fingers()
+        for body in self.graspable:  # held = touched by both fingers
+            if all(self.p.getContactPoints(robot.id, body, linkIndexA=f) for f in FINGER_JOINTS):
+                self._attach(body)
+                if self.slip_prob > 0 and self._inject_rng.random() < self.slip_prob:
+                    events.append({"type": "slip", "phase": "grasp", "body": self._name(body)})
+                    self._slip()
+                break
+
+    def _attach(self, body: int) -> None:
+        ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
+        obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
+        inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
+        rel_pos, rel_orn = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+        cid = self.p.createConstraint(self.robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
+                                      rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
+        self.p.changeConstraint(cid, maxForce=500)
+        self.robot.held = (body, cid)
+        self.grasp_lost = False
+
+    def _release(self) -> None:
+        """Detach whatever is held and open the fingers."""
+        self._detach()
+        self.robot.gripper_open = True
+        self.robot.set_fingers(FINGER_OPEN)
+        self.grasp_lost = False
+
+    def _detach(self) -> None:
+        if self.robot.held is not None:
+            self.p.removeConstraint(self.robot.held[1])
+            self.robot.held = None
+
+
+class _Env(_Observation, _Scene, _Motion, _Gripper):
     """One PyBullet world running one task; built by `make`."""
 
     def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
@@ -627,108 +741,6 @@ class _Env(_Observation, _Scene):
         return path
 
     # simulation -------------------------------------------------------------------------------
-
-    def _substep(self) -> None:
-        self.p.stepSimulation()
-        self.task.on_substep(self)
-
-    def _settle(self) -> None:
-        """Step until every free body has come to rest (at least SETTLE_MIN steps)."""
-        for i in range(SETTLE_MAX):
-            self._substep()
-            if i >= SETTLE_MIN and all(np.linalg.norm(self.p.getBaseVelocity(b)[0]) < SETTLE_SPEED for b in self._free):
-                return
-
-    def _line(self, target_pos, target_orn, plan: dict, step: float = WAYPOINT_STEP) -> bool:
-        """Move the end effector along a straight line (slerping orientation) through IK waypoints
-        `step` apart; False if IK broke down. `plan` carries the slip schedule across segments."""
-        robot = self.robot
-        start_pos, start_orn = robot.ee_pose()
-        dist = float(np.linalg.norm(np.asarray(target_pos) - start_pos))
-        angle = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, target_orn)))))
-        n = max(1, math.ceil(dist / step), math.ceil(angle / math.radians(10.0)))
-        q = None
-        for i in range(1, n + 1):
-            t = i / n
-            pos = start_pos + t * (np.asarray(target_pos) - start_pos)
-            orn = self.p.getQuaternionSlerp(start_orn, target_orn, t)
-            q = robot.ik(pos, orn, q)
-            if not np.all(np.isfinite(q)):
-                return False
-            robot.hold_targets(q)
-            for _ in range(WAYPOINT_MAX_SUBSTEPS):
-                self._substep()
-                if np.abs(robot.joints()[:7] - q[:7]).max() < 2 * ARRIVED_ERROR:
-                    break
-            plan["done"] += 1
-            if plan["slip_at"] is not None and plan["done"] >= plan["slip_at"] and robot.held is not None:
-                plan["events"].append({"type": "slip", "phase": "move", "body": self._name(robot.held[0])})
-                self._slip()
-                plan["slip_at"] = None
-        for _ in range(FINAL_MAX_SUBSTEPS):  # the joint-space "arrived" test at the key pose
-            self._substep()
-            if np.abs(robot.joints()[:7] - q[:7]).max() < ARRIVED_ERROR and robot.arm_speed() < ARRIVED_SPEED:
-                break
-        return True
-
-    def _path(self, position, orn_xyzw, avoid_collisions: bool):
-        """Segments (position, orientation, waypoint step) of a move: straight, or up to SAFE_Z,
-        across, down. A move straight up or down that keeps the hand's orientation (a grasp below
-        its pre-grasp, a rollback from the grasp to the pre-grasp) has nothing to cross: straight."""
-        start, start_orn = self.robot.ee_pose()
-        sideways = float(np.linalg.norm(np.subtract(position[:2], start[:2])))
-        turn = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, orn_xyzw)))))
-        if not avoid_collisions or (sideways < VERTICAL_MOVE_TOLERANCE and turn < VERTICAL_MOVE_ANGLE):
-            return [(position, orn_xyzw, WAYPOINT_STEP)]
-        high = max(SAFE_Z, position[2])
-        path = []
-        if start[2] < high - 1e-3:
-            path.append(((start[0], start[1], high), start_orn, FREE_WAYPOINT_STEP))
-        path.append(((position[0], position[1], high), orn_xyzw, FREE_WAYPOINT_STEP))
-        path.append((position, orn_xyzw, WAYPOINT_STEP))
-        return path
-
-    def _close_gripper(self, events: list) -> None:
-        robot = self.robot
-        robot.gripper_open = False
-        robot.set_fingers(0.0)
-        self._wait_fingers()
-        for body in self.graspable:  # held = touched by both fingers
-            if all(self.p.getContactPoints(robot.id, body, linkIndexA=f) for f in FINGER_JOINTS):
-                self._attach(body)
-                if self.slip_prob > 0 and self._inject_rng.random() < self.slip_prob:
-                    events.append({"type": "slip", "phase": "grasp", "body": self._name(body)})
-                    self._slip()
-                break
-
-    def _wait_fingers(self) -> None:
-        for i in range(120):
-            self._substep()
-            if i >= 10 and max(abs(s[1]) for s in self.p.getJointStates(self.robot.id, FINGER_JOINTS)) < 0.005:
-                break
-
-    def _attach(self, body: int) -> None:
-        ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
-        obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
-        inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
-        rel_pos, rel_orn = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
-        cid = self.p.createConstraint(self.robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
-                                      rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
-        self.p.changeConstraint(cid, maxForce=500)
-        self.robot.held = (body, cid)
-        self.grasp_lost = False
-
-    def _release(self) -> None:
-        """Detach whatever is held and open the fingers."""
-        self._detach()
-        self.robot.gripper_open = True
-        self.robot.set_fingers(FINGER_OPEN)
-        self.grasp_lost = False
-
-    def _detach(self) -> None:
-        if self.robot.held is not None:
-            self.p.removeConstraint(self.robot.held[1])
-            self.robot.held = None
 
     def _slip(self) -> None:
         """An injected slip: the object leaves the hand, which stays commanded closed (the
