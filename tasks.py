@@ -623,88 +623,57 @@ class _Gripper:
             self.robot.held = None
 
 
-class _Env(_Observation, _Scene, _Motion, _Gripper):
-    """One PyBullet world running one task; built by `make`."""
+class _FailureInjection:
+    """Failures drawn from the env's _inject_rng (seeded per episode, so reproducible): Gaussian
+    noise on a commanded position, a grasp that does not hold or a held object that drops mid-move
+    (slip_prob), an object nudged after a step (disturbance_prob). Each one it injects is appended
+    to the step's events."""
 
-    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
-                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
-                 max_steps: int | None = None):
-        import pybullet
-        from pybullet_utils import bullet_client
-        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value}")
-        if pose_noise < 0:
-            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
-        if image_size <= 0 or n_views < 0:
-            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
-        self.task = task
-        self.name = task.name
-        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
-        self.n_variations = task.n_variations
-        self.image_size, self.n_views = int(image_size), int(n_views)
-        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
-        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
-        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
-            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
-        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
-        self._urdf_count = 0
-        self._panda_path = self._write("panda", _panda_urdf_text())
-        self._views = self._camera_matrices()
-        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
-                        for v, pr in self._views]
-        self.robot = None
-        self.variation = None
-        self.instruction = None
+    def _pose_noise(self, position: np.ndarray, events: list) -> np.ndarray:
+        """The commanded position [3] with Gaussian noise of std pose_noise added (if any)."""
+        if self.pose_noise > 0:
+            offset = self._inject_rng.normal(0.0, self.pose_noise, 3)
+            position = position + offset
+            events.append({"type": "pose_noise", "offset": offset.tolist()})
+        return position
 
-    # plumbing ---------------------------------------------------------------------------------
+    def _move_slip_at(self, segments: list) -> int | None:
+        """The waypoint of this move at which a held object slips, drawn with slip_prob; None if
+        it does not slip (nothing held, or the draw says no)."""
+        rng = self._inject_rng
+        if self.robot.held is not None and self.slip_prob > 0 and rng.random() < self.slip_prob:
+            start = self.robot.ee_pose()[0]
+            waypoints = sum(np.linalg.norm(np.subtract(s[0], a)) / s[2] for s, a in
+                            zip(segments, [start] + [s[0] for s in segments[:-1]]))
+            return max(1, int(rng.uniform(*MOVE_SLIP_FRACTION) * waypoints))
+        return None
 
-    def _require(self, call: str) -> None:
-        """A clear error for a call the environment's life does not allow yet, or any more."""
-        if self.p is None:
-            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
-        if self.robot is None and call != "reset":
-            raise RuntimeError(f"call reset() before {call}()")
+    def _slip(self) -> None:
+        """An injected slip: the object leaves the hand, which stays commanded closed (the
+        controller believes it still holds it); the fingers spread so the object can fall."""
+        self._detach()
+        self.robot.set_fingers(FINGER_OPEN)
+        self.grasp_lost = True
 
-    def close(self) -> None:
-        if self.p is not None:
-            self.p.disconnect()
-            self.p = None
-        shutil.rmtree(self._tmpdir, ignore_errors=True)
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    # reset ------------------------------------------------------------------------------------
-
-    def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
-        """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
-        self._require("reset")
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        if perturbation is not None and perturbation not in PERTURBATIONS:
-            raise ValueError(f"unknown perturbation {perturbation!r}; valid: {PERTURBATIONS}")
-        seed = int(seed)
-        if variation is None:  # its own stream, so choosing a variation never shifts the layout
-            variation = int(np.random.default_rng([seed, 3]).integers(self.n_variations))
-        if not 0 <= int(variation) < self.n_variations:
-            raise ValueError(f"{self.name} has variations 0..{self.n_variations - 1}, got {variation}")
-        self.variation, self.seed, self.perturbation = int(variation), seed, perturbation
-        self._table_and_robot()
-        self._light_color = LIGHT_COLOR
-        self.task.state = {}
-        self.instruction = self.task.build(self, np.random.default_rng([seed, 0]), self.variation)
+    def _disturb(self, events: list) -> None:
+        held = self.held()
+        candidates = [b for b in self.disturbable if b != held]
+        if not candidates:
+            return
+        body = candidates[int(self._inject_rng.integers(len(candidates)))]
+        angle = self._inject_rng.uniform(0, 2 * math.pi)
+        r = self._inject_rng.uniform(*DISTURBANCE_RANGE)
+        offset = [r * math.cos(angle), r * math.sin(angle), 0.0]
+        pos, orn = self.p.getBasePositionAndOrientation(body)
+        self.p.resetBasePositionAndOrientation(body, np.add(pos, offset).tolist(), orn)
+        self.p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
+        events.append({"type": "disturbance", "body": self._name(body), "offset": offset})
         self._settle()
-        if perturbation is not None:
-            self._perturb(perturbation, np.random.default_rng([seed, 2]))
-        self._inject_rng = np.random.default_rng([seed, 1])  # failure injection, reproducible
-        self._seg_lut = {body + ((link + 1) << 24): cls for (body, link), cls in self._semantic.items()}
-        self.timestep = 0
-        self.grasp_lost = False
-        return self.observe()
+
+
+class _Perturbations:
+    """Colosseum's visual perturbation factors, applied once after a task builds its scene; none of
+    them touches geometry. Uses the env's p, bodies, _recolorable, _tmpdir and seed."""
 
     def _perturb(self, kind: str, rng: np.random.Generator) -> None:
         """Colosseum's perturbation factors; none of them touches geometry."""
@@ -740,32 +709,89 @@ class _Env(_Observation, _Scene, _Motion, _Gripper):
                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
         return path
 
-    # simulation -------------------------------------------------------------------------------
 
-    def _slip(self) -> None:
-        """An injected slip: the object leaves the hand, which stays commanded closed (the
-        controller believes it still holds it); the fingers spread so the object can fall."""
-        self._detach()
-        self.robot.set_fingers(FINGER_OPEN)
-        self.grasp_lost = True
+class _Env(_Observation, _Scene, _Motion, _Gripper, _FailureInjection, _Perturbations):
+    """One PyBullet world running one task; built by `make`."""
 
-    def _disturb(self, events: list) -> None:
-        held = self.held()
-        candidates = [b for b in self.disturbable if b != held]
-        if not candidates:
-            return
-        body = candidates[int(self._inject_rng.integers(len(candidates)))]
-        angle = self._inject_rng.uniform(0, 2 * math.pi)
-        r = self._inject_rng.uniform(*DISTURBANCE_RANGE)
-        offset = [r * math.cos(angle), r * math.sin(angle), 0.0]
-        pos, orn = self.p.getBasePositionAndOrientation(body)
-        self.p.resetBasePositionAndOrientation(body, np.add(pos, offset).tolist(), orn)
-        self.p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0))
-        events.append({"type": "disturbance", "body": self._name(body), "offset": offset})
+    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
+                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
+                 max_steps: int | None = None):
+        import pybullet
+        from pybullet_utils import bullet_client
+        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if pose_noise < 0:
+            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
+        if image_size <= 0 or n_views < 0:
+            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
+        self.task = task
+        self.name = task.name
+        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
+        self.n_variations = task.n_variations
+        self.image_size, self.n_views = int(image_size), int(n_views)
+        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
+        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
+        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
+            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
+        self._urdf_count = 0
+        self._panda_path = self._write("panda", _panda_urdf_text())
+        self._views = self._camera_matrices()
+        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
+                        for v, pr in self._views]
+        self.robot = None
+        self.variation = None
+        self.instruction = None
+
+    # plumbing ---------------------------------------------------------------------------------
+    def _require(self, call: str) -> None:
+        """A clear error for a call the environment's life does not allow yet, or any more."""
+        if self.p is None:
+            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
+        if self.robot is None and call != "reset":
+            raise RuntimeError(f"call reset() before {call}()")
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.disconnect()
+            self.p = None
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # reset ------------------------------------------------------------------------------------
+    def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
+        """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
+        self._require("reset")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        if perturbation is not None and perturbation not in PERTURBATIONS:
+            raise ValueError(f"unknown perturbation {perturbation!r}; valid: {PERTURBATIONS}")
+        seed = int(seed)
+        if variation is None:  # its own stream, so choosing a variation never shifts the layout
+            variation = int(np.random.default_rng([seed, 3]).integers(self.n_variations))
+        if not 0 <= int(variation) < self.n_variations:
+            raise ValueError(f"{self.name} has variations 0..{self.n_variations - 1}, got {variation}")
+        self.variation, self.seed, self.perturbation = int(variation), seed, perturbation
+        self._table_and_robot()
+        self._light_color = LIGHT_COLOR
+        self.task.state = {}
+        self.instruction = self.task.build(self, np.random.default_rng([seed, 0]), self.variation)
         self._settle()
+        if perturbation is not None:
+            self._perturb(perturbation, np.random.default_rng([seed, 2]))
+        self._inject_rng = np.random.default_rng([seed, 1])  # failure injection, reproducible
+        self._seg_lut = {body + ((link + 1) << 24): cls for (body, link), cls in self._semantic.items()}
+        self.timestep = 0
+        self.grasp_lost = False
+        return self.observe()
 
     # the step ---------------------------------------------------------------------------------
-
     def step(self, action) -> tuple:
         """Execute one key pose: move (straight, or via SAFE_Z when avoid_collisions), then open or
         close the gripper, wait for the scene to settle. Never raises on a bad action: it returns
@@ -796,19 +822,10 @@ class _Env(_Observation, _Scene, _Motion, _Gripper):
         self.timestep += 1
         info["lost_at_start"] = self.grasp_lost
         events = info["events"]
-        rng = self._inject_rng
-        if self.pose_noise > 0:
-            offset = rng.normal(0.0, self.pose_noise, 3)
-            position = position + offset
-            events.append({"type": "pose_noise", "offset": offset.tolist()})
+        position = self._pose_noise(position, events)
         orn = _xyzw(quaternion / np.linalg.norm(quaternion))
         segments = self._path(position, orn, avoid)
-        plan = {"done": 0, "slip_at": None, "events": events}
-        if self.robot.held is not None and self.slip_prob > 0 and rng.random() < self.slip_prob:
-            start = self.robot.ee_pose()[0]
-            waypoints = sum(np.linalg.norm(np.subtract(s[0], a)) / s[2] for s, a in
-                            zip(segments, [start] + [s[0] for s in segments[:-1]]))
-            plan["slip_at"] = max(1, int(rng.uniform(*MOVE_SLIP_FRACTION) * waypoints))
+        plan = {"done": 0, "slip_at": self._move_slip_at(segments), "events": events}
         if not gripper_open and self.grasp_lost:
             # after a slip the hand is closed on nothing: a closing key pose grasps afresh, so the
             # fingers open on the way (this is what makes "roll back and retry" possible)
@@ -824,7 +841,7 @@ class _Env(_Observation, _Scene, _Motion, _Gripper):
         elif not gripper_open and self.robot.gripper_open:
             self._close_gripper(events)
         self._settle()
-        if self.disturbance_prob > 0 and rng.random() < self.disturbance_prob:
+        if self.disturbance_prob > 0 and self._inject_rng.random() < self.disturbance_prob:
             self._disturb(events)
         pos, now = self.robot.ee_pose()
         err = float(np.linalg.norm(pos - position))
