@@ -799,24 +799,7 @@ class _Env(_Observation, _Scene, _Motion, _Gripper, _FailureInjection, _Perturba
         is a RuntimeError)."""
         self._require("step")
         info = {"ok": False, "error": None, "events": [], "success": False, "timestep": self.timestep}
-        try:
-            position = np.asarray(action.position, np.float64).reshape(-1)
-            quaternion = np.asarray(action.quaternion, np.float64).reshape(-1)
-            gripper_open, avoid = bool(action.gripper_open), bool(action.avoid_collisions)
-        except Exception as e:  # not an Action, or fields that are not numbers
-            info["error"] = f"malformed action: {e}"
-            return self._finish(info)
-        lo, hi = np.array(WORKSPACE_BOUNDS) + np.array([[-ACTION_MARGIN], [ACTION_MARGIN]])
-        if position.shape != (3,) or quaternion.shape != (4,):
-            info["error"] = f"malformed action: position {position.shape}, quaternion {quaternion.shape}"
-        elif not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
-            info["error"] = "malformed action: non-finite values"
-        elif np.linalg.norm(quaternion) < 1e-6:
-            info["error"] = "malformed action: zero quaternion"
-        elif np.any(position < lo) or np.any(position > hi):
-            info["error"] = f"unreachable: position {position.round(3).tolist()} is outside the workspace"
-        elif self.timestep >= self.max_steps:
-            info["error"] = f"episode over: max_steps={self.max_steps} reached"
+        position, quaternion, gripper_open, avoid, info["error"] = self._parse_action(action)
         if info["error"] is not None:
             return self._finish(info)
         self.timestep += 1
@@ -851,6 +834,29 @@ class _Env(_Observation, _Scene, _Motion, _Gripper, _FailureInjection, _Perturba
         info["ok"] = info["error"] is None
         info["position_error"] = err
         return self._finish(info)
+
+    def _parse_action(self, action) -> tuple:
+        """(position [3], quaternion [4], gripper_open, avoid_collisions, error) of an action; error
+        says why it cannot run (malformed, outside the workspace, episode over), else None."""
+        try:
+            position = np.asarray(action.position, np.float64).reshape(-1)
+            quaternion = np.asarray(action.quaternion, np.float64).reshape(-1)
+            gripper_open, avoid = bool(action.gripper_open), bool(action.avoid_collisions)
+        except Exception as e:  # not an Action, or fields that are not numbers
+            return None, None, None, None, f"malformed action: {e}"
+        lo, hi = np.array(WORKSPACE_BOUNDS) + np.array([[-ACTION_MARGIN], [ACTION_MARGIN]])
+        error = None
+        if position.shape != (3,) or quaternion.shape != (4,):
+            error = f"malformed action: position {position.shape}, quaternion {quaternion.shape}"
+        elif not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
+            error = "malformed action: non-finite values"
+        elif np.linalg.norm(quaternion) < 1e-6:
+            error = "malformed action: zero quaternion"
+        elif np.any(position < lo) or np.any(position > hi):
+            error = f"unreachable: position {position.round(3).tolist()} is outside the workspace"
+        elif self.timestep >= self.max_steps:
+            error = f"episode over: max_steps={self.max_steps} reached"
+        return position, quaternion, gripper_open, avoid, error
 
     def _finish(self, info: dict) -> tuple:
         # ground truth: during this step the hand believed it held what it had lost (a release at
