@@ -7,7 +7,8 @@ primitive shapes with language variations, scripted expert keyframe demos, succe
 failure injection (grasp slip, pose noise, disturbances) and Colosseum-style visual perturbations.
 
 Read it top to bottom: constants and the action, the URDF builder, the robot, the environment
-(reset, observation, step, failure injection), the ten tasks, Table 2's six, then demo generation.
+(its parts: scene, arm, hand, cameras, failure injection, perturbations; then _Env's reset and
+step), the ten tasks, Table 2's six, then demo generation.
 
     env = tasks.make("stack_blocks")
     obs = env.reset(seed=0)
@@ -340,78 +341,16 @@ class Robot:
         return q
 
 
-@contextlib.contextmanager
-def _stdout_silenced():
-    """Send file descriptor 1 to /dev/null for a moment (C-level prints bypass sys.stdout)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
-class _Observation:
-    """The cameras and what they see: the front camera then the supervision ring, rendered by
-    PyBullet's tiny renderer as RGB, metric depth and semantic classes, with the hand's state. Uses
-    the env's p, robot, image_size, n_views, _light_color and _seg_lut."""
-
-    def _camera_matrices(self):
-        """OpenGL (view, projection) of the front camera then the supervision ring."""
-        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
-        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
-        cx, cy, cz = WORKSPACE_CENTRE
-        for k in range(self.n_views):
-            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
-            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
-                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
-            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
-        return views
-
-    def render(self):
-        """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
-        self._require("render")
-        H = W = self.image_size
-        rgbs, depths, segs = [], [], []
-        for view, proj in self._views:
-            _, _, px, dbuf, sbuf = self.p.getCameraImage(
-                W, H, view, proj, renderer=self.p.ER_TINY_RENDERER, shadow=0,
-                flags=self.p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
-                lightDirection=LIGHT_DIRECTION, lightColor=self._light_color)
-            rgbs.append(np.asarray(px, np.uint8).reshape(H, W, 4)[..., :3])
-            dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
-            depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
-            raw = np.asarray(sbuf, np.int64).reshape(H, W)
-            values, inverse = np.unique(raw, return_inverse=True)
-            classes = np.array([self._seg_lut.get(int(v), 0) for v in values], np.int16)
-            segs.append(classes[inverse].reshape(H, W))
-        return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
-
-    def observe(self) -> dict:
-        self._require("observe")
-        rgb, depth, seg = self.render()
-        points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
-        keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
-        colors = rgb[0].reshape(-1, 3)[keep.numpy()].astype(np.float32) / 255.0
-        pos, orn = self.robot.ee_pose()
-        return {
-            "rgb": rgb, "depth": depth, "seg": seg,
-            "points": points[keep].numpy().astype(np.float32), "colors": colors,
-            "proprio": np.array([float(self.robot.gripper_open), *self.robot.fingers()], np.float32),
-            "timestep": int(self.timestep),
-            "gripper_pose": np.array([*pos, *_wxyz(orn)], np.float32),
-            "instruction": self.instruction,
-        }
-
+# ----------------------------------------------------------------------------------------------
+# The environment: one part per concern (scene, arm, hand, cameras, failures, perturbations), then
+# _Env, which owns the state they share and runs an episode (reset, step)
+# ----------------------------------------------------------------------------------------------
 
 class _Scene:
-    """Building the world and asking where things are (reset builds the table and the robot, the
-    tasks the rest). Every body is loaded from a URDF that build_urdf writes into the env's
-    temporary folder, and recorded for segmentation, grasping, disturbance and recolouring. Uses the
-    env's p, robot, _tmpdir and _panda_path."""
+    """Building the world: reset builds the table and the robot, the tasks the rest with `add`.
+    Every body is loaded from a URDF that build_urdf writes into the env's temporary folder, and
+    recorded for segmentation, grasping, disturbance and recolouring. Uses the env's p, _tmpdir
+    and _panda_path."""
 
     def _write(self, name: str, text: str) -> str:
         self._urdf_count += 1
@@ -462,6 +401,16 @@ class _Scene:
             self.disturbable.append(body)
         return body
 
+    def joint_friction(self, body: int, joint: int, force: float) -> None:
+        """A velocity motor with target 0 and a small force acts as joint friction."""
+        self.p.setJointMotorControl2(body, joint, self.p.VELOCITY_CONTROL, targetVelocity=0, force=force)
+
+
+class _SceneQueries:
+    """Where things are, for the tasks' plans and success checks and for the failures: body and link
+    positions, yaws, frames, tilts, joint positions, what the hand holds. Uses the env's p, robot
+    and bodies."""
+
     def link(self, body: int, name: str) -> int:
         for j in range(self.p.getNumJoints(body)):
             if self.p.getJointInfo(body, j)[12].decode() == name:
@@ -470,10 +419,6 @@ class _Scene:
 
     def _name(self, body: int) -> str:
         return next((n for n, b in self.bodies.items() if b == body), str(body))
-
-    def joint_friction(self, body: int, joint: int, force: float) -> None:
-        """A velocity motor with target 0 and a small force acts as joint friction."""
-        self.p.setJointMotorControl2(body, joint, self.p.VELOCITY_CONTROL, targetVelocity=0, force=force)
 
     def position(self, body: int, link: int = -1) -> np.ndarray:
         if link < 0:
@@ -623,6 +568,59 @@ class _Gripper:
             self.robot.held = None
 
 
+class _Observation:
+    """The cameras and what they see: the front camera then the supervision ring, rendered by
+    PyBullet's tiny renderer as RGB, metric depth and semantic classes, with the hand's state. Uses
+    the env's p, robot, image_size, n_views, _light_color and _seg_lut."""
+
+    def _camera_matrices(self):
+        """OpenGL (view, projection) of the front camera then the supervision ring."""
+        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
+        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
+        cx, cy, cz = WORKSPACE_CENTRE
+        for k in range(self.n_views):
+            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
+            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
+                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
+            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
+        return views
+
+    def render(self):
+        """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
+        self._require("render")
+        H = W = self.image_size
+        rgbs, depths, segs = [], [], []
+        for view, proj in self._views:
+            _, _, px, dbuf, sbuf = self.p.getCameraImage(
+                W, H, view, proj, renderer=self.p.ER_TINY_RENDERER, shadow=0,
+                flags=self.p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+                lightDirection=LIGHT_DIRECTION, lightColor=self._light_color)
+            rgbs.append(np.asarray(px, np.uint8).reshape(H, W, 4)[..., :3])
+            dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
+            depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
+            raw = np.asarray(sbuf, np.int64).reshape(H, W)
+            values, inverse = np.unique(raw, return_inverse=True)
+            classes = np.array([self._seg_lut.get(int(v), 0) for v in values], np.int16)
+            segs.append(classes[inverse].reshape(H, W))
+        return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
+
+    def observe(self) -> dict:
+        self._require("observe")
+        rgb, depth, seg = self.render()
+        points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
+        keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
+        colors = rgb[0].reshape(-1, 3)[keep.numpy()].astype(np.float32) / 255.0
+        pos, orn = self.robot.ee_pose()
+        return {
+            "rgb": rgb, "depth": depth, "seg": seg,
+            "points": points[keep].numpy().astype(np.float32), "colors": colors,
+            "proprio": np.array([float(self.robot.gripper_open), *self.robot.fingers()], np.float32),
+            "timestep": int(self.timestep),
+            "gripper_pose": np.array([*pos, *_wxyz(orn)], np.float32),
+            "instruction": self.instruction,
+        }
+
+
 class _FailureInjection:
     """Failures drawn from the env's _inject_rng (seeded per episode, so reproducible): Gaussian
     noise on a commanded position, a grasp that does not hold or a held object that drops mid-move
@@ -710,8 +708,24 @@ class _Perturbations:
         return path
 
 
-class _Env(_Observation, _Scene, _Motion, _Gripper, _FailureInjection, _Perturbations):
-    """One PyBullet world running one task; built by `make`."""
+@contextlib.contextmanager
+def _stdout_silenced():
+    """Send file descriptor 1 to /dev/null for a moment (C-level prints bypass sys.stdout)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjection, _Perturbations):
+    """One PyBullet world running one task; built by `make`. The parts above do the work; this class
+    holds the state they share (the client p, the robot, the body records, the episode's seed and
+    random streams) and strings them into reset and step."""
 
     def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
                  slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
