@@ -7,7 +7,8 @@ primitive shapes with language variations, scripted expert keyframe demos, succe
 failure injection (grasp slip, pose noise, disturbances) and Colosseum-style visual perturbations.
 
 Read it top to bottom: constants and the action, the URDF builder, the robot, the environment
-(reset, observation, step, failure injection), the ten tasks, Table 2's six, then demo generation.
+(its parts: scene, arm, hand, cameras, failure injection, perturbations; then _Env's reset and
+step), the ten tasks, Table 2's six, then demo generation.
 
     env = tasks.make("stack_blocks")
     obs = env.reset(seed=0)
@@ -340,55 +341,17 @@ class Robot:
         return q
 
 
-@contextlib.contextmanager
-def _stdout_silenced():
-    """Send file descriptor 1 to /dev/null for a moment (C-level prints bypass sys.stdout)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+# ----------------------------------------------------------------------------------------------
+# The environment: one part per concern (scene, arm, hand, cameras, failures, perturbations), then
+# _Env, which owns the state they share and runs an episode (reset, step)
+# ----------------------------------------------------------------------------------------------
 
+class _Scene:
+    """Building the world: reset builds the table and the robot, the tasks the rest with `add`.
+    Every body is loaded from a URDF that build_urdf writes into the env's temporary folder, and
+    recorded for segmentation, grasping, disturbance and recolouring. Uses the env's p, _tmpdir
+    and _panda_path."""
 
-class _Env:
-    """One PyBullet world running one task; built by `make`."""
-
-    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
-                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
-                 max_steps: int | None = None):
-        import pybullet
-        from pybullet_utils import bullet_client
-        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value}")
-        if pose_noise < 0:
-            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
-        if image_size <= 0 or n_views < 0:
-            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
-        self.task = task
-        self.name = task.name
-        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
-        self.n_variations = task.n_variations
-        self.image_size, self.n_views = int(image_size), int(n_views)
-        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
-        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
-        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
-            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
-        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
-        self._urdf_count = 0
-        self._panda_path = self._write("panda", _panda_urdf_text())
-        self._views = self._camera_matrices()
-        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
-                        for v, pr in self._views]
-        self.robot = None
-        self.variation = None
-        self.instruction = None
-
-    # plumbing ---------------------------------------------------------------------------------
     def _write(self, name: str, text: str) -> str:
         self._urdf_count += 1
         path = os.path.join(self._tmpdir, f"{name}_{self._urdf_count}.urdf")
@@ -396,38 +359,20 @@ class _Env:
             f.write(text)
         return path
 
-    def _camera_matrices(self):
-        """OpenGL (view, projection) of the front camera then the supervision ring."""
-        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
-        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
-        cx, cy, cz = WORKSPACE_CENTRE
-        for k in range(self.n_views):
-            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
-            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
-                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
-            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
-        return views
+    def _table_and_robot(self) -> None:
+        """An empty world with gravity, the table and the Panda at home; the body records reset."""
+        p = self.p
+        p.resetSimulation()
+        p.setGravity(0, 0, -9.81)
+        self.bodies, self._semantic, self._recolorable = {}, {}, []
+        self.graspable, self.disturbable, self._free = [], [], []
+        tx, ty, tz = TABLE_SIZE
+        self.add("table", [Link("base", [Shape("box", TABLE_SIZE, rgba=TABLE_COLOR)], 0.0, "table")],
+                 (tx / 2 - 0.3, 0.0, -tz / 2), fixed=True, disturbable=False, recolorable=False)
+        self.robot = Robot(p, self._panda_path)
+        for j in range(-1, p.getNumJoints(self.robot.id)):
+            self._semantic[(self.robot.id, j)] = SEMANTIC_CLASSES.index("robot")
 
-    def _require(self, call: str) -> None:
-        """A clear error for a call the environment's life does not allow yet, or any more."""
-        if self.p is None:
-            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
-        if self.robot is None and call != "reset":
-            raise RuntimeError(f"call reset() before {call}()")
-
-    def close(self) -> None:
-        if self.p is not None:
-            self.p.disconnect()
-            self.p = None
-        shutil.rmtree(self._tmpdir, ignore_errors=True)
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    # scene building (used by the tasks) -------------------------------------------------------
     def add(self, name: str, links: list, position, yaw: float = 0.0, *, fixed: bool = False,
             graspable: bool = False, disturbable: bool | None = None, recolorable: bool = True) -> int:
         """Load a URDF built from `links` at `position` turned by `yaw`; returns the body id.
@@ -456,15 +401,24 @@ class _Env:
             self.disturbable.append(body)
         return body
 
+    def joint_friction(self, body: int, joint: int, force: float) -> None:
+        """A velocity motor with target 0 and a small force acts as joint friction."""
+        self.p.setJointMotorControl2(body, joint, self.p.VELOCITY_CONTROL, targetVelocity=0, force=force)
+
+
+class _SceneQueries:
+    """Where things are, for the tasks' plans and success checks and for the failures: body and link
+    positions, yaws, frames, tilts, joint positions, what the hand holds. Uses the env's p, robot
+    and bodies."""
+
     def link(self, body: int, name: str) -> int:
         for j in range(self.p.getNumJoints(body)):
             if self.p.getJointInfo(body, j)[12].decode() == name:
                 return j
         raise KeyError(name)
 
-    def joint_friction(self, body: int, joint: int, force: float) -> None:
-        """A velocity motor with target 0 and a small force acts as joint friction."""
-        self.p.setJointMotorControl2(body, joint, self.p.VELOCITY_CONTROL, targetVelocity=0, force=force)
+    def _name(self, body: int) -> str:
+        return next((n for n, b in self.bodies.items() if b == body), str(body))
 
     def position(self, body: int, link: int = -1) -> np.ndarray:
         if link < 0:
@@ -499,78 +453,138 @@ class _Env:
     def ee_position(self) -> np.ndarray:
         return self.robot.ee_pose()[0]
 
-    # reset ------------------------------------------------------------------------------------
-    def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
-        """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
-        self._require("reset")
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        if perturbation is not None and perturbation not in PERTURBATIONS:
-            raise ValueError(f"unknown perturbation {perturbation!r}; valid: {PERTURBATIONS}")
-        seed = int(seed)
-        if variation is None:  # its own stream, so choosing a variation never shifts the layout
-            variation = int(np.random.default_rng([seed, 3]).integers(self.n_variations))
-        if not 0 <= int(variation) < self.n_variations:
-            raise ValueError(f"{self.name} has variations 0..{self.n_variations - 1}, got {variation}")
-        self.variation, self.seed, self.perturbation = int(variation), seed, perturbation
-        p = self.p
-        p.resetSimulation()
-        p.setGravity(0, 0, -9.81)
-        self.bodies, self._semantic, self._recolorable = {}, {}, []
-        self.graspable, self.disturbable, self._free = [], [], []
-        self._light_color = LIGHT_COLOR
-        tx, ty, tz = TABLE_SIZE
-        self.add("table", [Link("base", [Shape("box", TABLE_SIZE, rgba=TABLE_COLOR)], 0.0, "table")],
-                 (tx / 2 - 0.3, 0.0, -tz / 2), fixed=True, disturbable=False, recolorable=False)
-        self.robot = Robot(p, self._panda_path)
-        for j in range(-1, p.getNumJoints(self.robot.id)):
-            self._semantic[(self.robot.id, j)] = SEMANTIC_CLASSES.index("robot")
-        self.task.state = {}
-        self.instruction = self.task.build(self, np.random.default_rng([seed, 0]), self.variation)
-        self._settle()
-        if perturbation is not None:
-            self._perturb(perturbation, np.random.default_rng([seed, 2]))
-        self._inject_rng = np.random.default_rng([seed, 1])  # failure injection, reproducible
-        self._seg_lut = {body + ((link + 1) << 24): cls for (body, link), cls in self._semantic.items()}
-        self.timestep = 0
-        self.grasp_lost = False
-        return self.observe()
 
-    def _perturb(self, kind: str, rng: np.random.Generator) -> None:
-        """Colosseum's perturbation factors; none of them touches geometry."""
-        if kind == "light_color":
-            self._light_color = tuple(rng.uniform(0.3, 1.0, 3))
-        elif kind == "table_color":
-            self.p.changeVisualShape(self.bodies["table"], -1, rgbaColor=(*rng.uniform(0.0, 1.0, 3), 1.0))
-        elif kind == "object_color":
-            for body, link in self._recolorable:
-                self.p.changeVisualShape(body, link, rgbaColor=(*rng.uniform(0.0, 1.0, 3), 1.0))
-        elif kind == "object_texture":
-            texture = self.p.loadTexture(self._checker_texture(rng))
-            for body, link in self._recolorable:
-                self.p.changeVisualShape(body, link, textureUniqueId=texture, rgbaColor=(1, 1, 1, 1))
+class _Motion:
+    """Moving the arm: 240 Hz substeps (each calls the task's on_substep), straight Cartesian lines
+    through IK waypoints, the path of a key pose (straight, or over SAFE_Z), settling. Uses the
+    env's p, robot, task and _free; _line calls _slip when the plan says so."""
 
-    def _checker_texture(self, rng: np.random.Generator) -> str:
-        """A random two-colour checkerboard written as a PNG (stdlib zlib; no image library)."""
-        import struct
-        import zlib
-        cells = int(rng.integers(2, 6))
-        a, b = rng.integers(0, 256, (2, 3), dtype=np.uint8)
-        pattern = (np.indices((cells, cells)).sum(0) % 2).astype(bool)
-        img = np.where(np.kron(pattern, np.ones((8, 8), bool))[..., None], a, b).astype(np.uint8)
-        h, w, _ = img.shape
-        raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
+    def _substep(self) -> None:
+        self.p.stepSimulation()
+        self.task.on_substep(self)
 
-        def chunk(tag, data):
-            return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+    def _settle(self) -> None:
+        """Step until every free body has come to rest (at least SETTLE_MIN steps)."""
+        for i in range(SETTLE_MAX):
+            self._substep()
+            if i >= SETTLE_MIN and all(np.linalg.norm(self.p.getBaseVelocity(b)[0]) < SETTLE_SPEED for b in self._free):
+                return
 
-        path = os.path.join(self._tmpdir, f"texture_{self.seed}.png")
-        with open(path, "wb") as f:
-            f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-                    + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+    def _path(self, position, orn_xyzw, avoid_collisions: bool):
+        """Segments (position, orientation, waypoint step) of a move: straight, or up to SAFE_Z,
+        across, down. A move straight up or down that keeps the hand's orientation (a grasp below
+        its pre-grasp, a rollback from the grasp to the pre-grasp) has nothing to cross: straight."""
+        start, start_orn = self.robot.ee_pose()
+        sideways = float(np.linalg.norm(np.subtract(position[:2], start[:2])))
+        turn = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, orn_xyzw)))))
+        if not avoid_collisions or (sideways < VERTICAL_MOVE_TOLERANCE and turn < VERTICAL_MOVE_ANGLE):
+            return [(position, orn_xyzw, WAYPOINT_STEP)]
+        high = max(SAFE_Z, position[2])
+        path = []
+        if start[2] < high - 1e-3:
+            path.append(((start[0], start[1], high), start_orn, FREE_WAYPOINT_STEP))
+        path.append(((position[0], position[1], high), orn_xyzw, FREE_WAYPOINT_STEP))
+        path.append((position, orn_xyzw, WAYPOINT_STEP))
         return path
 
-    # observation ------------------------------------------------------------------------------
+    def _line(self, target_pos, target_orn, plan: dict, step: float = WAYPOINT_STEP) -> bool:
+        """Move the end effector along a straight line (slerping orientation) through IK waypoints
+        `step` apart; False if IK broke down. `plan` carries the slip schedule across segments."""
+        robot = self.robot
+        start_pos, start_orn = robot.ee_pose()
+        dist = float(np.linalg.norm(np.asarray(target_pos) - start_pos))
+        angle = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, target_orn)))))
+        n = max(1, math.ceil(dist / step), math.ceil(angle / math.radians(10.0)))
+        q = None
+        for i in range(1, n + 1):
+            t = i / n
+            pos = start_pos + t * (np.asarray(target_pos) - start_pos)
+            orn = self.p.getQuaternionSlerp(start_orn, target_orn, t)
+            q = robot.ik(pos, orn, q)
+            if not np.all(np.isfinite(q)):
+                return False
+            robot.hold_targets(q)
+            for _ in range(WAYPOINT_MAX_SUBSTEPS):
+                self._substep()
+                if np.abs(robot.joints()[:7] - q[:7]).max() < 2 * ARRIVED_ERROR:
+                    break
+            plan["done"] += 1
+            if plan["slip_at"] is not None and plan["done"] >= plan["slip_at"] and robot.held is not None:
+                plan["events"].append({"type": "slip", "phase": "move", "body": self._name(robot.held[0])})
+                self._slip()
+                plan["slip_at"] = None
+        for _ in range(FINAL_MAX_SUBSTEPS):  # the joint-space "arrived" test at the key pose
+            self._substep()
+            if np.abs(robot.joints()[:7] - q[:7]).max() < ARRIVED_ERROR and robot.arm_speed() < ARRIVED_SPEED:
+                break
+        return True
+
+
+class _Gripper:
+    """Closing and opening the hand: a grasp attaches what both fingers touch with a fixed
+    constraint, as RLBench parents a grasped object to the gripper. Uses the env's p, robot and
+    graspable; _close_gripper may call _slip."""
+
+    def _wait_fingers(self) -> None:
+        for i in range(120):
+            self._substep()
+            if i >= 10 and max(abs(s[1]) for s in self.p.getJointStates(self.robot.id, FINGER_JOINTS)) < 0.005:
+                break
+
+    def _close_gripper(self, events: list) -> None:
+        robot = self.robot
+        robot.gripper_open = False
+        robot.set_fingers(0.0)
+        self._wait_fingers()
+        for body in self.graspable:  # held = touched by both fingers
+            if all(self.p.getContactPoints(robot.id, body, linkIndexA=f) for f in FINGER_JOINTS):
+                self._attach(body)
+                if self.slip_prob > 0 and self._inject_rng.random() < self.slip_prob:
+                    events.append({"type": "slip", "phase": "grasp", "body": self._name(body)})
+                    self._slip()
+                break
+
+    def _attach(self, body: int) -> None:
+        ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
+        obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
+        inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
+        rel_pos, rel_orn = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+        cid = self.p.createConstraint(self.robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
+                                      rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
+        self.p.changeConstraint(cid, maxForce=500)
+        self.robot.held = (body, cid)
+        self.grasp_lost = False
+
+    def _release(self) -> None:
+        """Detach whatever is held and open the fingers."""
+        self._detach()
+        self.robot.gripper_open = True
+        self.robot.set_fingers(FINGER_OPEN)
+        self.grasp_lost = False
+
+    def _detach(self) -> None:
+        if self.robot.held is not None:
+            self.p.removeConstraint(self.robot.held[1])
+            self.robot.held = None
+
+
+class _Observation:
+    """The cameras and what they see: the front camera then the supervision ring, rendered by
+    PyBullet's tiny renderer as RGB, metric depth and semantic classes, with the hand's state. Uses
+    the env's p, robot, image_size, n_views, _light_color and _seg_lut."""
+
+    def _camera_matrices(self):
+        """OpenGL (view, projection) of the front camera then the supervision ring."""
+        proj = self.p.computeProjectionMatrixFOV(FOV_DEG, 1.0, NEAR, FAR)
+        views = [(self.p.computeViewMatrix(FRONT_EYE, FRONT_TARGET, (0, 0, 1)), proj)]
+        cx, cy, cz = WORKSPACE_CENTRE
+        for k in range(self.n_views):
+            a = SUPERVISION_ARC * ((k + 0.5) / self.n_views - 0.5)
+            eye = (cx + SUPERVISION_RADIUS * math.cos(a), cy + SUPERVISION_RADIUS * math.sin(a),
+                   SUPERVISION_HEIGHTS[k % len(SUPERVISION_HEIGHTS)])
+            views.append((self.p.computeViewMatrix(eye, WORKSPACE_CENTRE, (0, 0, 1)), proj))
+        return views
+
     def render(self):
         """RGB uint8 [V,H,W,3], camera-z depth float32 [V,H,W], semantic ids int16 [V,H,W]."""
         self._require("render")
@@ -606,111 +620,31 @@ class _Env:
             "instruction": self.instruction,
         }
 
-    # simulation -------------------------------------------------------------------------------
-    def _substep(self) -> None:
-        self.p.stepSimulation()
-        self.task.on_substep(self)
 
-    def _settle(self) -> None:
-        """Step until every free body has come to rest (at least SETTLE_MIN steps)."""
-        for i in range(SETTLE_MAX):
-            self._substep()
-            if i >= SETTLE_MIN and all(np.linalg.norm(self.p.getBaseVelocity(b)[0]) < SETTLE_SPEED for b in self._free):
-                return
+class _FailureInjection:
+    """Failures drawn from the env's _inject_rng (seeded per episode, so reproducible): Gaussian
+    noise on a commanded position, a grasp that does not hold or a held object that drops mid-move
+    (slip_prob), an object nudged after a step (disturbance_prob). Each one it injects is appended
+    to the step's events."""
 
-    def _line(self, target_pos, target_orn, plan: dict, step: float = WAYPOINT_STEP) -> bool:
-        """Move the end effector along a straight line (slerping orientation) through IK waypoints
-        `step` apart; False if IK broke down. `plan` carries the slip schedule across segments."""
-        robot = self.robot
-        start_pos, start_orn = robot.ee_pose()
-        dist = float(np.linalg.norm(np.asarray(target_pos) - start_pos))
-        angle = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, target_orn)))))
-        n = max(1, math.ceil(dist / step), math.ceil(angle / math.radians(10.0)))
-        q = None
-        for i in range(1, n + 1):
-            t = i / n
-            pos = start_pos + t * (np.asarray(target_pos) - start_pos)
-            orn = self.p.getQuaternionSlerp(start_orn, target_orn, t)
-            q = robot.ik(pos, orn, q)
-            if not np.all(np.isfinite(q)):
-                return False
-            robot.hold_targets(q)
-            for _ in range(WAYPOINT_MAX_SUBSTEPS):
-                self._substep()
-                if np.abs(robot.joints()[:7] - q[:7]).max() < 2 * ARRIVED_ERROR:
-                    break
-            plan["done"] += 1
-            if plan["slip_at"] is not None and plan["done"] >= plan["slip_at"] and robot.held is not None:
-                plan["events"].append({"type": "slip", "phase": "move", "body": self._name(robot.held[0])})
-                self._slip()
-                plan["slip_at"] = None
-        for _ in range(FINAL_MAX_SUBSTEPS):  # the joint-space "arrived" test at the key pose
-            self._substep()
-            if np.abs(robot.joints()[:7] - q[:7]).max() < ARRIVED_ERROR and robot.arm_speed() < ARRIVED_SPEED:
-                break
-        return True
+    def _pose_noise(self, position: np.ndarray, events: list) -> np.ndarray:
+        """The commanded position [3] with Gaussian noise of std pose_noise added (if any)."""
+        if self.pose_noise > 0:
+            offset = self._inject_rng.normal(0.0, self.pose_noise, 3)
+            position = position + offset
+            events.append({"type": "pose_noise", "offset": offset.tolist()})
+        return position
 
-    def _path(self, position, orn_xyzw, avoid_collisions: bool):
-        """Segments (position, orientation, waypoint step) of a move: straight, or up to SAFE_Z,
-        across, down. A move straight up or down that keeps the hand's orientation (a grasp below
-        its pre-grasp, a rollback from the grasp to the pre-grasp) has nothing to cross: straight."""
-        start, start_orn = self.robot.ee_pose()
-        sideways = float(np.linalg.norm(np.subtract(position[:2], start[:2])))
-        turn = 2 * math.acos(min(1.0, abs(float(np.dot(start_orn, orn_xyzw)))))
-        if not avoid_collisions or (sideways < VERTICAL_MOVE_TOLERANCE and turn < VERTICAL_MOVE_ANGLE):
-            return [(position, orn_xyzw, WAYPOINT_STEP)]
-        high = max(SAFE_Z, position[2])
-        path = []
-        if start[2] < high - 1e-3:
-            path.append(((start[0], start[1], high), start_orn, FREE_WAYPOINT_STEP))
-        path.append(((position[0], position[1], high), orn_xyzw, FREE_WAYPOINT_STEP))
-        path.append((position, orn_xyzw, WAYPOINT_STEP))
-        return path
-
-    def _name(self, body: int) -> str:
-        return next((n for n, b in self.bodies.items() if b == body), str(body))
-
-    def _close_gripper(self, events: list) -> None:
-        robot = self.robot
-        robot.gripper_open = False
-        robot.set_fingers(0.0)
-        self._wait_fingers()
-        for body in self.graspable:  # held = touched by both fingers
-            if all(self.p.getContactPoints(robot.id, body, linkIndexA=f) for f in FINGER_JOINTS):
-                self._attach(body)
-                if self.slip_prob > 0 and self._inject_rng.random() < self.slip_prob:
-                    events.append({"type": "slip", "phase": "grasp", "body": self._name(body)})
-                    self._slip()
-                break
-
-    def _wait_fingers(self) -> None:
-        for i in range(120):
-            self._substep()
-            if i >= 10 and max(abs(s[1]) for s in self.p.getJointStates(self.robot.id, FINGER_JOINTS)) < 0.005:
-                break
-
-    def _attach(self, body: int) -> None:
-        ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
-        obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
-        inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
-        rel_pos, rel_orn = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
-        cid = self.p.createConstraint(self.robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
-                                      rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
-        self.p.changeConstraint(cid, maxForce=500)
-        self.robot.held = (body, cid)
-        self.grasp_lost = False
-
-    def _release(self) -> None:
-        """Detach whatever is held and open the fingers."""
-        self._detach()
-        self.robot.gripper_open = True
-        self.robot.set_fingers(FINGER_OPEN)
-        self.grasp_lost = False
-
-    def _detach(self) -> None:
-        if self.robot.held is not None:
-            self.p.removeConstraint(self.robot.held[1])
-            self.robot.held = None
+    def _move_slip_at(self, segments: list) -> int | None:
+        """The waypoint of this move at which a held object slips, drawn with slip_prob; None if
+        it does not slip (nothing held, or the draw says no)."""
+        rng = self._inject_rng
+        if self.robot.held is not None and self.slip_prob > 0 and rng.random() < self.slip_prob:
+            start = self.robot.ee_pose()[0]
+            waypoints = sum(np.linalg.norm(np.subtract(s[0], a)) / s[2] for s, a in
+                            zip(segments, [start] + [s[0] for s in segments[:-1]]))
+            return max(1, int(rng.uniform(*MOVE_SLIP_FRACTION) * waypoints))
+        return None
 
     def _slip(self) -> None:
         """An injected slip: the object leaves the hand, which stays commanded closed (the
@@ -718,7 +652,6 @@ class _Env:
         self._detach()
         self.robot.set_fingers(FINGER_OPEN)
         self.grasp_lost = True
-
 
     def _disturb(self, events: list) -> None:
         held = self.held()
@@ -735,6 +668,143 @@ class _Env:
         events.append({"type": "disturbance", "body": self._name(body), "offset": offset})
         self._settle()
 
+
+class _Perturbations:
+    """Colosseum's visual perturbation factors, applied once after a task builds its scene; none of
+    them touches geometry. Uses the env's p, bodies, _recolorable, _tmpdir and seed."""
+
+    def _perturb(self, kind: str, rng: np.random.Generator) -> None:
+        """Colosseum's perturbation factors; none of them touches geometry."""
+        if kind == "light_color":
+            self._light_color = tuple(rng.uniform(0.3, 1.0, 3))
+        elif kind == "table_color":
+            self.p.changeVisualShape(self.bodies["table"], -1, rgbaColor=(*rng.uniform(0.0, 1.0, 3), 1.0))
+        elif kind == "object_color":
+            for body, link in self._recolorable:
+                self.p.changeVisualShape(body, link, rgbaColor=(*rng.uniform(0.0, 1.0, 3), 1.0))
+        elif kind == "object_texture":
+            texture = self.p.loadTexture(self._checker_texture(rng))
+            for body, link in self._recolorable:
+                self.p.changeVisualShape(body, link, textureUniqueId=texture, rgbaColor=(1, 1, 1, 1))
+
+    def _checker_texture(self, rng: np.random.Generator) -> str:
+        """A random two-colour checkerboard written as a PNG (stdlib zlib; no image library)."""
+        import struct
+        import zlib
+        cells = int(rng.integers(2, 6))
+        a, b = rng.integers(0, 256, (2, 3), dtype=np.uint8)
+        pattern = (np.indices((cells, cells)).sum(0) % 2).astype(bool)
+        img = np.where(np.kron(pattern, np.ones((8, 8), bool))[..., None], a, b).astype(np.uint8)
+        h, w, _ = img.shape
+        raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
+
+        def chunk(tag, data):
+            return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+        path = os.path.join(self._tmpdir, f"texture_{self.seed}.png")
+        with open(path, "wb") as f:
+            f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                    + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+        return path
+
+
+@contextlib.contextmanager
+def _stdout_silenced():
+    """Send file descriptor 1 to /dev/null for a moment (C-level prints bypass sys.stdout)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjection, _Perturbations):
+    """One PyBullet world running one task; built by `make`. The parts above do the work; this class
+    holds the state they share (the client p, the robot, the body records, the episode's seed and
+    random streams) and strings them into reset and step."""
+
+    def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
+                 slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
+                 max_steps: int | None = None):
+        import pybullet
+        from pybullet_utils import bullet_client
+        for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if pose_noise < 0:
+            raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
+        if image_size <= 0 or n_views < 0:
+            raise ValueError(f"image_size must be > 0 and n_views >= 0, got {image_size}, {n_views}")
+        self.task = task
+        self.name = task.name
+        self.category = CATEGORIES.get(task.name)  # None for Table 2's tasks: the paper groups only Table 1's
+        self.n_variations = task.n_variations
+        self.image_size, self.n_views = int(image_size), int(n_views)
+        self.slip_prob, self.pose_noise, self.disturbance_prob = slip_prob, pose_noise, disturbance_prob
+        self.max_steps = task.max_steps if max_steps is None else int(max_steps)
+        with _stdout_silenced():  # PyBullet's C code prints "argv[0]=" on every connect
+            self.p = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        self._tmpdir = tempfile.mkdtemp(prefix="sgf_tasks_")
+        self._urdf_count = 0
+        self._panda_path = self._write("panda", _panda_urdf_text())
+        self._views = self._camera_matrices()
+        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
+                        for v, pr in self._views]
+        self.robot = None
+        self.variation = None
+        self.instruction = None
+
+    # plumbing ---------------------------------------------------------------------------------
+    def _require(self, call: str) -> None:
+        """A clear error for a call the environment's life does not allow yet, or any more."""
+        if self.p is None:
+            raise RuntimeError(f"{call}(): the environment is closed; make a new one with tasks.make")
+        if self.robot is None and call != "reset":
+            raise RuntimeError(f"call reset() before {call}()")
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.disconnect()
+            self.p = None
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # reset ------------------------------------------------------------------------------------
+    def reset(self, seed: int, variation: int | None = None, perturbation: str | None = None) -> dict:
+        """A fresh world for episode `seed`: same seed and options -> identical observation bytes."""
+        self._require("reset")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        if perturbation is not None and perturbation not in PERTURBATIONS:
+            raise ValueError(f"unknown perturbation {perturbation!r}; valid: {PERTURBATIONS}")
+        seed = int(seed)
+        if variation is None:  # its own stream, so choosing a variation never shifts the layout
+            variation = int(np.random.default_rng([seed, 3]).integers(self.n_variations))
+        if not 0 <= int(variation) < self.n_variations:
+            raise ValueError(f"{self.name} has variations 0..{self.n_variations - 1}, got {variation}")
+        self.variation, self.seed, self.perturbation = int(variation), seed, perturbation
+        self._table_and_robot()
+        self._light_color = LIGHT_COLOR
+        self.task.state = {}
+        self.instruction = self.task.build(self, np.random.default_rng([seed, 0]), self.variation)
+        self._settle()
+        if perturbation is not None:
+            self._perturb(perturbation, np.random.default_rng([seed, 2]))
+        self._inject_rng = np.random.default_rng([seed, 1])  # failure injection, reproducible
+        self._seg_lut = {body + ((link + 1) << 24): cls for (body, link), cls in self._semantic.items()}
+        self.timestep = 0
+        self.grasp_lost = False
+        return self.observe()
+
     # the step ---------------------------------------------------------------------------------
     def step(self, action) -> tuple:
         """Execute one key pose: move (straight, or via SAFE_Z when avoid_collisions), then open or
@@ -743,42 +813,16 @@ class _Env:
         is a RuntimeError)."""
         self._require("step")
         info = {"ok": False, "error": None, "events": [], "success": False, "timestep": self.timestep}
-        try:
-            position = np.asarray(action.position, np.float64).reshape(-1)
-            quaternion = np.asarray(action.quaternion, np.float64).reshape(-1)
-            gripper_open, avoid = bool(action.gripper_open), bool(action.avoid_collisions)
-        except Exception as e:  # not an Action, or fields that are not numbers
-            info["error"] = f"malformed action: {e}"
-            return self._finish(info)
-        lo, hi = np.array(WORKSPACE_BOUNDS) + np.array([[-ACTION_MARGIN], [ACTION_MARGIN]])
-        if position.shape != (3,) or quaternion.shape != (4,):
-            info["error"] = f"malformed action: position {position.shape}, quaternion {quaternion.shape}"
-        elif not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
-            info["error"] = "malformed action: non-finite values"
-        elif np.linalg.norm(quaternion) < 1e-6:
-            info["error"] = "malformed action: zero quaternion"
-        elif np.any(position < lo) or np.any(position > hi):
-            info["error"] = f"unreachable: position {position.round(3).tolist()} is outside the workspace"
-        elif self.timestep >= self.max_steps:
-            info["error"] = f"episode over: max_steps={self.max_steps} reached"
+        position, quaternion, gripper_open, avoid, info["error"] = self._parse_action(action)
         if info["error"] is not None:
             return self._finish(info)
         self.timestep += 1
         info["lost_at_start"] = self.grasp_lost
         events = info["events"]
-        rng = self._inject_rng
-        if self.pose_noise > 0:
-            offset = rng.normal(0.0, self.pose_noise, 3)
-            position = position + offset
-            events.append({"type": "pose_noise", "offset": offset.tolist()})
+        position = self._pose_noise(position, events)
         orn = _xyzw(quaternion / np.linalg.norm(quaternion))
         segments = self._path(position, orn, avoid)
-        plan = {"done": 0, "slip_at": None, "events": events}
-        if self.robot.held is not None and self.slip_prob > 0 and rng.random() < self.slip_prob:
-            start = self.robot.ee_pose()[0]
-            waypoints = sum(np.linalg.norm(np.subtract(s[0], a)) / s[2] for s, a in
-                            zip(segments, [start] + [s[0] for s in segments[:-1]]))
-            plan["slip_at"] = max(1, int(rng.uniform(*MOVE_SLIP_FRACTION) * waypoints))
+        plan = {"done": 0, "slip_at": self._move_slip_at(segments), "events": events}
         if not gripper_open and self.grasp_lost:
             # after a slip the hand is closed on nothing: a closing key pose grasps afresh, so the
             # fingers open on the way (this is what makes "roll back and retry" possible)
@@ -794,7 +838,7 @@ class _Env:
         elif not gripper_open and self.robot.gripper_open:
             self._close_gripper(events)
         self._settle()
-        if self.disturbance_prob > 0 and rng.random() < self.disturbance_prob:
+        if self.disturbance_prob > 0 and self._inject_rng.random() < self.disturbance_prob:
             self._disturb(events)
         pos, now = self.robot.ee_pose()
         err = float(np.linalg.norm(pos - position))
@@ -804,6 +848,29 @@ class _Env:
         info["ok"] = info["error"] is None
         info["position_error"] = err
         return self._finish(info)
+
+    def _parse_action(self, action) -> tuple:
+        """(position [3], quaternion [4], gripper_open, avoid_collisions, error) of an action; error
+        says why it cannot run (malformed, outside the workspace, episode over), else None."""
+        try:
+            position = np.asarray(action.position, np.float64).reshape(-1)
+            quaternion = np.asarray(action.quaternion, np.float64).reshape(-1)
+            gripper_open, avoid = bool(action.gripper_open), bool(action.avoid_collisions)
+        except Exception as e:  # not an Action, or fields that are not numbers
+            return None, None, None, None, f"malformed action: {e}"
+        lo, hi = np.array(WORKSPACE_BOUNDS) + np.array([[-ACTION_MARGIN], [ACTION_MARGIN]])
+        error = None
+        if position.shape != (3,) or quaternion.shape != (4,):
+            error = f"malformed action: position {position.shape}, quaternion {quaternion.shape}"
+        elif not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
+            error = "malformed action: non-finite values"
+        elif np.linalg.norm(quaternion) < 1e-6:
+            error = "malformed action: zero quaternion"
+        elif np.any(position < lo) or np.any(position > hi):
+            error = f"unreachable: position {position.round(3).tolist()} is outside the workspace"
+        elif self.timestep >= self.max_steps:
+            error = f"episode over: max_steps={self.max_steps} reached"
+        return position, quaternion, gripper_open, avoid, error
 
     def _finish(self, info: dict) -> tuple:
         # ground truth: during this step the hand believed it held what it had lost (a release at
