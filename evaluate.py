@@ -275,6 +275,22 @@ def expert_keyframes(task: str, seed: int, perturbation, image_size: int, n_view
         env.close()
 
 
+def start_pose(obs: dict) -> dict:
+    """a^- at reset (Algorithm 1 line 1): the gripper's pose and open state as the observation gives them."""
+    pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
+    return {"position": torch.tensor(pose[:3], dtype=torch.float32),
+            "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
+            "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
+
+
+def expert_batch(a: tasks.Action) -> dict:
+    """A scripted expert's Action as line 4's a, a batch of one as policy.decode returns it."""
+    return {"position": torch.tensor([a.position], dtype=torch.float32),
+            "quaternion": torch.tensor([a.quaternion], dtype=torch.float32),
+            "gripper_open": torch.tensor([float(a.gripper_open)]),
+            "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
+
+
 def run_episode(job: dict) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ..."""
     model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
@@ -286,20 +302,13 @@ def run_episode(job: dict) -> dict:
     try:
         obs = env.reset(job["env_seed"], perturbation=job["perturbation"])
         generator = torch.Generator().manual_seed(job["env_seed"])
-        pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
-        a_prev = {"position": torch.tensor(pose[:3], dtype=torch.float32),
-                  "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
-                  "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
+        a_prev = start_pose(obs)
         timestep, executed, rollbacks, log = 0, 0, 0, []
         actor, _, detector = job["condition"].rpartition("-")  # "expert-on" -> ("expert", "on")
         plan = env.expert() if actor == "expert" else None
 
         def act():
-            a = next(plan)
-            return {"position": torch.tensor([a.position], dtype=torch.float32),
-                    "quaternion": torch.tensor([a.quaternion], dtype=torch.float32),
-                    "gripper_open": torch.tensor([float(a.gripper_open)]),
-                    "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
+            return expert_batch(next(plan))
 
         while executed < budget and not env.success():
             infos = []

@@ -251,36 +251,20 @@ def measure_step(pre: LabelledCloud, post: LabelledCloud, current: torch.Tensor,
 # Running the expert's blind plan (evaluate.run_episode's 'expert-off')
 # ----------------------------------------------------------------------------------------------
 
-def start_pose(obs: dict) -> dict:
-    """a^- at reset, as evaluate.run_episode builds it."""
-    pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
-    return {"position": torch.tensor(pose[:3], dtype=torch.float32),
-            "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
-            "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
-
-
-def as_policy_action(a: tasks.Action) -> dict:
-    """An expert Action as evaluate.run_episode's act() returns it (a batch of one)."""
-    return {"position": torch.tensor([a.position], dtype=torch.float32),
-            "quaternion": torch.tensor([a.quaternion], dtype=torch.float32),
-            "gripper_open": torch.tensor([float(a.gripper_open)]),
-            "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
-
-
 def run_expert(env, model, recorder: ForesightRecorder, cfg, vocab, seed: int,
                clean_posts: list | None = None) -> tuple[list, list]:
     """One episode of the expert's plan with no rollback; returns the step records and the post
     clouds. clean_posts: the clean run's post clouds of the same seed, for the counterfactual."""
     obs = env.reset(seed)
     camera = env.cameras[0]
-    a_prev, plan = start_pose(obs), env.expert()
+    a_prev, plan = evaluate.start_pose(obs), env.expert()
     generator = torch.Generator().manual_seed(seed)
     records, posts, first_failure = [], [], None
     for k in range(env.max_steps):
         if env.success():
             break
         try:
-            a = as_policy_action(next(plan))
+            a = evaluate.expert_batch(next(plan))
         except StopIteration:  # the expert's plan is spent
             break
         infos = []

@@ -34,14 +34,6 @@ import tasks  # noqa: E402
 FAST = dict(image_size=16, n_views=0)  # rendering does not change the physics; it only costs time
 
 
-def start_pose(obs: dict) -> dict:
-    """a_prev at reset, as evaluate.run_episode builds it."""
-    pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
-    return {"position": torch.tensor(pose[:3], dtype=torch.float32),
-            "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
-            "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
-
-
 def as_policy_action(a: tasks.Action) -> dict:
     """An expert Action as self_correcting_step's executed action (evaluate.run_episode's act(),
     then Algorithm 1 line 6): float32 tensors, the gripper thresholded at 0.5."""
@@ -70,7 +62,7 @@ def episode_with_false_alarms(env, seed: int, alarm, budget: int, cfg: sgf.Confi
     here without touching sgf.py)."""
     obs = env.reset(seed)
     generator = torch.Generator().manual_seed(seed)
-    a_prev = start_pose(obs)
+    a_prev = evaluate.start_pose(obs)
     plan = env.expert()
     executed, kept, rollbacks, errors = 0, 0, 0, []
     while executed < budget and not env.success():

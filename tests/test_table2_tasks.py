@@ -22,21 +22,6 @@ OWN_CLASS = {"basketball_in_hoop": "ball", "change_clock": "clock", "phone_on_ba
              "put_rubbish_in_bin": "bin", "stack_wine": "bottle", "turn_oven_on": "oven"}
 
 
-@pytest.fixture(scope="module")
-def envs():
-    """One fast env per task, shared by the tests of this module (reset gives a fresh world)."""
-    made = {}
-
-    def get(name):
-        if name not in made:
-            made[name] = tasks.make(name, **FAST)
-        return made[name]
-
-    yield get
-    for env in made.values():
-        env.close()
-
-
 # ----------------------------------------------------------------------------------------------
 # The suite: specs, names, vocabulary, semantic classes
 # ----------------------------------------------------------------------------------------------

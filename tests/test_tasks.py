@@ -14,21 +14,6 @@ EXPERT_SEEDS = range(5)
 FAST = dict(image_size=16, n_views=0)  # rendering is not under test here
 
 
-@pytest.fixture(scope="module")
-def envs():
-    """One fast env per task, shared by the tests of this module (reset gives a fresh world)."""
-    made = {}
-
-    def get(name):
-        if name not in made:
-            made[name] = tasks.make(name, **FAST)
-        return made[name]
-
-    yield get
-    for env in made.values():
-        env.close()
-
-
 def run_expert(env, seed, **reset):
     env.reset(seed, **reset)
     infos = [env.step(a)[1] for a in env.expert()]
