@@ -343,12 +343,24 @@ def test_phase_one_is_action_only_and_phase_two_is_eq_11(vocab, batch):
     one = policy.losses(batch, phase=1)
     assert set(one) == {"trans", "rot", "grip", "coll", "action", "total"}
     torch.testing.assert_close(one["total"], one["action"])
+    one["total"].backward()  # phase 1 trains f_sem and f_action only
+    assert all(p.grad is None for m in (policy.f_reg, policy.f_predict) for p in m.parameters())
     two = policy.losses(batch, phase=2)
     torch.testing.assert_close(two["action"], one["action"])
-    torch.testing.assert_close(two["total"], two["action"] + 0.3 * two["cur"] + 2.5 * two["pre"])
-    torch.testing.assert_close(two["cur"], two["cur_color"] + cfg.lambda_sem * two["cur_sem"])
-    torch.testing.assert_close(two["pre"], two["pre_color"] + cfg.lambda_p * two["pre_chamfer"])
-    assert all(two[k].item() > 0 for k in ("cur_color", "cur_sem", "pre_color", "pre_chamfer"))
+    # Eq. (11) from the public pieces, computed again along their own path
+    z = policy.f_sem(batch["voxels"])
+    expert = {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
+              "gripper_open": batch["grip"].to(z.dtype)}
+    current, future = policy.foresee(z, batch, expert)
+    cur = sgf.current_scene_loss(current, batch, policy.psi, cfg)["cur"]
+    pre = sgf.foresight_loss(future, batch, cfg)["pre"]
+    torch.testing.assert_close(two["total"], one["action"] + 0.3 * cur + 2.5 * pre)
+    assert cur.item() > 0 and pre.item() > 0
+
+
+# after 20 Adam steps (lr 1e-3) the term is at most this share of its start; measured over seeds
+# 6, 0, 1: action 0.74 / 0.69 / 0.68, cur 0.54 / 0.47 / 0.48, pre 0.92 / 0.94 / 0.93
+DECREASE = {"action": 0.8, "cur": 0.6, "pre": 0.96}
 
 
 @pytest.mark.parametrize("term", ["action", "cur", "pre"])
@@ -363,7 +375,7 @@ def test_each_loss_term_decreases_under_its_own_gradient(cfg, vocab, batch, term
         loss.backward()
         opt.step()
     final = policy.losses(batch, phase=2)[term].item()
-    assert final < 0.98 * values[0], (term, values, final)
+    assert final < DECREASE[term] * values[0], (term, values, final)
 
 
 @pytest.mark.slow
