@@ -469,6 +469,7 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
     divided by alpha) and, with features, features [H,W,F]. Differentiable in every tensor input.
     """
     _check_gaussians(means, quats, scales, opacities, colors, features)
+    _check_camera(camera)
     H, W = camera.height, camera.width
     C = colors.shape[1]
     dtype, device = means.dtype, means.device

@@ -529,6 +529,12 @@ def test_bad_input_raises_naming_the_argument(name, bad):
         render(scene)
 
 
+def test_a_missing_camera_is_named():
+    s = small_scene()
+    with pytest.raises(ValueError, match="camera must be an sgf.Camera"):
+        sgf.render_gaussians(s["means"], s["quats"], s["scales"], s["opacities"], s["colors"], None)
+
+
 # ----------------------------------------------------------------------------------------------
 # PyBullet cross-check: one Gaussian per unprojected pixel renders PyBullet's image back
 # ----------------------------------------------------------------------------------------------
