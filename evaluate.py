@@ -75,6 +75,10 @@ class Args:
     perturbation_episodes: int = arg(10, "episodes per Table 4 task and perturbation (seed 0 only)")
     val_episodes: int = arg(4, "clean validation episodes per task of the scripted expert, whose d sets tau")
     tau_quantile: float = arg(0.95, "tau = this quantile of d over those (correct) steps: no failure label is used")
+    tau_rule: str = arg("quantile", "how tau is chosen when --tau is not given: 'quantile' (--tau-quantile of d over "
+                                    "the clean validation steps) or 'val-sweep' (Table 5's rule: the best success of "
+                                    "the corrected conditions on validation episodes, with this run's failure "
+                                    "injection, over the taus at SWEEP_QUANTILES of those d)")
     sweep: str = arg("auto", "Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'")
     sweep_episodes: int = arg(4, "episodes per task for each swept tau (seed 0 only)")
     oracle: bool = arg(False, "also run the ground-truth detector (the ceiling; it sees only injected failures)")
@@ -142,6 +146,8 @@ def argument_problems(args: Args) -> list[str]:
         problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
     if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
         problems.append(f"--tau must be a finite number >= 0 (m^2), got {args.tau}")
+    if args.tau_rule not in ("quantile", "val-sweep"):
+        problems.append(f"--tau-rule must be quantile or val-sweep, got {args.tau_rule!r}")
     if not 0.0 < args.tau_quantile < 1.0:
         problems.append(f"--tau-quantile must lie in (0, 1), got {args.tau_quantile}")
     for name in ("episodes", "workers"):
@@ -497,6 +503,15 @@ def precision_recall(flags, labels) -> tuple[float, float]:
     return float(precision), float(recall)
 
 
+SWEEP_QUANTILES = (0.5, 0.7, 0.8, 0.9, 0.95)  # --tau-rule val-sweep: the candidate taus
+
+
+def best_tau(taus: list, success: list) -> float:
+    """The tau of the best validation success; of equal ones the largest (the fewest rollbacks)."""
+    best = max(success)
+    return max(t for t, s in zip(taus, success) if s == best)
+
+
 def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
     """The label-free threshold: the `quantile` of d over key-pose steps of clean episodes of the
     scripted expert (which succeeds >= 95 % of the time), so that about 1 - quantile of correct
@@ -730,26 +745,38 @@ def run_evaluation(args: Args) -> dict:
     # Choose tau without failure labels and never on test: the scripted expert's clean validation
     # episodes (no injection, no correction) give d on steps that went as planned; tau is a high
     # quantile of it. The model-free detector's threshold comes from the same steps.
+    detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
+    if args.oracle:
+        detectors = detectors + ["oracle"]
+    conditions = ((detectors if args.policy_actor else [])
+                  + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
     tau, val_steps = args.tau, []
     tau_source = "given by --tau"
     if args.val_episodes > 0:
         val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["expert-off"], None, args, split="val",
                                  injection=CLEAN), args, results_path, done)
         val_steps = [s for r in val for s in r["steps"]]
-        if tau is None:
-            tau = choose_tau(val_steps, args.tau_quantile)
-            tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
-                          f"{len(val)} clean validation episodes of the scripted expert")
+    corrected_rows = [c for c in conditions if c.endswith("on")]
+    if tau is None and val_steps and (args.tau_rule == "quantile" or not corrected_rows):
+        tau = choose_tau(val_steps, args.tau_quantile)
+        tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
+                      f"{args.val_episodes * len(names)} clean validation episodes of the scripted expert")
+    if tau is None and val_steps:
+        # Table 5's rule: the success rate, never a failure label, picks tau among the quantiles
+        taus = sorted({choose_tau(val_steps, q) for q in SWEEP_QUANTILES})
+        success = [100.0 * np.mean([r["success"] for r in run_jobs(
+            make_jobs("valsweep", names, [0], args.val_episodes, corrected_rows, t, args, split="val"),
+            args, results_path, done)]) for t in taus]
+        tau = best_tau(taus, success)
+        tau_source = ("the best success of " + ", ".join(corrected_rows) + f" on {args.val_episodes} validation "
+                      "episodes per task over the taus at the " + ", ".join(f"{q:.0%}" for q in SWEEP_QUANTILES)
+                      + " quantiles of d on the clean validation steps: " + ", ".join(
+                          f"{t:.3g} -> {s:.1f} %" for t, s in zip(taus, success)))
     if tau is None and args.detector == "eq8":
         tau, tau_source = cfg.tau, "the checkpoint's Config.tau"
     elif tau is None:
         tau, tau_source = VISIBLE_OUTLIERS_TAU, "the reference run's value of the quantile rule"
 
-    detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
-    if args.oracle:
-        detectors = detectors + ["oracle"]
-    conditions = ((detectors if args.policy_actor else [])
-                  + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
     rows = conditions + [f"{name}-off" for name, _ in baselines]  # every row of Tables 1, 3 and 4
 
     def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):

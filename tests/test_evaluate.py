@@ -375,3 +375,27 @@ def test_quick_protocol_keeps_the_tables_with_fewer_episodes():
     assert a.out == "runs/reference/eval_quick"  # the full protocol's report is not overwritten
     b = evaluate.parse_args(["--quick", "--episodes", "5", "--out", "x"])
     assert b.episodes == 5 and b.out == "x"
+
+
+def test_best_tau_takes_the_best_success_and_of_ties_the_largest_tau():
+    assert evaluate.best_tau([0.1, 0.2, 0.3], [50.0, 60.0, 55.0]) == 0.2
+    assert evaluate.best_tau([0.1, 0.2, 0.3], [60.0, 50.0, 60.0]) == 0.3
+
+
+def test_the_val_sweep_rule_picks_tau_by_validation_success(checkpoint, tmp_path):
+    """--tau-rule val-sweep runs the corrected condition on validation episodes (never test) at
+    each candidate tau and reports the tau whose success was best."""
+    out = tmp_path / "eval"
+    run = run_evaluate("--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0",
+                       "--val-episodes", "1", "--tau-rule", "val-sweep", "--sweep", "none", "--perturbations", "none",
+                       "--self-correction", "on", "--workers", "1", "--figures", "off", "--out", str(out))
+    assert run.returncode == 0, run.stderr[-2000:]
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    swept = [r for r in records if r["phase"] == "valsweep"]
+    assert swept and all(r["condition"] == "on" and r["env_seed"] >= evaluate.tasks.SPLIT_SEEDS["val"] for r in swept)
+    assert all(r["env_seed"] < evaluate.tasks.SPLIT_SEEDS["test"] for r in swept)
+    taus = sorted({r["tau"] for r in swept})
+    success = [100.0 * np.mean([r["success"] for r in swept if r["tau"] == t]) for t in taus]
+    used = {r["tau"] for r in records if r["phase"] == "test"}
+    assert used == {evaluate.best_tau(taus, success)}
+    assert "the best success of on on 1 validation episodes" in (out / "results.md").read_text()
