@@ -350,7 +350,8 @@ def test_the_default_protocol_is_the_papers():
 
 def test_baselines_are_rows_of_tables_1_3_and_4(checkpoint, tmp_path):
     """A second checkpoint given as a baseline runs without self-correction beside the main
-    conditions, in Table 1, Table 3 and every Table 4 cell, including the unperturbed one."""
+    conditions, in Table 1, Table 3 and every Table 4 cell, including the unperturbed one; and a
+    run left at the default protocol injects no failure into any episode."""
     out = tmp_path / "eval"
     first = run_evaluate("--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}", "--tasks", TASK,
                          "--episodes", "1", "--seeds", "0", "--val-episodes", "0", "--tau", "0.1", "--sweep", "none",
@@ -358,6 +359,9 @@ def test_baselines_are_rows_of_tables_1_3_and_4(checkpoint, tmp_path):
                          "--figures", "off", "--out", str(out))
     assert first.returncode == 0, first.stderr[-2000:]
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    # run with the default injection: no step of any episode saw a slip, a disturbance or pose noise
+    assert sum(len(r["steps"]) for r in records) > 0
+    assert not [e for r in records for step in r["steps"] for e in step["events"]]
     by_phase = {(r["phase"], r["condition"]) for r in records}
     assert {("test", "off"), ("test", "on"), ("test", "peract-off"), ("perturb", "off"), ("perturb", "on"),
             ("perturb", "peract-off")} <= by_phase
