@@ -708,6 +708,9 @@ def check_checkpoint(args: Args):
 def main(argv=None) -> dict:
     args = parse_args(argv)
     previous = signal.signal(signal.SIGTERM, interrupt)
+    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
+    # command it puts in the background ('&') or as CI runners do
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return run_evaluation(args)
     except KeyboardInterrupt:
@@ -716,6 +719,7 @@ def main(argv=None) -> dict:
         raise SystemExit(train.EXIT_INTERRUPTED)
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
 
 
 def interrupt(signum, frame):
