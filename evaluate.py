@@ -790,12 +790,11 @@ def run_evaluation(args: Args) -> dict:
                     + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
 
     sweep = []
-    corrected = [c for c in conditions if c.endswith("on")]
-    if args.sweep != "none" and corrected:
+    if args.sweep != "none" and corrected_rows:
         taus = ([tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)] if args.sweep == "auto"
                 else [float(t) for t in args.sweep.split(",")])
         for t in taus:
-            sweep.append((t, run_jobs(make_jobs("sweep", names, [0], args.sweep_episodes, corrected, t, args),
+            sweep.append((t, run_jobs(make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args),
                                       args, results_path, done)))
 
     perturbed = []

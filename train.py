@@ -532,14 +532,7 @@ def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: 
     """--branch-from: the checkpoint is this run's own phase 1, so that branching from it gives
     the run from scratch exactly: same Config but phase 2's loss weights, same vocabulary, tasks,
     demos and seed, and an iteration inside phase 1."""
-    saved_cfg, want_cfg = comparable(payload["config"]), comparable(dataclasses.asdict(cfg))
-    diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
-             for k in sorted(set(saved_cfg) | set(want_cfg))
-             if saved_cfg.get(k) != want_cfg.get(k) and k not in PHASE2_ONLY_FIELDS]
-    diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"
-              for k in RUN_DEFINING_ARGS if payload["args"].get(k) != getattr(args, k)]
-    if list(payload["vocab"]) != list(vocab.words):
-        diffs.append("instruction vocabulary differs from tasks.instruction_vocabulary()")
+    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE2_ONLY_FIELDS)
     if diffs:
         fail(f"--branch-from {path}: it was trained with other settings than phase 2's loss weights:\n  "
              + "\n  ".join(diffs))
@@ -550,16 +543,22 @@ def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: 
              f"(which ends at {round(cfg.phase1_fraction * cfg.iterations)})")
 
 
-def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path: Path) -> None:
-    """Resuming continues the same run: same Config, vocabulary, tasks, demos and seed."""
+def settings_diffs(payload: dict, cfg: sgf.Config, vocab, args: Args, ignore=()) -> list[str]:
+    """How a checkpoint's run differs from this one: Config fields (but `ignore`), the
+    run-defining arguments and the vocabulary, one line each."""
     saved_cfg, want_cfg = comparable(payload["config"]), comparable(dataclasses.asdict(cfg))
     diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
-             for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k)]
-    saved_args = payload["args"]
-    diffs += [f"--{k.replace('_', '-')}: checkpoint {saved_args.get(k)!r}, now {getattr(args, k)!r}"
-              for k in RUN_DEFINING_ARGS if saved_args.get(k) != getattr(args, k)]
+             for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k) and k not in ignore]
+    diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"
+              for k in RUN_DEFINING_ARGS if payload["args"].get(k) != getattr(args, k)]
     if list(payload["vocab"]) != list(vocab.words):
         diffs.append("instruction vocabulary differs from tasks.instruction_vocabulary()")
+    return diffs
+
+
+def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path: Path) -> None:
+    """Resuming continues the same run: same Config, vocabulary, tasks, demos and seed."""
+    diffs = settings_diffs(payload, cfg, vocab, args)
     if diffs:
         fail(f"--resume: {path} was trained with different settings; pass the original flags "
              f"(or use another --out):\n  " + "\n  ".join(diffs))
