@@ -72,7 +72,7 @@ class Args:
     pose_noise: float = arg(0.0, "failure injection: sigma of the commanded position noise, m")
     disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
     perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
-    perturbation_episodes: int = arg(10, "episodes per Table 4 task and perturbation (seed 0 only)")
+    perturbation_episodes: int = arg(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
     val_episodes: int = arg(4, "clean validation episodes per task of the scripted expert, whose d sets tau")
     tau_quantile: float = arg(0.95, "tau = this quantile of d over those (correct) steps: no failure label is used")
     tau_rule: str = arg("quantile", "how tau is chosen when --tau is not given: 'quantile' (--tau-quantile of d over "
@@ -412,6 +412,11 @@ def load_done(path: str) -> dict:
     return done
 
 
+PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
+               "sweep": "Table 5", "perturb": "Table 4"}
+WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
+
+
 def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
     todo = [j for j in jobs if j["key"] not in done]
     out = [done[j["key"]] for j in jobs if j["key"] in done]
@@ -436,6 +441,9 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
                 pool.terminate()  # idle after the last result; on Ctrl-C it cancels the running episodes
                 pool.join()
     print(file=sys.stderr)
+    spent = WALL_BY_PHASE.setdefault(todo[0]["phase"], [0.0, 0])
+    spent[0] += time.perf_counter() - start
+    spent[1] += len(todo)
     return out
 
 
@@ -744,6 +752,7 @@ def run_evaluation(args: Args) -> dict:
     os.makedirs(args.out, exist_ok=True)
     results_path = os.path.join(args.out, "episodes.jsonl")
     done = load_done(results_path)
+    WALL_BY_PHASE.clear()
     t0 = time.perf_counter()
 
     # Choose tau without failure labels and never on test: the scripted expert's clean validation
@@ -839,17 +848,24 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
               f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
               f"({tau_source}).\n")
 
-    # Table 1: success per task, with and without self-correction
+    # Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task
     tables = {c: success_by(test, c, names, seeds) for c in conditions}
-    header = ["condition"] + [n.replace("_", " ") for n in names] + ["Average (mean+-std, best)"]
-    rows = []
-    for c in conditions:
-        m, s, best = average_row(tables[c])
-        rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in names] + [f"{best:.1f} ({m:.1f}+-{s:.1f})"])
-        for n in names:
-            for si, rate in zip(seeds, tables[c][n]):
-                rows_csv.append({"table": "1", "condition": c, "task": n, "seed": si, "success": rate})
-    md.append("## Table 1: success rate (%) per task\n\n" + markdown_table(header, rows) + "\n")
+    groups = [("1", "Table 1: success rate (%) per task", [n for n in names if n not in tasks.TABLE2_TASK_NAMES]),
+              ("2", "Table 2: success rate (%) on HiveFormer's tasks", [n for n in names if n in tasks.TABLE2_TASK_NAMES])]
+    for number, title, group in groups:
+        if not group:
+            continue
+        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average (best (mean+-std))"]
+        rows = []
+        for c in conditions:
+            m, s, best = average_row({n: tables[c][n] for n in group})
+            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group] + [f"{best:.1f} ({m:.1f}+-{s:.1f})"])
+            for n in group:
+                for si, rate in zip(seeds, tables[c][n]):
+                    rows_csv.append({"table": number, "condition": c, "task": n, "seed": si, "success": rate})
+        md.append(f"## {title}\n\n" + markdown_table(header, rows) + "\n")
+    first = [n for n in names if n not in tasks.TABLE2_TASK_NAMES] or list(names)  # Table 3 and the averages
+    tables = {c: {n: tables[c][n] for n in first} for c in conditions}
 
     # Table 3: the categories, without / with self-correction
     cats = ["Planning", "Long", "Tools", "Motion", "Screw", "Occlusion"]
@@ -929,6 +945,9 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
               f"{np.mean([r['wall_s'] for r in test]):.1f} s per test episode in a worker, "
               f"{len(test) / max(sum(r['wall_s'] for r in test), 1e-9) * 60 * args.workers:.1f} episodes per minute "
               f"with {args.workers} workers ({n_eps} episodes in all).\n")
+    if WALL_BY_PHASE:
+        md.append("Wall time by part (episodes run now): " + ", ".join(
+            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
 
     text = "\n".join(md)
     with open(os.path.join(args.out, "results.md"), "w") as f:

@@ -21,6 +21,7 @@ import torch
 from hypothesis import given, strategies as st
 
 import evaluate
+import tasks
 import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -348,15 +349,17 @@ def test_the_default_protocol_is_the_papers():
     assert a.checkpoint == "reference/weights.pt" and (ROOT / a.checkpoint).is_file()
 
 
-def test_baselines_are_rows_of_tables_1_3_and_4(checkpoint, tmp_path):
+def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):
     """A second checkpoint given as a baseline runs without self-correction beside the main
-    conditions, in Table 1, Table 3 and every Table 4 cell, including the unperturbed one; and a
-    run left at the default protocol injects no failure into any episode."""
+    conditions, in Table 1, Table 2 (a task of HiveFormer's six gets a table of its own), Table 3
+    and every Table 4 cell, including the unperturbed one; and a run left at the default protocol
+    injects no failure into any episode."""
     out = tmp_path / "eval"
-    first = run_evaluate("--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}", "--tasks", TASK,
-                         "--episodes", "1", "--seeds", "0", "--val-episodes", "0", "--tau", "0.1", "--sweep", "none",
-                         "--perturbations", "light_color", "--perturbation-episodes", "1", "--workers", "1",
-                         "--figures", "off", "--out", str(out))
+    second = tasks.TABLE2_TASK_NAMES[1]
+    first = run_evaluate("--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}", "--tasks",
+                         f"{TASK},{second}", "--episodes", "1", "--seeds", "0", "--val-episodes", "0", "--tau", "0.1",
+                         "--sweep", "none", "--perturbations", "light_color", "--perturbation-episodes", "1",
+                         "--workers", "1", "--figures", "off", "--out", str(out))
     assert first.returncode == 0, first.stderr[-2000:]
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     # run with the default injection: no step of any episode saw a slip, a disturbance or pose noise
@@ -365,11 +368,17 @@ def test_baselines_are_rows_of_tables_1_3_and_4(checkpoint, tmp_path):
     by_phase = {(r["phase"], r["condition"]) for r in records}
     assert {("test", "off"), ("test", "on"), ("test", "peract-off"), ("perturb", "off"), ("perturb", "on"),
             ("perturb", "peract-off")} <= by_phase
-    tables = parse_markdown_tables((out / "results.md").read_text())
-    table1, table3, table4 = tables[0], tables[1], tables[-1]
-    assert [r[0] for r in table1[2:]] == ["off", "on", "peract-off"]
-    assert [r[0] for r in table3[2:]] == ["off", "on", "peract-off"]
+    text = (out / "results.md").read_text()
+    assert "## Table 1:" in text and "## Table 2:" in text
+    tables = parse_markdown_tables(text)
+    table1, table2, table3, table4 = tables[0], tables[1], tables[2], tables[-1]
+    assert table1[0][1:-1] == [TASK.replace("_", " ")] and table2[0][1:-1] == [second.replace("_", " ")]
+    for table in (table1, table2, table3):
+        assert [r[0] for r in table[2:]] == ["off", "on", "peract-off"]
     assert f"{TASK} (peract-off)" in table4[0] and table4[2][0].startswith("none") and table4[3][0] == "light_color"
+    assert f"{second} (" not in " ".join(table4[0])  # Table 4 is the paper's two tasks only
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert {(r["table"], r["task"]) for r in rows if r["table"] in ("1", "2")} == {("1", TASK), ("2", second)}
 
 
 def test_quick_protocol_keeps_the_tables_with_fewer_episodes():
