@@ -50,6 +50,14 @@ DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("d_free", "model-free: Chamfer(pre, post) (m^2)"),
                  ("visible_outliers_free", "model-free: visible outlier share(pre, post)"))
 CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
+ROW_MEANINGS = {  # the report's legend of its rows
+    "off": "the checkpoint's policy without self-correction (for the full Eq. (11) training: ManiGaussian-style)",
+    "on": "the same policy with Algorithm 1 (self-correction)",
+    "oracle": "Algorithm 1 with the simulator's truth as d (the ceiling; it sees injected failures only)",
+    "expert-off": "the scripted expert's plan, made at reset and followed blindly",
+    "expert-on": "that plan wrapped in Algorithm 1",
+    "expert-oracle": "that plan with the simulator's truth as d",
+}
 
 
 arg = train.arg  # a dataclass field that carries its --help text
@@ -847,6 +855,9 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
               f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
               f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
               f"({tau_source}).\n")
+    md.append("Rows: " + "; ".join(f"`{c}`: " + (ROW_MEANINGS[c] if c in ROW_MEANINGS else
+                                                 f"the baseline checkpoint {dict(parse_baselines(args.baselines))[c[:-4]]}"
+                                                 " without self-correction") for c in conditions) + ".\n")
 
     # Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task
     tables = {c: success_by(test, c, names, seeds) for c in conditions}

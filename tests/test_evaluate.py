@@ -370,6 +370,7 @@ def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):
             ("perturb", "peract-off")} <= by_phase
     text = (out / "results.md").read_text()
     assert "## Table 1:" in text and "## Table 2:" in text
+    assert f"`peract-off`: the baseline checkpoint {checkpoint} without self-correction" in text  # the legend
     tables = parse_markdown_tables(text)
     table1, table2, table3, table4 = tables[0], tables[1], tables[2], tables[-1]
     assert table1[0][1:-1] == [TASK.replace("_", " ")] and table2[0][1:-1] == [second.replace("_", " ")]
