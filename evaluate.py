@@ -902,6 +902,11 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
         if not base:
             continue
         y = [s["failure"] for s in base]
+        if not any(y):  # the clean protocol: the policy's own failures carry no label to score d against
+            md.append(f"No failure was injected into the {actor}'s {len(y)} key-pose steps, so there is no label to "
+                      "score the detectors against (the failure-detection table needs --slip-prob, --pose-noise or "
+                      "--disturbance-prob).\n")
+            continue
         det = []
         for key, label in DETECTOR_ROWS:
             scores = [s[key] for s in base]
