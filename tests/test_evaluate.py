@@ -193,8 +193,8 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     out = tmp_path / "eval"
     argv = ["--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0,1",
             "--val-episodes", "1", "--sweep", "auto", "--sweep-episodes", "1", "--perturbations", "light_color",
-            "--perturbation-episodes", "1", "--slip-prob", "0.5", "--oracle", "--expert-actor", "--workers", "1",
-            "--out", str(out)]
+            "--perturbation-episodes", "1", "--slip-prob", "0.5", "--pose-noise", "0.05", "--oracle", "--expert-actor",
+            "--workers", "1", "--out", str(out)]
     first = run_evaluate(*argv)
     assert first.returncode == 0, first.stderr[-2000:]
 
@@ -371,6 +371,7 @@ def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):
     text = (out / "results.md").read_text()
     assert "## Table 1:" in text and "## Table 2:" in text
     assert f"`peract-off`: the baseline checkpoint {checkpoint} without self-correction" in text  # the legend
+    assert "so there is no label to score the detectors against" in text  # no detection table of NaNs
     tables = parse_markdown_tables(text)
     table1, table2, table3, table4 = tables[0], tables[1], tables[2], tables[-1]
     assert table1[0][1:-1] == [TASK.replace("_", " ")] and table2[0][1:-1] == [second.replace("_", " ")]
