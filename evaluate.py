@@ -186,8 +186,8 @@ def argument_problems(args: Args) -> list[str]:
         problems.append(f"--out {args.out}: {problem}")
     if args.device not in ("cpu", "cuda"):
         problems.append(f"--device must be cpu or cuda, got {args.device!r}")
-    if not (args.policy_actor or args.expert_actor):
-        problems.append("--policy-actor off and --expert-actor off leave nothing to run")
+    if not (args.policy_actor or args.expert_actor or args.baselines.strip()):
+        problems.append("--policy-actor off and --expert-actor off leave nothing to run (unless --baselines)")
     try:
         for name, path in parse_baselines(args.baselines):
             if not os.path.isfile(path):

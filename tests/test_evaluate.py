@@ -383,6 +383,25 @@ def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):
     assert {(r["table"], r["task"]) for r in rows if r["table"] in ("1", "2")} == {("1", TASK), ("2", second)}
 
 
+def test_baselines_alone_run_only_their_rows(checkpoint, tmp_path):
+    """--policy-actor off with --baselines runs the baselines' episodes only: the same resume log
+    then serves a later run with every row (the keys do not depend on the other rows)."""
+    out = tmp_path / "eval"
+    common = ["--baselines", f"peract={checkpoint}", "--tasks", TASK, "--episodes", "1", "--seeds", "0",
+              "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations", "light_color",
+              "--perturbation-episodes", "1", "--workers", "1", "--figures", "off", "--out", str(out)]
+    alone = run_evaluate("--checkpoint", str(checkpoint), "--policy-actor", "off", *common)
+    assert alone.returncode == 0, alone.stderr[-2000:]
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert {(r["phase"], r["condition"]) for r in records} == {("test", "peract-off"), ("perturb", "peract-off")}
+    table1 = parse_markdown_tables((out / "results.md").read_text())[0]
+    assert [r[0] for r in table1[2:]] == ["peract-off"]
+    every = run_evaluate("--checkpoint", str(checkpoint), *common)
+    assert every.returncode == 0, every.stderr[-2000:]
+    again = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert again[:len(records)] == records and not [r for r in again[len(records):] if r["condition"] == "peract-off"]
+
+
 def test_quick_protocol_keeps_the_tables_with_fewer_episodes():
     a = evaluate.parse_args(["--quick"])
     assert (a.episodes, a.val_episodes, a.sweep_episodes, a.perturbation_episodes) == (3, 2, 1, 2)
