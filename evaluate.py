@@ -893,6 +893,13 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
         if prefix + "on" in summary and prefix + "off" in summary:
             md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
                       f"average success to {actor}.\n")
+    for c in [c for c in conditions if c.endswith("on") or c.endswith("oracle")]:
+        runs = [r for r in test if r["condition"] == c]
+        if runs:  # how often Algorithm 1 fired, and whether the episodes it fired in ended well
+            fired = [r for r in runs if r["rollbacks"]]
+            md.append(f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes "
+                      f"({len(fired)} episodes had a rollback, {fmt(100.0 * np.mean([r['success'] for r in fired]) if fired else float('nan'))} "
+                      f"% of them succeeded).\n")
 
     # Failure detection against the injected ground truth, on the uncorrected runs of each actor.
     # Every step logs each detector's d; each row's threshold is the same label-free quantile rule

@@ -218,6 +218,11 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
         image = read_png(out / name)
         assert image.shape[0] > 0 and image.std() > 0  # something was drawn
     assert not (out / f"fig4_{TASK}.png").exists()
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    for c in ("on", "oracle", "expert-on", "expert-oracle"):  # how often each corrected row fired
+        runs = [r for r in records if r["phase"] == "test" and r["condition"] == c]
+        assert (f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes"
+                in (out / "results.md").read_text())
     figures = (out / "results.md").read_text().split("## Figures", 1)[1]
     assert f"`fig5_{TASK}.png`: Fig. 5, {TASK}:" in figures and "`table5_curve.png`: Table 5 as a curve" in figures
 
