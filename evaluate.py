@@ -215,6 +215,11 @@ def _load_model(checkpoint: str, device: str):
     return _MODELS[checkpoint]
 
 
+def baseline_row(name: str) -> str:
+    """The row (condition) of the baseline called `name`: its checkpoint without self-correction."""
+    return f"{name}-off"
+
+
 def parse_baselines(text: str) -> list[tuple[str, str]]:
     """'name=path,name2=path2' -> [(name, path), ...]; ValueError says what is wrong."""
     pairs = []
@@ -798,10 +803,10 @@ def run_evaluation(args: Args) -> dict:
     elif tau is None:
         tau, tau_source = VISIBLE_OUTLIERS_TAU, "the reference run's value of the quantile rule"
 
-    rows = conditions + [f"{name}-off" for name, _ in baselines]  # every row of Tables 1, 3 and 4
+    rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
 
     def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
-        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [f"{name}-off"],
+        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
                                                                  tau, args, perturbation=perturbation, checkpoint=path)]
     test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
                     + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
@@ -855,9 +860,9 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
               f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
               f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
               f"({tau_source}).\n")
-    md.append("Rows: " + "; ".join(f"`{c}`: " + (ROW_MEANINGS[c] if c in ROW_MEANINGS else
-                                                 f"the baseline checkpoint {dict(parse_baselines(args.baselines))[c[:-4]]}"
-                                                 " without self-correction") for c in conditions) + ".\n")
+    meanings = {**ROW_MEANINGS, **{baseline_row(name): f"the baseline checkpoint {path} without self-correction"
+                                   for name, path in parse_baselines(args.baselines)}}
+    md.append("Rows: " + "; ".join(f"`{c}`: {meanings[c]}" for c in conditions) + ".\n")
 
     # Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task
     tables = {c: success_by(test, c, names, seeds) for c in conditions}
@@ -896,10 +901,10 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     for c in [c for c in conditions if c.endswith("on") or c.endswith("oracle")]:
         runs = [r for r in test if r["condition"] == c]
         if runs:  # how often Algorithm 1 fired, and whether the episodes it fired in ended well
-            fired = [r for r in runs if r["rollbacks"]]
+            fired = [r["success"] for r in runs if r["rollbacks"]]
+            rate = 100.0 * np.mean(fired) if fired else float("nan")
             md.append(f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes "
-                      f"({len(fired)} episodes had a rollback, {fmt(100.0 * np.mean([r['success'] for r in fired]) if fired else float('nan'))} "
-                      f"% of them succeeded).\n")
+                      f"({len(fired)} episodes had a rollback, {fmt(rate)} % of them succeeded).\n")
 
     # Failure detection against the injected ground truth, on the uncorrected runs of each actor.
     # Every step logs each detector's d; each row's threshold is the same label-free quantile rule
