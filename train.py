@@ -5,10 +5,11 @@ sections "Foresight-driven self-correcting manipulation" (the two phases, Eq. 11
 "Implementation details" (LAMB, lr 5e-4, cosine schedule, batch 2, SE(3) augmentation,
 3000 of 300k iterations in phase 1).
 
-    python train.py                                  # ten tasks x 20 demos, about an hour on 2 cores
+    python train.py                                  # ten tasks x 20 demos, two processes, under an hour on 2 cores
     python train.py --resume                         # continue runs/default exactly where it stopped
     python train.py --tasks stack_blocks --iterations 500 --set n_gaussians=512 --out runs/small
-    torchrun --nproc_per_node 2 train.py --out runs/ddp   # data-parallel (gloo on CPU, nccl on GPU)
+    python train.py --processes 1                    # the same run in one process (batch 4 in one step)
+    torchrun --nproc_per_node 2 train.py --out runs/ddp   # the ranks started by torchrun instead (gloo / nccl)
 
 Writes OUT/checkpoint.pt (atomically), OUT/config.json and OUT/metrics.jsonl (one JSON object per
 logged iteration). Ctrl-C finishes the current iteration, writes a checkpoint and exits; --resume
@@ -28,6 +29,8 @@ import math
 import os
 import random
 import signal
+import socket
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,9 +44,9 @@ import torch.nn as nn
 import sgf
 import tasks
 
-# The default run: ten tasks x 20 demos and sgf.Config's iterations (its one source). Measured on
-# this machine, one thread: generating the 200 demos takes ~50 s, a phase-1 step 0.28-0.5 s and a
-# phase-2 step 0.6-0.9 s (docs/learning_probes.md, "Cost of an iteration").
+# The default run: ten tasks x 20 demos and sgf.Config's iterations (its one source), two processes
+# of one thread each at global batch 4. Measured on this machine: generating the 200 demos takes
+# ~40 s, a phase-1 step 0.6 s and a phase-2 step 0.9-1.3 s (docs/learning_probes.md).
 DEFAULT_ITERATIONS = sgf.Config.iterations
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -80,6 +83,8 @@ class Args:
     device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
     cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
     workers: int = arg(2, "processes for demo generation")
+    processes: int = arg(2, "data-parallel processes on this machine, one torch thread each (what torchrun "
+                            "--nproc_per_node does; each takes batch_size / processes of every batch); 1 runs here")
     threads: int = arg(1, "torch threads; 1 is as fast as 2 for phase 1 on two cores and does not collapse when "
                           "anything else runs (2 threads under load: 3.2 -> 0.24 it/s)")
     log_every: int = arg(50, "iterations between progress lines and metrics.jsonl records")
@@ -174,6 +179,11 @@ def check_args(args: Args, cfg: sgf.Config) -> None:
         fail(f"--device must be 'cpu' or 'cuda', got {args.device!r}")
     if args.device == "cuda" and not torch.cuda.is_available():
         fail("--device cuda was asked for but torch.cuda.is_available() is False")
+    if args.processes < 1:
+        fail(f"--processes must be at least 1, got {args.processes}")
+    if cfg.batch_size % args.processes:
+        fail(f"batch_size {cfg.batch_size} does not split over {args.processes} processes; "
+             f"use --set batch_size=<a multiple of {args.processes}>")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,6 +218,42 @@ def setup_distributed(device_kind: str) -> Dist:
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
     dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
     return d
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch_ranks(argv: list[str], n: int) -> int:
+    """Run this script as n data-parallel ranks on this machine, as `torchrun --nproc_per_node n`
+    would, and wait for them. Returns their exit code (the first that is not 0). The ranks have a
+    process group of their own, so a Ctrl-C reaches them once, forwarded from here: they finish
+    the iteration and checkpoint; a second Ctrl-C aborts them. If one rank fails, the others stop."""
+    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
+           "WORLD_SIZE": str(n), "LOCAL_WORLD_SIZE": str(n)}
+    ranks = [subprocess.Popen([sys.executable, os.path.abspath(__file__), *argv], start_new_session=True,
+                              env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}) for r in range(n)]
+
+    def forward(signum, frame):
+        for p in ranks:
+            if p.poll() is None:
+                p.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while any(p.poll() is None for p in ranks):
+            failed = [p for p in ranks if p.poll() not in (None, 0)]
+            if failed:  # a rank that died leaves the others waiting in an all-reduce
+                for p in ranks:
+                    if p.poll() is None:
+                        p.kill()
+            time.sleep(0.2)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return next((p.returncode for p in ranks if p.returncode != 0), 0)
 
 
 def pick_device(args: Args, d: Dist) -> torch.device:
@@ -496,6 +542,11 @@ def export_weights(checkpoint: Path, weights: Path) -> None:
     atomic_write(weights, lambda tmp: torch.save(payload, tmp))
 
 
+# Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
+# the value given here (the behaviour before the field existed), whatever today's default is.
+LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear"}
+
+
 def load_checkpoint(path, device="cpu"):
     """(model, cfg, vocab, payload) from a train.py checkpoint; FileNotFoundError if it is missing,
     ValueError if it is unreadable, incomplete or does not fit this sgf.ForesightPolicy."""
@@ -510,7 +561,7 @@ def load_checkpoint(path, device="cpu"):
     if missing:
         raise ValueError(f"{path} is not a train.py checkpoint: missing {missing}")
     try:
-        cfg = sgf.Config(**payload["config"])
+        cfg = sgf.Config(**{**LEGACY_CONFIG, **payload["config"]})
         vocab = sgf.Vocabulary(list(payload["vocab"]))
         model = sgf.ForesightPolicy(cfg, vocab).to(device)
         model.load_state_dict(payload["model"])
@@ -546,7 +597,7 @@ def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: 
 def settings_diffs(payload: dict, cfg: sgf.Config, vocab, args: Args, ignore=()) -> list[str]:
     """How a checkpoint's run differs from this one: Config fields (but `ignore`), the
     run-defining arguments and the vocabulary, one line each."""
-    saved_cfg, want_cfg = comparable(payload["config"]), comparable(dataclasses.asdict(cfg))
+    saved_cfg, want_cfg = comparable({**LEGACY_CONFIG, **payload["config"]}), comparable(dataclasses.asdict(cfg))
     diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
              for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k) and k not in ignore]
     diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"
@@ -757,6 +808,11 @@ def main(argv: list[str] | None = None) -> nn.Module:
     vocab = sgf.Vocabulary(tasks.instruction_vocabulary(
         tasks.TASK_NAMES + tuple(n for n in task_names if n not in tasks.TASK_NAMES)))
     ckpt_path = prepare_out(args)
+    if args.processes > 1 and "WORLD_SIZE" not in os.environ:  # this process only starts the ranks
+        code = launch_ranks(sys.argv[1:] if argv is None else list(argv), args.processes)
+        if code != 0:
+            raise SystemExit(code)
+        return load_checkpoint(ckpt_path)[0]
     d = setup_distributed(args.device)
     if cfg.batch_size % d.world_size:
         fail(f"batch_size {cfg.batch_size} does not split over {d.world_size} processes; "

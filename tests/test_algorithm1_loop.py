@@ -23,7 +23,7 @@ def checkpoint(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "out"
     threads = torch.get_num_threads()
     argv = ["--tasks", TASK, "--demos-per-task", "1", "--iterations", "2", "--val-demos", "0",
-            "--cache", str(tmp_path_factory.mktemp("demos")), "--out", str(out), "--workers", "1"]
+            "--cache", str(tmp_path_factory.mktemp("demos")), "--out", str(out), "--workers", "1", "--processes", "1"]
     for item in TINY:
         argv += ["--set", item]
     train.main(argv)

@@ -165,7 +165,7 @@ def checkpoint(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run") / "out"
     threads = torch.get_num_threads()
     argv = ["--tasks", TASK, "--demos-per-task", "2", "--iterations", "4", "--cache", str(cache),
-            "--out", str(out), "--log-every", "2", "--workers", "1"]
+            "--out", str(out), "--log-every", "2", "--workers", "1", "--processes", "1"]
     for item in TINY:
         argv += ["--set", item]
     train.main(argv)

@@ -32,7 +32,7 @@ TASK = tasks.TASK_NAMES[0]
 def tiny_argv(cache: Path, out: Path, iterations: int = 4, *extra: str) -> list[str]:
     argv = ["--tasks", TASK, "--demos-per-task", "2", "--iterations", str(iterations), "--seed", "3",
             "--cache", str(cache), "--out", str(out), "--log-every", "1", "--checkpoint-every", "2",
-            "--workers", "1"]
+            "--workers", "1", "--processes", "1"]
     for item in TINY:
         argv += ["--set", item]
     return argv + list(extra)
@@ -247,6 +247,20 @@ def test_branching_from_past_phase_1_is_refused(cache, finished_run, tmp_path, c
     assert stop.value.code == 2 and "past phase 1" in capsys.readouterr().err
 
 
+def test_a_checkpoint_from_before_a_config_field_loads_with_the_old_behaviour(finished_run, tmp_path):
+    """A checkpoint whose config lacks a later field (LEGACY_CONFIG) was trained without it: it
+    loads with the old value, whatever today's default."""
+    payload = torch.load(finished_run / "checkpoint.pt", weights_only=True)
+    policy = train.sgf.ForesightPolicy(train.sgf.Config(**{**payload["config"], **train.LEGACY_CONFIG}),
+                                       train.sgf.Vocabulary(list(payload["vocab"])))
+    old = dict(payload, model=policy.state_dict(),
+               config={k: v for k, v in payload["config"].items() if k not in train.LEGACY_CONFIG})
+    torch.save(old, tmp_path / "old.pt")
+    model, cfg, _, _ = train.load_checkpoint(tmp_path / "old.pt")
+    assert {k: getattr(cfg, k) for k in train.LEGACY_CONFIG} == train.LEGACY_CONFIG
+    assert not hasattr(model.f_action, "condition")
+
+
 def test_load_checkpoint_restores_the_trained_model(finished_run):
     model, cfg, vocab, payload = train.load_checkpoint(finished_run / "checkpoint.pt")
     assert payload["iteration"] == cfg.iterations == 4
@@ -283,6 +297,48 @@ def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
         assert torch.equal(rank0[name], rank1[name]), name
         assert torch.equal(rank0[name], saved[name]), name
     assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
+
+
+def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, tmp_path):
+    """--processes 2 starts the two ranks itself: the same parameters as two ranks started
+    with torchrun's environment (mp.spawn above), and main() returns the trained model."""
+    spawned = tmp_path / "spawned"
+    mp.spawn(ddp_worker, args=(2, free_port(), tiny_argv(cache, spawned, 3), str(tmp_path)), nprocs=2)
+    launched = tmp_path / "launched"
+    model = train.main(tiny_argv(cache, launched, 3, "--processes", "2"))
+    want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
+    got = torch.load(launched / "checkpoint.pt", weights_only=True)["model"]
+    for name in want:
+        assert torch.equal(want[name], got[name]), name
+        assert torch.equal(model.state_dict()[name], got[name]), name
+    assert json.loads((launched / "config.json").read_text())["world_size"] == 2
+    assert [r["iteration"] for r in losses(launched)] == [1, 2, 3]
+
+
+def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
+    """SIGINT to the launching process reaches each rank once: they finish the iteration, write
+    a checkpoint and exit 130; --resume then finishes the run."""
+    out = tmp_path / "ranks"
+    argv = tiny_argv(cache, out, 200, "--processes", "2", "--checkpoint-every", "1000")
+    run = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in run.stdout:  # wait for the first logged iteration
+        if line.startswith("it "):
+            break
+    run.send_signal(signal.SIGINT)
+    output = run.stdout.read()
+    assert run.wait(timeout=120) == train.EXIT_INTERRUPTED, output
+    stopped = torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
+    assert 1 <= stopped < 200 and "stopped at iteration" in output
+    train.main(tiny_argv(cache, out, 200, "--processes", "2", "--checkpoint-every", "1000", "--resume"))
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 200
+
+
+def test_a_batch_that_does_not_split_over_the_processes_is_refused(cache, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        train.main(tiny_argv(cache, tmp_path / "odd", 2, "--processes", "2", "--set", "batch_size=3"))
+    assert "does not split over 2 processes" in capsys.readouterr().err
+    assert not (tmp_path / "odd").exists()
 
 
 # ----------------------------------------------------------------------------------------------
