@@ -61,7 +61,7 @@ ROTATION_BINS = 72  # PerAct: 72 bins of 5 degrees per Euler axis
 ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
 SCALE_START_LOGIT = -2.0  # f_reg: sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
 OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly opaque
-RESIDUAL_SCALE = 0.1  # f_predict: its free offset spans a tenth of the half workspace
+RESIDUAL_SCALE = 0.1  # f_predict: one unit of its free offset is a tenth of the half workspace (3.2 cm; unbounded)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -722,6 +722,9 @@ class Config:
     n_heads: int = 4
     max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
+    condition_patches: bool = True  # add the pooled instruction and proprioception to every patch token, so
+    # each voxel knows the task and the stage (PerAct: context tokens only; +26 points held-out, docs/learning_probes.md)
+    upsample: str = "nearest"  # f_sem's coarse -> fine upsampling: 'nearest' (12 % faster a step) or 'trilinear'
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
     rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
     # f_reg, f_predict
@@ -743,14 +746,15 @@ class Config:
     rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
     # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
     optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
-    lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords
+    lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords (1e-2
+    # at batch 4 learned faster for 1000 steps, then its gripper and rotation heads collapsed: docs/learning_probes.md)
     warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine
     weight_decay: float = 1e-6
     grad_clip: float = 1.0  # global gradient norm clip (0: none); without it a loss spike at iteration ~2100
     # of one run (grip 0.01 -> 3.0) left the rotation, gripper and collision heads constant for good
-    batch_size: int = 2
-    iterations: int = 8000  # paper: 300000; train.py's default run
-    phase1_fraction: float = 0.5  # paper: 3000 / 300000; here half: the action loss needs the steps, phase-1 steps cost half
+    batch_size: int = 4  # paper: 2; split over train.py's two processes (2 each), 1.5x the samples a second of one
+    iterations: int = 4000  # paper: 300000; train.py's default run (about 50 minutes on two cores)
+    phase1_fraction: float = 0.8  # paper: 3000 / 300000; here most: the action loss needs the steps, a phase-1 step costs 0.55 of a phase-2 one
     # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
     aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y (z would lift the table out); PerAct-scale 0.08 fits nothing in this budget
     aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
@@ -790,6 +794,10 @@ class Config:
             raise ValueError(f"render_views {self.render_views} exceeds n_views {self.n_views}")
         if self.latent_dim % self.n_heads:
             raise ValueError(f"latent_dim {self.latent_dim} is not a multiple of n_heads {self.n_heads}")
+        if self.upsample not in ("trilinear", "nearest"):
+            raise ValueError(f"upsample must be 'trilinear' or 'nearest', got {self.upsample!r}")
+        if self.upsample == "nearest" and self.voxel_resolution % 2:
+            raise ValueError(f"upsample 'nearest' needs an even voxel_resolution, got {self.voxel_resolution}")
         if self.optimizer not in ("lamb", "adamw"):
             raise ValueError(f"optimizer must be 'lamb' or 'adamw', got {self.optimizer!r}")
         if len(self.bounds) != 6 or not all(lo < hi for lo, hi in zip(self.bounds[:3], self.bounds[3:])):
@@ -831,6 +839,7 @@ class VoxelEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         C = cfg.encoder_channels
+        self.upsample = cfg.upsample
         # the full-resolution layers set the cost on a CPU, so the fine scale is kept narrow
         self.stem = nn.Sequential(nn.Conv3d(VOXEL_CHANNELS, C // 2, 3, padding=1), nn.GELU())
         self.down = nn.Sequential(nn.Conv3d(C // 2, C, 3, stride=2, padding=1), nn.GELU(),
@@ -840,6 +849,16 @@ class VoxelEncoder(nn.Module):
     def forward(self, voxels: torch.Tensor) -> torch.Tensor:
         fine = self.stem(voxels)  # [B,10,R,R,R] -> [B,C/2,R,R,R]
         coarse = self.down(fine)  # -> [B,C,R/2,R/2,R/2]
+        if self.upsample == "nearest":
+            # fuse(cat(fine, up(coarse))) with the 1x1 conv split in its two halves: a 1x1 conv
+            # commutes with nearest upsampling, so the coarse half runs at R/2 and each coarse
+            # voxel's result is added to its 2^3 fine voxels by broadcasting
+            B, C, h = coarse.shape[0], coarse.shape[1], coarse.shape[2]
+            conv = self.fuse[0]
+            from_fine = F.conv3d(fine, conv.weight[:, : fine.shape[1]], conv.bias)  # [B,C,R,R,R]
+            from_coarse = F.conv3d(coarse, conv.weight[:, fine.shape[1]:])  # [B,C,R/2,R/2,R/2]
+            out = from_fine.view(B, C, h, 2, h, 2, h, 2) + from_coarse[:, :, :, None, :, None, :, None]
+            return self.fuse[1](out.view(B, C, 2 * h, 2 * h, 2 * h))  # [B,C,R,R,R]
         up = F.interpolate(coarse, size=fine.shape[2:], mode="trilinear", align_corners=False)
         return self.fuse(torch.cat([fine, up], 1))  # [B,3C/2,R,R,R] -> [B,C,R,R,R]
 
@@ -883,10 +902,12 @@ class LanguageEncoder(nn.Module):
 
 class ActionTransformer(nn.Module):
     """PerceiverIO: voxel patches, words and proprioception are cross-attended into a small set of
-    latents, which self-attend and are decoded back onto the voxel patches. PerAct's heads: the
-    translation heatmap over every voxel (each decoded patch token unfolds into its p^3 voxels,
-    plus a per-voxel term from f_sem), and rotation / gripper / collision from the features at
-    the chosen voxel and a global max-pool."""
+    latents, which self-attend and are decoded back onto the voxel patches. With
+    cfg.condition_patches the pooled words and the proprioception (which holds the key-pose
+    counter) are also added to every patch token, so each voxel knows the task and the stage.
+    PerAct's heads: the translation heatmap over every voxel (each decoded patch token unfolds
+    into its p^3 voxels, plus a per-voxel term from f_sem), and rotation / gripper / collision
+    from the features at the chosen voxel and a global max-pool."""
 
     def __init__(self, vocab_size: int, cfg: Config):
         super().__init__()
@@ -899,6 +920,8 @@ class ActionTransformer(nn.Module):
         self.patch_position = nn.Parameter(torch.randn(n_patches, D) * 0.02)
         self.language = LanguageEncoder(vocab_size, cfg)
         self.proprio = nn.Linear(cfg.proprio_dim, D)
+        if cfg.condition_patches:  # [pooled words, proprio] -> a vector added to every patch token
+            self.condition = nn.Sequential(nn.Linear(2 * D, D), nn.GELU(), nn.Linear(D, D))
         self.latents = nn.Parameter(torch.randn(cfg.n_latents, D) * 0.02)
         self.encode = AttentionBlock(D, cfg.n_heads)
         self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.depth))
@@ -924,6 +947,10 @@ class ActionTransformer(nn.Module):
         patches = self.patchify(z).flatten(2).transpose(1, 2) + self.patch_position  # [B,g^3,D]
         words, pad = self.language(tokens)  # [B,L,D], [B,L]
         prop = self.proprio(proprio)[:, None]  # [B,1,D]
+        if self.cfg.condition_patches:
+            keep = (~pad).to(words.dtype)[..., None]  # [B,L,1]
+            pooled = (words * keep).sum(1) / keep.sum(1).clamp(min=1.0)  # [B,D]
+            patches = patches + self.condition(torch.cat([pooled, prop[:, 0]], 1))[:, None]  # [B,g^3,D]
         inputs = torch.cat([patches, words, prop], 1)  # [B,g^3+L+1,D]
         mask = torch.cat([torch.zeros(B, patches.shape[1], dtype=torch.bool, device=z.device), pad,
                           torch.zeros(B, 1, dtype=torch.bool, device=z.device)], 1)
@@ -933,9 +960,9 @@ class ActionTransformer(nn.Module):
         decoded = self.decode(patches, latents)  # [B,g^3,D]
         local_logits = self.unpatchify(decoded).reshape(B, g, g, g, p, p, p)  # [B,g,g,g,p,p,p]
         local_logits = local_logits.permute(0, 1, 4, 2, 5, 3, 6).reshape(B, R, R, R)  # voxel order
-        token = self.voxel_from_token(decoded).transpose(1, 2).reshape(B, C, g, g, g)  # [B,C,g,g,g]
-        token = token.repeat_interleave(p, 2).repeat_interleave(p, 3).repeat_interleave(p, 4)  # [B,C,R,R,R]
-        voxel = self.voxel_logit(self.voxel_from_z(z) + token)[:, 0]  # [B,R,R,R]
+        token = self.voxel_from_token(decoded).transpose(1, 2).reshape(B, C, g, 1, g, 1, g, 1)  # [B,C,g,1,g,1,g,1]
+        per_voxel = self.voxel_from_z(z).view(B, C, g, p, g, p, g, p) + token  # each patch's token to its p^3 voxels
+        voxel = self.voxel_logit(per_voxel.view(B, C, R, R, R))[:, 0]  # [B,R,R,R]
         heatmap = (local_logits + voxel).flatten(1)  # [B,R^3]
         if trans_index is None:
             flat = heatmap.argmax(1)
@@ -1515,7 +1542,8 @@ def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera
 @dataclass
 class StepOutcome:
     action: dict  # a, as executed (position [3], quaternion [4], gripper_open, avoid_collisions)
-    d: float  # Eq. (8): Chamfer distance between the foresight and the observation, m^2
+    d: float  # distance(foresight, observation): Eq. (8)'s Chamfer in m^2 with the paper's detector, a share
+    # of points in [0, 1] with visible_outlier_distance (evaluate.py's default)
     rolled_back: bool  # d > tau
     rollback_action: dict | None  # a^- + eps when rolled back
     observation: object  # the last observation: after the rollback when there was one

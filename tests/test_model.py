@@ -113,6 +113,44 @@ def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
     assert wrong["trans"].item() > 40.0
 
 
+def test_nearest_upsampling_path_equals_the_concatenation_it_replaces(vocab):
+    """f_sem with upsample='nearest' splits its 1x1 fuse conv and broadcasts the coarse half;
+    it must equal fuse(cat(fine, each coarse voxel copied to its 2^3 fine voxels))."""
+    torch.manual_seed(0)
+    enc = sgf.VoxelEncoder(synthetic.tiny_config(upsample="nearest")).double()
+    voxels = torch.randn(2, sgf.VOXEL_CHANNELS, 16, 16, 16, dtype=torch.float64)
+    fine = enc.stem(voxels)
+    coarse = enc.down(fine)
+    copied = coarse.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
+    want = enc.fuse(torch.cat([fine, copied], 1))
+    torch.testing.assert_close(enc(voxels), want, rtol=1e-12, atol=1e-12)
+    trilinear = sgf.VoxelEncoder(synthetic.tiny_config())
+    trilinear.load_state_dict({k: v.float() for k, v in enc.state_dict().items()})
+    assert not torch.allclose(trilinear(voxels.float()), want.float(), atol=1e-4)  # the two modes differ
+
+
+def test_conditioned_patches_tell_every_voxel_the_instruction_and_the_stage(cfg, vocab, batch):
+    """With condition_patches, the instruction and proprioception reach each patch token
+    directly: with the latents' cross-attention cut (its output zeroed), the heatmap still
+    changes with the words and with the timestep; without conditioning it does not."""
+    def heatmaps(conditioned: bool, tokens, proprio):
+        policy = policy_for(synthetic.tiny_config(condition_patches=conditioned), vocab)
+        for block in [policy.f_action.encode, *policy.f_action.process]:
+            block.forward = lambda q, context=None, padding_mask=None: torch.zeros_like(q)
+        z = policy.f_sem(batch["voxels"])
+        return policy.f_action(z, tokens, proprio, batch["trans_index"])["translation"]
+
+    other_words = torch.roll(batch["tokens"], 1, dims=1)
+    later = batch["proprio"].clone()
+    later[:, 3] += 0.3  # three key poses further on
+    for conditioned in (False, True):
+        same = heatmaps(conditioned, batch["tokens"], batch["proprio"])
+        words = heatmaps(conditioned, other_words, batch["proprio"])
+        stage = heatmaps(conditioned, batch["tokens"], later)
+        assert torch.allclose(same, words) != conditioned
+        assert torch.allclose(same, stage) != conditioned
+
+
 @pytest.mark.parametrize("gain", [0.0, 1.0, 4.0])
 def test_f_reg_gaussians_have_valid_parameters(cfg, batch, gain):
     """Positive scales within [min_scale, max_scale], unit quaternions, opacities and colours in
