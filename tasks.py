@@ -722,6 +722,22 @@ def _stdout_silenced():
         os.close(saved)
 
 
+def _import_pybullet():
+    """pybullet, imported without the "pybullet build time: ..." line its C module writes to
+    stderr: once per worker process, it is noise between the progress lines."""
+    if "pybullet" not in sys.modules:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 2)
+                import pybullet  # noqa: F401
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+    return sys.modules["pybullet"]
+
+
 class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjection, _Perturbations):
     """One PyBullet world running one task; built by `make`. The parts above do the work; this class
     holds the state they share (the client p, the robot, the body records, the episode's seed and
@@ -730,7 +746,7 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
     def __init__(self, task: "Task", *, image_size: int = 64, n_views: int = 4, gui: bool = False,
                  slip_prob: float = 0.0, pose_noise: float = 0.0, disturbance_prob: float = 0.0,
                  max_steps: int | None = None):
-        import pybullet
+        pybullet = _import_pybullet()
         from pybullet_utils import bullet_client
         for name, value in (("slip_prob", slip_prob), ("disturbance_prob", disturbance_prob)):
             if not 0.0 <= value <= 1.0:
