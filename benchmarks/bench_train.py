@@ -3,7 +3,8 @@
     python benchmarks/bench_train.py            # about a minute on 2 cores
 
 Batches are real demo transitions (one demo per task, generated into --cache when missing) at
-batch size 2 with augmentation, as train.py draws them. Each part is timed forward + backward on
+the default batch size (sgf.Config.batch_size) with augmentation, as train.py draws them (in one
+process: train.py splits the batch over its --processes). Each part is timed forward + backward on
 its own inputs (detached from the parts before it), median of --repeats runs after a warm-up:
 encoder f_sem, transformer f_action, regressor f_reg, predictor f_predict, renderer (every
 render of Eq. 4 and Eq. 7 for the batch) and Chamfer (Eq. 7's term for the batch). Target: a

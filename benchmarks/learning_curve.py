@@ -1,58 +1,27 @@
-"""The learning curve of a training run as a PNG: action accuracy on training and validation
-transitions against iteration, and the closed-loop success of intermediate checkpoints.
+"""The learning curve of a training run as an SVG: action accuracy on training and validation
+transitions against iteration and against minutes, and the closed-loop success of snapshots.
 
-    python benchmarks/learning_curve.py --run runs/default --out docs/learning_curve.png
-    python benchmarks/learning_curve.py --run runs/default --success 2000=12.5,4000=40,8000=55
+    python benchmarks/learning_curve.py --run runs/default --out docs/learning_curve.svg
+    python benchmarks/learning_curve.py --run runs/default --success 2000=12.5,4500=40
 
 Reads RUN/metrics.jsonl (train.py logs train_* and val_* accuracies every --eval-every
-iterations). --success takes ITERATION=PERCENT pairs measured with evaluate.py on snapshots of
-the run. Lines: training voxel<=1 (dark blue), validation voxel<=1 (light blue), training
-rotation<=1 (dark green), validation rotation<=1 (light green), closed-loop success (red dots).
-The y axis runs from 0 to 100 %. Uses only numpy and the PNG writer of evaluate.py.
+iterations, and the elapsed time). --success takes ITERATION=PERCENT pairs measured with
+evaluate.py on snapshots of the run. SVG is plain text with real fonts: any browser and GitHub
+show it, and no plotting library is needed.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import sys
+from xml.sax.saxutils import escape
 
-import numpy as np
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-
-import evaluate  # noqa: E402
-
-WIDTH, HEIGHT, MARGIN = 640, 400, 48
-SERIES = (("train_trans_1", (20, 40, 160)), ("val_trans_1", (110, 160, 240)),
-          ("train_rot_1", (20, 120, 40)), ("val_rot_1", (120, 210, 120)))
-SUCCESS_COLOR = (210, 30, 30)
-
-# A 3x5 pixel font: each glyph is five rows of three bits.
-FONT = {
-    "0": "111101101101111", "1": "010110010010111", "2": "111001111100111", "3": "111001111001111",
-    "4": "101101111001001", "5": "111100111001111", "6": "111100111101111", "7": "111001001001001",
-    "8": "111101111101111", "9": "111101111001111", "%": "101001010100101", "k": "100101110101101",
-    " ": "000000000000000",
-}
-
-
-def draw_text(img: np.ndarray, text: str, x: int, y: int, scale: int = 2, color=(0, 0, 0)) -> None:
-    for n, ch in enumerate(text):
-        bits = FONT[ch]
-        for r in range(5):
-            for c in range(3):
-                if bits[3 * r + c] == "1":
-                    y0, x0 = y + r * scale, x + (4 * n + c) * scale
-                    img[y0:y0 + scale, x0:x0 + scale] = color
-
-
-def draw_line(img: np.ndarray, p: tuple, q: tuple, color, width: int = 2) -> None:
-    n = int(max(abs(q[0] - p[0]), abs(q[1] - p[1]))) + 1
-    for t in np.linspace(0.0, 1.0, n):
-        x, y = int(round(p[0] + t * (q[0] - p[0]))), int(round(p[1] + t * (q[1] - p[1])))
-        img[max(y - width // 2, 0):y + width - width // 2, max(x - width // 2, 0):x + width - width // 2] = color
+PANEL_W, PANEL_H, LEFT, RIGHT, TOP, BOTTOM = 430, 300, 62, 16, 40, 52  # px
+SERIES = (("train_trans_1", "#1f3fa0", "", "training: translation within one voxel"),
+          ("val_trans_1", "#1f3fa0", "6,4", "validation: translation within one voxel"),
+          ("train_rot_1", "#1a8a3a", "", "training: rotation within one bin"),
+          ("val_rot_1", "#1a8a3a", "6,4", "validation: rotation within one bin"))
+SUCCESS = ("#d21e1e", "closed-loop success, clean test episodes")
 
 
 def parse_success(spec: str) -> list[tuple[int, float]]:
@@ -65,39 +34,72 @@ def parse_success(spec: str) -> list[tuple[int, float]]:
     return points
 
 
-def plot(records: list[dict], success: list[tuple[int, float]], iterations: int) -> np.ndarray:
-    img = np.full((HEIGHT, WIDTH, 3), 255, np.uint8)
-    x0, x1, y0, y1 = MARGIN, WIDTH - 16, HEIGHT - MARGIN, 16  # plot box in pixels
+def text(x: float, y: float, s: str, size: int = 12, anchor: str = "middle", rotate: bool = False,
+         weight: str = "normal") -> str:
+    turn = f' transform="rotate(-90 {x:.1f} {y:.1f})"' if rotate else ""
+    return (f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size}" text-anchor="{anchor}" '
+            f'font-weight="{weight}"{turn}>{escape(s)}</text>')
 
-    def to_px(iteration: float, percent: float) -> tuple[int, int]:
-        return (x0 + (x1 - x0) * iteration / iterations, y0 - (y0 - y1) * percent / 100.0)
 
-    for percent in range(0, 101, 25):  # horizontal grid and y labels
-        _, y = to_px(0, percent)
-        draw_line(img, (x0, y), (x1, y), (225, 225, 225), 1)
-        draw_text(img, f"{percent}%", 4, int(y) - 5)
-    for k in range(5):  # x labels in thousands of iterations
-        it = iterations * k / 4
-        x, _ = to_px(it, 0)
-        draw_line(img, (x, y0), (x, y0 + 4), (0, 0, 0), 1)
-        draw_text(img, f"{it / 1000:.0f}k" if it >= 1000 or it == 0 else f"{it:.0f}", int(x) - 8, y0 + 10)
-    draw_line(img, (x0, y0), (x1, y0), (0, 0, 0), 1)
-    draw_line(img, (x0, y0), (x0, y1), (0, 0, 0), 1)
-    for key, color in SERIES:
-        points = [to_px(r["iteration"], 100 * r[key]) for r in records if key in r]
-        for p, q in zip(points, points[1:]):
-            draw_line(img, p, q, color)
+def panel(records: list[dict], success: list, x_of, x_max: float, x_title: str, title: str, dx: float) -> list[str]:
+    """One plot: x_of(record) -> x value in [0, x_max]; the panel's left edge at dx."""
+    x0, x1, y0, y1 = dx + LEFT, dx + PANEL_W - RIGHT, TOP + PANEL_H - BOTTOM, TOP + 10
+    px = lambda x, p: (x0 + (x1 - x0) * x / x_max, y0 - (y0 - y1) * p / 100.0)  # noqa: E731
+    out = [text((x0 + x1) / 2, TOP - 8, title, 14, weight="bold")]
+    for p in range(0, 101, 25):
+        _, y = px(0, p)
+        out.append(f'<line x1="{x0}" y1="{y:.1f}" x2="{x1}" y2="{y:.1f}" stroke="#dddddd"/>')
+        out.append(text(x0 - 6, y + 4, f"{p}", 11, "end"))
+    for k in range(5):
+        x, _ = px(x_max * k / 4, 0)
+        out.append(f'<line x1="{x:.1f}" y1="{y0}" x2="{x:.1f}" y2="{y0 + 4}" stroke="black"/>')
+        out.append(text(x, y0 + 17, f"{x_max * k / 4:.0f}", 11))
+    out.append(f'<rect x="{x0}" y="{y1}" width="{x1 - x0}" height="{y0 - y1}" fill="none" stroke="black"/>')
+    out.append(text((x0 + x1) / 2, y0 + 38, x_title, 12))
+    out.append(text(dx + 16, (y0 + y1) / 2, "share of key poses / episodes (%)", 12, rotate=True))
+    for key, color, dash, _ in SERIES:
+        points = [px(x_of(r), 100 * r[key]) for r in records if key in r]
+        if points:
+            path = " ".join(f"{x:.1f},{y:.1f}" for x, y in points)
+            out.append(f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="2" '
+                       f'stroke-dasharray="{dash or "none"}"/>')
     for iteration, percent in success:
-        x, y = to_px(iteration, percent)
-        img[int(y) - 4:int(y) + 5, int(x) - 4:int(x) + 5] = SUCCESS_COLOR
-    return img
+        nearest = min(records, key=lambda r: abs(r["iteration"] - iteration))
+        x, y = px(x_of(dict(nearest, iteration=iteration)), percent)
+        out.append(f'<circle cx="{x:.1f}" cy="{y:.1f}" r="5" fill="{SUCCESS[0]}"/>')
+    return out
+
+
+def svg(records: list[dict], success: list, run: str) -> str:
+    iterations = max(r["iterations"] for r in records)
+    minutes = max(r["elapsed_s"] for r in records) / 60
+    width, legend_y = 2 * PANEL_W, TOP + PANEL_H + 8
+    parts = [text(width / 2, 18, f"Learning curve of {run}: action accuracy on held-out and training key poses", 15,
+                  weight="bold")]
+    parts += panel(records, success, lambda r: r["iteration"], iterations, "training iteration",
+                   "against iterations", 0)
+    parts += panel(records, success, lambda r: r["elapsed_s"] / 60 if "elapsed_s" in r else 0.0, minutes,
+                   "wall-clock minutes (two processes, two cores)", "against minutes", PANEL_W)
+    entries = [(c, d, label, "line") for _, c, d, label in SERIES] + ([(SUCCESS[0], "", SUCCESS[1], "dot")] if success else [])
+    for n, (color, dash, label, kind) in enumerate(entries):
+        x, y = 70 + (n % 2) * 400, legend_y + 18 * (n // 2)
+        if kind == "line":
+            parts.append(f'<line x1="{x}" y1="{y - 4}" x2="{x + 30}" y2="{y - 4}" stroke="{color}" stroke-width="2" '
+                         f'stroke-dasharray="{dash or "none"}"/>')
+        else:
+            parts.append(f'<circle cx="{x + 15}" cy="{y - 4}" r="5" fill="{color}"/>')
+        parts.append(text(x + 38, y, label, 12, "start"))
+    height = legend_y + 18 * ((len(entries) + 1) // 2) + 6
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+            f'viewBox="0 0 {width} {height}" font-family="Helvetica, Arial, sans-serif">\n'
+            f'<rect width="{width}" height="{height}" fill="white"/>\n' + "\n".join(parts) + "\n</svg>\n")
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--run", default="runs/default", help="a train.py output folder holding metrics.jsonl")
     p.add_argument("--success", default="", help="closed-loop success of snapshots, ITERATION=PERCENT,...; empty: none drawn")
-    p.add_argument("--out", default="docs/learning_curve.png", help="the PNG to write")
+    p.add_argument("--out", default="docs/learning_curve.svg", help="the SVG to write")
     args = p.parse_args(argv)
     path = os.path.join(args.run, "metrics.jsonl")
     if not os.path.isfile(path):
@@ -106,13 +108,13 @@ def main(argv=None):
         records = [json.loads(line) for line in f if line.strip()]
     if not any("train_trans_1" in r for r in records):
         raise SystemExit(f"learning_curve.py: error: {path} has no accuracy records (train.py --eval-every)")
-    iterations = max(r["iterations"] for r in records)
-    evaluate.write_png(args.out, plot(records, parse_success(args.success), iterations))
+    with open(args.out, "w") as f:
+        f.write(svg(records, parse_success(args.success), args.run))
     for r in records:
         if "train_trans_1" in r:
-            print(f"it {r['iteration']:>6}: train voxel<=1 {100 * r['train_trans_1']:5.1f}%  rot<=1 "
-                  f"{100 * r['train_rot_1']:5.1f}%  | val voxel<=1 {100 * r.get('val_trans_1', float('nan')):5.1f}%  "
-                  f"rot<=1 {100 * r.get('val_rot_1', float('nan')):5.1f}%")
+            print(f"it {r['iteration']:>6} ({r.get('elapsed_s', 0) / 60:5.1f} min): train voxel<=1 "
+                  f"{100 * r['train_trans_1']:5.1f}%  rot<=1 {100 * r['train_rot_1']:5.1f}%  | val voxel<=1 "
+                  f"{100 * r.get('val_trans_1', float('nan')):5.1f}%  rot<=1 {100 * r.get('val_rot_1', float('nan')):5.1f}%")
     print(f"wrote {args.out}")
 
 
