@@ -59,3 +59,12 @@ def test_the_main_command_runs_as_pasted_in_a_fresh_clone(tmp_path):
     assert "Traceback" not in err and "error:" not in err, err[-3000:]
     kept = episodes.read_text().splitlines()
     assert len(kept) >= 2 and all(line.startswith("{") for line in kept)
+
+
+def test_every_test_the_readme_names_exists():
+    """The equation table says which test pins each row: `tests/FILE.py::NAME` must be a test."""
+    named = re.findall(r"`(tests/\w+\.py)::(\w+)`", (ROOT / "README.md").read_text())
+    assert len(named) >= 10, named
+    for path, name in named:
+        source = (ROOT / path).read_text()
+        assert re.search(rf"^def {name}\(", source, re.M), f"{path}::{name} is not a test"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -45,9 +46,15 @@ def test_config_is_the_default_command_of_today():
     assert records(REFERENCE / "metrics.jsonl")[-1]["iteration"] == train.DEFAULT_ITERATIONS
 
 
+LOSS_RTOL = 1e-4  # torch's CPU kernels differ by instruction set: ~1e-6 relative at iteration 50
+# between two 2-core machines; any change of the recipe (lr, seed, a layer, the data) moves a loss
+# at iteration 50 by far more than 1e-4
+
+
 def test_default_command_repeats_the_first_100_iterations(tmp_path):
-    """`python train.py` stopped after 100 iterations (same demos, same thread count): every
-    loss and accuracy logged so far equals the reference run's, bit for bit."""
+    """`python train.py` stopped after 100 iterations (same demos, two processes of one thread):
+    every iteration, phase and learning rate logged so far equals the reference run's, every
+    accuracy too, and every loss within LOSS_RTOL (bit for bit on the machine that trained it)."""
     out = tmp_path / "default"
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
     run = subprocess.run([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)],
@@ -57,4 +64,10 @@ def test_default_command_repeats_the_first_100_iterations(tmp_path):
     want = [{k: v for k, v in r.items() if k not in TIMING} for r in records(REFERENCE / "metrics.jsonl")
             if r["iteration"] <= 100]
     assert len(got) == len(want) == 2
-    assert got == want
+    for g, w in zip(got, want):
+        assert g.keys() == w.keys()
+        exact = {k: g[k] for k in g if not k.startswith("loss_")}
+        assert exact == {k: w[k] for k in exact}
+        for k in g:
+            if k.startswith("loss_"):
+                assert math.isclose(g[k], w[k], rel_tol=LOSS_RTOL), (g["iteration"], k, g[k], w[k])
