@@ -124,7 +124,7 @@ def test_nearest_upsampling_path_equals_the_concatenation_it_replaces(vocab):
     copied = coarse.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
     want = enc.fuse(torch.cat([fine, copied], 1))
     torch.testing.assert_close(enc(voxels), want, rtol=1e-12, atol=1e-12)
-    trilinear = sgf.VoxelEncoder(synthetic.tiny_config())
+    trilinear = sgf.VoxelEncoder(synthetic.tiny_config(upsample="trilinear"))
     trilinear.load_state_dict({k: v.float() for k, v in enc.state_dict().items()})
     assert not torch.allclose(trilinear(voxels.float()), want.float(), atol=1e-4)  # the two modes differ
 
