@@ -8,7 +8,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -281,15 +280,9 @@ def ddp_worker(rank: int, world_size: int, port: int, argv: list[str], result_di
     torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
     out = tmp_path / "ddp"
-    mp.spawn(ddp_worker, args=(2, free_port(), tiny_argv(cache, out, 3), str(tmp_path)), nprocs=2)
+    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, out, 3), str(tmp_path)), nprocs=2)
     rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     saved = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
@@ -303,7 +296,7 @@ def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, tmp_path):
     """--processes 2 starts the two ranks itself: the same parameters as two ranks started
     with torchrun's environment (mp.spawn above), and main() returns the trained model."""
     spawned = tmp_path / "spawned"
-    mp.spawn(ddp_worker, args=(2, free_port(), tiny_argv(cache, spawned, 3), str(tmp_path)), nprocs=2)
+    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 3), str(tmp_path)), nprocs=2)
     launched = tmp_path / "launched"
     model = train.main(tiny_argv(cache, launched, 3, "--processes", "2"))
     want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
