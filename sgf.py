@@ -538,7 +538,7 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
 # nearest of all; queries that find nothing that close try a wider block, then the plain scan.
 # Exact either way: the grid only decides which points to compare.
 
-CHAMFER_CHUNK_ELEMENTS = 2 ** 22  # ~16 MB of float32 distances per nearest-neighbour chunk
+CHAMFER_CHUNK_ELEMENTS = 2 ** 22  # ~16 MB of float32 distances per nearest-neighbour chunk (the scan holds two)
 CHAMFER_GRID_MIN_PAIRS = 2 ** 21  # below N x M = 1448^2 the scan is as fast as the grid (measured)
 CHAMFER_CELL_OCCUPANCY = 1.5  # target points in a point's cell (measured: 1 to 2 are equally fast)
 CHAMFER_RINGS = (1, 2, 4, 8)  # block half-widths r, in cells, tried before the scan
@@ -548,21 +548,27 @@ CHAMFER_GRID_MAX_SHARE = 0.1  # a block may hold this share of y (a pair costs ~
 
 def _nearest_scan(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """For each row of x [N,3] the index of its nearest row of y [M,3], scanning all of y in
-    chunks of x.
+    chunks of x; ties go to the lowest index of y, as in a loop.
 
-    One distance buffer is reused for every chunk: allocating a fresh [chunk, M] block each time
+    Distances are summed from the coordinate differences, (dx^2 + dy^2) + dz^2, as the loop and
+    the grid's blocks do: the faster |a|^2 - 2 a.b + |b|^2 by matrix product rounds differently
+    in different columns of the BLAS kernel, so copies of one point did not tie (the grid test's
+    seed=0 example picked y[12] of 13 copies on one machine, y[0] on another).
+    Two distance buffers are reused for every chunk: allocating fresh [chunk, M] blocks each time
     lets the C allocator's heap grow towards N x M (measured: 1.1 GB at 16384 points)."""
     x, y = x.detach(), y.detach()
     with torch.no_grad():
-        y2 = (y * y).sum(1)[None, :]  # [1,M]
+        yT = y.T.contiguous()  # [3,M]
         step = max(1, CHAMFER_CHUNK_ELEMENTS // max(y.shape[0], 1))
-        buffer = torch.empty(min(step, x.shape[0]), y.shape[0], dtype=x.dtype, device=x.device)
+        buffer = torch.empty(2, min(step, x.shape[0]), y.shape[0], dtype=x.dtype, device=x.device)
         index = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
         for start in range(0, x.shape[0], step):
             chunk = x[start:start + step]
-            d = buffer[: chunk.shape[0]]
-            # |a-b|^2 = |a|^2 - 2 a.b + |b|^2; |a|^2 is constant per row, so it cannot move argmin
-            torch.addmm(y2, chunk, y.T, alpha=-2, out=d)  # [c,M]
+            d, axis = buffer[0, : chunk.shape[0]], buffer[1, : chunk.shape[0]]  # [c,M] each
+            torch.sub(chunk[:, :1], yT[:1], out=d).mul_(d)
+            for k in (1, 2):
+                torch.sub(chunk[:, k:k + 1], yT[k:k + 1], out=axis)
+                d.add_(axis.mul_(axis))  # a product then a sum, never fused: the same bits in every column
             torch.argmin(d, 1, out=index[start:start + chunk.shape[0]])
         return index
 
