@@ -15,6 +15,8 @@ The pieces, in the order this file defines them (each section uses only those ab
 - GaussianRegressor: f_reg, Eq. (1);  SegmentationFeatures: psi of Eq. (4) (a stand-in for
   Stable Diffusion features);  ForesightPredictor: f_predict, Eq. (5)-(6);
 - action_loss, current_scene_loss (Eq. 4), foresight_loss (Eq. 7), total_loss (Eq. 11);
+  scene_foresight_loss: phase 3's loss for f_predict alone (not in the paper: Eq. 7's Chamfer
+  term per semantic class, on the scene points failure detection compares);
 - ForesightPolicy: the parts together; make_example: a demo transition -> tensors, with SE(3)
   augmentation;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper.
@@ -24,7 +26,7 @@ Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
   Eq. (2)-(3)  alpha-blended colour and feature  def render_gaussians
   Eq. (4)      l_cur                             def current_scene_loss (psi: SegmentationFeatures)
   Eq. (5)-(6)  Omega+ = f_predict(Omega, a)      class ForesightPredictor
-  Eq. (7)      l_pre                             def foresight_loss
+  Eq. (7)      l_pre                             def foresight_loss (phase 3: def scene_foresight_loss)
   Eq. (8)      d = D(mu+, P)                     def chamfer_distance
   Algorithm 1  detect and roll back              def self_correcting_step (its lines numbered 1-17)
   Eq. (9)      z = f_sem(o)                      class VoxelEncoder (o: def voxelize)
@@ -61,7 +63,12 @@ ROTATION_BINS = 72  # PerAct: 72 bins of 5 degrees per Euler axis
 ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
 SCALE_START_LOGIT = -2.0  # f_reg: sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
 OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly opaque
-RESIDUAL_SCALE = 0.1  # f_predict: one unit of its free offset is a tenth of the half workspace (3.2 cm; unbounded)
+RESIDUAL_SCALE = 0.1  # f_predict 'free': one unit of its residual offset is a tenth of the half workspace (3.2 cm;
+# the offset itself is unbounded)
+HAND_SCALE = 0.05  # m, f_predict 'held': a Gaussian's position in the gripper's frame is read in units of this
+# (about the fingers' reach), squashed by tanh, so that the MLP resolves "between the fingers"
+GATE_START_LOGIT = -5.0  # f_predict 'held': sigmoid(-5) = 0.007, at first nothing follows the gripper
+ROBOT_LABEL = 2  # tasks.SEMANTIC_CLASSES.index("robot") (a test keeps the two equal)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -741,6 +748,13 @@ class Config:
     max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
     max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point (a voxel let the
     # colour loss spread 89 % of them to the bound, 2 cm off the surface: docs/learning_probes.md)
+    foresight: str = "held"  # f_predict: 'free' (Eq. 5-6 as first built here: a clamped gate, an unbounded residual)
+    # or 'held' (a sigmoid gate that reads where the Gaussian sits in the hand, a residual within residual_bound)
+    residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
+    foresight_iterations: int = 1500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3)
+    foresight_batch: int = 8  # transitions per phase-3 step
+    foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
+    lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0
@@ -800,6 +814,17 @@ class Config:
             raise ValueError(f"render_views {self.render_views} exceeds n_views {self.n_views}")
         if self.latent_dim % self.n_heads:
             raise ValueError(f"latent_dim {self.latent_dim} is not a multiple of n_heads {self.n_heads}")
+        if self.foresight not in ("free", "held"):
+            raise ValueError(f"foresight must be 'free' or 'held', got {self.foresight!r}")
+        for name in ("residual_bound", "foresight_lr"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if type(self.foresight_iterations) is not int or self.foresight_iterations < 0:
+            raise ValueError(f"foresight_iterations must be a non-negative integer, got {self.foresight_iterations!r}")
+        if type(self.foresight_batch) is not int or self.foresight_batch < 1:
+            raise ValueError(f"foresight_batch must be a positive integer, got {self.foresight_batch!r}")
+        if self.lambda_still < 0:
+            raise ValueError(f"lambda_still must be >= 0, got {self.lambda_still!r}")
         if self.upsample not in ("trilinear", "nearest"):
             raise ValueError(f"upsample must be 'trilinear' or 'nearest', got {self.upsample!r}")
         if self.upsample == "nearest" and self.voxel_resolution % 2:
@@ -1068,10 +1093,16 @@ class ForesightPredictor(nn.Module):
     current pose and the action a, both as numbers and as the Gaussian's position relative to
     them. Objects are rigid (the paper's premise), and what moves during a key-pose step moves
     with the gripper, so the MLP outputs a gate m_i in [0,1] saying how much the Gaussian follows
-    the gripper's motion, plus a free residual offset and rotation:
+    the gripper's motion, plus a residual offset and rotation:
         Delta mu_i = m_i (R_a R_0^T (mu_i - p_0) + p_a - mu_i) + delta_i
         Delta r_i  = nlerp(1, q_a q_0^-1; m_i) * (1 + rho_i)
-    With a zero MLP output the prediction is the current scene unchanged.
+    cfg.foresight picks the form of m_i and delta_i:
+      'free': m_i = clamp(MLP, 0, 1) and delta_i = MLP x RESIDUAL_SCALE x the half workspace,
+              unbounded; a zero MLP output is the current scene unchanged.
+      'held': m_i = sigmoid(MLP + GATE_START_LOGIT), which has a gradient everywhere, and
+              delta_i = residual_bound x tanh(MLP); the MLP also reads the Gaussian's position in
+              the gripper's own frame now and at a, in units of HAND_SCALE, so that "between the
+              fingers" is a simple function of its inputs.
     """
 
     def __init__(self, cfg: Config):
@@ -1080,6 +1111,8 @@ class ForesightPredictor(nn.Module):
         n_in = (3 + 3 + 1 + cfg.feature_dim  # the Gaussian: position, colour, opacity, feature h
                 + 7 + 1 + 7 + 1  # the gripper's pose and open flag now, and the action a's
                 + 3 + 3)  # the Gaussian's position relative to the gripper now and to a
+        if cfg.foresight == "held":
+            n_in += 3 + 3  # ... and in the gripper's frame now and at a (tanh of HAND_SCALE units)
         self.mlp = nn.Sequential(nn.Linear(n_in, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, 1 + 3 + 4))
@@ -1090,7 +1123,9 @@ class ForesightPredictor(nn.Module):
                 action_position: torch.Tensor, action_quaternion: torch.Tensor,
                 action_gripper_open: torch.Tensor) -> dict:
         """gaussians: dict of [B,N,...]; gripper_pose [B,7] (position, quaternion) before the
-        action; gripper_open [B]; action position [B,3], quaternion [B,4], gripper_open [B]."""
+        action; gripper_open [B]; action position [B,3], quaternion [B,4], gripper_open [B].
+        Returns the moved Gaussians, with the gate m_i ("gate", [B,N]) and delta_i ("residual",
+        [B,N,3], m) beside them."""
         cfg = self.cfg
         mu = gaussians["means"]  # [B,N,3]
         B, N = mu.shape[:2]
@@ -1099,15 +1134,23 @@ class ForesightPredictor(nn.Module):
         span = (cfg.bounds[3] - cfg.bounds[0]) / 2
         per_scene = torch.cat([normalize_points(p0, cfg.bounds), q0, gripper_open[:, None].to(mu),
                                normalize_points(pa, cfg.bounds), qa, action_gripper_open[:, None].to(mu)], 1)
-        x = torch.cat([normalize_points(mu, cfg.bounds), gaussians["colors"], gaussians["opacities"][..., None],
-                       gaussians["features"], per_scene[:, None].expand(B, N, -1),
-                       (mu - p0[:, None]) / span, (mu - pa[:, None]) / span], -1)  # [B,N,n_in]
-        m, delta, rho = self.mlp(x).split([1, 3, 4], -1)
-        m = m.clamp(0.0, 1.0)  # [B,N,1]
+        parts = [normalize_points(mu, cfg.bounds), gaussians["colors"], gaussians["opacities"][..., None],
+                 gaussians["features"], per_scene[:, None].expand(B, N, -1),
+                 (mu - p0[:, None]) / span, (mu - pa[:, None]) / span]
+        if cfg.foresight == "held":  # (R^T v) for every row v is v @ R: [B,N,3] @ [B,3,3]
+            parts += [torch.tanh((mu - p0[:, None]) @ quat_to_matrix(q0) / HAND_SCALE),
+                      torch.tanh((mu - pa[:, None]) @ quat_to_matrix(qa) / HAND_SCALE)]
+        m, delta, rho = self.mlp(torch.cat(parts, -1)).split([1, 3, 4], -1)  # from [B,N,n_in]
+        if cfg.foresight == "held":
+            m = torch.sigmoid(m + GATE_START_LOGIT)  # [B,N,1]
+            delta = cfg.residual_bound * torch.tanh(delta)  # [B,N,3], m
+        else:
+            m = m.clamp(0.0, 1.0)
+            delta = delta * span * RESIDUAL_SCALE
         q_rel = quat_multiply(qa, quat_conjugate(q0))  # [B,4] the gripper's rotation
         R_rel = quat_to_matrix(q_rel)  # [B,3,3]
         follow = (mu - p0[:, None]) @ R_rel.transpose(1, 2) + pa[:, None]  # [B,N,3]
-        delta_mu = m * (follow - mu) + delta * span * RESIDUAL_SCALE
+        delta_mu = m * (follow - mu) + delta
         identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device)
         q_follow = torch.where((q_rel[:, :1] < 0), -q_rel, q_rel)[:, None]  # shortest arc, [B,1,4]
         delta_r = quat_multiply(quat_normalize((1 - m) * identity + m * q_follow), quat_normalize(identity + rho))
@@ -1117,6 +1160,7 @@ class ForesightPredictor(nn.Module):
         # r+ = Delta r * r, which rotates Sigma by Delta r (colour, opacity, h unchanged)
         moved["quats"] = quat_multiply(delta_r, gaussians["quats"])
         moved["gate"] = m[..., 0]
+        moved["residual"] = delta
         return moved
 
 
@@ -1234,6 +1278,37 @@ def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
         chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
     color, chamfer = color / B, chamfer / B
     return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
+
+
+def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
+    """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
+    compares, per semantic class, plus lambda_still x the mean squared residual delta_i.
+
+    Detection compares the foresight of the scene with the observed scene where the front camera
+    sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
+    Gaussians and points are left out, and so is whatever lies on the arm's pixels (dilated)
+    before or after the action. Each class (the label of a Gaussian's pixel, the label of an
+    observed point's) is compared with itself and the classes are averaged, so that a moved
+    block weighs as much as the table: in one Chamfer over the whole cloud, a few dozen block
+    Gaussians 5 cm off barely register. A class seen on one side only is skipped."""
+    chamfer, still = predicted["means"].new_zeros(()), predicted["means"].new_zeros(())
+    B, (H, W) = predicted["means"].shape[0], batch["robot_pixels"].shape[-2:]
+    for b in range(B):
+        camera = Camera(K=batch["front_K"][b], world_to_camera=batch["front_T"][b], width=W, height=H)
+        hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
+        mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
+        obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
+        keep = (labels != ROBOT_LABEL) & visible_points(mu.detach(), camera, hidden)  # [N]
+        obs_keep = (obs_labels != ROBOT_LABEL) & visible_points(obs, camera, hidden)  # [M]
+        terms = [chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
+                 for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
+        if terms:
+            chamfer = chamfer + torch.stack(terms).mean()
+        scene = labels != ROBOT_LABEL
+        if bool(scene.any()):
+            still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
+    chamfer, still = chamfer / B, still / B
+    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still), "fit_chamfer": chamfer, "fit_still": still}
 
 
 def total_loss(l_action: torch.Tensor, l_cur: torch.Tensor, l_pre: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -1442,12 +1517,19 @@ def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: di
     example = observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], K[0], W2C[0], demo["proprio"][k],
                                   demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug,
                                   seg=demo["seg"][k, 0])
-    next_points, _, _ = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
+    next_points, _, next_keep = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
+    next_pick = subsample(next_points.shape[0], cfg.n_gaussians)
+    next_seg = torch.as_tensor(demo["seg"][k + 1, 0].astype("int64"))  # [H,W]
     action_pos = transform_points(aug, pos[None])[0]
     action_quat = canonical_grasp(quat_multiply(matrix_to_quat(aug[:3, :3]),
                                                 torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32)))
     example.update({
-        "next_points": next_points[subsample(next_points.shape[0], cfg.n_gaussians)],  # [N,3]
+        "next_points": next_points[next_pick],  # [N,3]
+        "next_point_labels": next_seg.reshape(-1)[next_keep][next_pick],  # [N] (privileged: training only)
+        "front_K": torch.as_tensor(K[0], dtype=torch.float32),  # [3,3]
+        "front_T": torch.as_tensor(W2C[0], dtype=torch.float32) @ torch.linalg.inv(aug),  # [4,4] of the moved scene
+        "robot_pixels": torch.as_tensor(demo["seg"][k, 0] == ROBOT_LABEL),  # [H,W] bool, the arm before
+        "next_robot_pixels": next_seg == ROBOT_LABEL,  # [H,W] bool, the arm after
         "trans_index": point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
         "rot_bins": discretize_rotation(action_quat),  # [3]
         "grip": torch.tensor(int(bool(demo["action_gripper_open"][k]))),
@@ -1584,6 +1666,8 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     the scheme wraps any policy, as the paper says. `distance`, when given, replaces Eq. (8) in
     line 14: distance(P_tilde, P_plus, o_plus) -> float (e.g. visible_outlier_distance).
     """
+    if "foresight_mask" in o and not bool(o["foresight_mask"][0].any()):  # refused before the arm moves
+        raise ValueError("o['foresight_mask'] selects no Gaussian: there is no foresight to compare with P+")
     # 1: Initialize previous action a^-  (the argument a_prev)
     # 2: Pre-execution observation o, p, q  (the argument o)
     # 3: Feature extraction z <- f_sem(o)
@@ -1606,7 +1690,7 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
                                   a["position"], a["quaternion"], a["gripper_open"])
     # 12: Predict point cloud from Gaussians: P~ <- Omega+
     P_tilde = Omega_plus["means"][0]
-    if "foresight_mask" in o and bool(o["foresight_mask"][0].any()):  # e.g. the robot's own points
+    if "foresight_mask" in o:  # e.g. without the robot's own points
         P_tilde = P_tilde[o["foresight_mask"][0]]
     # 13: Failure detection and self-correction
     # 14: Estimate distance d <- D(P~, P+)   (Eq. 8, or the variant given as `distance`)

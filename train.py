@@ -53,6 +53,7 @@ CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "iteration", "config", "vocab", "args")  # plus "optimizer" in a resumable one
 WEIGHTS_NAME = "weights.pt"  # the same without the optimiser state: what evaluate.py needs, a third of the size
 EXIT_INTERRUPTED = 130  # the shell's code for "stopped by SIGINT"
+LAUNCHED_ENV = "SGF_LAUNCHED_RANK"  # set in the ranks launch_ranks starts
 
 
 # ----------------------------------------------------------------------------------------------
@@ -80,6 +81,10 @@ class Args:
                                "is the run from scratch, bit for bit (e.g. the PerAct-style baseline "
                                "--set lambda_cur=0 --set lambda_pre=0 from the reference's iteration 4000)",
                            metavar="CHECKPOINT")
+    foresight_from: str = arg("", "run phase 3 only, on CHECKPOINT's finished phases 1-2: f_sem, f_action and f_reg "
+                                  "are kept and f_predict is fit again from zero with this run's foresight settings "
+                                  "(sgf.Config's foresight, residual_bound, foresight_*, lambda_still), in minutes "
+                                  "instead of the policy's hour", metavar="CHECKPOINT")
     device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
     cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
     workers: int = arg(2, "processes for demo generation")
@@ -231,7 +236,7 @@ def launch_ranks(argv: list[str], n: int) -> int:
     would, and wait for them. Returns their exit code (the first that is not 0). The ranks have a
     process group of their own, so a Ctrl-C reaches them once, forwarded from here: they finish
     the iteration and checkpoint; a second Ctrl-C aborts them. If one rank fails, the others stop."""
-    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
+    env = {**os.environ, LAUNCHED_ENV: "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
            "WORLD_SIZE": str(n), "LOCAL_WORLD_SIZE": str(n)}
     ranks = [subprocess.Popen([sys.executable, os.path.abspath(__file__), *argv], start_new_session=True,
                               env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}) for r in range(n)]
@@ -244,7 +249,7 @@ def launch_ranks(argv: list[str], n: int) -> int:
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         while any(p.poll() is None for p in ranks):
-            failed = [p for p in ranks if p.poll() not in (None, 0)]
+            failed = [p for p in ranks if p.poll() not in (None, 0, EXIT_INTERRUPTED)]  # 130: stopped, checkpointing
             if failed:  # a rank that died leaves the others waiting in an all-reduce
                 for p in ranks:
                     if p.poll() is None:
@@ -544,7 +549,7 @@ def export_weights(checkpoint: Path, weights: Path) -> None:
 
 # Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
 # the value given here (the behaviour before the field existed), whatever today's default is.
-LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear"}
+LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0}
 
 
 def load_checkpoint(path, device="cpu"):
@@ -795,6 +800,155 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
     return "finished"
 
 
+# ----------------------------------------------------------------------------------------------
+# Phase 3: f_predict alone, on the frozen final features (not in the paper)
+# ----------------------------------------------------------------------------------------------
+
+FORESIGHT_KEYS = ("point_labels", "gripper_pose", "action_position", "action_quaternion", "grip", "next_points",
+                  "next_point_labels", "front_K", "front_T", "robot_pixels", "next_robot_pixels")
+
+
+@torch.no_grad()
+def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, chunk: int = 16) -> list[dict]:
+    """Every transition of `demos` (un-augmented) -> Omega = f_reg(f_sem(o)) and what phase 3's
+    loss needs, as a batch of one each (on CPU): f_sem and f_reg are frozen in phase 3, so they
+    run once per transition instead of once per step."""
+    pairs, cached = transition_index(demos), []
+    for j in range(0, len(pairs), chunk):
+        batch = to_device(sgf.collate([sgf.make_example(demos[i], k, cfg, vocab) for i, k in pairs[j:j + chunk]]), device)
+        current = model.f_reg(model.f_sem(batch["voxels"]), batch["points"], batch["point_colors"])
+        for b in range(batch["voxels"].shape[0]):
+            example = {key: batch[key][b].cpu() for key in FORESIGHT_KEYS}
+            example["gripper_open"] = batch["proprio"][b, 0].cpu()
+            example.update({f"g_{key}": value[b].cpu() for key, value in current.items()})
+            cached.append(example)
+    return cached
+
+
+def foresight_losses(model, batch: dict) -> dict:
+    """Phase 3's loss on a collated batch of cache_gaussians examples, the expert's action driving f_predict."""
+    current = {key[2:]: value for key, value in batch.items() if key.startswith("g_")}
+    future = model.f_predict(current, batch["gripper_pose"], batch["gripper_open"], batch["action_position"],
+                             batch["action_quaternion"], batch["grip"].to(batch["gripper_open"].dtype))
+    return sgf.scene_foresight_loss(future, batch, model.cfg)
+
+
+def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Config, vocab, args: Args, device,
+                  metrics, stop=None) -> dict | None:
+    """Phase 3: f_predict starts again from its initial state ('nothing moves') and is fit alone
+    by Adam on sgf.scene_foresight_loss over cfg.foresight_iterations steps; f_sem, f_reg and
+    f_action are frozen. Returns the final validation losses (when val_demos are given), or None
+    when `stop` (a StopRequest) was requested before the last step."""
+    start = time.time()
+    torch.manual_seed(iteration_seed(args.seed, cfg.iterations))  # f_predict's fresh initial weights
+    model.f_predict = sgf.ForesightPredictor(cfg).to(device)
+    model.eval()
+    train_set = cache_gaussians(model, demos, cfg, vocab, device)
+    val_set = cache_gaussians(model, val_demos, cfg, vocab, device) if val_demos else []
+    if stop is not None and stop.requested:
+        return None
+    print(f"phase 3: f_predict alone on {len(train_set)} cached transitions ({time.time() - start:.0f} s to cache), "
+          f"{cfg.foresight_iterations} steps of {cfg.foresight_batch}", flush=True)
+    optimizer = torch.optim.Adam(model.f_predict.parameters(), lr=cfg.foresight_lr)
+    generator = torch.Generator().manual_seed(iteration_seed(args.seed, cfg.iterations + 1))
+    loop_start = time.time()
+    for j in range(cfg.foresight_iterations):
+        lr = lr_at(cfg.foresight_lr, j, cfg.foresight_iterations)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        picks = torch.randint(len(train_set), (cfg.foresight_batch,), generator=generator).tolist()
+        losses = foresight_losses(model, to_device(sgf.collate([train_set[p] for p in picks]), device))
+        optimizer.zero_grad(set_to_none=True)
+        losses["fit"].backward()
+        optimizer.step()
+        done = j + 1
+        if stop is not None and stop.requested:
+            return None
+        if done % args.log_every == 0 or done == cfg.foresight_iterations:
+            rate = (time.time() - loop_start) / done
+            record = dict(iteration=cfg.iterations + done, iterations=cfg.iterations + cfg.foresight_iterations,
+                          phase=3, lr=lr, **{f"loss_{k}": float(v.detach()) for k, v in losses.items()},
+                          it_per_s=1.0 / rate, eta_s=rate * (cfg.foresight_iterations - done),
+                          elapsed_s=time.time() - start)
+            if metrics is not None:
+                metrics.write(json.dumps(record) + "\n")
+            print(progress_line(record), flush=True)
+    result = {}
+    if val_set:
+        with torch.no_grad():
+            totals = [foresight_losses(model, to_device(sgf.collate([e]), device)) for e in val_set]
+        result = {f"val_{k}": float(np.mean([float(t[k]) for t in totals])) for k in totals[0]}
+        print("phase 3 validation: " + ", ".join(f"{k} {v:.3g}" for k, v in result.items()), flush=True)
+    return result
+
+
+PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_batch", "foresight_lr",
+                 "lambda_still")  # what --foresight-from may change: phase 3 alone reads them
+
+
+def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path, device,
+               source: Path | None = None) -> nn.Module:
+    """Phase 3 on the finished phases 1-2 in ckpt_path (or in `source`, for --foresight-from);
+    writes ckpt_path (its iteration: cfg.iterations + cfg.foresight_iterations), the weights and
+    the metrics. Ctrl-C stops it without writing: the checkpoint of phases 1-2 stays, and
+    --resume runs phase 3 again."""
+    payload = torch.load(source or ckpt_path, map_location=device, weights_only=True)
+    total = cfg.iterations + cfg.foresight_iterations
+    if not cfg.iterations <= int(payload["iteration"]) < total:  # stopped early (--stop-at), or phase 3 is done
+        return load_checkpoint(ckpt_path, device)[0]
+    model = sgf.ForesightPolicy(cfg, vocab).to(device)
+    kept = {k: v for k, v in payload["model"].items() if not k.startswith("f_predict.")}  # refit from zero below
+    missing, unexpected = model.load_state_dict(kept, strict=False)
+    if unexpected or any(not k.startswith("f_predict.") for k in missing):
+        fail(f"{source or ckpt_path} does not fit this model: missing {missing}, unexpected {unexpected}")
+    with StopRequest() as stop:  # from here on, Ctrl-C stops phase 3 cleanly, even while it loads
+        demos = load_demos(ensure_demos(args, cfg, task_names, Dist()), cfg)
+        val_demos = load_demos(ensure_demos(args, cfg, task_names, Dist(), split="val", count=args.val_demos),
+                               cfg) if args.val_demos else []
+        metrics = open_metrics(ckpt_path.parent, cfg.iterations)  # drops the records of an interrupted phase 3
+        try:
+            result = None if stop.requested else fit_foresight(model, demos, val_demos, cfg, vocab, args, device,
+                                                               metrics, stop)
+        finally:
+            metrics.close()
+    if result is None:
+        print(f"phase 3 stopped; {ckpt_path} holds phases 1-2 (continue with --resume)", flush=True)
+        raise SystemExit(EXIT_INTERRUPTED)
+    payload = {**payload, "model": model.state_dict(), "iteration": total, "config": dataclasses.asdict(cfg),
+               "args": dataclasses.asdict(args), "phase3": result}
+    atomic_write(ckpt_path, lambda tmp: torch.save(payload, tmp))
+    export_weights(ckpt_path, ckpt_path.parent / WEIGHTS_NAME)
+    print(f"done: {ckpt_path} (resumable) and {ckpt_path.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
+          flush=True)
+    return model
+
+
+def foresight_from_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path) -> nn.Module:
+    """--foresight-from CHECKPOINT: phase 3 alone on another run's finished phases 1-2, into --out
+    (with that run's metrics of phases 1-2 copied beside it, when its folder has them)."""
+    source = Path(args.foresight_from)
+    try:
+        _, _, _, payload = load_checkpoint(source)
+    except (FileNotFoundError, ValueError) as e:
+        fail(f"--foresight-from: {e}")
+    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE3_FIELDS)
+    if diffs:
+        fail(f"--foresight-from {source}: it was trained with other settings than phase 3's:\n  " + "\n  ".join(diffs))
+    if int(payload["iteration"]) < cfg.iterations:
+        fail(f"--foresight-from {source}: its iteration {payload['iteration']} has not finished phases 1-2 "
+             f"({cfg.iterations})")
+    if args.resume or args.branch_from:
+        fail("--foresight-from runs phase 3 alone; it takes neither --resume nor --branch-from")
+    device = torch.device(args.device)
+    ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+    write_config(ckpt_path.parent, cfg, vocab, args, Dist())
+    done = [line for line in (source.parent / "metrics.jsonl").read_text().splitlines()
+            if json.loads(line)["iteration"] <= cfg.iterations] if (source.parent / "metrics.jsonl").is_file() else []
+    atomic_write(ckpt_path.parent / "metrics.jsonl", lambda tmp: tmp.write_text("".join(l + "\n" for l in done)))
+    atomic_write(ckpt_path, lambda tmp: torch.save({**payload, "iteration": cfg.iterations}, tmp))
+    return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
+
+
 def main(argv: list[str] | None = None) -> nn.Module:
     """Runs train.py with `argv` (sys.argv by default) and returns the trained policy."""
     # -- arguments and configuration; every check that can fail runs before anything is written
@@ -808,10 +962,16 @@ def main(argv: list[str] | None = None) -> nn.Module:
     vocab = sgf.Vocabulary(tasks.instruction_vocabulary(
         tasks.TASK_NAMES + tuple(n for n in task_names if n not in tasks.TASK_NAMES)))
     ckpt_path = prepare_out(args)
+    if args.foresight_from:
+        torch.set_num_threads(args.processes * args.threads)
+        return foresight_from_main(args, cfg, vocab, task_names, ckpt_path)
     if args.processes > 1 and "WORLD_SIZE" not in os.environ:  # this process only starts the ranks
         code = launch_ranks(sys.argv[1:] if argv is None else list(argv), args.processes)
         if code != 0:
             raise SystemExit(code)
+        if cfg.foresight_iterations:  # phase 3 here, on both cores, once the ranks are done
+            torch.set_num_threads(args.processes * args.threads)
+            return run_phase3(args, cfg, vocab, task_names, ckpt_path, torch.device(args.device))
         return load_checkpoint(ckpt_path)[0]
     d = setup_distributed(args.device)
     if cfg.batch_size % d.world_size:
@@ -878,10 +1038,14 @@ def main(argv: list[str] | None = None) -> nn.Module:
             dist.destroy_process_group()
     if outcome == "interrupted":
         raise SystemExit(EXIT_INTERRUPTED)
+    launched = os.environ.get(LAUNCHED_ENV) == "1"  # by launch_ranks, whose process runs phase 3
     if outcome == "finished" and d.is_main:
-        export_weights(ckpt_path, ckpt_path.parent / WEIGHTS_NAME)
-        print(f"done: {ckpt_path} (resumable) and {ckpt_path.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
-              flush=True)
+        if cfg.foresight_iterations and not launched:
+            return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
+        if not cfg.foresight_iterations:
+            export_weights(ckpt_path, ckpt_path.parent / WEIGHTS_NAME)
+            print(f"done: {ckpt_path} (resumable) and {ckpt_path.parent / WEIGHTS_NAME} (weights only, for "
+                  f"evaluate.py)", flush=True)
     return model
 
 

@@ -40,6 +40,14 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def hamilton_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The product a * b of two (w, x, y, z) quaternions [4], written out."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
 # ----------------------------------------------------------------------------------------------
 # Renderer: per-pixel loop
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import torch
 import sgf
 
 FAR_DEPTH = 5.0  # m, a miss: unprojects outside the workspace
-TABLE, BOX, GRIPPER = 1, 2, 3  # semantic labels; 0 = nothing hit
+TABLE, GRIPPER, BOX = 1, 2, 3  # semantic labels as tasks.SEMANTIC_CLASSES has them (table, robot, block); 0 = nothing hit
 COLORS = {TABLE: (150, 130, 100), BOX: (210, 40, 40), GRIPPER: (40, 70, 220)}
 BOX_MIN, BOX_MAX = np.array([0.42, -0.10, 0.0]), np.array([0.58, 0.06, 0.10])
 GRIPPER_RADIUS = 0.05

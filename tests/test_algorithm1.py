@@ -93,20 +93,38 @@ def workspace():
 # Lines 3-14: the action, the foresight and d
 # ----------------------------------------------------------------------------------------------
 
-@given(shift=st.floats(0.0, 0.3))
-def test_executes_the_decoded_action_and_d_is_the_chamfer_distance_of_foresight_and_cloud(shift):
+def brute_force_chamfer(p: torch.Tensor, q: torch.Tensor) -> float:
+    """Eq. (8) in float64 numpy over every pair: mean nearest squared distance both ways."""
+    p, q = p.double().numpy(), q.double().numpy()
+    d = ((p[:, None, :] - q[None, :, :]) ** 2).sum(-1)  # [N,M]
+    return float(d.min(1).mean() + d.min(0).mean())
+
+
+@given(shift=st.floats(0.0, 0.3), above=st.booleans())
+@example(shift=0.0, above=True)  # the cloud is half the foresight's own points: d > 0 from one side only
+@example(shift=0.3, above=False)
+def test_executes_the_decoded_action_and_rolls_back_iff_the_chamfer_distance_exceeds_tau(shift, above):
+    """Lines 3-17 with a finite tau: the decoded action is executed, d is Eq. (8) between the
+    foresight and the observed cloud (against an independent brute-force Chamfer), and the step
+    rolls back when d is 0.1 % above tau, never when it is 0.1 % below."""
     a, predicted = foresight()
     cloud = shifted_cloud(shift)[::2]
-    outcome, robot = run_step(cloud, tau=math.inf)
+    expected = brute_force_chamfer(predicted, cloud)
+    tau = expected * (1 - 1e-3) if above else expected * (1 + 1e-3)
+    outcome, robot = run_step(cloud, tau=tau)
     first = robot.calls[0]
     assert torch.equal(first["position"], a["position"][0])
     assert torch.equal(first["quaternion"], a["quaternion"][0])
     assert first["gripper_open"] == bool(a["gripper_open"][0]) and first["avoid_collisions"] == bool(a["avoid_collisions"][0])
     torch.testing.assert_close(outcome.predicted_points, predicted, rtol=0.0, atol=1e-6)
     assert torch.equal(outcome.observed_points, cloud)
-    expected = sgf.chamfer_distance(predicted, cloud).item()
     assert outcome.d == pytest.approx(expected, rel=1e-5, abs=1e-9)
-    assert outcome.observation == "observation 1" and not outcome.rolled_back
+    assert outcome.rolled_back == above and len(robot.calls) == 1 + above
+    if above:
+        assert outcome.rollback_action is robot.calls[1] and outcome.observation == "observation 2"
+        assert (robot.calls[1]["position"] - A_PREV["position"]).abs().max().item() < 0.01  # a^- + eps
+    else:
+        assert outcome.rollback_action is None and outcome.observation == "observation 1"
 
 
 def test_a_given_actor_replaces_f_action_and_drives_the_foresight():
@@ -138,6 +156,16 @@ def test_foresight_mask_selects_the_gaussians_that_count_for_d():
     torch.testing.assert_close(outcome.predicted_points, predicted[mask[0]], rtol=0.0, atol=1e-6)
     assert outcome.d == pytest.approx(sgf.chamfer_distance(predicted[mask[0]], cloud).item(), rel=1e-5)
     assert outcome.d != pytest.approx(sgf.chamfer_distance(predicted, cloud).item(), rel=1e-3)
+
+
+def test_a_foresight_mask_that_selects_nothing_is_refused_before_anything_runs():
+    """An all-False mask (every point the robot's) leaves no foresight: refused by name, before
+    the robot moves, instead of silently comparing every Gaussian, robot included."""
+    policy, o = setup()
+    robot = Robot()
+    empty = dict(o, foresight_mask=torch.zeros(1, o["points"].shape[1], dtype=torch.bool))
+    with pytest.raises(ValueError, match="foresight_mask"):
+        sgf.self_correcting_step(policy, empty, A_PREV, robot.execute, lambda _: o["points"][0], math.inf)
 
 
 # ----------------------------------------------------------------------------------------------

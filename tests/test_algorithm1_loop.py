@@ -1,8 +1,11 @@
 """Algorithm 1 after the rollback, in evaluate.run_episode's closed loop: a rolled-back step keeps
-a^- and the timestep, the next step starts from the same pose; a kept step advances both; the
-per-episode cap on rollbacks holds; the scripted expert re-plans after each rollback; and the
-oracle condition rolls back through the same sgf.self_correcting_step as the foresight does."""
+a^- and the timestep, the next step starts from the same pose; a kept step advances both; a
+rollback right after a kept step goes back to that step's action; the per-episode cap on
+rollbacks holds; the scripted expert re-plans after each rollback; and the oracle condition rolls
+back through the same sgf.self_correcting_step as the foresight does."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -10,11 +13,13 @@ import torch
 
 import evaluate
 import sgf
+import synthetic
 import tasks
 import train
 
 TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5"]
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
+        "foresight_iterations=2", "foresight_batch=2"]
 TASK = "open_drawer"
 
 
@@ -91,6 +96,43 @@ def test_a_rollback_keeps_a_prev_and_the_timestep_and_a_kept_step_advances_both(
             assert timesteps[i + 1] == timesteps[i] + 1, i
     assert result["rollbacks"] == sum(flags)
     assert [s["rolled_back"] for s in result["steps"]] == flags
+
+
+def test_a_rollback_right_after_a_kept_step_goes_back_to_that_step(recorded, monkeypatch):
+    """Kept and rolled-back steps alternate (line 15's d > tau scripted: tau = -inf on every
+    second step where run_episode allows a rollback, +inf otherwise), so each rollback follows a
+    kept step. At every step a^- is the action of the last kept step (the start pose before any)
+    and the timestep counts the kept steps; each rollback executes a^- + eps for that action, eps
+    drawn from the loop's generator. An untrained tiny policy: the scripted expert acts and tau
+    decides, so nothing here needs trained weights."""
+    calls, timesteps, _ = recorded
+    cfg, vocab = synthetic.tiny_config(n_views=1), synthetic.vocabulary()
+    torch.manual_seed(0)
+    monkeypatch.setitem(evaluate._MODELS, "untrained", (sgf.ForesightPolicy(cfg, vocab).eval(), cfg, vocab))
+    step, generator_states = sgf.self_correcting_step, []  # the recording step
+
+    def alternating(policy, o, a_prev, execute, observe_cloud, tau, generator, **kwargs):
+        generator_states.append(generator.get_state())
+        fire = math.isfinite(tau) and len(calls) % 2 == 1
+        return step(policy, o, a_prev, execute, observe_cloud, -math.inf if fire else math.inf, generator, **kwargs)
+
+    monkeypatch.setattr(sgf, "self_correcting_step", alternating)
+    result = evaluate.run_episode(job("untrained", "expert-on", tau=0.0))
+    flags = [c["outcome"].rolled_back for c in calls]
+    rollbacks = sum(flags)
+    assert rollbacks >= 2 and flags[:2 * rollbacks] == [False, True] * rollbacks, flags
+    last_kept, kept = calls[0]["a_prev"], 0  # a^- at reset: the start pose
+    for i, call in enumerate(calls):
+        assert same(call["a_prev"], last_kept), i
+        assert timesteps[i] == kept, i
+        if call["outcome"].rolled_back:
+            eps_from = torch.Generator().set_state(generator_states[i])
+            target = sgf.rollback_target(last_kept, cfg.rollback_noise, cfg.bounds, eps_from)
+            assert same(call["outcome"].rollback_action, target), i
+            assert not same(call["outcome"].rollback_action, call["outcome"].action), i
+        else:
+            last_kept, kept = call["outcome"].action, kept + 1
+    assert result["rollbacks"] == rollbacks and result["key_poses"] == len(calls) + rollbacks
 
 
 def test_rollbacks_stop_at_the_cap_and_each_costs_a_key_pose(checkpoint, recorded):

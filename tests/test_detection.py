@@ -4,6 +4,7 @@ given `distance`: a perfect foresight never rolls back, a foresight that moved a
 observation left behind (or the reverse) does."""
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings, strategies as st
@@ -76,14 +77,27 @@ def test_outlier_share_by_hand():
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2 ** 31 - 1), st.floats(0.0, 0.01))
-def test_outlier_share_ignores_motion_below_the_radius_and_is_symmetric(seed, shift):
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(40, 3, generator=g, dtype=torch.float64)
-    y = torch.rand(30, 3, generator=g, dtype=torch.float64)
-    assert sgf.outlier_share(x, y).item() == pytest.approx(sgf.outlier_share(y, x).item())
-    moved = x + torch.tensor([shift, 0.0, 0.0], dtype=torch.float64)
-    assert sgf.outlier_share(x, moved).item() == 0.0  # every point has its twin within 1 cm
+@given(seed=st.integers(0, 2 ** 31 - 1), n=st.integers(1, 27), k=st.integers(0, 27), extra=st.integers(0, 10),
+       above=st.booleans())
+def test_outlier_share_counts_exactly_the_points_moved_beyond_the_radius(seed, n, k, extra, above):
+    """x: n points 10 cm apart; y: the same points, k of them moved by 1 + 1e-6 (or, when not
+    `above`, 1 - 1e-6) times OUTLIER_RADIUS in a random direction, the others by a fifth of it,
+    plus `extra` points 5 cm from everything. A moved point is far in both directions, an extra
+    one in y -> x only, so the share is (k/n + (k + extra)/(n + extra)) / 2 just above the radius
+    and extra/(n + extra) / 2 just below it."""
+    k = min(k, n)
+    rng = np.random.default_rng(seed)
+    lattice = 0.1 * np.stack(np.meshgrid(*[np.arange(3.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = rng.permutation(lattice)[:n]
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    length = np.where(np.arange(n) < k, 1 + 1e-6 if above else 1 - 1e-6, 0.2) * sgf.OUTLIER_RADIUS
+    y = np.concatenate([x + length[:, None] * direction, 0.05 + 0.1 * rng.integers(0, 3, (extra, 3))])
+    far = k if above else 0
+    expected = 0.5 * (far / n + (far + extra) / (n + extra))
+    x, y = torch.from_numpy(x), torch.from_numpy(y)
+    assert sgf.outlier_share(x, y).item() == pytest.approx(expected, rel=1e-12)
+    assert sgf.outlier_share(y, x).item() == pytest.approx(expected, rel=1e-12)
 
 
 def table_and_box(cam: sgf.Camera, box_rows, box_cols, table_depth=1.0, box_depth=0.9) -> torch.Tensor:
@@ -112,7 +126,7 @@ def test_the_arm_revealing_the_table_costs_nothing_and_a_moved_object_costs_its_
 
 
 def setup_policy():
-    cfg = synthetic.tiny_config()
+    cfg = synthetic.tiny_config(foresight="free")  # its residual can move a point by 16 cm (below)
     torch.manual_seed(0)
     policy = sgf.ForesightPolicy(cfg, synthetic.vocabulary())
     o = sgf.collate([sgf.make_example(synthetic.make_demo(), 0, cfg, synthetic.vocabulary())])

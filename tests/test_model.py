@@ -154,8 +154,8 @@ def test_conditioned_patches_tell_every_voxel_the_instruction_and_the_stage(cfg,
 @pytest.mark.parametrize("gain", [0.0, 1.0, 4.0])
 def test_f_reg_gaussians_have_valid_parameters(cfg, batch, gain):
     """Positive scales within [min_scale, max_scale], unit quaternions, opacities and colours in
-    (0, 1), means within a voxel of their points; with a zero last layer each Gaussian starts at
-    its point, with its pixel's colour and no rotation."""
+    (0, 1), means within cfg.max_offset of their points on every axis; with a zero last layer
+    each Gaussian starts at its point, with its pixel's colour and no rotation."""
     torch.manual_seed(4)
     reg = sgf.GaussianRegressor(cfg)
     with torch.no_grad():
@@ -173,14 +173,30 @@ def test_f_reg_gaussians_have_valid_parameters(cfg, batch, gain):
     torch.testing.assert_close(g["quats"].norm(dim=-1), torch.ones(B, N))
     assert bool((g["opacities"] > 0).all()) and bool((g["opacities"] < 1).all())
     assert bool((g["colors"] > 0).all()) and bool((g["colors"] < 1).all())
-    voxel = (cfg.bounds[3] - cfg.bounds[0]) / R
-    assert (g["means"] - batch["points"]).abs().max().item() <= voxel + 1e-6
+    assert (g["means"] - batch["points"]).abs().max().item() <= cfg.max_offset + 1e-6
     if gain == 0.0:
         torch.testing.assert_close(g["means"], batch["points"])
         torch.testing.assert_close(g["colors"], batch["point_colors"].clamp(0.02, 0.98))
         torch.testing.assert_close(g["quats"], torch.tensor([1.0, 0, 0, 0]).expand(B, N, 4))
     else:
-        assert (g["means"] - batch["points"]).abs().max().item() > 0.1 * voxel
+        assert (g["means"] - batch["points"]).abs().max().item() > 0.1 * cfg.max_offset
+
+
+@pytest.mark.parametrize("logit", [-30.0, 30.0])
+def test_f_reg_offsets_reach_max_offset_and_no_further(cfg, batch, logit):
+    """Large offset outputs put every mean max_offset from its point along each axis, on the
+    side of the output's sign: the bound of the test above is the one f_reg reaches."""
+    torch.manual_seed(5)
+    reg = sgf.GaussianRegressor(cfg)
+    with torch.no_grad():
+        reg.mlp[-1].weight.zero_()
+        reg.mlp[-1].bias.zero_()
+        reg.mlp[-1].bias[:3] = logit  # the offset's three outputs
+    R = cfg.voxel_resolution
+    g = reg(torch.randn(2, cfg.encoder_channels, R, R, R), batch["points"], batch["point_colors"])
+    offset = (g["means"] - batch["points"]).double()
+    torch.testing.assert_close(offset, torch.full_like(offset, math.copysign(cfg.max_offset, logit)),
+                               rtol=0.0, atol=1e-6)
 
 
 def test_psi_is_a_fixed_unit_embedding_of_labels(cfg):
@@ -194,62 +210,12 @@ def test_psi_is_a_fixed_unit_embedding_of_labels(cfg):
     torch.testing.assert_close(sgf.SegmentationFeatures(cfg.n_semantic_classes, cfg.feature_dim, seed=3)(seg), h)
 
 
-def test_f_predict_shapes(cfg, vocab, batch):
-    policy = policy_for(cfg, vocab)
-    z = policy.f_sem(batch["voxels"])
-    current, future = policy.foresee(z, batch, expert_action(batch))
-    B, N = 2, cfg.n_gaussians
-    assert future["means"].shape == (B, N, 3)
-    assert future["quats"].shape == (B, N, 4)
-    assert future["gate"].shape == (B, N)
-    for key in ("scales", "colors", "opacities", "features"):
-        assert future[key].shape == current[key].shape
-
-
 # ----------------------------------------------------------------------------------------------
 # f_predict, Eq. (5)-(6)
 # ----------------------------------------------------------------------------------------------
 
-def assert_scene_unchanged(future: dict, current: dict):
-    for key in ("means", "quats"):
-        torch.testing.assert_close(future[key], current[key], rtol=0.0, atol=1e-7)
-    for key in ("scales", "colors", "opacities", "features"):
-        assert torch.equal(future[key], current[key]), key
-    assert torch.equal(future["gate"], torch.zeros_like(future["gate"]))
-
-
-def test_f_predict_with_zero_output_is_the_identity(cfg, vocab, batch):
-    policy = policy_for(cfg, vocab, seed=5)
-    z = policy.f_sem(batch["voxels"])
-    action = expert_action(batch)
-    current, future = policy.foresee(z, batch, action)  # zero-initialised last layer
-    assert_scene_unchanged(future, current)
-    with torch.no_grad():
-        for p in policy.f_predict.parameters():
-            p.normal_(0.0, 0.5)
-    _, moved = policy.foresee(z, batch, action)
-    assert (moved["means"] - current["means"]).abs().max().item() > 1e-3  # the perturbation acts
-    with torch.no_grad():
-        policy.f_predict.mlp[-1].weight.zero_()
-        policy.f_predict.mlp[-1].bias.zero_()
-    _, future = policy.foresee(z, batch, action)
-    assert_scene_unchanged(future, current)
-
-
-@given(seed=st.integers(0, 2 ** 31 - 1))
-def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(seed):
-    """Gate m = 1, no residual: every Gaussian moves by the gripper's rigid motion from its pose
-    (p0, q0) to the action's (pa, qa): mu+ = Ra R0^T (mu - p0) + pa, R(r+) = Ra R0^T R(r)."""
-    cfg = synthetic.tiny_config()
-    g = torch.Generator().manual_seed(seed)
-    predictor = sgf.ForesightPredictor(cfg).double()
-    with torch.no_grad():
-        for p in predictor.parameters():
-            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.5)
-        predictor.mlp[-1].weight.zero_()
-        predictor.mlp[-1].bias.zero_()
-        predictor.mlp[-1].bias[0] = 1.0  # output 0 is the gate
-    N = 12
+def random_scene(g: torch.Generator, cfg, N: int) -> tuple:
+    """N Gaussians inside the bounds (float64), a gripper pose (p0, q0) and an action (pa, qa)."""
     lo, hi = torch.tensor(cfg.bounds[:3], dtype=torch.float64), torch.tensor(cfg.bounds[3:], dtype=torch.float64)
     inside = lambda n: lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64)
     p0, pa = inside(1), inside(1)
@@ -260,9 +226,142 @@ def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(seed):
                  "colors": torch.rand(1, N, 3, generator=g, dtype=torch.float64),
                  "opacities": torch.rand(1, N, generator=g, dtype=torch.float64),
                  "features": torch.randn(1, N, cfg.feature_dim, generator=g, dtype=torch.float64)}
+    return gaussians, p0, q0, pa, qa
+
+
+def predictor_with_weights(cfg, g: torch.Generator, std: float = 0.5) -> sgf.ForesightPredictor:
+    predictor = sgf.ForesightPredictor(cfg).double()
     with torch.no_grad():
-        out = predictor(gaussians, torch.cat([p0, q0], 1), torch.tensor([1.0], dtype=torch.float64),
-                        pa, qa, torch.tensor([0.0], dtype=torch.float64))
+        for p in predictor.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * std)
+    return predictor
+
+
+def run_predictor(predictor, gaussians, p0, q0, pa, qa, open_now=1.0, open_after=0.0):
+    """-> (output dict, the MLP's input [N,n_in], the MLP's raw output [N,8]) as numpy."""
+    seen = {}
+    hook = predictor.mlp.register_forward_hook(lambda m, i, o: seen.update(x=i[0][0].numpy(), y=o[0].numpy()))
+    with torch.no_grad():
+        out = predictor(gaussians, torch.cat([p0, q0], 1), torch.tensor([open_now], dtype=torch.float64),
+                        pa, qa, torch.tensor([open_after], dtype=torch.float64))
+    hook.remove()
+    return out, seen["x"], seen["y"]
+
+
+def nlerp_from_identity_np(q: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """[N] weights m -> [N,4] unit quaternions normalise((1 - m) (1,0,0,0) + m q), q on the short arc."""
+    q = -q if q[0] < 0 else q
+    blend = (1 - m)[:, None] * np.array([1.0, 0.0, 0.0, 0.0]) + m[:, None] * q
+    return blend / np.linalg.norm(blend, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("form", ["free", "held"])
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_f_predict_is_eq_5_6_for_any_gate_and_residual(form, seed):
+    """Random weights, the last layer too: from the MLP's raw output (gate logit, delta, rho) the
+    moved means and rotations are Eq. (5)-(6) computed in numpy, with 0 < m < 1 and a residual
+    that is not zero; the gate and the residual have the form cfg.foresight says."""
+    cfg = synthetic.tiny_config(foresight=form)
+    g = torch.Generator().manual_seed(seed)
+    predictor = predictor_with_weights(cfg, g)
+    with torch.no_grad():  # a gate about half-open, with a spread over the Gaussians
+        predictor.mlp[-1].weight.mul_(0.1)
+        predictor.mlp[-1].bias[0] = 0.5 if form == "free" else -sgf.GATE_START_LOGIT
+    gaussians, p0, q0, pa, qa = random_scene(g, cfg, 16)
+    out, _, raw = run_predictor(predictor, gaussians, p0, q0, pa, qa)
+    span = (cfg.bounds[3] - cfg.bounds[0]) / 2
+    if form == "held":
+        m = 1 / (1 + np.exp(-(raw[:, 0] + sgf.GATE_START_LOGIT)))
+        delta = cfg.residual_bound * np.tanh(raw[:, 1:4])
+    else:
+        m = np.clip(raw[:, 0], 0.0, 1.0)
+        delta = raw[:, 1:4] * span * sgf.RESIDUAL_SCALE
+    assert ((m > 0.001) & (m < 0.999)).any() and np.abs(delta).max() > 1e-4  # the general case is exercised
+    mu = gaussians["means"][0].numpy()
+    R0, Ra = oracles.quat_to_matrix_np(q0[0].numpy()), oracles.quat_to_matrix_np(qa[0].numpy())
+    follow = (mu - p0.numpy()) @ (Ra @ R0.T).T + pa.numpy()
+    np.testing.assert_allclose(out["means"][0].numpy(), mu + m[:, None] * (follow - mu) + delta, atol=1e-12)
+    np.testing.assert_allclose(out["gate"][0].numpy(), m, atol=1e-12)
+    np.testing.assert_allclose(out["residual"][0].numpy(), delta, atol=1e-12)
+    q_rel = oracles.hamilton_np(qa[0].numpy(), q0[0].numpy() * np.array([1.0, -1.0, -1.0, -1.0]))
+    rho = np.array([1.0, 0.0, 0.0, 0.0]) + raw[:, 4:]
+    rho = rho / np.linalg.norm(rho, axis=1, keepdims=True)
+    for i in range(16):
+        dr = oracles.hamilton_np(nlerp_from_identity_np(q_rel, m)[i], rho[i])
+        expected = oracles.quat_to_matrix_np(dr) @ oracles.quat_to_matrix_np(gaussians["quats"][0, i].numpy())
+        np.testing.assert_allclose(oracles.quat_to_matrix_np(out["quats"][0, i].numpy()), expected, atol=1e-10)
+    if form == "held" and cfg.residual_bound > 0:
+        assert np.abs(out["residual"][0].numpy()).max() <= cfg.residual_bound
+
+
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_held_f_predict_reads_each_gaussian_in_the_grippers_frame(seed):
+    """The 'held' predictor's last six inputs are tanh(R0^T (mu - p0) / HAND_SCALE) and the same at
+    the action (pa, qa): the Gaussian's place in the hand, now and after."""
+    cfg = synthetic.tiny_config(foresight="held")
+    g = torch.Generator().manual_seed(seed)
+    gaussians, p0, q0, pa, qa = random_scene(g, cfg, 8)
+    _, x, _ = run_predictor(predictor_with_weights(cfg, g), gaussians, p0, q0, pa, qa)
+    mu = gaussians["means"][0].numpy()
+    R0, Ra = oracles.quat_to_matrix_np(q0[0].numpy()), oracles.quat_to_matrix_np(qa[0].numpy())
+    np.testing.assert_allclose(x[:, -6:-3], np.tanh((mu - p0.numpy()) @ R0 / sgf.HAND_SCALE), atol=1e-12)
+    np.testing.assert_allclose(x[:, -3:], np.tanh((mu - pa.numpy()) @ Ra / sgf.HAND_SCALE), atol=1e-12)
+    assert x.shape[1] == sgf.ForesightPredictor(synthetic.tiny_config(foresight="free")).mlp[0].in_features + 6
+
+
+def test_f_predict_shapes(cfg, vocab, batch):
+    policy = policy_for(cfg, vocab)
+    z = policy.f_sem(batch["voxels"])
+    current, future = policy.foresee(z, batch, expert_action(batch))
+    B, N = 2, cfg.n_gaussians
+    assert future["means"].shape == (B, N, 3) and future["residual"].shape == (B, N, 3)
+    assert future["quats"].shape == (B, N, 4)
+    assert future["gate"].shape == (B, N)
+    for key in ("scales", "colors", "opacities", "features"):
+        assert future[key].shape == current[key].shape
+
+
+@pytest.mark.parametrize("form", ["free", "held"])
+def test_f_predict_with_zero_output_moves_nothing_or_barely_follows(form, vocab, batch):
+    """With a zero last layer (its initial state) 'free' leaves the scene exactly as it is; 'held'
+    has no residual and a gate of sigmoid(GATE_START_LOGIT) = 0.007 on every Gaussian, which
+    stays a gate with a gradient."""
+    cfg = synthetic.tiny_config(foresight=form)
+    policy = policy_for(cfg, vocab, seed=5)
+    z = policy.f_sem(batch["voxels"])
+    action = expert_action(batch)
+    current, future = policy.foresee(z, batch, action)  # zero-initialised last layer
+    m0 = 0.0 if form == "free" else 1 / (1 + math.exp(-sgf.GATE_START_LOGIT))
+    torch.testing.assert_close(future["gate"], torch.full_like(future["gate"], m0), rtol=0.0, atol=1e-7)
+    assert torch.equal(future["residual"], torch.zeros_like(future["residual"]))
+    for key in ("scales", "colors", "opacities", "features"):
+        assert torch.equal(future[key], current[key]), key
+    if form == "free":
+        for key in ("means", "quats"):
+            torch.testing.assert_close(future[key], current[key], rtol=0.0, atol=1e-7)
+    else:
+        moved = (future["means"] - current["means"]).norm(dim=-1)
+        assert 0 < moved.max() < 0.01 * (cfg.bounds[3] - cfg.bounds[0])
+        future["gate"].sum().backward()
+        assert policy.f_predict.mlp[-1].bias.grad[0] > 0  # sigmoid: never a dead gate
+
+
+@pytest.mark.parametrize("form,gate_bias", [("free", 1.0), ("held", 60.0)])
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(form, gate_bias, seed):
+    """Gate m = 1, no residual: every Gaussian moves by the gripper's rigid motion from its pose
+    (p0, q0) to the action's (pa, qa): mu+ = Ra R0^T (mu - p0) + pa, R(r+) = Ra R0^T R(r)."""
+    cfg = synthetic.tiny_config(foresight=form)
+    g = torch.Generator().manual_seed(seed)
+    predictor = predictor_with_weights(cfg, g)
+    with torch.no_grad():
+        predictor.mlp[-1].weight.zero_()
+        predictor.mlp[-1].bias.zero_()
+        predictor.mlp[-1].bias[0] = gate_bias  # output 0 is the gate
+    N = 12
+    gaussians, p0, q0, pa, qa = random_scene(g, cfg, N)
+    means = gaussians["means"][0]
+    out, _, _ = run_predictor(predictor, gaussians, p0, q0, pa, qa)
     R_rel = oracles.quat_to_matrix_np(qa[0].numpy()) @ oracles.quat_to_matrix_np(q0[0].numpy()).T
     expected = (means.numpy() - p0.numpy()) @ R_rel.T + pa.numpy()
     np.testing.assert_allclose(out["means"][0].numpy(), expected, atol=1e-10)
@@ -453,6 +552,8 @@ EXAMPLE_SHAPES = {
     "action_quaternion": (4,), "sup_K": (1, 3, 3), "sup_T": (1, 4, 4), "sup_rgb": (1, 16, 16, 3),
     "sup_seg": (1, 16, 16), "next_sup_rgb": (1, 16, 16, 3), "next_sup_seg": (1, 16, 16),
     "sup_mask": (1, 16, 16), "next_sup_mask": (1, 16, 16),
+    "next_point_labels": (96,), "front_K": (3, 3), "front_T": (4, 4), "robot_pixels": (16, 16),
+    "next_robot_pixels": (16, 16),
 }
 
 
@@ -507,18 +608,53 @@ def test_make_example_keys_shapes_and_values(demo, cfg, vocab, k):
     np.testing.assert_allclose(ex["next_sup_rgb"][0].numpy(), demo["rgb"][k + 1, 1] / 255.0, atol=1e-7)
     assert ex["sup_seg"][0].tolist() == demo["seg"][k, 1].tolist()
     assert ex["next_sup_seg"][0].tolist() == demo["seg"][k + 1, 1].tolist()
+    # phase 3's privileged extras: each next point's label, the front camera, the arm's pixels
+    every = synthetic.camera_points(demo["depth"][k + 1, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
+    inside = in_workspace(every, bounds)
+    pick = np.linspace(0, inside.sum() - 1, cfg.n_gaussians).round().astype(int)
+    np.testing.assert_allclose(ex["next_points"].numpy(), every[inside][pick], atol=1e-5)
+    assert ex["next_point_labels"].tolist() == demo["seg"][k + 1, 0].reshape(-1)[inside][pick].tolist()
+    np.testing.assert_allclose(ex["front_K"].numpy(), demo["intrinsics"][0])
+    np.testing.assert_allclose(ex["front_T"].numpy(), demo["world_to_camera"][0], atol=1e-7)
+    for key, frame in (("robot_pixels", k), ("next_robot_pixels", k + 1)):
+        assert ex[key].dtype == torch.bool
+        assert ex[key].tolist() == (demo["seg"][frame, 0] == synthetic.GRIPPER).tolist()
+    assert ex["robot_pixels"].any() and not torch.equal(ex["robot_pixels"], ex["next_robot_pixels"])
 
 
-def test_observation_tensors_are_the_policy_inputs_of_make_example(demo, cfg, vocab):
-    """At run time (no next frame, no action) observation_tensors builds the same inputs."""
-    k = 1
-    ex = sgf.make_example(demo, k, cfg, vocab)
-    obs = sgf.observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], demo["intrinsics"][0],
-                                  demo["world_to_camera"][0], demo["proprio"][k], demo["gripper_pose"][k],
-                                  int(demo["timestep"][k]), synthetic.INSTRUCTION, cfg, vocab, seg=demo["seg"][k, 0])
-    assert set(obs) == {"voxels", "points", "point_colors", "point_labels", "tokens", "proprio", "gripper_pose"}
-    for key, value in obs.items():
-        assert torch.equal(value, ex[key]), key
+POLICY_INPUTS = ("voxels", "points", "point_colors", "point_labels", "tokens", "proprio", "gripper_pose")
+
+
+@pytest.mark.parametrize("k", [0, 1])
+def test_policy_inputs_of_make_example_and_of_a_live_observation_are_the_front_cameras(demo, cfg, vocab, k):
+    """make_example (training) and observation_tensors on the same frame (evaluate.policy_input
+    at run time) give the policy inputs computed here in numpy from the demo's arrays: the front
+    camera's in-workspace pixels, `n_gaussians` of them spread evenly, their colours and labels,
+    PerAct's voxel grid of all of them (oracles.voxelize_loop), the words' ids, proprio with the
+    scaled timestep and the gripper pose."""
+    depth, rgb, seg = demo["depth"][k, 0], demo["rgb"][k, 0], demo["seg"][k, 0]
+    cloud = synthetic.camera_points(depth, demo["intrinsics"][0], demo["world_to_camera"][0])  # [H*W,3]
+    kept = np.flatnonzero(in_workspace(cloud, cfg.bounds))  # pixel indices, row-major
+    pick = kept[np.linspace(0, len(kept) - 1, cfg.n_gaussians).round().astype(int)]
+    colors = rgb.reshape(-1, 3).astype(np.float64) / 255.0
+    words = [vocab.index[w] for w in synthetic.INSTRUCTION.split()]
+    expected = {
+        "points": cloud[pick], "point_colors": colors[pick], "point_labels": seg.reshape(-1)[pick],
+        "voxels": oracles.voxelize_loop(torch.from_numpy(cloud[kept]), torch.from_numpy(colors[kept]),
+                                        cfg.bounds, cfg.voxel_resolution).numpy(),
+        "tokens": np.array(words + [sgf.PAD] * (cfg.max_tokens - len(words))),
+        "proprio": np.append(demo["proprio"][k], k * cfg.timestep_scale),
+        "gripper_pose": demo["gripper_pose"][k],
+    }
+    example = sgf.make_example(demo, k, cfg, vocab)
+    live = sgf.observation_tensors(rgb, depth, demo["intrinsics"][0], demo["world_to_camera"][0], demo["proprio"][k],
+                                   demo["gripper_pose"][k], k, synthetic.INSTRUCTION, cfg, vocab, seg=seg)
+    assert set(live) == set(POLICY_INPUTS)
+    for inputs in (example, live):
+        for key in POLICY_INPUTS:
+            assert inputs[key].shape == expected[key].shape, key
+            np.testing.assert_allclose(inputs[key].numpy(), expected[key], rtol=0, atol=1e-5, err_msg=key)
+    assert len(np.unique(expected["point_labels"])) > 1 and expected["voxels"][9].sum() > cfg.n_gaussians / 4
 
 
 def test_collate_stacks_every_key(demo, cfg, vocab):

@@ -30,7 +30,8 @@ def test_weights_are_weights_only_small_and_load_for_evaluation():
     path = REFERENCE / train.WEIGHTS_NAME
     assert path.stat().st_size <= MAX_WEIGHTS_BYTES
     payload = torch.load(path, map_location="cpu", weights_only=True)
-    assert "optimizer" not in payload and payload["iteration"] == payload["config"]["iterations"]
+    assert "optimizer" not in payload
+    assert payload["iteration"] == payload["config"]["iterations"] + payload["config"]["foresight_iterations"]
     model, cfg, _, _ = train.load_checkpoint(path)
     assert isinstance(model, sgf.ForesightPolicy) and cfg.iterations == train.DEFAULT_ITERATIONS
 
@@ -43,7 +44,8 @@ def test_config_is_the_default_command_of_today():
     defaults = dataclasses.asdict(train.parse_args([]))
     for key in train.RUN_DEFINING_ARGS + ("threads", "val_demos", "eval_every", "log_every"):
         assert saved["args"][key] == defaults[key], key
-    assert records(REFERENCE / "metrics.jsonl")[-1]["iteration"] == train.DEFAULT_ITERATIONS
+    last = records(REFERENCE / "metrics.jsonl")[-1]
+    assert last["iteration"] == train.DEFAULT_ITERATIONS + sgf.Config.foresight_iterations and last["phase"] == 3
 
 
 LOSS_RTOL = 1e-4  # torch's CPU kernels differ by instruction set: ~1e-6 relative at iteration 50

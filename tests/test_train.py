@@ -24,7 +24,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # A model small enough for a few steps a second on two cores.
 TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5"]
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
+        "foresight_iterations=2", "foresight_batch=2"]
+PHASE3 = 2  # TINY's phase-3 steps
 TASK = tasks.TASK_NAMES[0]
 
 
@@ -206,9 +208,93 @@ def test_resume_after_crash_and_ctrl_c_equals_uninterrupted_run(cache, tmp_path,
     resumed = train.main(tiny_argv(cache, out, n, "--resume"))
 
     assert losses(out) == losses(tmp_path / "straight")  # bitwise: same floats, no duplicates
-    assert [r["phase"] for r in losses(out)] == [1, 1, 1, 2, 2, 2]
+    assert [r["phase"] for r in losses(out)] == [1, 1, 1, 2, 2, 2] + [3] * PHASE3
     for (name, a), b in zip(straight.state_dict().items(), resumed.state_dict().values()):
         assert torch.equal(a, b), name
+
+
+# ----------------------------------------------------------------------------------------------
+# Phase 3: f_predict alone on the frozen features
+# ----------------------------------------------------------------------------------------------
+
+NO_PHASE3 = ["--set", "foresight_iterations=0"]
+
+
+def same_weights(a: dict, b: dict, f_predict: bool) -> bool:
+    """Are the two state dicts equal on f_predict's tensors (f_predict=True) or on all the others?"""
+    keys = [k for k in a if k.startswith("f_predict.") == f_predict]
+    return bool(keys) and all(torch.equal(a[k], b[k]) for k in keys)
+
+
+def test_phase_3_fits_f_predict_alone_after_phases_1_and_2(cache, finished_run, tmp_path):
+    """The finished run = the same run without phase 3, then phase 3: every other weight is
+    untouched, f_predict is new, the checkpoint counts the phase-3 steps and metrics.jsonl ends
+    with their records."""
+    without = train.main(tiny_argv(cache, tmp_path / "without", 4, *NO_PHASE3)).state_dict()
+    payload = torch.load(finished_run / "checkpoint.pt", weights_only=True)
+    assert payload["iteration"] == 4 + PHASE3
+    assert same_weights(payload["model"], without, f_predict=False)
+    assert not same_weights(payload["model"], without, f_predict=True)
+    rows = losses(finished_run)
+    assert [(r["iteration"], r["phase"]) for r in rows[-PHASE3:]] == [(5, 3), (6, 3)]
+    assert all(math.isfinite(r["loss_fit"]) and r["loss_fit"] >= 0 for r in rows[-PHASE3:])
+    assert losses(tmp_path / "without") == rows[:-PHASE3]  # phases 1-2 are those of the run without phase 3
+    weights = torch.load(finished_run / train.WEIGHTS_NAME, weights_only=True)
+    assert weights["iteration"] == 4 + PHASE3 and same_weights(weights["model"], payload["model"], f_predict=True)
+
+
+def test_foresight_from_refits_f_predict_on_another_runs_phases_1_and_2(cache, finished_run, tmp_path):
+    """--foresight-from with other phase-3 settings: phases 1-2 (weights, metrics) are the
+    source's, f_predict is fit again and differs."""
+    source = train.main(tiny_argv(cache, tmp_path / "source", 4, *NO_PHASE3)).state_dict()
+    out = tmp_path / "refit"
+    refit = train.main(tiny_argv(cache, out, 4, "--set", "lambda_still=5.0", "--set", "residual_bound=0.002",
+                                 "--foresight-from", str(tmp_path / "source" / "checkpoint.pt"))).state_dict()
+    assert same_weights(refit, source, f_predict=False)
+    assert not same_weights(refit, source, f_predict=True)
+    finished = torch.load(finished_run / "checkpoint.pt", weights_only=True)["model"]
+    assert not same_weights(refit, finished, f_predict=True)  # its own phase-3 settings
+    assert losses(out)[:-PHASE3] == losses(tmp_path / "source")
+    assert json.loads((out / "config.json").read_text())["config"]["lambda_still"] == 5.0
+
+
+@pytest.mark.parametrize("extra, phrase", [
+    (["--set", "n_gaussians=64"], "n_gaussians"),  # not a phase-3 setting
+    (["--seed", "4"], "--seed"),
+])
+def test_foresight_from_another_recipe_is_refused(cache, finished_run, tmp_path, capsys, extra, phrase):
+    argv = tiny_argv(cache, tmp_path / "r", 4, "--foresight-from", str(finished_run / "checkpoint.pt"))
+    expect_refusal(argv + extra, capsys, phrase)
+    assert not (tmp_path / "r").exists()
+
+
+def test_foresight_from_an_unfinished_run_is_refused(cache, tmp_path, capsys):
+    train.main(tiny_argv(cache, tmp_path / "half", 4, "--stop-at", "2"))
+    expect_refusal(tiny_argv(cache, tmp_path / "r", 4, "--foresight-from", str(tmp_path / "half" / "checkpoint.pt")),
+                   capsys, "has not finished phases 1-2")
+
+
+def test_ctrl_c_in_phase_3_keeps_phases_1_and_2_and_resume_finishes_the_run(cache, finished_run, tmp_path, monkeypatch):
+    out = tmp_path / "stopped"
+    real, calls = train.foresight_losses, {"n": 0}
+
+    def losses_then_sigint(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(train, "foresight_losses", losses_then_sigint)
+        with pytest.raises(SystemExit) as stop:
+            train.main(tiny_argv(cache, out, 4))
+        assert stop.value.code == train.EXIT_INTERRUPTED
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 4
+    assert [r["phase"] for r in losses(out)] == [1, 1, 2, 2]
+    resumed = train.main(tiny_argv(cache, out, 4, "--resume")).state_dict()
+    assert losses(out) == losses(finished_run)
+    finished = torch.load(finished_run / "checkpoint.pt", weights_only=True)["model"]
+    assert same_weights(resumed, finished, f_predict=False) and same_weights(resumed, finished, f_predict=True)
 
 
 BASELINE = ["--set", "lambda_cur=0", "--set", "lambda_pre=0"]  # PerAct-style: l_action only
@@ -262,11 +348,11 @@ def test_a_checkpoint_from_before_a_config_field_loads_with_the_old_behaviour(fi
 
 def test_load_checkpoint_restores_the_trained_model(finished_run):
     model, cfg, vocab, payload = train.load_checkpoint(finished_run / "checkpoint.pt")
-    assert payload["iteration"] == cfg.iterations == 4
+    assert payload["iteration"] == cfg.iterations + cfg.foresight_iterations == 4 + PHASE3
     assert cfg.image_size == 16 and list(vocab.words) == payload["vocab"]
     config = json.loads((finished_run / "config.json").read_text())
     assert config["config"]["n_gaussians"] == 128 and config["args"]["seed"] == 3
-    assert len(losses(finished_run)) == 4
+    assert len(losses(finished_run)) == 4 + PHASE3
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,7 +368,7 @@ def ddp_worker(rank: int, world_size: int, port: int, argv: list[str], result_di
 
 def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
     out = tmp_path / "ddp"
-    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, out, 3), str(tmp_path)), nprocs=2)
+    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, out, 3, *NO_PHASE3), str(tmp_path)), nprocs=2)
     rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     saved = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
@@ -294,18 +380,21 @@ def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
 
 def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, tmp_path):
     """--processes 2 starts the two ranks itself: the same parameters as two ranks started
-    with torchrun's environment (mp.spawn above), and main() returns the trained model."""
+    with torchrun's environment (mp.spawn above), and main() returns the trained model. Phase 3
+    runs once, in rank 0 under torchrun and in the launching process here (on both cores, so its
+    f_predict may differ from rank 0's in the last bits)."""
     spawned = tmp_path / "spawned"
     mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 3), str(tmp_path)), nprocs=2)
     launched = tmp_path / "launched"
     model = train.main(tiny_argv(cache, launched, 3, "--processes", "2"))
     want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
     got = torch.load(launched / "checkpoint.pt", weights_only=True)["model"]
-    for name in want:
-        assert torch.equal(want[name], got[name]), name
-        assert torch.equal(model.state_dict()[name], got[name]), name
+    assert same_weights(want, got, f_predict=False)
+    assert all(torch.equal(model.state_dict()[name], got[name]) for name in got)
     assert json.loads((launched / "config.json").read_text())["world_size"] == 2
-    assert [r["iteration"] for r in losses(launched)] == [1, 2, 3]
+    for run in (spawned, launched):
+        assert [r["iteration"] for r in losses(run)] == [1, 2, 3, 4, 5]
+        assert [r["phase"] for r in losses(run)][-PHASE3:] == [3] * PHASE3
 
 
 def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
@@ -324,7 +413,7 @@ def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
     stopped = torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
     assert 1 <= stopped < 200 and "stopped at iteration" in output
     train.main(tiny_argv(cache, out, 200, "--processes", "2", "--checkpoint-every", "1000", "--resume"))
-    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 200
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 200 + PHASE3
 
 
 def test_a_batch_that_does_not_split_over_the_processes_is_refused(cache, tmp_path, capsys):
@@ -349,7 +438,7 @@ def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_pa
     assert run.returncode == 0, run.stderr
     assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl", "weights.pt"}
     weights = torch.load(out / "weights.pt", weights_only=True)
-    assert "optimizer" not in weights and weights["iteration"] == 4
+    assert "optimizer" not in weights and weights["iteration"] == 4 + PHASE3
     model, _, _, _ = train.load_checkpoint(out / "weights.pt")  # what evaluate.py loads
     full, _, _, _ = train.load_checkpoint(out / "checkpoint.pt")
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), full.state_dict().values()))
@@ -369,15 +458,18 @@ def test_unknown_task_lists_the_valid_names(cache, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_stop_at_ends_early_with_a_resumable_checkpoint_and_the_full_schedule(cache, tmp_path):
-    """--stop-at 2 of 4 iterations writes the checkpoint at 2 (exit 0); --resume then finishes
-    the 4-iteration run exactly as one uninterrupted run."""
+@pytest.mark.parametrize("processes", ["1", "2"])
+def test_stop_at_ends_early_with_a_resumable_checkpoint_and_the_full_schedule(cache, tmp_path, processes):
+    """--stop-at 2 of 4 iterations writes the checkpoint at 2 (exit 0) and runs no phase 3, in
+    one process or from the launcher of two; --resume then finishes the 4-iteration run exactly
+    as one uninterrupted run."""
     whole, split = tmp_path / "whole", tmp_path / "split"
-    train.main(tiny_argv(cache, whole, 4))
-    train.main(tiny_argv(cache, split, 4, "--stop-at", "2"))
+    train.main(tiny_argv(cache, whole, 4, "--processes", processes))
+    train.main(tiny_argv(cache, split, 4, "--stop-at", "2", "--processes", processes))
     assert torch.load(split / "checkpoint.pt", weights_only=True)["iteration"] == 2
+    assert [r["phase"] for r in losses(split)] == [1, 1]
     assert not (split / "weights.pt").exists()  # written only by a finished run
-    train.main(tiny_argv(cache, split, 4, "--resume"))
+    train.main(tiny_argv(cache, split, 4, "--resume", "--processes", processes))
     assert losses(split) == losses(whole)
 
 
