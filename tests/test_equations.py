@@ -9,6 +9,7 @@ import math
 import pytest
 import torch
 
+import oracles
 import sgf
 import synthetic
 
@@ -125,26 +126,26 @@ def test_eq7_against_a_hand_computation(cfg):
 
 
 def test_a_perfect_render_and_perfect_features_give_zero_eq4(cfg):
-    """Target image = the render over the background; every Gaussian carries psi's feature of
-    the one object class, which labels exactly the pixels the Gaussians cover."""
+    """Target images from the per-pixel loop oracle (tests/oracles.render_loop, not sgf's
+    renderer), composited over the background here; every Gaussian carries psi's feature of the
+    one object class, which labels exactly the pixels the Gaussians cover. Eq. (4) and, for a
+    foresight that renders the next images and sits on the next cloud, Eq. (7) are zero."""
     batch = scene_batch(cfg, seed=5)
     g = gaussians(2, 6, cfg.feature_dim, seed=6)
     psi = sgf.SegmentationFeatures(3, cfg.feature_dim).double()
     g["features"] = psi.table[2].expand_as(g["features"]).clone()
     for b in range(2):
         for v in range(2):
-            out = render(g, b, batch["sup_K"][b, v], batch["sup_T"][b, v])
-            batch["sup_rgb"][b, v] = sgf.over_background(out, cfg.background)
-            batch["sup_seg"][b, v] = torch.where(out["alpha"] > 1e-3, 2, 0)
+            camera = sgf.Camera(K=batch["sup_K"][b, v], world_to_camera=batch["sup_T"][b, v], width=H, height=H)
+            loop = oracles.render_loop(g["means"][b], g["quats"][b], g["scales"][b], g["opacities"][b],
+                                       g["colors"][b], camera)
+            image = loop["rgb"] + (1 - loop["alpha"])[..., None] * cfg.background
+            batch["sup_rgb"][b, v] = batch["next_sup_rgb"][b, v] = image
+            batch["sup_seg"][b, v] = torch.where(loop["alpha"] > 1e-3, 2, 0)
     assert int((batch["sup_seg"] > 0).sum()) > 0
     terms = sgf.current_scene_loss(g, batch, psi, cfg)
     assert terms["cur_color"].item() == pytest.approx(0.0, abs=1e-20)
     assert terms["cur_sem"].item() == pytest.approx(0.0, abs=1e-12)
-    # a foresight that renders the next images and sits on the next cloud: zero Eq. (7)
-    for b in range(2):
-        for v in range(2):
-            batch["next_sup_rgb"][b, v] = sgf.over_background(render(g, b, batch["sup_K"][b, v],
-                                                                     batch["sup_T"][b, v], False), cfg.background)
     batch["next_points"] = g["means"].clone()
     assert sgf.foresight_loss(g, batch, cfg)["pre"].item() == pytest.approx(0.0, abs=1e-20)
 

@@ -147,15 +147,23 @@ def on_axis(zs, opacities, colors, scale=0.05, dtype=torch.float64):
 
 @settings(deadline=None)
 @given(o=st.floats(0.01, 1.0), z=st.floats(0.2, 5.0), scale=st.floats(0.001, 0.5))
-def test_single_gaussian_on_axis_weight(o, z, scale):
+def test_single_gaussian_on_axis_is_the_closed_form_2d_gaussian(o, z, scale):
+    """A round Gaussian of standard deviation `scale` at depth z on the axis of a camera of focal
+    length f projects to variance (f scale / z)^2 + the EWA low-pass in px^2 around the middle
+    pixel's centre; every pixel's weight is o exp(-r^2 / 2 var), capped at 0.99 and skipped below
+    1/255, at r px from it."""
     scene = on_axis([z], [o], [[0.2, 0.6, 1.0]], scale=scale)
     out = render(scene)
-    w = min(0.99, o)
-    m = 4  # the middle pixel of the 9 x 9 image
-    assert out["alpha"][m, m].item() == pytest.approx(w, abs=1e-9)
-    assert out["depth"][m, m].item() == pytest.approx(z * w, abs=1e-9)
-    assert torch.allclose(out["rgb"][m, m], torch.tensor([0.2, 0.6, 1.0], dtype=torch.float64) * w,
-                          atol=1e-9)
+    f = scene["camera"].K[0, 0].item()
+    var = (f * scale / z) ** 2 + oracles.EWA_LOWPASS  # px^2
+    r, c = np.meshgrid(np.arange(9) - 4.0, np.arange(9) - 4.0, indexing="ij")  # from the middle pixel
+    raw = o * np.exp(-(r * r + c * c) / (2 * var))
+    w = np.where(raw >= oracles.MIN_ALPHA, np.minimum(oracles.MAX_ALPHA, raw), 0.0)
+    clear = np.abs(raw - oracles.MIN_ALPHA) > 1e-9  # on the 1/255 edge either reading is right
+    np.testing.assert_allclose(out["alpha"].numpy()[clear], w[clear], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out["depth"].numpy()[clear], z * w[clear], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out["rgb"].numpy()[clear], w[clear][:, None] * np.array([0.2, 0.6, 1.0]),
+                               rtol=0, atol=1e-9)
 
 
 def test_stop_rule_drops_the_gaussian_that_would_go_below_1e4():
@@ -244,14 +252,35 @@ def test_transmittance_never_increases(seed, n, H, W):
 
 
 @settings(deadline=None)
-@given(**scenes)
-def test_zero_opacity_renders_black(seed, n, H, W, C, F):
-    scene = random_scene(seed, n, H, W, C, F)
-    scene["opacities"] = torch.zeros_like(scene["opacities"])
-    out = render(scene)
+@given(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 25), m=st.integers(1, 5), C=st.integers(1, 4),
+       F=st.integers(0, 3))
+def test_zero_opacity_gaussians_change_no_bit_of_the_others_image(seed, n, m, C, F):
+    """m wide Gaussians of opacity 0, one nearer the camera than every other Gaussian and the
+    rest among them, with bright colours and features: the image of the other n is the same to
+    the last bit (they take no place in any pixel's list, so nothing behind them moves), and
+    alone they render black. Round Gaussians and an identity camera (pixel_scene), so that each
+    Gaussian's projection has the same bits whatever is projected beside it: with a rotated
+    camera the batched 2x2 matrix products round a row differently at another batch position
+    (1e-15 apart in float64)."""
+    rng = np.random.default_rng(seed)
+
+    def gaussians(count, opacities, sigma_px, zs):
+        scene = pixel_scene(np.stack([rng.integers(0, 32, count), rng.integers(0, 32, count)], 1), opacities,
+                            sigma_px, zs)
+        scene["colors"] = torch.from_numpy(rng.uniform(0, 1, (count, C)))
+        scene["features"] = None if F == 0 else torch.from_numpy(rng.normal(size=(count, F)))
+        return scene
+
+    scene = gaussians(n, rng.uniform(0.05, 1.0, n), rng.uniform(0.3, 3.0, n), rng.uniform(0.5, 3.0, n))
+    zeros = gaussians(m, np.zeros(m), rng.uniform(3.0, 8.0, m), np.append(0.1, rng.uniform(0.5, 3.0, m - 1)))
+    zeros["quats"] = torch.from_numpy(rng.normal(size=(m, 4)))
+    zeros["colors"] = torch.full((m, C), 5.0, dtype=torch.float64)
+    zeros["features"] = None if F == 0 else torch.full((m, F), -7.0, dtype=torch.float64)
+    assert_close(render(join(zeros, scene)), render(scene), 0.0)
+    alone = render(zeros)
     for k in OUTPUTS:
-        if k in out:
-            assert (out[k] == 0).all(), k
+        if k in alone:
+            assert (alone[k] == 0).all(), k
 
 
 def hamilton(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -342,6 +371,31 @@ def test_far_gaussians_do_not_change_a_pixel(seed, n):
     # both Gaussians are blended, as in the per-pixel loop
     assert alone["rgb"][20, 20, 1].item() == pytest.approx(0.01 * 0.99, abs=1e-12)
     assert alone["alpha"][20, 20].item() == oracles.render_loop(**pair)["alpha"][20, 20].item()
+
+
+@settings(deadline=None, max_examples=15)
+@given(seed=st.integers(0, 2 ** 32 - 1), n_top=st.integers(1, 60), n_bottom=st.integers(1, 60))
+def test_float32_pixels_see_only_their_own_gaussians(seed, n_top, n_bottom):
+    """Per-pixel independence in float32: Gaussians centred in rows 0-5 reach no further than
+    row 9, those in rows 26-31 no nearer than row 22 (sigma <= 0.8 px before the low-pass, at
+    most 3.33 sigma); rendered together, each half of the image is the render of its own half's
+    Gaussians alone, bit for bit (a running product or sum over all pairs, as once over log(1 -
+    alpha), would carry one half's rounding into the other)."""
+    rng = np.random.default_rng(seed)
+
+    def gaussians(rows, count):
+        scene = pixel_scene(np.stack([rng.integers(*rows, count), rng.integers(0, 32, count)], 1),
+                            rng.uniform(0.05, 1.0, count), rng.uniform(0.3, 0.8, count), rng.uniform(0.5, 3.0, count))
+        return dict(scene, camera=scene["camera"].to(dtype=torch.float32),
+                    **{k: scene[k].to(torch.float32) for k in ("means", "quats", "scales", "opacities", "colors")})
+
+    top, bottom = gaussians((0, 6), n_top), gaussians((26, 32), n_bottom)
+    together, alone_top, alone_bottom = render(join(top, bottom)), render(top), render(bottom)
+    for k in ("rgb", "alpha", "depth"):
+        assert together[k].dtype == torch.float32
+        assert torch.equal(together[k][:16], alone_top[k][:16]), k
+        assert torch.equal(together[k][16:], alone_bottom[k][16:]), k
+    assert (alone_top["alpha"][:10] > 0).any() and (alone_bottom["alpha"][22:] > 0).any()
 
 
 def test_gaussian_exactly_at_near_plane_is_dropped():

@@ -1,11 +1,13 @@
 """A false alarm must leave the task recoverable.
 
 Algorithm 1 rolls back after a step that its detector flags: the arm goes to the previous key pose
-a^- plus noise (sgf.rollback_target, executed as evaluate.run_episode executes it), then the expert
-plans afresh from the live state. When the step was in fact fine, the task must still succeed
-within evaluate.py's budget. Every case below failed before the experts planned from the live state
-(benchmarks/false_alarm_recovery.py measures all tasks, seeds and rollback positions).
+a^- plus noise (sgf.rollback_target), then the expert plans afresh from the live state. When the
+step was in fact fine, the task must still succeed within evaluate.py's budget. Each case runs
+evaluate.run_episode itself, with line 15's test scripted to fire on chosen steps. Every case below
+failed before the experts planned from the live state (benchmarks/false_alarm_recovery.py measures
+all tasks, seeds and rollback positions).
 """
+import functools
 import math
 import os
 import subprocess
@@ -17,58 +19,69 @@ import torch
 
 import evaluate
 import sgf
+import synthetic
 import tasks
 
-FAST = dict(image_size=16, n_views=0)  # rendering is not under test here
+FAST = dict(image_size=16, n_views=0)  # the tests that step an env themselves: rendering is not under test
 SEED = tasks.SPLIT_SEEDS["test"]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MODEL = "untrained tiny policy"  # evaluate._MODELS key: the expert acts, so no weights are needed
+
+
+@functools.lru_cache(maxsize=None)
+def untrained_model():
+    """(policy, cfg, vocab) as evaluate._load_model returns them: 16 px images, one supervision
+    view (what run_episode's env renders), the rollback settings of sgf.Config."""
+    cfg, vocab = synthetic.tiny_config(n_views=1), synthetic.vocabulary()
+    torch.manual_seed(0)
+    return sgf.ForesightPolicy(cfg, vocab).eval(), cfg, vocab
 
 
 def run_with_false_alarms(name: str, seed: int, alarm) -> dict:
-    """evaluate.run_episode's loop (condition expert-on) over the clean expert, with a detector
-    that fires where alarm(kept, env) says: kept is the number of key poses kept before this one,
-    env the world right after it. Every step it flags went fine, so every rollback is a false alarm.
-    A rollback is allowed as in run_episode: fewer than Config.max_rollbacks so far, budget left."""
-    cfg = sgf.Config()
-    env = tasks.make(name, **FAST)
-    try:
-        obs = env.reset(seed)
-        budget = math.ceil(evaluate.Args.budget_factor * sum(1 for _ in env.expert()))  # expert_keyframes
-        obs = env.reset(seed)
-        generator = torch.Generator().manual_seed(seed)
-        pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
-        a_prev = {"position": torch.tensor(pose[:3], dtype=torch.float32),
-                  "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
-                  "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
-        plan = env.expert()
-        executed, kept, rollbacks, errors, after_rollback = 0, 0, 0, [], []
-        while executed < budget and not env.success():
-            try:
-                a = next(plan)
-            except StopIteration:
-                break
-            action = {"position": torch.tensor([a.position], dtype=torch.float32)[0],
-                      "quaternion": torch.tensor([a.quaternion], dtype=torch.float32)[0],
-                      "gripper_open": bool(a.gripper_open), "avoid_collisions": bool(a.avoid_collisions)}
-            allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            _, info = env.step(evaluate.to_env_action(action))
-            executed += 1
-            errors += [] if info["ok"] else [info["error"]]
-            if allow and alarm(kept, env):
-                _, info = env.step(evaluate.to_env_action(
-                    sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator)))
-                executed += 1
-                rollbacks += 1
-                errors += [] if info["ok"] else ["rollback: " + info["error"]]
-                after_rollback.append({b: (env.position(b), env.tilt(b)) for b in env.bodies.values()})
-                plan = env.expert()  # the arm is back at a^-: replan from there
-            else:
-                a_prev = action
-                kept += 1
-        return {"success": bool(env.success()), "rollbacks": rollbacks, "key_poses": executed, "budget": budget,
-                "errors": errors, "after_rollback": after_rollback}
-    finally:
-        env.close()
+    """evaluate.run_episode (condition expert-on: the clean expert acts) with a detector that fires
+    where alarm(kept, env) says: kept is the number of key poses kept before this one, env the
+    world right after it. It is asked where run_episode allows a rollback (it passes a finite tau:
+    fewer than Config.max_rollbacks so far, budget left), as line 14's d (1 or 0, against tau =
+    0.5). Every step it flags went fine, so every rollback is a false alarm."""
+    made, errors, after_rollback, kept = [], [], [], [0]
+    make, step = tasks.make, sgf.self_correcting_step
+
+    def recording_make(*args, **kwargs):  # the episode's env, every refused step recorded
+        env = make(*args, **kwargs)
+        env_step = env.step
+
+        def checked_step(action):
+            o, info = env_step(action)
+            errors.extend([] if info["ok"] else [info["error"]])
+            return o, info
+        env.step = checked_step
+        made.append(env)
+        return env
+
+    def scripted(policy, o, a_prev, execute, observe_cloud, tau, generator, **kwargs):
+        env = made[-1]
+        if math.isfinite(tau):
+            kwargs["distance"], tau = (lambda P_tilde, P_plus, o_plus: float(alarm(kept[0], env))), 0.5
+        else:
+            kwargs["distance"] = lambda P_tilde, P_plus, o_plus: 0.0
+        outcome = step(policy, o, a_prev, execute, observe_cloud, tau, generator, **kwargs)
+        if outcome.rolled_back:
+            after_rollback.append({b: (env.position(b), env.tilt(b)) for b in env.bodies.values()})
+        else:
+            kept[0] += 1
+        return outcome
+
+    job = {"key": "k", "phase": "test", "condition": "expert-on", "task": name, "seed": 0, "episode": 0,
+           "env_seed": seed, "tau": 0.0, "perturbation": None, "checkpoint": MODEL, "device": "cpu",
+           "slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0, "budget_factor": evaluate.Args.budget_factor,
+           "ignore_robot": True, "detector": "visible-outliers"}
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(tasks, "make", recording_make)
+        patch.setattr(sgf, "self_correcting_step", scripted)
+        patch.setitem(evaluate._MODELS, MODEL, untrained_model())
+        result = evaluate.run_episode(job)
+    return {"success": result["success"], "rollbacks": result["rollbacks"], "key_poses": result["key_poses"],
+            "budget": result["budget"], "errors": errors, "after_rollback": after_rollback}
 
 
 def once(condition):
