@@ -29,12 +29,16 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-import torch
+try:  # importing torch, pybullet and the tasks takes seconds: a Ctrl-C then stops with one line too
+    import numpy as np
+    import torch
 
-import sgf
-import tasks
-import train
+    import sgf
+    import tasks
+    import train
+except KeyboardInterrupt:
+    print("\ninterrupted while starting: nothing was run", file=sys.stderr, flush=True)
+    raise SystemExit(130)
 
 TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 # actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
@@ -274,6 +278,14 @@ def to_env_action(a: dict) -> tasks.Action:
 POSE_NOISE_FAILURE = 0.01  # m: pose noise larger than this counts as an execution failure
 
 
+FAILURE_EVENTS = ("slip", "disturbance", "pose_noise", "grasp_lost")  # the kinds of failure the detection table splits
+
+
+def event_of(step: dict, event: str) -> bool:
+    """Did this logged step have `event` (an injected event type, or 'grasp_lost': the hand ran without its object)?"""
+    return bool(step.get("grasp_lost")) if event == "grasp_lost" else event in step.get("events", [])
+
+
 def is_failure(info: dict) -> bool:
     """Ground truth for detection, read from the simulator: this step had an injected slip or
     disturbance or large pose noise, or it ran with a hand that had lost its object."""
@@ -372,6 +384,7 @@ def run_episode(job: dict) -> dict:
                                              else float(visible_outliers(P_tilde, P_plus, after))),
                         "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
                         "failure": failure, "events": [e.get("type") for e in events],
+                        "grasp_lost": bool(infos[0].get("grasp_lost")),
                         "rolled_back": rolled_back, "ok": bool(infos[0].get("ok", True))})
             if rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
@@ -871,11 +884,11 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     for number, title, group in groups:
         if not group:
             continue
-        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average (best (mean+-std))"]
+        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average: mean+-std over seeds (best seed)"]
         rows = []
         for c in conditions:
             m, s, best = average_row({n: tables[c][n] for n in group})
-            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group] + [f"{best:.1f} ({m:.1f}+-{s:.1f})"])
+            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group] + [f"{m:.1f}+-{s:.1f} (best {best:.1f})"])
             for n in group:
                 for si, rate in zip(seeds, tables[c][n]):
                     rows_csv.append({"table": number, "condition": c, "task": n, "seed": si, "success": rate})
@@ -889,7 +902,7 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     for c in conditions:
         g = categories_of(tables[c])
         m, s, best = average_row(tables[c])
-        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [f"{best:.1f} ({m:.1f}+-{s:.1f})"])
+        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [f"{m:.1f}+-{s:.1f} (best {best:.1f})"])
         for k in cats:
             rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
     md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
@@ -932,6 +945,17 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
                              "auroc": det[-1][4]})
         md.append(f"## Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
                   + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+        by_event = []  # each kind of failure against the correct steps
+        correct = [s for s in base if not s["failure"]]
+        for event in FAILURE_EVENTS:
+            hit = [s for s in base if s["failure"] and event_of(s, event)]
+            if hit and correct:
+                labels = [1] * len(hit) + [0] * len(correct)
+                by_event.append([event, str(len(hit))] + [f"{auroc([s[key] for s in hit + correct], labels):.3f}"
+                                                          for key, _ in DETECTOR_ROWS])
+        if by_event:
+            md.append(f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
+                      + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n")
         summary[prefix + "auroc"] = summary[f"{prefix}auroc_{DETECTOR_KEYS[args.detector]}"]
 
     # Table 5: the threshold sweep

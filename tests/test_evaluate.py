@@ -26,7 +26,8 @@ import train
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5"]
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
+        "foresight_iterations=2", "foresight_batch=2"]
 TASK = "open_drawer"
 
 
@@ -438,3 +439,16 @@ def test_the_val_sweep_rule_picks_tau_by_validation_success(checkpoint, tmp_path
     used = {r["tau"] for r in records if r["phase"] == "test"}
     assert used == {evaluate.best_tau(taus, success)}
     assert "the best success of on on 1 validation episodes" in (out / "results.md").read_text()
+
+
+def test_ctrl_c_while_evaluate_starts_prints_one_line_and_exits_130():
+    """A Ctrl-C during the imports (torch, pybullet: seconds) gives one line, not a traceback.
+    The signal lands at 0.2 s, long before the imports are done (`import torch` alone takes over
+    a second here)."""
+    run = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), "--help"], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(0.2)
+    os.killpg(run.pid, signal.SIGINT)
+    out, err = run.communicate(timeout=60)
+    assert run.returncode == 130, (out[-500:], err[-2000:])
+    assert "Traceback" not in err and err.strip() == "interrupted while starting: nothing was run"
