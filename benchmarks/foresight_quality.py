@@ -1,18 +1,26 @@
-"""How good is a trained checkpoint? Training-set action accuracy, and the foresight's Chamfer
-distance to the true next cloud on validation transitions against the do-nothing baseline.
+"""Is the foresight right on correct steps? On the expert's validation transitions (clean, so
+every step is a correct one), f_predict driven by the expert's action against what happened:
 
-    python benchmarks/foresight_quality.py --checkpoint runs/default/checkpoint.pt
+    python benchmarks/foresight_quality.py --checkpoint reference/weights.pt
 
-For every keyframe transition of the validation demos (generated into --cache when missing):
-  foresight  = D(means of f_predict(f_reg(z), expert action), next cloud)   (Eq. 7's / Eq. 8's D)
-  do-nothing = D(current cloud, next cloud)
-reported over all transitions and over those where an object (not the robot, not the table)
-moved by more than OBJECT_MOVED_M. The ratio do-nothing / foresight is the factor by which the
-foresight beats standing still.
+For every keyframe transition of --val-demos validation demos per task (generated into --cache
+when missing), un-augmented:
+- hand-only steps (no object class moved, see below): the share of the scene's Gaussians (not the
+  robot's) that the foresight moves more than sgf.OUTLIER_RADIUS (1.5 cm), over the whole scene
+  and within NEAR_HAND_M of the gripper; the truth is 0;
+- steps where an object moved: for each object class that moved, the Chamfer distance of that
+  class's foresight Gaussians to its observed points against doing nothing (its current points),
+  both where the front camera sees the scene in both frames; ratio = do-nothing / foresight
+  (> 1: the foresight beats standing still);
+- d = sgf.visible_outlier_distance (the default detector) on every step, and the gate m on the
+  objects that moved.
+An object class moved when its visible points' Chamfer distance between the frames exceeds
+OBJECT_MOVED_M^2. Prints one JSON object.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -26,82 +34,86 @@ import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
 
-OBJECT_MOVED_M = 0.01  # an object "moved" when its points' Chamfer distance exceeds (1 cm)^2
+OBJECT_MOVED_M = 0.01  # an object class "moved" when its points' Chamfer distance exceeds (1 cm)^2
+NEAR_HAND_M = 0.08  # "near the hand": within 8 cm of the gripper's position
 STATIC_CLASSES = ("background", "table", "robot")
 
 
-def object_points(demo: dict, k: int) -> torch.Tensor:
-    """Front-camera world points of frame k that belong to task objects."""
-    cam = sgf.Camera(K=torch.as_tensor(demo["intrinsics"][0]), world_to_camera=torch.as_tensor(demo["world_to_camera"][0]),
-                     width=demo["depth"].shape[-1], height=demo["depth"].shape[-2])
-    points = sgf.depth_to_points(torch.as_tensor(demo["depth"][k, 0]), cam)
-    seg = torch.as_tensor(demo["seg"][k, 0].astype(np.int64)).reshape(-1)
-    static = torch.tensor([tasks.SEMANTIC_CLASSES.index(c) for c in STATIC_CLASSES])
-    keep = ~torch.isin(seg, static) & sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS)
-    return points[keep]
-
-
-def object_moved(demo: dict, k: int) -> bool:
-    a, b = object_points(demo, k), object_points(demo, k + 1)
-    if len(a) == 0 or len(b) == 0:
-        return len(a) != len(b)
-    return float(sgf.chamfer_distance(a, b)) > OBJECT_MOVED_M ** 2
+def moved_classes(e: dict, camera: sgf.Camera, hidden: torch.Tensor, objects: torch.Tensor) -> list[int]:
+    """The object classes whose visible points moved between the frames of example e."""
+    labels, nxt, next_labels = e["point_labels"][0], e["next_points"][0], e["next_point_labels"][0]
+    now = e["points"][0][sgf.visible_points(e["points"][0], camera, hidden)]
+    now_labels = labels[sgf.visible_points(e["points"][0], camera, hidden)]
+    later = sgf.visible_points(nxt, camera, hidden)
+    out = []
+    for c in torch.unique(labels[objects]).tolist():
+        a, b = now[now_labels == c], nxt[later & (next_labels == c)]
+        if len(a) and len(b) and float(sgf.chamfer_distance(a, b)) > OBJECT_MOVED_M ** 2:
+            out.append(c)
+    return out
 
 
 @torch.no_grad()
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--checkpoint", default="runs/default/checkpoint.pt", help="a train.py checkpoint or weights.pt")
+    p.add_argument("--checkpoint", default="reference/weights.pt", help="a train.py checkpoint or weights.pt")
     p.add_argument("--cache", default="cache/demos", help="demo cache; the validation demos are generated into it when missing")
     p.add_argument("--val-demos", type=int, default=5, help="validation demos per task")
     args = p.parse_args(argv)
     torch.set_num_threads(2)
-    model, cfg, vocab, payload = train.load_checkpoint(args.checkpoint)
+    model, cfg, vocab, _ = train.load_checkpoint(args.checkpoint)
     model.eval()
-    spec = payload["args"].get("tasks", "all")
-    names = list(tasks.TASK_NAMES) if spec in ("all", "", None) else spec.split(",")
-    n_train = payload["args"].get("demos_per_task", 20)
-
-    # training-set action accuracy (no augmentation)
-    acc = {"trans": [], "rot": [], "grip": [], "coll": []}
-    paths = [p for t in names for p in sorted(tasks.list_demos(args.cache, [t], "train"))[:n_train]]
-    for path in paths:  # the demos train.py used
-        demo = tasks.load_demo(path)
-        batch = sgf.collate([sgf.make_example(demo, k, cfg, vocab) for k in range(len(demo["action_position"]))])
-        for key, value in model.action_accuracy(batch).items():
-            acc[key] += [value] * len(demo["action_position"])
-    print("training-set action accuracy (%): " + ", ".join(f"{k} {100 * np.mean(v):.1f}" for k, v in acc.items()))
-
-    # foresight quality on validation transitions
-    tasks.generate_demos(names, args.val_demos, args.cache, split="val", workers=2,
+    tasks.generate_demos(list(tasks.TASK_NAMES), args.val_demos, args.cache, split="val", workers=2,
                          image_size=cfg.image_size, n_views=cfg.n_views)
-    rows = []
-    for task in names:
-        for path in tasks.list_demos(args.cache, [task], "val")[: args.val_demos]:
+    static = torch.tensor([tasks.SEMANTIC_CLASSES.index(c) for c in STATIC_CLASSES])
+    hand_share, near_share, ratios, gates, d_ok = [], [], {}, [], []
+    for task in tasks.TASK_NAMES:
+        for path in sorted(tasks.list_demos(args.cache, [task], "val"))[: args.val_demos]:
             demo = tasks.load_demo(path)
             for k in range(len(demo["action_position"])):
-                batch = sgf.collate([sgf.make_example(demo, k, cfg, vocab)])
-                z = model.f_sem(batch["voxels"])
-                expert = {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
-                          "gripper_open": batch["grip"].float()}
-                _, future = model.foresee(z, batch, expert)
-                nxt = batch["next_points"][0]
-                rows.append((task, object_moved(demo, k), float(sgf.chamfer_distance(future["means"][0], nxt)),
-                             float(sgf.chamfer_distance(batch["points"][0], nxt))))
-
-    def line(label, sel):
-        if not sel:
-            return f"| {label} | 0 | - | - | - |"
-        f, d = np.mean([r[2] for r in sel]), np.mean([r[3] for r in sel])
-        return f"| {label} | {len(sel)} | {1e4 * f:.2f} | {1e4 * d:.2f} | {d / f:.2f}x |"
-
-    print("\nChamfer distance to the true next cloud, in cm^2 (validation transitions)\n")
-    print("| transitions | n | foresight | do-nothing | do-nothing / foresight |\n|---|---|---|---|---|")
-    print(line("all", rows))
-    print(line("an object moved", [r for r in rows if r[1]]))
-    print(line("no object moved", [r for r in rows if not r[1]]))
-    for task in names:
-        print(line(f"{task}, object moved", [r for r in rows if r[0] == task and r[1]]))
+                e = sgf.collate([sgf.make_example(demo, k, cfg, vocab)])
+                expert = {"position": e["action_position"], "quaternion": e["action_quaternion"],
+                          "gripper_open": e["grip"].float()}
+                current, future = model.foresee(model.f_sem(e["voxels"]), e, expert)
+                labels = e["point_labels"][0]
+                scene, objects = labels != sgf.ROBOT_LABEL, ~torch.isin(labels, static)
+                mu, mu_plus = current["means"][0], future["means"][0]
+                far = (mu_plus - mu).norm(dim=1) > sgf.OUTLIER_RADIUS  # [N]
+                camera = sgf.Camera(K=e["front_K"][0], world_to_camera=e["front_T"][0], width=cfg.image_size,
+                                    height=cfg.image_size)
+                before, after = e["robot_pixels"][0], e["next_robot_pixels"][0]
+                nxt, next_labels = e["next_points"][0], e["next_point_labels"][0]
+                moved = moved_classes(e, camera, before | after, objects)
+                if not moved:
+                    hand_share.append(float(far[scene].float().mean()))
+                    near = scene & ((mu - e["gripper_pose"][0, :3]).norm(dim=1) < NEAR_HAND_M)
+                    if near.any():
+                        near_share.append(float(far[near].float().mean()))
+                for c in moved:
+                    pred = mu_plus[sgf.visible_points(mu_plus, camera, before | after) & (labels == c)]
+                    obs = nxt[sgf.visible_points(nxt, camera, before | after) & (next_labels == c)]
+                    still = e["points"][0][sgf.visible_points(e["points"][0], camera, before | after) & (labels == c)]
+                    if len(pred) and len(obs) and len(still):
+                        ratio = float(sgf.chamfer_distance(still, obs)) / max(float(sgf.chamfer_distance(pred, obs)), 1e-12)
+                        ratios.setdefault(task, []).append(ratio)
+                    gates.append(float(future["gate"][0][labels == c].mean()))
+                d_ok.append(float(sgf.visible_outlier_distance(mu_plus[scene], nxt[next_labels != sgf.ROBOT_LABEL],
+                                                               camera, before, after)))
+    every = np.array([r for v in ratios.values() for r in v])
+    print(json.dumps({
+        "checkpoint": args.checkpoint, "val_demos_per_task": args.val_demos, "steps": len(d_ok),
+        "hand_only_steps": len(hand_share),
+        "hand_only_scene_moved_over_1.5cm_mean": round(float(np.mean(hand_share)), 4),
+        "hand_only_near_hand_moved_over_1.5cm_mean": round(float(np.mean(near_share)), 4),
+        "moved_object_cases": int(len(every)),
+        "do_nothing_over_foresight_median": round(float(np.median(every)), 3),
+        "do_nothing_over_foresight_geomean": round(float(np.exp(np.log(every).mean())), 3),
+        "share_of_cases_at_least_3x": round(float((every >= 3).mean()), 3),
+        "per_task_median": {t: round(float(np.median(v)), 2) for t, v in ratios.items()},
+        "gate_on_moved_objects_mean": round(float(np.mean(gates)), 3),
+        "d_correct_steps_median": round(float(np.median(d_ok)), 4),
+        "d_correct_steps_q95": round(float(np.quantile(d_ok, 0.95)), 4),
+    }, indent=1))
 
 
 if __name__ == "__main__":
