@@ -69,6 +69,9 @@ HAND_SCALE = 0.05  # m, f_predict 'held': a Gaussian's position in the gripper's
 # (about the fingers' reach), squashed by tanh, so that the MLP resolves "between the fingers"
 GATE_START_LOGIT = -5.0  # f_predict 'held': sigmoid(-5) = 0.007, at first nothing follows the gripper
 ROBOT_LABEL = 2  # tasks.SEMANTIC_CLASSES.index("robot") (a test keeps the two equal)
+INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
+MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
+COLOR_CLAMP = 0.02  # f_reg: a pixel colour is clamped to [0.02, 0.98] before its logit (0 and 1 have none)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -550,6 +553,8 @@ CHAMFER_GRID_MIN_PAIRS = 2 ** 21  # below N x M = 1448^2 the scan is as fast as 
 CHAMFER_CELL_OCCUPANCY = 1.5  # target points in a point's cell (measured: 1 to 2 are equally fast)
 CHAMFER_RINGS = (1, 2, 4, 8)  # block half-widths r, in cells, tried before the scan
 CHAMFER_CELLS_PER_POINT = 64  # at most this many cells (with the padding) per point of y
+CHAMFER_CELL_GROWTH = 1.25  # the cell size grows by this factor until the grid has at most its cells
+CHAMFER_OCCUPANCY_TOLERANCE = 0.15  # |log(occupancy / target)| below this ends the search for the cell size
 CHAMFER_GRID_MAX_SHARE = 0.1  # a block may hold this share of y (a pair costs ~10x a scanned one)
 
 
@@ -593,15 +598,15 @@ def _cell_grid(y: torch.Tensor, pad: int):
     h = float(extent.max()) / M ** (1 / 3)  # one point per cell if y filled its bounding cube
     for step in range(6):  # occupancy grows as h^3 in a volume, h^2 on a surface: a few steps
         while math.prod(math.floor(e / h) + 1 + 2 * pad for e in extent.tolist()) > max_cells:
-            h *= 1.25
+            h *= CHAMFER_CELL_GROWTH
         G = torch.floor(extent / h).long() + 1  # [3]
         cell = torch.minimum(torch.floor((y - origin) / h).long(), G - 1)  # [M,3]
         counts = torch.unique((cell[:, 0] * G[1] + cell[:, 1]) * G[2] + cell[:, 2], return_counts=True)[1]
         occupancy = float((counts.double() ** 2).sum()) / M  # mean size of a point's own cell
-        if step == 5 or abs(math.log(occupancy / CHAMFER_CELL_OCCUPANCY)) < 0.15:
+        if step == 5 or abs(math.log(occupancy / CHAMFER_CELL_OCCUPANCY)) < CHAMFER_OCCUPANCY_TOLERANCE:
             break
         h *= (CHAMFER_CELL_OCCUPANCY / occupancy) ** (1 / 3)
-    if 27 * occupancy > CHAMFER_GRID_MAX_SHARE * M:  # a typical block would hold too much of y
+    if 3 ** 3 * occupancy > CHAMFER_GRID_MAX_SHARE * M:  # a typical 3x3x3-cell block would hold too much of y
         return None
     return origin, h, G
 
@@ -727,12 +732,12 @@ class Config:
     voxel_resolution: int = 32  # paper: 100
     n_gaussians: int = 2048  # N, also the points of the cloud; paper: 16384
     # f_sem, f_action
-    encoder_channels: int = 32
+    encoder_channels: int = 32  # f_sem's feature channels C (not given in the paper)
     patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens
     n_latents: int = 64  # paper (PerAct): 2048
     latent_dim: int = 128  # paper (PerAct): 512
     depth: int = 4  # self-attention layers; paper (PerAct): 6
-    n_heads: int = 4
+    n_heads: int = 4  # attention heads (not given in the paper)
     max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
     condition_patches: bool = True  # add the pooled instruction and proprioception to every patch token, so
@@ -741,9 +746,9 @@ class Config:
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
     rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
     # f_reg, f_predict
-    feature_dim: int = 8  # semantic feature h per Gaussian
+    feature_dim: int = 8  # semantic feature h per Gaussian, the size of psi's embedding (paper: Stable Diffusion features)
     n_semantic_classes: int = 32  # labels the psi stand-in embeds
-    hidden_dim: int = 64
+    hidden_dim: int = 64  # f_reg's and f_predict's MLP width (not given in the paper)
     min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
     max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
     max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point (a voxel let the
@@ -906,7 +911,7 @@ class AttentionBlock(nn.Module):
         super().__init__()
         self.norm_q, self.norm_kv, self.norm_mlp = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
-        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, MLP_RATIO * dim), nn.GELU(), nn.Linear(MLP_RATIO * dim, dim))
 
     def forward(self, q: torch.Tensor, context: torch.Tensor | None = None,
                 padding_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -921,7 +926,7 @@ class LanguageEncoder(nn.Module):
     def __init__(self, vocab_size: int, cfg: Config):
         super().__init__()
         self.embed = nn.Embedding(vocab_size, cfg.latent_dim, padding_idx=PAD)
-        self.position = nn.Parameter(torch.randn(cfg.max_tokens, cfg.latent_dim) * 0.02)
+        self.position = nn.Parameter(torch.randn(cfg.max_tokens, cfg.latent_dim) * INIT_STD)
         self.block = AttentionBlock(cfg.latent_dim, cfg.n_heads)
 
     def forward(self, tokens: torch.Tensor):
@@ -948,12 +953,12 @@ class ActionTransformer(nn.Module):
         self.cfg = cfg
         n_patches = (R // p) ** 3
         self.patchify = nn.Conv3d(C, D, p, stride=p)
-        self.patch_position = nn.Parameter(torch.randn(n_patches, D) * 0.02)
+        self.patch_position = nn.Parameter(torch.randn(n_patches, D) * INIT_STD)
         self.language = LanguageEncoder(vocab_size, cfg)
         self.proprio = nn.Linear(cfg.proprio_dim, D)
         if cfg.condition_patches:  # [pooled words, proprio] -> a vector added to every patch token
             self.condition = nn.Sequential(nn.Linear(2 * D, D), nn.GELU(), nn.Linear(D, D))
-        self.latents = nn.Parameter(torch.randn(cfg.n_latents, D) * 0.02)
+        self.latents = nn.Parameter(torch.randn(cfg.n_latents, D) * INIT_STD)
         self.encode = AttentionBlock(D, cfg.n_heads)
         self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.depth))
         self.decode = AttentionBlock(D, cfg.n_heads)
@@ -1045,7 +1050,7 @@ class GaussianRegressor(nn.Module):
         out = self.mlp(x)
         offset, scale, rot, color, opacity, h = out.split([3, 3, 4, 3, 1, cfg.feature_dim], -1)
         identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=out.dtype, device=out.device)
-        c = colors.clamp(0.02, 0.98)
+        c = colors.clamp(COLOR_CLAMP, 1 - COLOR_CLAMP)
         return {
             "means": points + self.max_offset * torch.tanh(offset),  # mu_i
             "scales": cfg.min_scale + (cfg.max_scale - cfg.min_scale) * torch.sigmoid(scale + SCALE_START_LOGIT),
