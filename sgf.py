@@ -995,7 +995,8 @@ class ActionTransformer(nn.Module):
             latents = block(latents)
         decoded = self.decode(patches, latents)  # [B,g^3,D]
         local_logits = self.unpatchify(decoded).reshape(B, g, g, g, p, p, p)  # [B,g,g,g,p,p,p]
-        local_logits = local_logits.permute(0, 1, 4, 2, 5, 3, 6).reshape(B, R, R, R)  # voxel order
+        # [B,a,b,c,u,v,w] -> [B,a,u,b,v,c,w] -> [B,R,R,R]: voxel (i,j,k) = (a p + u, b p + v, c p + w)
+        local_logits = local_logits.permute(0, 1, 4, 2, 5, 3, 6).reshape(B, R, R, R)
         token = self.voxel_from_token(decoded).transpose(1, 2).reshape(B, C, g, 1, g, 1, g, 1)  # [B,C,g,1,g,1,g,1]
         per_voxel = self.voxel_from_z(z).view(B, C, g, p, g, p, g, p) + token  # each patch's token to its p^3 voxels
         voxel = self.voxel_logit(per_voxel.view(B, C, R, R, R))[:, 0]  # [B,R,R,R]

@@ -82,6 +82,30 @@ def test_f_sem_and_f_action_shapes(cfg, vocab, batch):
     assert not torch.allclose(moved["rotation"], outputs["teacher"]["rotation"])
 
 
+@pytest.mark.parametrize("patch", [(0, 0, 0), (1, 2, 3), (3, 0, 2)])
+def test_a_patch_token_changes_the_heatmap_only_inside_its_own_patch(cfg, vocab, batch, patch):
+    """Eq. (10)'s heatmap: the decoded token of patch P = (a, b, c) scores the p^3 voxels
+    (i, j, k) with (i // p, j // p, k // p) = P and no other (the reshape of the local logits and
+    the broadcast of the token term put them there): a change to that one token changes exactly
+    those voxels' logits."""
+    policy = policy_for(cfg, vocab, seed=2)
+    f, R, p = policy.f_action, cfg.voxel_resolution, cfg.patch_size
+    g = R // p
+    with torch.no_grad():
+        z = policy.f_sem(batch["voxels"])
+        base = f(z, batch["tokens"], batch["proprio"], batch["trans_index"])["translation"]
+        flat = (patch[0] * g + patch[1]) * g + patch[2]
+        bump = lambda module, inputs, out: out.index_add(1, torch.tensor([flat]), torch.ones_like(out[:, :1]))
+        handle = f.decode.register_forward_hook(bump)
+        moved = f(z, batch["tokens"], batch["proprio"], batch["trans_index"])["translation"]
+        handle.remove()
+    changed = ((moved - base).abs() > 0).reshape(-1, R, R, R)  # [B,R,R,R]
+    i, j, k = torch.meshgrid(torch.arange(R), torch.arange(R), torch.arange(R), indexing="ij")
+    inside = (i // p == patch[0]) & (j // p == patch[1]) & (k // p == patch[2])  # [R,R,R]
+    for b in range(changed.shape[0]):
+        assert torch.equal(changed[b], inside)
+
+
 def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
     """A heatmap peaked at voxel (i, j, k) decodes to that voxel's centre and is the minimum of
     the translation cross-entropy for the target (i, j, k): one flattening order everywhere."""
