@@ -499,24 +499,28 @@ def test_supervision_masks_are_the_pixels_inside_the_workspace(demo, cfg, vocab)
 
 
 def test_phase_one_is_action_only_and_phase_two_is_eq_11(vocab, batch):
-    cfg = synthetic.tiny_config(lambda_cur=0.3, lambda_pre=2.5)
-    policy = policy_for(cfg, vocab)
-    one = policy.losses(batch, phase=1)
+    """Phase 1 is l_action alone and trains nothing but f_sem and f_action; phase 2's total is
+    Eq. (11), linear in the two lambdas with l_cur and l_pre as its slopes: the slopes are read
+    off totals at other lambdas (not recomputed by the same functions) and must be the terms the
+    losses report, the foresight's expert-driven ones."""
+    def losses(phase, cur, pre):
+        policy = policy_for(synthetic.tiny_config(lambda_cur=cur, lambda_pre=pre), vocab)
+        return policy, policy.losses(batch, phase=phase)
+
+    policy, one = losses(1, 0.3, 2.5)
     assert set(one) == {"trans", "rot", "grip", "coll", "action", "total"}
     torch.testing.assert_close(one["total"], one["action"])
     one["total"].backward()  # phase 1 trains f_sem and f_action only
     assert all(p.grad is None for m in (policy.f_reg, policy.f_predict) for p in m.parameters())
-    two = policy.losses(batch, phase=2)
-    torch.testing.assert_close(two["action"], one["action"])
-    # Eq. (11) from the public pieces, computed again along their own path
-    z = policy.f_sem(batch["voxels"])
-    expert = {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
-              "gripper_open": batch["grip"].to(z.dtype)}
-    current, future = policy.foresee(z, batch, expert)
-    cur = sgf.current_scene_loss(current, batch, policy.psi, cfg)["cur"]
-    pre = sgf.foresight_loss(future, batch, cfg)["pre"]
-    torch.testing.assert_close(two["total"], one["action"] + 0.3 * cur + 2.5 * pre)
-    assert cur.item() > 0 and pre.item() > 0
+    total = {(c, p): losses(2, c, p)[1]["total"].item() for c, p in ((1e-9, 1e-9), (1.0, 1e-9), (1e-9, 1.0), (0.3, 2.5))}
+    slope_cur = total[(1.0, 1e-9)] - total[(1e-9, 1e-9)]
+    slope_pre = total[(1e-9, 1.0)] - total[(1e-9, 1e-9)]
+    two = losses(2, 0.3, 2.5)[1]
+    assert total[(1e-9, 1e-9)] == pytest.approx(one["action"].item(), rel=1e-6)  # the same weights: l_action alone
+    assert slope_cur == pytest.approx(two["cur"].item(), rel=1e-4) and slope_cur > 0
+    assert slope_pre == pytest.approx(two["pre"].item(), rel=1e-4) and slope_pre > 0
+    assert total[(0.3, 2.5)] == pytest.approx(one["action"].item() + 0.3 * slope_cur + 2.5 * slope_pre, rel=1e-5)
+    assert two["total"].item() == total[(0.3, 2.5)]
 
 
 # after 20 Adam steps (lr 1e-3) the term is at most this share of its start; measured over seeds
