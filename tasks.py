@@ -15,6 +15,16 @@ step), the ten tasks, Table 2's six, then demo generation.
     for action in env.expert():
         obs, info = env.step(action)
     env.success()  # True
+
+Adding a task: subclass Task (StackBlocks is a complete example) with a `name`, `n_variations`,
+`max_steps`, `templates(variation)` (the instructions), `build(env, rng, variation)` (add bodies
+with env.add, each link with a semantic class, return the instruction), `success(env)` and
+`expert(env)` (yield Actions read from the live state, so that the plan goes on after a
+rollback); add the class to TASKS and its name to a tuple of names (a new one, so that the two
+below keep their meaning), and run `pytest tests/test_tasks.py`. Frozen by the committed
+reference weights: TASK_NAMES and its order, SEMANTIC_CLASSES (ids are indices; only append),
+and the instruction vocabulary of Table 1's tasks (sgf.Vocabulary); changing them means training
+again.
 """
 from __future__ import annotations
 
