@@ -377,15 +377,16 @@ def run_episode(job: dict) -> dict:
             rolled_back = outcome.rolled_back
             obs = outcome.observation
             executed += len(infos)
-            # every detector's d on this step; the one Algorithm 1 used is outcome.d already
-            log.append({"d": outcome.d, "d_free": float(sgf.chamfer_distance(before, P_plus)),
-                        "eq8": outcome.d if used == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
-                        "visible_outliers": (outcome.d if used == "visible-outliers"
-                                             else float(visible_outliers(P_tilde, P_plus, after))),
-                        "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
-                        "failure": failure, "events": [e.get("type") for e in events],
-                        "grasp_lost": bool(infos[0].get("grasp_lost")),
-                        "rolled_back": rolled_back, "ok": bool(infos[0].get("ok", True))})
+            step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
+                    "grasp_lost": bool(infos[0].get("grasp_lost")), "rolled_back": rolled_back,
+                    "ok": bool(infos[0].get("ok", True))}
+            if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
+                step.update({"d_free": float(sgf.chamfer_distance(before, P_plus)),
+                             "eq8": outcome.d if used == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
+                             "visible_outliers": (outcome.d if used == "visible-outliers"
+                                                  else float(visible_outliers(P_tilde, P_plus, after))),
+                             "visible_outliers_free": float(visible_outliers(before, P_plus, after))})
+            log.append(step)
             if rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
                 if plan is not None:
@@ -507,7 +508,11 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
                     key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
                            f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}|"
                            f"{args.detector}" + (f"|{checkpoint}" if checkpoint else ""))
+                    # the detection table scores every detector on the test steps of runs with an
+                    # injected failure, with thresholds from the validation steps; elsewhere d alone
+                    every = phase == "val" or any(inj[k] for k in CLEAN)
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
+                                 "every_detector": every,
                                  "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
                                  "checkpoint": checkpoint or args.checkpoint, "device": args.device, **inj,
                                  "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot,

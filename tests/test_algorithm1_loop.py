@@ -159,6 +159,18 @@ def test_no_rollback_without_the_detector_firing(checkpoint, recorded):
     assert result["success"]  # the clean expert plan, untouched
 
 
+def test_a_step_logs_every_detector_only_when_the_job_asks(checkpoint):
+    """every_detector (runs that score the detectors) logs all four distances per step; without
+    it only Algorithm 1's d, the same value, and the same episode."""
+    every = evaluate.run_episode(job(checkpoint, "expert-on", tau=np.inf))
+    alone = evaluate.run_episode({**job(checkpoint, "expert-on", tau=np.inf), "every_detector": False})
+    keys = {"d_free", "eq8", "visible_outliers", "visible_outliers_free"}
+    assert all(keys <= set(s) and s["d"] == s["visible_outliers"] for s in every["steps"])
+    assert all(not keys & set(s) for s in alone["steps"])
+    assert [s["d"] for s in alone["steps"]] == [s["d"] for s in every["steps"]]
+    assert alone["success"] == every["success"] and alone["key_poses"] == every["key_poses"]
+
+
 def test_the_oracle_rolls_back_through_algorithm_1_exactly_on_failed_steps(checkpoint, recorded):
     calls, _, _ = recorded
     result = evaluate.run_episode(job(checkpoint, "expert-oracle", disturbance_prob=1.0, task="slide_block_to_target"))

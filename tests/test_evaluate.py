@@ -459,3 +459,15 @@ def test_ctrl_c_while_evaluate_starts_prints_one_line_and_exits_130():
     out, err = run.communicate(timeout=60)
     assert run.returncode == 130, (out[-500:], err[-2000:])
     assert "Traceback" not in err and err.strip() == "interrupted while starting: nothing was run"
+
+
+def test_only_runs_with_injected_failures_log_every_detector(tmp_path):
+    """The detection table scores four detectors on the test steps of runs with injected
+    failures, thresholds from the validation steps: those jobs compute all four; the clean
+    protocol's test jobs (no label to score) compute Algorithm 1's d alone."""
+    clean = evaluate.parse_args(["--out", str(tmp_path)])
+    injected = evaluate.parse_args(["--out", str(tmp_path), "--slip-prob", "0.3"])
+    for args, want in ((clean, False), (injected, True)):
+        test = evaluate.make_jobs("test", ["open_drawer"], [0], 1, ["off", "on"], 0.1, args)
+        val = evaluate.make_jobs("val", ["open_drawer"], [0], 1, ["expert-off"], None, args, injection=evaluate.CLEAN)
+        assert [j["every_detector"] for j in test] == [want, want] and val[0]["every_detector"]
