@@ -22,10 +22,8 @@ import math
 import multiprocessing as mp
 import os
 import signal
-import struct
 import sys
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -595,23 +593,8 @@ def markdown_table(header: list, rows: list) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# Figures (Fig. 4: rendered views; Fig. 5: predicted against observed clouds), PNG by hand
+# Figures (Fig. 4: rendered views; Fig. 5: predicted against observed clouds), PNG by tasks.write_png
 # ----------------------------------------------------------------------------------------------
-
-def write_png(path: str, image: np.ndarray) -> None:
-    """Write an [H,W,3] uint8 image as PNG with the standard library only."""
-    image = np.ascontiguousarray(image, dtype=np.uint8)
-    h, w, _ = image.shape
-    raw = b"".join(b"\x00" + image[r].tobytes() for r in range(h))
-
-    def chunk(tag, data):
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
-    with open(path, "wb") as f:
-        f.write(png)
-
 
 def upscale(image: np.ndarray, factor: int) -> np.ndarray:
     return image.repeat(factor, 0).repeat(factor, 1)
@@ -697,7 +680,7 @@ def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -
         fig4 = upscale(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], 1), 4)
         p4 = os.path.join(out_dir, f"fig4_{task}.png")
         if "fig4" in kinds:
-            write_png(p4, fig4)
+            tasks.write_png(p4, fig4)
         size = 4 * cfg.image_size
         front = env.cameras[0]
         predicted = g1["means"][batch["foresight_mask"][0]] if "foresight_mask" in batch else g1["means"]
@@ -708,7 +691,7 @@ def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -
                                scatter_image([observed, predicted], [(40, 80, 220), (220, 40, 40)], front, size)], 1)
         p5 = os.path.join(out_dir, f"fig5_{task}.png")
         if "fig5" in kinds:
-            write_png(p5, fig5)
+            tasks.write_png(p5, fig5)
         return [p for p, k in ((p4, "fig4"), (p5, "fig5")) if k in kinds]
     finally:
         env.close()
@@ -862,7 +845,7 @@ def run_evaluation(args: Args) -> dict:
             series = [[100.0 * np.mean([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep]
                       for c in swept]
             path = os.path.join(args.out, "table5_curve.png")
-            write_png(path, curve_image([t for t, _ in sweep], series))
+            tasks.write_png(path, curve_image([t for t, _ in sweep], series))
             figs.append(("table5", "", path))
         with open(os.path.join(args.out, "results.md"), "a") as f:
             f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {CAPTIONS[k].format(task=t)}\n"

@@ -35,6 +35,7 @@ import multiprocessing
 import os
 import shutil
 import string
+import struct
 import sys
 import tempfile
 import time
@@ -698,24 +699,30 @@ class _Perturbations:
                 self.p.changeVisualShape(body, link, textureUniqueId=texture, rgbaColor=(1, 1, 1, 1))
 
     def _checker_texture(self, rng: np.random.Generator) -> str:
-        """A random two-colour checkerboard written as a PNG (stdlib zlib; no image library)."""
-        import struct
-        import zlib
+        """A random two-colour checkerboard written as a PNG (write_png: no image library)."""
         cells = int(rng.integers(2, 6))
         a, b = rng.integers(0, 256, (2, 3), dtype=np.uint8)
         pattern = (np.indices((cells, cells)).sum(0) % 2).astype(bool)
         img = np.where(np.kron(pattern, np.ones((8, 8), bool))[..., None], a, b).astype(np.uint8)
-        h, w, _ = img.shape
-        raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
-
-        def chunk(tag, data):
-            return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
         path = os.path.join(self._tmpdir, f"texture_{self.seed}.png")
-        with open(path, "wb") as f:
-            f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-                    + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+        write_png(path, img)
         return path
+
+
+def write_png(path: str, image: np.ndarray) -> None:
+    """Write an [H,W,3] uint8 image as PNG with the standard library only (zlib; one filter-0
+    scanline a row). The one PNG writer here: textures and evaluate.py's figures."""
+    image = np.ascontiguousarray(image, dtype=np.uint8)
+    h, w, _ = image.shape
+    raw = b"".join(b"\x00" + image[r].tobytes() for r in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+    with open(path, "wb") as f:
+        f.write(png)
 
 
 @contextlib.contextmanager

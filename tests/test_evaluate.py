@@ -118,7 +118,7 @@ def read_png(path: Path) -> np.ndarray:
 
 def test_png_round_trip(tmp_path):
     image = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
-    evaluate.write_png(str(tmp_path / "x.png"), image)
+    tasks.write_png(str(tmp_path / "x.png"), image)
     np.testing.assert_array_equal(read_png(tmp_path / "x.png"), image)
 
 
