@@ -1,13 +1,16 @@
 """sgf: self-correcting robot manipulation via Gaussian-splatted foresight, in one file.
 
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
-The pieces, in the order this file defines them (each section uses only those above it):
+The pieces, in the order this file defines them (each section uses only those above it, but for
+plumbing placed right after what it serves, under a banner of its own, such as the exact
+nearest-neighbour search after chamfer_distance's definition):
 
 - geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV
   convention, built from PyBullet's matrices), depth -> world point clouds, the voxel grid;
 - render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
   the original 3DGS rasteriser (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
-- chamfer_distance: Eq. (8), exact and memory-bounded (a uniform grid picks the pairs to compare);
+- chamfer_distance: Eq. (8), its definition, then the exact, memory-bounded nearest-neighbour
+  search it uses (a uniform grid picks the pairs to compare);
 - Config: every size, the paper's value beside the CPU default;
 - Vocabulary + LanguageEncoder: the instruction q (a stand-in for CLIP);
 - VoxelEncoder: f_sem, Eq. (9);
@@ -19,7 +22,9 @@ The pieces, in the order this file defines them (each section uses only those ab
   term per semantic class, on the scene points failure detection compares);
 - ForesightPolicy: the parts together; make_example: a demo transition -> tensors, with SE(3)
   augmentation;
-- self_correcting_step: Algorithm 1, its lines numbered as in the paper.
+- self_correcting_step: Algorithm 1, its lines numbered as in the paper;
+- visible_outlier_distance: an extension, not in the paper: the detector evaluate.py uses by
+  default beside Eq. (8) (the share of points off by 1.5 cm where the camera sees both frames).
 
 Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
   Eq. (1)      Omega = f_reg(z)                  class GaussianRegressor
@@ -541,6 +546,25 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
 # Chamfer distance: Eq. (8)
 # ----------------------------------------------------------------------------------------------
 
+def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
+
+    Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
+    O(chunk + N + M) rather than O(N M).
+    """
+    _check("x", x, (None, 3), floating=True)
+    _check("y", y, (None, 3), like=("x", x))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        raise ValueError(f"chamfer_distance needs non-empty clouds, got x {list(x.shape)} and y {list(y.shape)}")
+    x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
+    y_to_x = ((y - x[_nearest(y, x)]) ** 2).sum(1).mean()
+    return x_to_y + y_to_x
+
+
+# ----------------------------------------------------------------------------------------------
+# Exact nearest neighbours for chamfer_distance (plumbing: a uniform grid, then the plain scan)
+# ----------------------------------------------------------------------------------------------
+
 # Speed: the nearest of M points is found in a uniform grid of cells of side h (points sorted by
 # cell). Every point outside the block of (2r+1)^3 cells around a query's cell is at least
 # `margin` away: the query's distance to the grid's cells beyond the block's faces (>= r h from
@@ -701,21 +725,6 @@ def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     if x.shape[0] * y.shape[0] < CHAMFER_GRID_MIN_PAIRS:
         return _nearest_scan(x, y)
     return _nearest_grid(x, y)
-
-
-def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
-
-    Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
-    O(chunk + N + M) rather than O(N M).
-    """
-    _check("x", x, (None, 3), floating=True)
-    _check("y", y, (None, 3), like=("x", x))
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        raise ValueError(f"chamfer_distance needs non-empty clouds, got x {list(x.shape)} and y {list(y.shape)}")
-    x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
-    y_to_x = ((y - x[_nearest(y, x)]) ** 2).sum(1).mean()
-    return x_to_y + y_to_x
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1559,77 +1568,6 @@ def collate(examples: list) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# Failure detection: Eq. (8) and a visibility-aware, robust variant of it
-# ----------------------------------------------------------------------------------------------
-
-OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off"
-ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
-
-
-def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
-    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
-    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
-    _check_camera(camera)
-    _check("points", points, (None, 3), floating=True)
-    cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
-    z = cam[:, 2]
-    K = camera.K.to(points)
-    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
-    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
-    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
-    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
-
-
-def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
-    _check(name, mask, (camera.height, camera.width))
-    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
-        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
-
-
-def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
-                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
-    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
-    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
-    _check_camera(camera)
-    _check_mask("hidden", hidden, camera)
-    if dilation > 0:
-        hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
-    pixels = pixel_of(points, camera)
-    keep = pixels >= 0
-    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
-    return keep
-
-
-def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
-    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
-    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
-    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
-    empty, 1 when exactly one is."""
-    _check("x", x, (None, 3), floating=True)
-    _check("y", y, (None, 3), like=("x", x))
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
-    x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
-    y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
-
-
-def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
-                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
-    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
-    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
-    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by the outlier share instead of Chamfer's mean of
-    squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
-    loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
-    table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
-    _check_camera(camera)
-    _check_mask("robot_before", robot_before, camera)
-    _check_mask("robot_after", robot_after, camera)
-    hidden = robot_before | robot_after  # [H,W]
-    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
-
-
-# ----------------------------------------------------------------------------------------------
 # Algorithm 1: foresight-driven failure detection and self-correction
 # ----------------------------------------------------------------------------------------------
 
@@ -1713,3 +1651,74 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     # 17: end if
     return StepOutcome(action=action, d=d, rolled_back=rollback is not None, rollback_action=rollback,
                        observation=observation, predicted_points=P_tilde, observed_points=P_plus)
+
+
+# ----------------------------------------------------------------------------------------------
+# An extension, not in the paper: a visibility-aware, robust detector beside Eq. (8) (evaluate.py's default d)
+# ----------------------------------------------------------------------------------------------
+
+OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off"
+ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
+
+
+def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
+    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
+    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
+    _check_camera(camera)
+    _check("points", points, (None, 3), floating=True)
+    cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
+    z = cam[:, 2]
+    K = camera.K.to(points)
+    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
+    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
+
+
+def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
+    _check(name, mask, (camera.height, camera.width))
+    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
+        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
+
+
+def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
+                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
+    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
+    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
+    _check_camera(camera)
+    _check_mask("hidden", hidden, camera)
+    if dilation > 0:
+        hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
+    pixels = pixel_of(points, camera)
+    keep = pixels >= 0
+    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
+    return keep
+
+
+def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
+    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
+    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
+    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
+    empty, 1 when exactly one is."""
+    _check("x", x, (None, 3), floating=True)
+    _check("y", y, (None, 3), like=("x", x))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
+    x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
+    y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
+    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
+
+
+def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
+                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
+    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
+    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
+    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by the outlier share instead of Chamfer's mean of
+    squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
+    loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
+    table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
+    _check_camera(camera)
+    _check_mask("robot_before", robot_before, camera)
+    _check_mask("robot_after", robot_after, camera)
+    hidden = robot_before | robot_after  # [H,W]
+    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
