@@ -482,6 +482,8 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
     opacities [N] in [0,1], colors [N,C], features [N,F] or None.
     Returns rgb [H,W,C], alpha [H,W] (sum of blend weights), depth [H,W] (sum of z_i w_i, not
     divided by alpha) and, with features, features [H,W,F]. Differentiable in every tensor input.
+    Names as in the paper: alpha_i is a Gaussian's opacity, omega_i its weight at a pixel. The
+    same computation one pixel and one Gaussian at a time, to read first: tests/oracles.render_loop.
     """
     _check_gaussians(means, quats, scales, opacities, colors, features)
     _check_camera(camera)
@@ -494,49 +496,49 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
     keep = torch.nonzero(z_all > NEAR_Z).squeeze(1)  # [N']
     keep = keep[torch.argsort(z_all[keep], stable=True)]  # from here on, index = depth rank
     z, uv, Sigma2d = project_gaussians(means[keep], covariance_3d(quats[keep], scales[keep]), camera)
-    opacity = opacities[keep].to(dtype)  # [N']
-    values = [colors[keep].to(dtype), z[:, None]]  # everything is blended with the same weights
+    alpha = opacities[keep].to(dtype)  # [N'] the paper's alpha_i (opacity)
+    values = [colors[keep].to(dtype), z[:, None]]  # Eq. (2) blends c_i; Eq. (3) blends h_i with the same weights
     if features is not None:
         values.append(features[keep].to(dtype))
     values = torch.cat(values, 1)  # [N', C+1+F]
 
-    # Exact overlaps, then the alpha of each pair: Eq. (2)'s omega, with 3DGS's cap and skip.
-    gid, pix = _overlaps(uv.detach(), Sigma2d.detach(), opacity.detach(), W, H)  # [P], [P]
+    # Exact overlaps, then each pair's weight omega_i (Eq. 2; 3DGS calls it alpha), with 3DGS's cap and skip.
+    gid, pix = _overlaps(uv.detach(), Sigma2d.detach(), alpha.detach(), W, H)  # [P], [P]
     conic = torch.linalg.inv(Sigma2d).reshape(-1, 4)[:, [0, 1, 3]]  # [N',3]: Sigma'^-1's a, b, c
-    pair = torch.cat([uv, conic, opacity[:, None]], 1).index_select(0, gid)  # [N',6] -> [P,6]
+    pair = torch.cat([uv, conic, alpha[:, None]], 1).index_select(0, gid)  # [N',6] -> [P,6]
     centre = torch.stack([(pix % W).to(dtype) + 0.5, (pix // W).to(dtype) + 0.5], -1)  # [P,2]
     dx, dy = (centre - pair[:, :2]).unbind(1)  # [P] each
     power = -0.5 * (pair[:, 2] * dx * dx + 2 * pair[:, 3] * dx * dy + pair[:, 4] * dy * dy)
-    alpha = torch.clamp(pair[:, 5] * torch.exp(power), max=MAX_ALPHA)  # [P]
+    omega = torch.clamp(pair[:, 5] * torch.exp(power), max=MAX_ALPHA)  # [P] Eq. (2): omega_i = alpha_i exp(...)
 
-    # Drop the skipped pairs (alpha < 1/255 changes nothing) and group the rest by pixel; a
+    # Drop the skipped pairs (omega < 1/255 changes nothing) and group the rest by pixel; a
     # stable sort keeps each pixel's list in depth order, as _overlaps lists the pairs Gaussian
     # by Gaussian (gid is the depth rank).
-    visible = torch.nonzero(alpha.detach() >= MIN_ALPHA).squeeze(1)  # [P']
+    visible = torch.nonzero(omega.detach() >= MIN_ALPHA).squeeze(1)  # [P']
     pix, by_pixel = torch.sort(pix[visible], stable=True)
     order = visible[by_pixel]  # [P']
-    gid, alpha = gid[order], alpha[order]
+    gid, omega = gid[order], omega[order]
 
     # Transmittance per pixel: pixel list k is row k of the grid, its i-th pair sits in slot
-    # k x row_length + i + 1 (slot k x row_length holds the 1), padding holds 1 - alpha = 1.
+    # k x row_length + i + 1 (slot k x row_length holds the 1), padding holds 1 - omega = 1.
     pixels, row, length = torch.unique_consecutive(pix, return_inverse=True, return_counts=True)  # [K],[P'],[K]
     row_length = int(length.max()) + 1 if pix.shape[0] else 1
     first_pair = torch.cumsum(length, 0) - length  # [K] where each pixel's list starts in pix
     slot = torch.arange(pix.shape[0], device=device) - first_pair[row] + row * row_length  # [P']
-    one_minus_alpha = torch.ones(pixels.shape[0] * row_length, dtype=dtype, device=device)
-    one_minus_alpha = one_minus_alpha.index_copy(0, slot + 1, 1 - alpha)  # [K*L]
-    T = torch.cumprod(one_minus_alpha.reshape(-1, row_length), 1).reshape(-1)  # [K,L] -> [K*L]
-    T_before = T.index_select(0, slot)  # [P'] prod_{j<i} (1 - alpha_j)
-    T_after = T_before * (1 - alpha)  # = T at slot + 1, the product the loop computes next
+    one_minus_omega = torch.ones(pixels.shape[0] * row_length, dtype=dtype, device=device)
+    one_minus_omega = one_minus_omega.index_copy(0, slot + 1, 1 - omega)  # [K*L]
+    T = torch.cumprod(one_minus_omega.reshape(-1, row_length), 1).reshape(-1)  # [K,L] -> [K*L]
+    T_before = T.index_select(0, slot)  # [P'] prod_{j<i} (1 - omega_j), over the Gaussians in front
+    T_after = T_before * (1 - omega)  # = T at slot + 1, the product the loop computes next
     # A pixel stops before the Gaussian that would bring T below 1e-4: T only falls along a
     # pixel's list, so masking every pair past that point is the same as stopping.
-    weight = alpha * T_before * (T_after.detach() >= MIN_TRANSMITTANCE)  # Eq. (2): omega_i prod (1 - omega_j)
+    weight = omega * T_before * (T_after.detach() >= MIN_TRANSMITTANCE)  # Eq. (2): omega_i prod_{j<i} (1 - omega_j)
 
     out = torch.zeros(H * W, values.shape[1], dtype=dtype, device=device)
     out = out.index_add(0, pix, weight[:, None] * values[gid])  # [H*W, C+1+F], Eq. (2)-(3)
     alpha_sum = torch.zeros(H * W, dtype=dtype, device=device).index_add(0, pix, weight)  # [H*W]
     out = out.reshape(H, W, -1)  # [H*W,C+1+F] -> [H,W,C+1+F]
-    result = {"rgb": out[..., :C], "depth": out[..., C], "alpha": alpha_sum.reshape(H, W)}
+    result = {"rgb": out[..., :C], "depth": out[..., C], "alpha": alpha_sum.reshape(H, W)}  # alpha: coverage
     if features is not None:
         result["features"] = out[..., C + 1:]
     return result
