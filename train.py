@@ -742,15 +742,19 @@ class StopRequest:
 # ----------------------------------------------------------------------------------------------
 
 PHASE2_COST = 2.0  # a phase-2 iteration costs about this many phase-1 iterations (renders); for the ETA only
+PHASE3_COST = 0.37  # a phase-3 step (two threads), caching included, per phase-1 iteration (measured: 5.6 min
+# for 1500 steps after 1.77 phase-1 iterations a second); for the ETA only
 
 
 def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict) -> float:
-    """Time left after iteration i, from this run's mean seconds per iteration of each phase
-    (a phase not seen yet is estimated from the other with PHASE2_COST)."""
+    """Time left after iteration i, phase 3 included, from this run's mean seconds per iteration
+    of each phase (a phase not seen yet is estimated from the other with PHASE2_COST, phase 3
+    with PHASE3_COST)."""
     switch = round(cfg.phase1_fraction * cfg.iterations)
     s1 = seconds_per_iteration.get(1, seconds_per_iteration.get(2, 0.0) / PHASE2_COST)
     s2 = seconds_per_iteration.get(2, s1 * PHASE2_COST)
-    return max(switch - i, 0) * s1 + (cfg.iterations - max(i, switch)) * s2
+    return (max(switch - i, 0) * s1 + (cfg.iterations - max(i, switch)) * s2
+            + cfg.foresight_iterations * s1 * PHASE3_COST)
 
 
 def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, device, start: int,

@@ -586,3 +586,11 @@ def test_train_step_clips_the_global_gradient_norm():
     assert float(w.detach().norm()) == pytest.approx(0.1 * 2.0)
     train.train_step(lambda batch, phase: {"total": -(w * target).sum()}, opt, None, 1, 0.1)  # no clip
     assert float((w.detach() - torch.tensor([0.12, 0.16, 0, 0])).norm()) == pytest.approx(0.1 * 50.0)
+
+
+def test_the_eta_counts_what_is_left_of_every_phase():
+    cfg = train.sgf.Config(iterations=100, phase1_fraction=0.8, foresight_iterations=50)
+    rates = {1: 1.0, 2: 3.0}
+    assert train.eta_seconds(0, cfg, rates) == pytest.approx(80 * 1.0 + 20 * 3.0 + 50 * train.PHASE3_COST)
+    assert train.eta_seconds(90, cfg, rates) == pytest.approx(10 * 3.0 + 50 * train.PHASE3_COST)
+    assert train.eta_seconds(100, cfg, {1: 2.0}) == pytest.approx(50 * 2.0 * train.PHASE3_COST)
