@@ -1035,6 +1035,7 @@ def main(argv: list[str] | None = None) -> nn.Module:
     try:
         outcome = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics,
                         accuracy_sets)
+        barrier(d)  # the ranks leave together: one that tore gloo down while rank 0 still wrote its checkpoint aborted
     finally:
         if metrics is not None:
             metrics.close()

@@ -449,16 +449,22 @@ def test_the_val_sweep_rule_picks_tau_by_validation_success(checkpoint, tmp_path
 
 
 def test_ctrl_c_while_evaluate_starts_prints_one_line_and_exits_130():
-    """A Ctrl-C during the imports (torch, pybullet: seconds) gives one line, not a traceback.
-    The signal lands at 0.2 s, long before the imports are done (`import torch` alone takes over
-    a second here)."""
-    run = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), "--help"], cwd=ROOT, stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(0.2)
-    os.killpg(run.pid, signal.SIGINT)
-    out, err = run.communicate(timeout=60)
-    assert run.returncode == 130, (out[-500:], err[-2000:])
-    assert "Traceback" not in err and err.strip() == "interrupted while starting: nothing was run"
+    """A Ctrl-C during the imports (torch, pybullet: seconds on a cold machine) gives one line,
+    not a traceback. The interrupt is made to land in `import torch` itself: the script runs
+    with __import__ wrapped to raise KeyboardInterrupt there, as SIGINT would."""
+    code = ("import builtins, runpy, sys\n"
+            "real = builtins.__import__\n"
+            "def interrupted(name, *args, **kwargs):\n"
+            "    if name == 'torch':\n"
+            "        raise KeyboardInterrupt\n"
+            "    return real(name, *args, **kwargs)\n"
+            "builtins.__import__ = interrupted\n"
+            "sys.argv = ['evaluate.py', '--help']\n"
+            "runpy.run_path('evaluate.py', run_name='__main__')\n")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 130, (run.stdout[-500:], run.stderr[-2000:])
+    assert "Traceback" not in run.stderr and run.stderr.strip() == "interrupted while starting: nothing was run"
+    assert "usage" not in run.stdout  # it stopped before parsing the arguments
 
 
 def test_only_runs_with_injected_failures_log_every_detector(tmp_path):
