@@ -547,6 +547,13 @@ def export_weights(checkpoint: Path, weights: Path) -> None:
     atomic_write(weights, lambda tmp: torch.save(payload, tmp))
 
 
+def export_and_report(checkpoint: Path) -> None:
+    """A finished run's last step: weights.pt beside the checkpoint, and where both are."""
+    export_weights(checkpoint, checkpoint.parent / WEIGHTS_NAME)
+    print(f"done: {checkpoint} (resumable) and {checkpoint.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
+          flush=True)
+
+
 # Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
 # the value given here (the behaviour before the field existed), whatever today's default is.
 LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0}
@@ -890,13 +897,11 @@ PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresig
                  "lambda_still")  # what --foresight-from may change: phase 3 alone reads them
 
 
-def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path, device,
-               source: Path | None = None) -> nn.Module:
-    """Phase 3 on the finished phases 1-2 in ckpt_path (or in `source`, for --foresight-from);
-    writes ckpt_path (its iteration: cfg.iterations + cfg.foresight_iterations), the weights and
-    the metrics. Ctrl-C stops it without writing: the checkpoint of phases 1-2 stays, and
-    --resume runs phase 3 again."""
-    payload = torch.load(source or ckpt_path, map_location=device, weights_only=True)
+def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path, device) -> nn.Module:
+    """Phase 3 on the finished phases 1-2 in ckpt_path; writes ckpt_path (its iteration:
+    cfg.iterations + cfg.foresight_iterations), the weights and the metrics. Ctrl-C stops it
+    without writing: the checkpoint of phases 1-2 stays, and --resume runs phase 3 again."""
+    payload = torch.load(ckpt_path, map_location=device, weights_only=True)
     total = cfg.iterations + cfg.foresight_iterations
     if not cfg.iterations <= int(payload["iteration"]) < total:  # stopped early (--stop-at), or phase 3 is done
         return load_checkpoint(ckpt_path, device)[0]
@@ -904,7 +909,7 @@ def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_p
     kept = {k: v for k, v in payload["model"].items() if not k.startswith("f_predict.")}  # refit from zero below
     missing, unexpected = model.load_state_dict(kept, strict=False)
     if unexpected or any(not k.startswith("f_predict.") for k in missing):
-        fail(f"{source or ckpt_path} does not fit this model: missing {missing}, unexpected {unexpected}")
+        fail(f"{ckpt_path} does not fit this model: missing {missing}, unexpected {unexpected}")
     with StopRequest() as stop:  # from here on, Ctrl-C stops phase 3 cleanly, even while it loads
         demos = load_demos(ensure_demos(args, cfg, task_names, Dist()), cfg)
         val_demos = load_demos(ensure_demos(args, cfg, task_names, Dist(), split="val", count=args.val_demos),
@@ -921,9 +926,7 @@ def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_p
     payload = {**payload, "model": model.state_dict(), "iteration": total, "config": dataclasses.asdict(cfg),
                "args": dataclasses.asdict(args), "phase3": result}
     atomic_write(ckpt_path, lambda tmp: torch.save(payload, tmp))
-    export_weights(ckpt_path, ckpt_path.parent / WEIGHTS_NAME)
-    print(f"done: {ckpt_path} (resumable) and {ckpt_path.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
-          flush=True)
+    export_and_report(ckpt_path)
     return model
 
 
@@ -1048,9 +1051,7 @@ def main(argv: list[str] | None = None) -> nn.Module:
         if cfg.foresight_iterations and not launched:
             return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
         if not cfg.foresight_iterations:
-            export_weights(ckpt_path, ckpt_path.parent / WEIGHTS_NAME)
-            print(f"done: {ckpt_path} (resumable) and {ckpt_path.parent / WEIGHTS_NAME} (weights only, for "
-                  f"evaluate.py)", flush=True)
+            export_and_report(ckpt_path)
     return model
 
 

@@ -39,15 +39,13 @@ NEAR_HAND_M = 0.08  # "near the hand": within 8 cm of the gripper's position
 STATIC_CLASSES = ("background", "table", "robot")
 
 
-def moved_classes(e: dict, camera: sgf.Camera, hidden: torch.Tensor, objects: torch.Tensor) -> list[int]:
-    """The object classes whose visible points moved between the frames of example e."""
+def moved_classes(e: dict, seen_now: torch.Tensor, seen_next: torch.Tensor, objects: torch.Tensor) -> list[int]:
+    """The object classes of example e whose visible points moved between the frames (seen_now,
+    seen_next: which current and next points the camera sees in both frames)."""
     labels, nxt, next_labels = e["point_labels"][0], e["next_points"][0], e["next_point_labels"][0]
-    now = e["points"][0][sgf.visible_points(e["points"][0], camera, hidden)]
-    now_labels = labels[sgf.visible_points(e["points"][0], camera, hidden)]
-    later = sgf.visible_points(nxt, camera, hidden)
     out = []
     for c in torch.unique(labels[objects]).tolist():
-        a, b = now[now_labels == c], nxt[later & (next_labels == c)]
+        a, b = e["points"][0][seen_now & (labels == c)], nxt[seen_next & (next_labels == c)]
         if len(a) and len(b) and float(sgf.chamfer_distance(a, b)) > OBJECT_MOVED_M ** 2:
             out.append(c)
     return out
@@ -83,16 +81,18 @@ def main(argv=None):
                                     height=cfg.image_size)
                 before, after = e["robot_pixels"][0], e["next_robot_pixels"][0]
                 nxt, next_labels = e["next_points"][0], e["next_point_labels"][0]
-                moved = moved_classes(e, camera, before | after, objects)
+                seen_now = sgf.visible_points(e["points"][0], camera, before | after)  # [N]
+                seen_next = sgf.visible_points(nxt, camera, before | after)  # [M]
+                seen_plus = sgf.visible_points(mu_plus, camera, before | after)  # [N]
+                moved = moved_classes(e, seen_now, seen_next, objects)
                 if not moved:
                     hand_share.append(float(far[scene].float().mean()))
                     near = scene & ((mu - e["gripper_pose"][0, :3]).norm(dim=1) < NEAR_HAND_M)
                     if near.any():
                         near_share.append(float(far[near].float().mean()))
                 for c in moved:
-                    pred = mu_plus[sgf.visible_points(mu_plus, camera, before | after) & (labels == c)]
-                    obs = nxt[sgf.visible_points(nxt, camera, before | after) & (next_labels == c)]
-                    still = e["points"][0][sgf.visible_points(e["points"][0], camera, before | after) & (labels == c)]
+                    pred, obs = mu_plus[seen_plus & (labels == c)], nxt[seen_next & (next_labels == c)]
+                    still = e["points"][0][seen_now & (labels == c)]
                     if len(pred) and len(obs) and len(still):
                         ratio = float(sgf.chamfer_distance(still, obs)) / max(float(sgf.chamfer_distance(pred, obs)), 1e-12)
                         ratios.setdefault(task, []).append(ratio)

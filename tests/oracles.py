@@ -41,11 +41,11 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
 
 
 def hamilton_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The product a * b of two (w, x, y, z) quaternions [4], written out."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+    """Product a * b of (w, x, y, z) quaternions, a: [4], b: [N,4] -> [N,4]."""
+    aw, av = a[0], a[1:]
+    bw, bv = b[:, 0], b[:, 1:]
+    return np.concatenate([(aw * bw - bv @ av)[:, None],
+                           aw * bv + bw[:, None] * av + np.cross(av, bv)], 1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -202,6 +202,14 @@ def chamfer_loop(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
             total = total + best
         return total / a.shape[0]
     return one_way(x, y) + one_way(y, x)
+
+
+def chamfer_np(x, y) -> float:
+    """Eq. (8) in float64 numpy over every pair at once: mean nearest squared distance both ways
+    (arrays or tensors [N,3], [M,3]; for clouds of up to a few thousand points)."""
+    x, y = _np64(torch.as_tensor(x)), _np64(torch.as_tensor(y))
+    d = ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)  # [N,M]
+    return float(d.min(1).mean() + d.min(0).mean())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ import pytest
 import torch
 from hypothesis import example, given, strategies as st
 
+import oracles
 import sgf
 import synthetic
 
@@ -93,13 +94,6 @@ def workspace():
 # Lines 3-14: the action, the foresight and d
 # ----------------------------------------------------------------------------------------------
 
-def brute_force_chamfer(p: torch.Tensor, q: torch.Tensor) -> float:
-    """Eq. (8) in float64 numpy over every pair: mean nearest squared distance both ways."""
-    p, q = p.double().numpy(), q.double().numpy()
-    d = ((p[:, None, :] - q[None, :, :]) ** 2).sum(-1)  # [N,M]
-    return float(d.min(1).mean() + d.min(0).mean())
-
-
 @given(shift=st.floats(0.0, 0.3), above=st.booleans())
 @example(shift=0.0, above=True)  # the cloud is half the foresight's own points: d > 0 from one side only
 @example(shift=0.3, above=False)
@@ -109,7 +103,7 @@ def test_executes_the_decoded_action_and_rolls_back_iff_the_chamfer_distance_exc
     rolls back when d is 0.1 % above tau, never when it is 0.1 % below."""
     a, predicted = foresight()
     cloud = shifted_cloud(shift)[::2]
-    expected = brute_force_chamfer(predicted, cloud)
+    expected = oracles.chamfer_np(predicted, cloud)
     tau = expected * (1 - 1e-3) if above else expected * (1 + 1e-3)
     outcome, robot = run_step(cloud, tau=tau)
     first = robot.calls[0]

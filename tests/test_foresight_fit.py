@@ -6,17 +6,13 @@ import pytest
 import torch
 from hypothesis import given, strategies as st
 
+import oracles
 import sgf
 import synthetic
 import tasks
 
 H = W = 16
 ROBOT = sgf.ROBOT_LABEL
-
-
-def chamfer_np(x: np.ndarray, y: np.ndarray) -> float:
-    d = ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)
-    return float(d.min(1).mean() + d.min(0).mean())
 
 
 def scene(seed: int, n: int = 40, m: int = 36, classes=(1, 3, 5)):
@@ -40,7 +36,7 @@ def scene(seed: int, n: int = 40, m: int = 36, classes=(1, 3, 5)):
 def expected_chamfer(predicted, batch) -> float:
     mu, lab = predicted["means"][0].numpy(), batch["point_labels"][0].numpy()
     obs, olab = batch["next_points"][0].numpy(), batch["next_point_labels"][0].numpy()
-    terms = [chamfer_np(mu[lab == c], obs[olab == c]) for c in sorted(set(lab) - {ROBOT}) if (olab == c).any()]
+    terms = [oracles.chamfer_np(mu[lab == c], obs[olab == c]) for c in sorted(set(lab) - {ROBOT}) if (olab == c).any()]
     return float(np.mean(terms)) if terms else 0.0
 
 

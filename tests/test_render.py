@@ -283,14 +283,6 @@ def test_zero_opacity_gaussians_change_no_bit_of_the_others_image(seed, n, m, C,
             assert (alone[k] == 0).all(), k
 
 
-def hamilton(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Product of (w, x, y, z) quaternions, a: [4], b: [N,4]."""
-    aw, av = a[0], a[1:]
-    bw, bv = b[:, 0], b[:, 1:]
-    return np.concatenate([(aw * bw - bv @ av)[:, None],
-                           aw * bv + bw[:, None] * av + np.cross(av, bv)], 1)
-
-
 @settings(deadline=None)
 @given(**scenes, g_seed=st.integers(0, 2 ** 32 - 1))
 def test_rigid_motion_of_camera_and_scene_changes_nothing(seed, n, H, W, C, F, g_seed):
@@ -304,7 +296,7 @@ def test_rigid_motion_of_camera_and_scene_changes_nothing(seed, n, H, W, C, F, g
     G = rigid(Q, rng.normal(size=3))
     moved = dict(scene)
     moved["means"] = torch.from_numpy(scene["means"].numpy() @ Q.T + G[:3, 3])
-    moved["quats"] = torch.from_numpy(hamilton(q, scene["quats"].numpy()))
+    moved["quats"] = torch.from_numpy(oracles.hamilton_np(q, scene["quats"].numpy()))
     cam = scene["camera"]
     moved["camera"] = sgf.Camera(K=cam.K, world_to_camera=cam.world_to_camera @ torch.from_numpy(
         np.linalg.inv(G)), width=cam.width, height=cam.height)
