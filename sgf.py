@@ -771,6 +771,7 @@ class Config:
     foresight_batch: int = 8  # transitions per phase-3 step
     foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
     lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
+    lambda_flow: float = 0.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0
@@ -839,8 +840,9 @@ class Config:
             raise ValueError(f"foresight_iterations must be a non-negative integer, got {self.foresight_iterations!r}")
         if type(self.foresight_batch) is not int or self.foresight_batch < 1:
             raise ValueError(f"foresight_batch must be a positive integer, got {self.foresight_batch!r}")
-        if self.lambda_still < 0:
-            raise ValueError(f"lambda_still must be >= 0, got {self.lambda_still!r}")
+        for name in ("lambda_still", "lambda_flow"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.upsample not in ("trilinear", "nearest"):
             raise ValueError(f"upsample must be 'trilinear' or 'nearest', got {self.upsample!r}")
         if self.upsample == "nearest" and self.voxel_resolution % 2:
@@ -1141,8 +1143,8 @@ class ForesightPredictor(nn.Module):
                 action_gripper_open: torch.Tensor) -> dict:
         """gaussians: dict of [B,N,...]; gripper_pose [B,7] (position, quaternion) before the
         action; gripper_open [B]; action position [B,3], quaternion [B,4], gripper_open [B].
-        Returns the moved Gaussians, with the gate m_i ("gate", [B,N]) and delta_i ("residual",
-        [B,N,3], m) beside them."""
+        Returns the moved Gaussians, with the gate m_i ("gate", [B,N]), delta_i ("residual",
+        [B,N,3], m) and Delta mu_i ("motion", [B,N,3], m) beside them."""
         cfg = self.cfg
         mu = gaussians["means"]  # [B,N,3]
         B, N = mu.shape[:2]
@@ -1178,6 +1180,7 @@ class ForesightPredictor(nn.Module):
         moved["quats"] = quat_multiply(delta_r, gaussians["quats"])
         moved["gate"] = m[..., 0]
         moved["residual"] = delta
+        moved["motion"] = delta_mu
         return moved
 
 
@@ -1299,7 +1302,10 @@ def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
 
 def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
     """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
-    compares, per semantic class, plus lambda_still x the mean squared residual delta_i.
+    compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
+    lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
+    motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
+    link poses, training only, as the labels are), averaged per class.
 
     Detection compares the foresight of the scene with the observed scene where the front camera
     sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
@@ -1308,7 +1314,10 @@ def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
     observed point's) is compared with itself and the classes are averaged, so that a moved
     block weighs as much as the table: in one Chamfer over the whole cloud, a few dozen block
     Gaussians 5 cm off barely register. A class seen on one side only is skipped."""
-    chamfer, still = predicted["means"].new_zeros(()), predicted["means"].new_zeros(())
+    chamfer, still, flow = (predicted["means"].new_zeros(()) for _ in range(3))
+    if cfg.lambda_flow > 0 and "point_flow" not in batch:
+        raise ValueError("lambda_flow > 0 needs batch['point_flow']: demos recorded with front_flow "
+                         "(tasks.run_expert_episode writes it; delete older cached demos)")
     B, (H, W) = predicted["means"].shape[0], batch["robot_pixels"].shape[-2:]
     for b in range(B):
         camera = Camera(K=batch["front_K"][b], world_to_camera=batch["front_T"][b], width=W, height=H)
@@ -1324,8 +1333,12 @@ def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
         scene = labels != ROBOT_LABEL
         if bool(scene.any()):
             still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
-    chamfer, still = chamfer / B, still / B
-    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still), "fit_chamfer": chamfer, "fit_still": still}
+        if cfg.lambda_flow > 0 and bool(scene.any()):
+            error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
+            flow = flow + torch.stack([error[labels == c].mean() for c in torch.unique(labels[scene]).tolist()]).mean()
+    chamfer, still, flow = chamfer / B, still / B, flow / B
+    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still + cfg.lambda_flow * flow),
+            "fit_chamfer": chamfer, "fit_still": still, "fit_flow": flow}
 
 
 def total_loss(l_action: torch.Tensor, l_cur: torch.Tensor, l_pre: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -1486,11 +1499,12 @@ def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> to
 
 def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,
                         instruction: str, cfg: Config, vocab: Vocabulary,
-                        aug: torch.Tensor | None = None, seg=None) -> dict:
+                        aug: torch.Tensor | None = None, seg=None, flow=None) -> dict:
     """One observation -> the policy's inputs: front rgb [H,W,3] uint8, depth [H,W], its camera
     (K [3,3], world_to_camera [4,4]), proprio [3], gripper pose [7], the keyframe counter and the
     instruction. `aug` [4,4] moves the whole scene rigidly (SE(3) augmentation). With the front
-    segmentation `seg` [H,W], each point (and so each Gaussian) keeps its pixel's label."""
+    segmentation `seg` [H,W], each point (and so each Gaussian) keeps its pixel's label; with the
+    front flow `flow` [H,W,3] (privileged, tasks.scene_flow), its true motion to the next frame."""
     aug = torch.eye(4) if aug is None else torch.as_tensor(aug, dtype=torch.float32)  # float32, as front_cloud
     points, colors, keep = front_cloud(depth, rgb, K, world_to_camera, cfg.bounds, aug)
     pick = subsample(points.shape[0], cfg.n_gaussians)
@@ -1498,7 +1512,9 @@ def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, t
         torch.as_tensor(seg.astype("int64") if hasattr(seg, "astype") else seg).reshape(-1)[keep]
     q_aug = matrix_to_quat(aug[:3, :3])
     pose = torch.as_tensor(gripper_pose, dtype=torch.float32)
-    return {
+    extra = {} if flow is None else {  # a motion turns with the scene: R_aug v for every row v
+        "point_flow": (torch.as_tensor(flow, dtype=torch.float32).reshape(-1, 3)[keep] @ aug[:3, :3].T)[pick]}  # [N,3]
+    return {**extra,
         "voxels": voxelize(points, colors, cfg.bounds, cfg.voxel_resolution),  # [10,R,R,R]
         "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
         "point_labels": labels[pick],  # [N] semantic label of each point's pixel (0 if unknown)
@@ -1533,7 +1549,7 @@ def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: di
     instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
     example = observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], K[0], W2C[0], demo["proprio"][k],
                                   demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug,
-                                  seg=demo["seg"][k, 0])
+                                  seg=demo["seg"][k, 0], flow=demo["front_flow"][k] if "front_flow" in demo else None)
     next_points, _, next_keep = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
     next_pick = subsample(next_points.shape[0], cfg.n_gaussians)
     next_seg = torch.as_tensor(demo["seg"][k + 1, 0].astype("int64"))  # [H,W]

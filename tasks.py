@@ -610,10 +610,28 @@ class _Observation:
             dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
             depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
             raw = np.asarray(sbuf, np.int64).reshape(H, W)
+            if not segs:
+                self.front_link_ids = raw  # [H,W] body + ((link + 1) << 24), -1 off every body
             values, inverse = np.unique(raw, return_inverse=True)
             classes = np.array([self._seg_lut.get(int(v), 0) for v in values], np.int16)
             segs.append(classes[inverse].reshape(H, W))
         return np.stack(rgbs), np.stack(depths).astype(np.float32), np.stack(segs)
+
+    def link_frames(self) -> dict:
+        """{segmentation id: [4,4] world pose} of every body link in the scene, robot included, keyed
+        as the front camera's link ids (front_link_ids, written by the last render)."""
+        self._require("link_frames")
+        frames = {}
+        for (body, link) in self._semantic:
+            if link < 0:
+                pos, orn = self.p.getBasePositionAndOrientation(body)
+            else:
+                pos, orn = self.p.getLinkState(body, link, computeForwardKinematics=True)[:2]
+            T = np.eye(4)
+            T[:3, :3] = np.asarray(self.p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            T[:3, 3] = pos
+            frames[body + ((link + 1) << 24)] = T
+        return frames
 
     def observe(self) -> dict:
         self._require("observe")
@@ -2202,20 +2220,42 @@ def instruction_vocabulary(task_names=TASK_NAMES) -> list:
 _WORKER_ENVS = {}  # one env per (task, image size, views) in each worker process
 
 
+def scene_flow(points: np.ndarray, link_ids: np.ndarray, frames: dict, next_frames: dict) -> np.ndarray:
+    """Where each point's link carries it by the next observation, minus where it is: points
+    [P,3] world, link_ids [P] (front_link_ids), the link frames of both observations
+    (link_frames) -> [P,3]. Points on no link (the background) do not move."""
+    flow = np.zeros_like(points, dtype=np.float64)
+    for link in np.unique(link_ids):
+        if int(link) not in frames:
+            continue
+        on = link_ids == link
+        move = next_frames[int(link)] @ np.linalg.inv(frames[int(link)])  # [4,4] this link's motion
+        flow[on] = points[on] @ move[:3, :3].T + move[:3, 3] - points[on]
+    return flow
+
+
 def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> dict | None:
     """One expert episode as stacked arrays (observation k before action k), or None if the
-    expert failed."""
+    expert failed. front_flow[k] [H,W,3] is the true motion of each front pixel's point from
+    observation k to k+1 (privileged: for training the foresight, never a policy input)."""
     obs = [env.reset(seed, variation)]
+    links = [(env.front_link_ids, env.link_frames())]
     actions = []
     for action in env.expert():
         o, info = env.step(action)
         actions.append(action)
         obs.append(o)
+        links.append((env.front_link_ids, env.link_frames()))
         if info["timestep"] >= env.max_steps:
             break
     if not env.success() or not actions:
         return None
     stack = lambda key, dtype: np.stack([o[key] for o in obs]).astype(dtype)  # noqa: E731
+    H, W = obs[0]["depth"].shape[1:]
+    flows = []
+    for k in range(len(actions)):
+        points = sgf.depth_to_points(torch.from_numpy(obs[k]["depth"][0]), env.cameras[0]).double().numpy()
+        flows.append(scene_flow(points, links[k][0].reshape(-1), links[k][1], links[k + 1][1]).reshape(H, W, 3))
     return {
         "rgb": stack("rgb", np.uint8), "depth": stack("depth", np.float32), "seg": stack("seg", np.int16),
         "proprio": stack("proprio", np.float32), "gripper_pose": stack("gripper_pose", np.float32),
@@ -2224,6 +2264,7 @@ def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> di
         "action_quaternion": np.array([a.quaternion for a in actions], np.float32),
         "action_gripper_open": np.array([a.gripper_open for a in actions], np.uint8),
         "action_avoid_collisions": np.array([a.avoid_collisions for a in actions], np.uint8),
+        "front_flow": np.stack(flows).astype(np.float32),
         "intrinsics": np.stack([c.K.numpy() for c in env.cameras]).astype(np.float32),
         "world_to_camera": np.stack([c.world_to_camera.numpy() for c in env.cameras]).astype(np.float32),
         "instruction": np.array(env.instruction), "task": np.array(env.name),
@@ -2232,8 +2273,8 @@ def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> di
 
 
 DEMO_KEYS = ("rgb", "depth", "seg", "proprio", "gripper_pose", "timestep", "action_position", "action_quaternion",
-             "action_gripper_open", "action_avoid_collisions", "intrinsics", "world_to_camera", "instruction", "task",
-             "variation", "seed")  # what run_expert_episode stores
+             "action_gripper_open", "action_avoid_collisions", "front_flow", "intrinsics", "world_to_camera", "instruction",
+             "task", "variation", "seed")  # what run_expert_episode stores
 
 
 def demo_path(cache_dir: str, task: str, split: str, seed: int) -> str:

@@ -83,7 +83,7 @@ class Args:
                            metavar="CHECKPOINT")
     foresight_from: str = arg("", "run phase 3 only, on CHECKPOINT's finished phases 1-2: f_sem, f_action and f_reg "
                                   "are kept and f_predict is fit again from zero with this run's foresight settings "
-                                  "(sgf.Config's foresight, residual_bound, foresight_*, lambda_still), in minutes "
+                                  "(sgf.Config's foresight, residual_bound, foresight_*, lambda_still, lambda_flow), in minutes "
                                   "instead of the policy's hour", metavar="CHECKPOINT")
     device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
     cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
@@ -829,7 +829,7 @@ def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, ch
         batch = to_device(sgf.collate([sgf.make_example(demos[i], k, cfg, vocab) for i, k in pairs[j:j + chunk]]), device)
         current = model.f_reg(model.f_sem(batch["voxels"]), batch["points"], batch["point_colors"])
         for b in range(batch["voxels"].shape[0]):
-            example = {key: batch[key][b].cpu() for key in FORESIGHT_KEYS}
+            example = {key: batch[key][b].cpu() for key in FORESIGHT_KEYS + ("point_flow",) if key in batch}
             example["gripper_open"] = batch["proprio"][b, 0].cpu()
             example.update({f"g_{key}": value[b].cpu() for key, value in current.items()})
             cached.append(example)
@@ -894,7 +894,7 @@ def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Conf
 
 
 PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_batch", "foresight_lr",
-                 "lambda_still")  # what --foresight-from may change: phase 3 alone reads them
+                 "lambda_still", "lambda_flow")  # what --foresight-from may change: phase 3 alone reads them
 
 
 def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path, device) -> nn.Module:
