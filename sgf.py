@@ -1,16 +1,14 @@
 """sgf: self-correcting robot manipulation via Gaussian-splatted foresight, in one file.
 
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
-The pieces, in the order this file defines them (each section uses only those above it, but for
-plumbing placed right after what it serves, under a banner of its own, such as the exact
-nearest-neighbour search after chamfer_distance's definition):
+The pieces, in the order this file defines them (each section uses only those above it, and
+the plumbing below the last of them):
 
 - geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV
   convention, built from PyBullet's matrices), depth -> world point clouds, the voxel grid;
 - render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
   the original 3DGS rasteriser (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
-- chamfer_distance: Eq. (8), its definition, then the exact, memory-bounded nearest-neighbour
-  search it uses (a uniform grid picks the pairs to compare);
+- chamfer_distance: Eq. (8), three lines;
 - Config: every size, the paper's value beside the CPU default;
 - Vocabulary + LanguageEncoder: the instruction q (a stand-in for CLIP);
 - VoxelEncoder: f_sem, Eq. (9);
@@ -24,7 +22,10 @@ nearest-neighbour search after chamfer_distance's definition):
   augmentation;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper;
 - visible_outlier_distance: an extension, not in the paper: the detector evaluate.py uses by
-  default beside Eq. (8) (the share of points off by 1.5 cm where the camera sees both frames).
+  default beside Eq. (8) (the share of points off by 1.5 cm where the camera sees both frames);
+- plumbing: the input checks (every public function names the argument that is wrong, Config
+  its field), and the exact, memory-bounded nearest-neighbour search chamfer_distance uses (a
+  uniform grid picks the pairs to compare).
 
 Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
   Eq. (1)      Omega = f_reg(z)                  class GaussianRegressor
@@ -77,63 +78,6 @@ ROBOT_LABEL = 2  # tasks.SEMANTIC_CLASSES.index("robot") (a test keeps the two e
 INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
 MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
 COLOR_CLAMP = 0.02  # f_reg: a pixel colour is clamped to [0.02, 0.98] before its logit (0 and 1 have none)
-
-
-# ----------------------------------------------------------------------------------------------
-# Input checks: every public function says which argument is wrong
-# ----------------------------------------------------------------------------------------------
-
-def _check(name: str, x: torch.Tensor, shape: tuple, finite: bool = True, floating: bool = False,
-           like: tuple | None = None) -> None:
-    """Raise ValueError unless `x` is a tensor of `shape` (None = any size; a leading ... = any
-    leading dimensions) with finite values; `floating`: of a floating-point dtype; `like` = (name,
-    tensor): of that tensor's dtype and device (torch would fail later without naming either)."""
-    if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    any_lead = shape[:1] == (...,)  # (..., 3): any leading dimensions, then 3
-    dims = shape[1:] if any_lead else shape
-    rank_ok = x.dim() >= len(dims) if any_lead else x.dim() == len(dims)
-    sizes_ok = all(s is None or s == d for s, d in zip(dims, x.shape[x.dim() - len(dims):]))
-    if not (rank_ok and sizes_ok):
-        want = "[" + ",".join("..." if s is ... else "*" if s is None else str(s) for s in shape) + "]"
-        raise ValueError(f"{name} must have shape {want}, got {list(x.shape)}")
-    if floating and not x.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point tensor (e.g. {name}.float()), got {x.dtype}")
-    if like is not None and (x.dtype != like[1].dtype or x.device != like[1].device):
-        raise ValueError(f"{name} is {x.dtype} on {x.device} but {like[0]} is {like[1].dtype} on "
-                         f"{like[1].device}; pass them alike (e.g. {name}.to({like[0]}))")
-    if finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or infinite values")
-
-
-def _check_camera(camera) -> None:
-    if not isinstance(camera, Camera):
-        raise ValueError(f"camera must be an sgf.Camera, got {type(camera).__name__}")
-
-
-def _check_resolution(resolution) -> int:
-    """The voxel grid's R as an int: 2.7 is refused, not truncated to 2."""
-    try:
-        R = operator.index(resolution)  # int or numpy integer; not a float, not a string
-    except TypeError:
-        R = None
-    if R is None or isinstance(resolution, bool) or R <= 0:
-        raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
-    return R
-
-
-def _as_bounds(bounds, like: torch.Tensor) -> torch.Tensor:
-    """Workspace bounds as a [2,3] tensor (min row, max row) on the device and dtype of `like`."""
-    try:
-        b = torch.as_tensor(bounds, dtype=like.dtype, device=like.device).reshape(-1)
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"bounds must be 6 numbers (xyz min, xyz max): {e}") from None
-    if b.numel() != 6:
-        raise ValueError(f"bounds must hold 6 numbers (xyz min, xyz max), got {b.numel()}")
-    b = b.reshape(2, 3)
-    if not bool((b[1] > b[0]).all()):
-        raise ValueError(f"bounds must have max > min on every axis, got {b.tolist()}")
-    return b
 
 
 # ----------------------------------------------------------------------------------------------
@@ -552,7 +496,7 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
 
     Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
-    O(chunk + N + M) rather than O(N M).
+    O(chunk + N + M) rather than O(N M). _nearest, the exact search, is plumbing at the file's end.
     """
     _check("x", x, (None, 3), floating=True)
     _check("y", y, (None, 3), like=("x", x))
@@ -561,172 +505,6 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
     y_to_x = ((y - x[_nearest(y, x)]) ** 2).sum(1).mean()
     return x_to_y + y_to_x
-
-
-# ----------------------------------------------------------------------------------------------
-# Exact nearest neighbours for chamfer_distance (plumbing: a uniform grid, then the plain scan)
-# ----------------------------------------------------------------------------------------------
-
-# Speed: the nearest of M points is found in a uniform grid of cells of side h (points sorted by
-# cell). Every point outside the block of (2r+1)^3 cells around a query's cell is at least
-# `margin` away: the query's distance to the grid's cells beyond the block's faces (>= r h from
-# inside the grid). So if the nearest point inside the block is closer than that, it is the
-# nearest of all; queries that find nothing that close try a wider block, then the plain scan.
-# Exact either way: the grid only decides which points to compare.
-
-CHAMFER_CHUNK_ELEMENTS = 2 ** 22  # ~16 MB of float32 distances per nearest-neighbour chunk (the scan holds two)
-CHAMFER_GRID_MIN_PAIRS = 2 ** 21  # below N x M = 1448^2 the scan is as fast as the grid (measured)
-CHAMFER_CELL_OCCUPANCY = 1.5  # target points in a point's cell (measured: 1 to 2 are equally fast)
-CHAMFER_RINGS = (1, 2, 4, 8)  # block half-widths r, in cells, tried before the scan
-CHAMFER_CELLS_PER_POINT = 64  # at most this many cells (with the padding) per point of y
-CHAMFER_CELL_GROWTH = 1.25  # the cell size grows by this factor until the grid has at most its cells
-CHAMFER_OCCUPANCY_TOLERANCE = 0.15  # |log(occupancy / target)| below this ends the search for the cell size
-CHAMFER_GRID_MAX_SHARE = 0.1  # a block may hold this share of y (a pair costs ~10x a scanned one)
-
-
-def _nearest_scan(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """For each row of x [N,3] the index of its nearest row of y [M,3], scanning all of y in
-    chunks of x; ties go to the lowest index of y, as in a loop.
-
-    Distances are summed from the coordinate differences, (dx^2 + dy^2) + dz^2, as the loop and
-    the grid's blocks do: the faster |a|^2 - 2 a.b + |b|^2 by matrix product rounds differently
-    in different columns of the BLAS kernel, so copies of one point did not tie (the grid test's
-    seed=0 example picked y[12] of 13 copies on one machine, y[0] on another).
-    Two distance buffers are reused for every chunk: allocating fresh [chunk, M] blocks each time
-    lets the C allocator's heap grow towards N x M (measured: 1.1 GB at 16384 points)."""
-    x, y = x.detach(), y.detach()
-    with torch.no_grad():
-        yT = y.T.contiguous()  # [3,M]
-        step = max(1, CHAMFER_CHUNK_ELEMENTS // max(y.shape[0], 1))
-        buffer = torch.empty(2, min(step, x.shape[0]), y.shape[0], dtype=x.dtype, device=x.device)
-        index = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
-        for start in range(0, x.shape[0], step):
-            chunk = x[start:start + step]
-            d, axis = buffer[0, : chunk.shape[0]], buffer[1, : chunk.shape[0]]  # [c,M] each
-            torch.sub(chunk[:, :1], yT[:1], out=d).mul_(d)
-            for k in (1, 2):
-                torch.sub(chunk[:, k:k + 1], yT[k:k + 1], out=axis)
-                d.add_(axis.mul_(axis))  # a product then a sum, never fused: the same bits in every column
-            torch.argmin(d, 1, out=index[start:start + chunk.shape[0]])
-        return index
-
-
-def _cell_grid(y: torch.Tensor, pad: int):
-    """A grid for the float64 cloud y [M,3], `pad` empty cells around it: (origin [3], cell side
-    h, interior cells per axis G [3]) with about CHAMFER_CELL_OCCUPANCY points in a point's
-    cell, or None where a grid would not beat the scan (all points in one spot, or most in a few
-    cells: a tight cluster beside a far outlier, a few points repeated many times)."""
-    M = y.shape[0]
-    origin, extent = y.min(0).values, y.max(0).values - y.min(0).values
-    if float(extent.max()) == 0.0:
-        return None
-    max_cells = max(CHAMFER_CELLS_PER_POINT * M, (2 * pad + 2) ** 3)
-    h = float(extent.max()) / M ** (1 / 3)  # one point per cell if y filled its bounding cube
-    for step in range(6):  # occupancy grows as h^3 in a volume, h^2 on a surface: a few steps
-        while math.prod(math.floor(e / h) + 1 + 2 * pad for e in extent.tolist()) > max_cells:
-            h *= CHAMFER_CELL_GROWTH
-        G = torch.floor(extent / h).long() + 1  # [3]
-        cell = torch.minimum(torch.floor((y - origin) / h).long(), G - 1)  # [M,3]
-        counts = torch.unique((cell[:, 0] * G[1] + cell[:, 1]) * G[2] + cell[:, 2], return_counts=True)[1]
-        occupancy = float((counts.double() ** 2).sum()) / M  # mean size of a point's own cell
-        if step == 5 or abs(math.log(occupancy / CHAMFER_CELL_OCCUPANCY)) < CHAMFER_OCCUPANCY_TOLERANCE:
-            break
-        h *= (CHAMFER_CELL_OCCUPANCY / occupancy) ** (1 / 3)
-    if 3 ** 3 * occupancy > CHAMFER_GRID_MAX_SHARE * M:  # a typical 3x3x3-cell block would hold too much of y
-        return None
-    return origin, h, G
-
-
-def _nearest_in_blocks(x, cell, r, padded, cell_start, sorted_y, by_cell):
-    """For queries x [3,Q] (one row per axis) in padded cells `cell` [Q,3]: the squared distance
-    to, and index of, the nearest y in the (2r+1)^3 cells around each (inf and M where the block
-    is empty or holds more than CHAMFER_GRID_MAX_SHARE of y). The 2r+1 cells along the last axis
-    have consecutive ids, so a block is (2r+1)^2 runs of sorted_y [3,M]; candidates are taken in
-    chunks of about CHAMFER_CHUNK_ELEMENTS / 4 (axis-major rows: a [3,n] difference sums ~3x
-    faster than an [n,3] one)."""
-    Q, M, device = x.shape[1], sorted_y.shape[1], x.device
-    offset = torch.arange(-r, r + 1, device=device)
-    di, dj = (o.reshape(1, -1) for o in torch.meshgrid(offset, offset, indexing="ij"))  # [1,B] each
-    run = ((cell[:, :1] + di) * padded[1] + cell[:, 1:2] + dj) * padded[2] + cell[:, 2:]  # [Q,B]
-    run_start = torch.take(cell_start, run - r)  # [Q,B] first point of the run's first cell
-    run_length = torch.take(cell_start, run + r + 1) - run_start  # [Q,B]
-    affordable = run_length.sum(1) <= CHAMFER_GRID_MAX_SHARE * M  # [Q] others are left to the scan
-    run_length = run_length * affordable[:, None]
-    per_query = run_length.sum(1)  # [Q] candidates
-    best = torch.full((Q,), math.inf, dtype=x.dtype, device=device)
-    best_index = torch.full((Q,), M, dtype=torch.long, device=device)
-    before = torch.cumsum(per_query, 0) - per_query  # [Q] candidates of the queries before
-    first = 0
-    while first < Q:
-        last = max(first + 1, int(torch.searchsorted(before, before[first] + CHAMFER_CHUNK_ELEMENTS // 4)))
-        lengths = run_length[first:last].reshape(-1)  # [q*B]
-        n = int(lengths.sum())
-        run_of = torch.repeat_interleave(lengths, output_size=n)  # [n] each candidate's run
-        run_first = torch.cumsum(lengths, 0) - lengths  # [q*B] the run's first candidate
-        shift = run_start[first:last].reshape(-1) - run_first  # [q*B] sorted_y index - candidate index
-        position = torch.arange(n, device=device) + shift[run_of]  # [n] into sorted_y
-        owner = torch.repeat_interleave(per_query[first:last], output_size=n)  # [n] query, 0..q-1
-        diff = x[:, first:last].index_select(1, owner).sub_(sorted_y.index_select(1, position))  # [3,n]
-        d = diff.mul_(diff).sum(0)  # [n]
-        chunk_best = torch.full((last - first,), math.inf, dtype=x.dtype, device=device)
-        chunk_best.scatter_reduce_(0, owner, d, "amin")  # [q]
-        is_best = torch.nonzero(d == chunk_best.index_select(0, owner)).squeeze(1)
-        best_index[first:last].scatter_reduce_(0, owner[is_best], by_cell[position[is_best]], "amin")  # ties: lowest
-        best[first:last] = chunk_best
-        first = last
-    return best, best_index
-
-
-def _nearest_grid(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """_nearest_scan's answer for x [N,3], y [M,3] from a grid over y (see above); ties go to
-    the lowest index of y, as in a loop. Falls back to the scan where the grid cannot help."""
-    pad = max(CHAMFER_RINGS)  # empty cells around the grid: every block stays inside it
-    x64, y64 = x.detach().double(), y.detach().double()  # cell arithmetic in float64
-    grid = _cell_grid(y64, pad)
-    if grid is None:
-        return _nearest_scan(x, y)
-    origin, h, G = grid
-    with torch.no_grad():
-        # y sorted by cell; the points of cell c are sorted_y[:, cell_start[c]:cell_start[c + 1]]
-        padded = G + 2 * pad  # [3]
-        cell_of_y = torch.minimum(torch.floor((y64 - origin) / h).long(), G - 1) + pad  # [M,3]
-        cell_id = (cell_of_y[:, 0] * padded[1] + cell_of_y[:, 1]) * padded[2] + cell_of_y[:, 2]  # [M]
-        by_cell = torch.sort(cell_id, stable=True).indices  # [M]
-        sorted_y = y.detach()[by_cell].T.contiguous()  # [3,M]
-        cell_start = torch.zeros(int(padded.prod()) + 1, dtype=torch.long, device=y.device)
-        cell_start[1:] = torch.cumsum(torch.bincount(cell_id, minlength=int(padded.prod())), 0)
-        # each query's cell, clamped into the grid (a query outside it searches the border), and
-        # its distance to the grid's box along each axis (0 inside)
-        cell_of_x = torch.minimum(torch.floor((x64 - origin) / h).clamp(min=0).long(), G - 1)  # [N,3]
-        outside = (origin - x64).clamp(min=0) + (x64 - (origin + G * h)).clamp(min=0)  # [N,3]
-
-        index = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
-        todo = torch.arange(x.shape[0], device=x.device)
-        for r in CHAMFER_RINGS:
-            best, best_index = _nearest_in_blocks(x.detach()[todo].T.contiguous(), cell_of_x[todo] + pad, r,
-                                                  padded, cell_start, sorted_y, by_cell)
-            # margin^2: squared distance from the query to the grid's cells beyond each face of
-            # the block (inf where there are none); every point outside the block is that far
-            cell, query, outside2 = cell_of_x[todo], x64[todo], outside[todo] ** 2  # [Q,3] each
-            below = torch.where(cell - r >= 1, query - (origin + (cell - r) * h), math.inf)
-            above = torch.where(cell + r <= G - 2, origin + (cell + r + 1) * h - query, math.inf)
-            beyond_face2 = torch.minimum(below, above) ** 2 + outside2.sum(1, keepdim=True) - outside2  # [Q,3]
-            margin2 = beyond_face2.amin(1)  # [Q]
-            found = best.double() * (1 + 1e-6) < margin2  # [Q]; 1e-6: rounding of best
-            index[todo[found]] = best_index[found]
-            todo = todo[~found]
-            if todo.numel() == 0:
-                return index
-        index[todo] = _nearest_scan(x[todo], y)
-        return index
-
-
-def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """For each row of x [N,3] the index of its nearest row of y [M,3]: the grid for large
-    clouds, the scan for small ones."""
-    if x.shape[0] * y.shape[0] < CHAMFER_GRID_MIN_PAIRS:
-        return _nearest_scan(x, y)
-    return _nearest_grid(x, y)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -802,55 +580,7 @@ class Config:
     max_rollbacks: int = 3  # per episode; Algorithm 1 itself rolls back at most once per step
 
     def __post_init__(self):
-        """Refuse values no run can use, naming the field (a bad --set stops before anything runs)."""
-        positive = ("image_size", "n_views", "render_views", "voxel_resolution", "n_gaussians", "encoder_channels",
-                    "patch_size", "n_latents", "latent_dim", "n_heads", "max_tokens", "rotation_bins",
-                    "feature_dim", "n_semantic_classes", "hidden_dim", "batch_size", "iterations")
-        for name in positive:
-            value = getattr(self, name)
-            if type(value) is not int or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        for f in self.__dataclass_fields__.values():
-            value = getattr(self, f.name)
-            if type(value) is float and not math.isfinite(value):
-                raise ValueError(f"{f.name} must be a finite number, got {value!r}")
-        for name in ("lr", "min_scale", "max_scale", "max_offset"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if self.grad_clip < 0:
-            raise ValueError(f"grad_clip must be >= 0 (0: no clipping), got {self.grad_clip!r}")
-        for name in ("phase1_fraction", "warmup_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
-        for name in ("depth", "max_rollbacks"):
-            if type(getattr(self, name)) is not int or getattr(self, name) < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
-        if self.min_scale > self.max_scale:
-            raise ValueError(f"min_scale {self.min_scale} exceeds max_scale {self.max_scale}")
-        if self.render_views > self.n_views:
-            raise ValueError(f"render_views {self.render_views} exceeds n_views {self.n_views}")
-        if self.latent_dim % self.n_heads:
-            raise ValueError(f"latent_dim {self.latent_dim} is not a multiple of n_heads {self.n_heads}")
-        if self.foresight not in ("free", "held"):
-            raise ValueError(f"foresight must be 'free' or 'held', got {self.foresight!r}")
-        for name in ("residual_bound", "foresight_lr"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if type(self.foresight_iterations) is not int or self.foresight_iterations < 0:
-            raise ValueError(f"foresight_iterations must be a non-negative integer, got {self.foresight_iterations!r}")
-        if type(self.foresight_batch) is not int or self.foresight_batch < 1:
-            raise ValueError(f"foresight_batch must be a positive integer, got {self.foresight_batch!r}")
-        for name in ("lambda_still", "lambda_flow"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.upsample not in ("trilinear", "nearest"):
-            raise ValueError(f"upsample must be 'trilinear' or 'nearest', got {self.upsample!r}")
-        if self.upsample == "nearest" and self.voxel_resolution % 2:
-            raise ValueError(f"upsample 'nearest' needs an even voxel_resolution, got {self.voxel_resolution}")
-        if self.optimizer not in ("lamb", "adamw"):
-            raise ValueError(f"optimizer must be 'lamb' or 'adamw', got {self.optimizer!r}")
-        if len(self.bounds) != 6 or not all(lo < hi for lo, hi in zip(self.bounds[:3], self.bounds[3:])):
-            raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {self.bounds!r}")
+        _check_config(self)  # the rules are with the other input checks, at the end of the file
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1740,3 +1470,283 @@ def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera
     _check_mask("robot_after", robot_after, camera)
     hidden = robot_before | robot_after  # [H,W]
     return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
+
+
+# ==============================================================================================
+# Plumbing: the input checks and the fast exact nearest-neighbour search the method calls
+# ==============================================================================================
+
+
+# ----------------------------------------------------------------------------------------------
+# Input checks: every public function says which argument is wrong
+# ----------------------------------------------------------------------------------------------
+
+def _check(name: str, x: torch.Tensor, shape: tuple, finite: bool = True, floating: bool = False,
+           like: tuple | None = None) -> None:
+    """Raise ValueError unless `x` is a tensor of `shape` (None = any size; a leading ... = any
+    leading dimensions) with finite values; `floating`: of a floating-point dtype; `like` = (name,
+    tensor): of that tensor's dtype and device (torch would fail later without naming either)."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    any_lead = shape[:1] == (...,)  # (..., 3): any leading dimensions, then 3
+    dims = shape[1:] if any_lead else shape
+    rank_ok = x.dim() >= len(dims) if any_lead else x.dim() == len(dims)
+    sizes_ok = all(s is None or s == d for s, d in zip(dims, x.shape[x.dim() - len(dims):]))
+    if not (rank_ok and sizes_ok):
+        want = "[" + ",".join("..." if s is ... else "*" if s is None else str(s) for s in shape) + "]"
+        raise ValueError(f"{name} must have shape {want}, got {list(x.shape)}")
+    if floating and not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor (e.g. {name}.float()), got {x.dtype}")
+    if like is not None and (x.dtype != like[1].dtype or x.device != like[1].device):
+        raise ValueError(f"{name} is {x.dtype} on {x.device} but {like[0]} is {like[1].dtype} on "
+                         f"{like[1].device}; pass them alike (e.g. {name}.to({like[0]}))")
+    if finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _check_camera(camera) -> None:
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be an sgf.Camera, got {type(camera).__name__}")
+
+
+def _check_resolution(resolution) -> int:
+    """The voxel grid's R as an int: 2.7 is refused, not truncated to 2."""
+    try:
+        R = operator.index(resolution)  # int or numpy integer; not a float, not a string
+    except TypeError:
+        R = None
+    if R is None or isinstance(resolution, bool) or R <= 0:
+        raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
+    return R
+
+
+def _as_bounds(bounds, like: torch.Tensor) -> torch.Tensor:
+    """Workspace bounds as a [2,3] tensor (min row, max row) on the device and dtype of `like`."""
+    try:
+        b = torch.as_tensor(bounds, dtype=like.dtype, device=like.device).reshape(-1)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"bounds must be 6 numbers (xyz min, xyz max): {e}") from None
+    if b.numel() != 6:
+        raise ValueError(f"bounds must hold 6 numbers (xyz min, xyz max), got {b.numel()}")
+    b = b.reshape(2, 3)
+    if not bool((b[1] > b[0]).all()):
+        raise ValueError(f"bounds must have max > min on every axis, got {b.tolist()}")
+    return b
+
+
+def _check_config(cfg) -> None:
+    """Refuse Config values no run can use, naming the field (a bad --set stops before anything runs)."""
+    positive = ("image_size", "n_views", "render_views", "voxel_resolution", "n_gaussians", "encoder_channels",
+                "patch_size", "n_latents", "latent_dim", "n_heads", "max_tokens", "rotation_bins",
+                "feature_dim", "n_semantic_classes", "hidden_dim", "batch_size", "iterations")
+    for name in positive:
+        value = getattr(cfg, name)
+        if type(value) is not int or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    for f in cfg.__dataclass_fields__.values():
+        value = getattr(cfg, f.name)
+        if type(value) is float and not math.isfinite(value):
+            raise ValueError(f"{f.name} must be a finite number, got {value!r}")
+    for name in ("lr", "min_scale", "max_scale", "max_offset"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"{name} must be positive, got {getattr(cfg, name)!r}")
+    if cfg.grad_clip < 0:
+        raise ValueError(f"grad_clip must be >= 0 (0: no clipping), got {cfg.grad_clip!r}")
+    for name in ("phase1_fraction", "warmup_fraction"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise ValueError(f"{name} must lie in [0, 1], got {getattr(cfg, name)!r}")
+    for name in ("depth", "max_rollbacks"):
+        if type(getattr(cfg, name)) is not int or getattr(cfg, name) < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {getattr(cfg, name)!r}")
+    if cfg.min_scale > cfg.max_scale:
+        raise ValueError(f"min_scale {cfg.min_scale} exceeds max_scale {cfg.max_scale}")
+    if cfg.render_views > cfg.n_views:
+        raise ValueError(f"render_views {cfg.render_views} exceeds n_views {cfg.n_views}")
+    if cfg.latent_dim % cfg.n_heads:
+        raise ValueError(f"latent_dim {cfg.latent_dim} is not a multiple of n_heads {cfg.n_heads}")
+    if cfg.foresight not in ("free", "held"):
+        raise ValueError(f"foresight must be 'free' or 'held', got {cfg.foresight!r}")
+    for name in ("residual_bound", "foresight_lr"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"{name} must be positive, got {getattr(cfg, name)!r}")
+    if type(cfg.foresight_iterations) is not int or cfg.foresight_iterations < 0:
+        raise ValueError(f"foresight_iterations must be a non-negative integer, got {cfg.foresight_iterations!r}")
+    if type(cfg.foresight_batch) is not int or cfg.foresight_batch < 1:
+        raise ValueError(f"foresight_batch must be a positive integer, got {cfg.foresight_batch!r}")
+    for name in ("lambda_still", "lambda_flow"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)!r}")
+    if cfg.upsample not in ("trilinear", "nearest"):
+        raise ValueError(f"upsample must be 'trilinear' or 'nearest', got {cfg.upsample!r}")
+    if cfg.upsample == "nearest" and cfg.voxel_resolution % 2:
+        raise ValueError(f"upsample 'nearest' needs an even voxel_resolution, got {cfg.voxel_resolution}")
+    if cfg.optimizer not in ("lamb", "adamw"):
+        raise ValueError(f"optimizer must be 'lamb' or 'adamw', got {cfg.optimizer!r}")
+    if len(cfg.bounds) != 6 or not all(lo < hi for lo, hi in zip(cfg.bounds[:3], cfg.bounds[3:])):
+        raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {cfg.bounds!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Exact nearest neighbours for chamfer_distance (plumbing: a uniform grid, then the plain scan)
+# ----------------------------------------------------------------------------------------------
+
+# Speed: the nearest of M points is found in a uniform grid of cells of side h (points sorted by
+# cell). Every point outside the block of (2r+1)^3 cells around a query's cell is at least
+# `margin` away: the query's distance to the grid's cells beyond the block's faces (>= r h from
+# inside the grid). So if the nearest point inside the block is closer than that, it is the
+# nearest of all; queries that find nothing that close try a wider block, then the plain scan.
+# Exact either way: the grid only decides which points to compare.
+
+CHAMFER_CHUNK_ELEMENTS = 2 ** 22  # ~16 MB of float32 distances per nearest-neighbour chunk (the scan holds two)
+CHAMFER_GRID_MIN_PAIRS = 2 ** 21  # below N x M = 1448^2 the scan is as fast as the grid (measured)
+CHAMFER_CELL_OCCUPANCY = 1.5  # target points in a point's cell (measured: 1 to 2 are equally fast)
+CHAMFER_RINGS = (1, 2, 4, 8)  # block half-widths r, in cells, tried before the scan
+CHAMFER_CELLS_PER_POINT = 64  # at most this many cells (with the padding) per point of y
+CHAMFER_CELL_GROWTH = 1.25  # the cell size grows by this factor until the grid has at most its cells
+CHAMFER_OCCUPANCY_TOLERANCE = 0.15  # |log(occupancy / target)| below this ends the search for the cell size
+CHAMFER_GRID_MAX_SHARE = 0.1  # a block may hold this share of y (a pair costs ~10x a scanned one)
+
+
+def _nearest_scan(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """For each row of x [N,3] the index of its nearest row of y [M,3], scanning all of y in
+    chunks of x; ties go to the lowest index of y, as in a loop.
+
+    Distances are summed from the coordinate differences, (dx^2 + dy^2) + dz^2, as the loop and
+    the grid's blocks do: the faster |a|^2 - 2 a.b + |b|^2 by matrix product rounds differently
+    in different columns of the BLAS kernel, so copies of one point did not tie (the grid test's
+    seed=0 example picked y[12] of 13 copies on one machine, y[0] on another).
+    Two distance buffers are reused for every chunk: allocating fresh [chunk, M] blocks each time
+    lets the C allocator's heap grow towards N x M (measured: 1.1 GB at 16384 points)."""
+    x, y = x.detach(), y.detach()
+    with torch.no_grad():
+        yT = y.T.contiguous()  # [3,M]
+        step = max(1, CHAMFER_CHUNK_ELEMENTS // max(y.shape[0], 1))
+        buffer = torch.empty(2, min(step, x.shape[0]), y.shape[0], dtype=x.dtype, device=x.device)
+        index = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
+        for start in range(0, x.shape[0], step):
+            chunk = x[start:start + step]
+            d, axis = buffer[0, : chunk.shape[0]], buffer[1, : chunk.shape[0]]  # [c,M] each
+            torch.sub(chunk[:, :1], yT[:1], out=d).mul_(d)
+            for k in (1, 2):
+                torch.sub(chunk[:, k:k + 1], yT[k:k + 1], out=axis)
+                d.add_(axis.mul_(axis))  # a product then a sum, never fused: the same bits in every column
+            torch.argmin(d, 1, out=index[start:start + chunk.shape[0]])
+        return index
+
+
+def _cell_grid(y: torch.Tensor, pad: int):
+    """A grid for the float64 cloud y [M,3], `pad` empty cells around it: (origin [3], cell side
+    h, interior cells per axis G [3]) with about CHAMFER_CELL_OCCUPANCY points in a point's
+    cell, or None where a grid would not beat the scan (all points in one spot, or most in a few
+    cells: a tight cluster beside a far outlier, a few points repeated many times)."""
+    M = y.shape[0]
+    origin, extent = y.min(0).values, y.max(0).values - y.min(0).values
+    if float(extent.max()) == 0.0:
+        return None
+    max_cells = max(CHAMFER_CELLS_PER_POINT * M, (2 * pad + 2) ** 3)
+    h = float(extent.max()) / M ** (1 / 3)  # one point per cell if y filled its bounding cube
+    for step in range(6):  # occupancy grows as h^3 in a volume, h^2 on a surface: a few steps
+        while math.prod(math.floor(e / h) + 1 + 2 * pad for e in extent.tolist()) > max_cells:
+            h *= CHAMFER_CELL_GROWTH
+        G = torch.floor(extent / h).long() + 1  # [3]
+        cell = torch.minimum(torch.floor((y - origin) / h).long(), G - 1)  # [M,3]
+        counts = torch.unique((cell[:, 0] * G[1] + cell[:, 1]) * G[2] + cell[:, 2], return_counts=True)[1]
+        occupancy = float((counts.double() ** 2).sum()) / M  # mean size of a point's own cell
+        if step == 5 or abs(math.log(occupancy / CHAMFER_CELL_OCCUPANCY)) < CHAMFER_OCCUPANCY_TOLERANCE:
+            break
+        h *= (CHAMFER_CELL_OCCUPANCY / occupancy) ** (1 / 3)
+    if 3 ** 3 * occupancy > CHAMFER_GRID_MAX_SHARE * M:  # a typical 3x3x3-cell block would hold too much of y
+        return None
+    return origin, h, G
+
+
+def _nearest_in_blocks(x, cell, r, padded, cell_start, sorted_y, by_cell):
+    """For queries x [3,Q] (one row per axis) in padded cells `cell` [Q,3]: the squared distance
+    to, and index of, the nearest y in the (2r+1)^3 cells around each (inf and M where the block
+    is empty or holds more than CHAMFER_GRID_MAX_SHARE of y). The 2r+1 cells along the last axis
+    have consecutive ids, so a block is (2r+1)^2 runs of sorted_y [3,M]; candidates are taken in
+    chunks of about CHAMFER_CHUNK_ELEMENTS / 4 (axis-major rows: a [3,n] difference sums ~3x
+    faster than an [n,3] one)."""
+    Q, M, device = x.shape[1], sorted_y.shape[1], x.device
+    offset = torch.arange(-r, r + 1, device=device)
+    di, dj = (o.reshape(1, -1) for o in torch.meshgrid(offset, offset, indexing="ij"))  # [1,B] each
+    run = ((cell[:, :1] + di) * padded[1] + cell[:, 1:2] + dj) * padded[2] + cell[:, 2:]  # [Q,B]
+    run_start = torch.take(cell_start, run - r)  # [Q,B] first point of the run's first cell
+    run_length = torch.take(cell_start, run + r + 1) - run_start  # [Q,B]
+    affordable = run_length.sum(1) <= CHAMFER_GRID_MAX_SHARE * M  # [Q] others are left to the scan
+    run_length = run_length * affordable[:, None]
+    per_query = run_length.sum(1)  # [Q] candidates
+    best = torch.full((Q,), math.inf, dtype=x.dtype, device=device)
+    best_index = torch.full((Q,), M, dtype=torch.long, device=device)
+    before = torch.cumsum(per_query, 0) - per_query  # [Q] candidates of the queries before
+    first = 0
+    while first < Q:
+        last = max(first + 1, int(torch.searchsorted(before, before[first] + CHAMFER_CHUNK_ELEMENTS // 4)))
+        lengths = run_length[first:last].reshape(-1)  # [q*B]
+        n = int(lengths.sum())
+        run_of = torch.repeat_interleave(lengths, output_size=n)  # [n] each candidate's run
+        run_first = torch.cumsum(lengths, 0) - lengths  # [q*B] the run's first candidate
+        shift = run_start[first:last].reshape(-1) - run_first  # [q*B] sorted_y index - candidate index
+        position = torch.arange(n, device=device) + shift[run_of]  # [n] into sorted_y
+        owner = torch.repeat_interleave(per_query[first:last], output_size=n)  # [n] query, 0..q-1
+        diff = x[:, first:last].index_select(1, owner).sub_(sorted_y.index_select(1, position))  # [3,n]
+        d = diff.mul_(diff).sum(0)  # [n]
+        chunk_best = torch.full((last - first,), math.inf, dtype=x.dtype, device=device)
+        chunk_best.scatter_reduce_(0, owner, d, "amin")  # [q]
+        is_best = torch.nonzero(d == chunk_best.index_select(0, owner)).squeeze(1)
+        best_index[first:last].scatter_reduce_(0, owner[is_best], by_cell[position[is_best]], "amin")  # ties: lowest
+        best[first:last] = chunk_best
+        first = last
+    return best, best_index
+
+
+def _nearest_grid(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """_nearest_scan's answer for x [N,3], y [M,3] from a grid over y (see above); ties go to
+    the lowest index of y, as in a loop. Falls back to the scan where the grid cannot help."""
+    pad = max(CHAMFER_RINGS)  # empty cells around the grid: every block stays inside it
+    x64, y64 = x.detach().double(), y.detach().double()  # cell arithmetic in float64
+    grid = _cell_grid(y64, pad)
+    if grid is None:
+        return _nearest_scan(x, y)
+    origin, h, G = grid
+    with torch.no_grad():
+        # y sorted by cell; the points of cell c are sorted_y[:, cell_start[c]:cell_start[c + 1]]
+        padded = G + 2 * pad  # [3]
+        cell_of_y = torch.minimum(torch.floor((y64 - origin) / h).long(), G - 1) + pad  # [M,3]
+        cell_id = (cell_of_y[:, 0] * padded[1] + cell_of_y[:, 1]) * padded[2] + cell_of_y[:, 2]  # [M]
+        by_cell = torch.sort(cell_id, stable=True).indices  # [M]
+        sorted_y = y.detach()[by_cell].T.contiguous()  # [3,M]
+        cell_start = torch.zeros(int(padded.prod()) + 1, dtype=torch.long, device=y.device)
+        cell_start[1:] = torch.cumsum(torch.bincount(cell_id, minlength=int(padded.prod())), 0)
+        # each query's cell, clamped into the grid (a query outside it searches the border), and
+        # its distance to the grid's box along each axis (0 inside)
+        cell_of_x = torch.minimum(torch.floor((x64 - origin) / h).clamp(min=0).long(), G - 1)  # [N,3]
+        outside = (origin - x64).clamp(min=0) + (x64 - (origin + G * h)).clamp(min=0)  # [N,3]
+
+        index = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
+        todo = torch.arange(x.shape[0], device=x.device)
+        for r in CHAMFER_RINGS:
+            best, best_index = _nearest_in_blocks(x.detach()[todo].T.contiguous(), cell_of_x[todo] + pad, r,
+                                                  padded, cell_start, sorted_y, by_cell)
+            # margin^2: squared distance from the query to the grid's cells beyond each face of
+            # the block (inf where there are none); every point outside the block is that far
+            cell, query, outside2 = cell_of_x[todo], x64[todo], outside[todo] ** 2  # [Q,3] each
+            below = torch.where(cell - r >= 1, query - (origin + (cell - r) * h), math.inf)
+            above = torch.where(cell + r <= G - 2, origin + (cell + r + 1) * h - query, math.inf)
+            beyond_face2 = torch.minimum(below, above) ** 2 + outside2.sum(1, keepdim=True) - outside2  # [Q,3]
+            margin2 = beyond_face2.amin(1)  # [Q]
+            found = best.double() * (1 + 1e-6) < margin2  # [Q]; 1e-6: rounding of best
+            index[todo[found]] = best_index[found]
+            todo = todo[~found]
+            if todo.numel() == 0:
+                return index
+        index[todo] = _nearest_scan(x[todo], y)
+        return index
+
+
+def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """For each row of x [N,3] the index of its nearest row of y [M,3]: the grid for large
+    clouds, the scan for small ones."""
+    if x.shape[0] * y.shape[0] < CHAMFER_GRID_MIN_PAIRS:
+        return _nearest_scan(x, y)
+    return _nearest_grid(x, y)
