@@ -709,9 +709,10 @@ class _Perturbations:
         return path
 
 
-def write_png(path: str, image: np.ndarray) -> None:
-    """Write an [H,W,3] uint8 image as PNG with the standard library only (zlib; one filter-0
-    scanline a row). The one PNG writer here: textures and evaluate.py's figures."""
+def png_bytes(image: np.ndarray) -> bytes:
+    """An [H,W,3] uint8 image as PNG bytes with the standard library only (zlib; one filter-0
+    scanline a row). The one PNG encoder here: textures, and evaluate.py's figures (files and the
+    panels embedded in its SVGs)."""
     image = np.ascontiguousarray(image, dtype=np.uint8)
     h, w, _ = image.shape
     raw = b"".join(b"\x00" + image[r].tobytes() for r in range(h))
@@ -720,9 +721,13 @@ def write_png(path: str, image: np.ndarray) -> None:
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
 
     png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+    return png + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+
+
+def write_png(path: str, image: np.ndarray) -> None:
+    """Write an [H,W,3] uint8 image as a PNG file (png_bytes)."""
     with open(path, "wb") as f:
-        f.write(png)
+        f.write(png_bytes(image))
 
 
 @contextlib.contextmanager
