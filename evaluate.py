@@ -3,7 +3,7 @@
 Reproduces, at CPU scale on the PyBullet suite of tasks.py, the paper's Table 1 (success per task
 and category), Table 3 (without / with self-correction), Table 4 (visual perturbations), Table 5
 (the threshold tau) and the quality of failure detection against the injected ground truth, and
-writes the Fig. 4 / Fig. 5 style figures as PNG.
+writes the Fig. 4 / Fig. 5 style figures and Table 5's curve as SVG.
 
     python evaluate.py                                   # the committed reference run, the paper's protocol
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
@@ -14,6 +14,7 @@ Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same comm
 from __future__ import annotations
 
 import argparse
+import base64
 import csv
 import dataclasses
 import functools
@@ -26,6 +27,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from xml.sax.saxutils import escape
 
 try:  # importing torch, pybullet and the tasks takes seconds: a Ctrl-C then stops with one line too
     import numpy as np
@@ -99,7 +101,7 @@ class Args:
                                             "(sgf.visible_outlier_distance)")
     budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
     workers: int = arg(2, "parallel episode processes")
-    figures: bool = arg(True, "write the Fig. 4 / Fig. 5 style PNGs")
+    figures: bool = arg(True, "write the figures as SVG: Fig. 4 / Fig. 5 style and Table 5's curve")
     out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv")
     train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
     quick: bool = arg(False, "the same tables in about 10 minutes: the QUICK episode counts, into OUT_quick")
@@ -593,7 +595,114 @@ def markdown_table(header: list, rows: list) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# Figures (Fig. 4: rendered views; Fig. 5: predicted against observed clouds), PNG by tasks.write_png
+# SVG, by hand: a figure that explains itself (a title, panel titles, axes with units, a legend);
+# raster panels are embedded as PNG (tasks.png_bytes). Plain text that any browser shows.
+# ----------------------------------------------------------------------------------------------
+
+SVG_FONT = "Helvetica, Arial, sans-serif"
+SERIES_COLOURS = ("#2850dc", "#dc2828", "#28a03c", "#f09614")  # blue, red, green, orange
+
+
+def text_width(s: str, size: int = 12) -> float:
+    """About how wide `s` is in px in a sans-serif font of `size` px (the layout's estimate)."""
+    return 0.6 * size * len(s)
+
+
+def svg_text(x: float, y: float, s: str, size: int = 12, anchor: str = "middle", rotate: bool = False,
+             weight: str = "normal", color: str = "black") -> str:
+    turn = f' transform="rotate(-90 {x:.1f} {y:.1f})"' if rotate else ""
+    return (f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size}" text-anchor="{anchor}" font-weight="{weight}" '
+            f'fill="{color}"{turn}>{escape(s)}</text>')
+
+
+def svg_line(x1: float, y1: float, x2: float, y2: float, color: str = "black", width: float = 1,
+             dash: str = "") -> str:
+    return (f'<line x1="{x1:.1f}" y1="{y1:.1f}" x2="{x2:.1f}" y2="{y2:.1f}" stroke="{color}" stroke-width="{width}" '
+            f'stroke-dasharray="{dash or "none"}"/>')
+
+
+def svg_polyline(points: list, color: str, width: float = 2, dash: str = "") -> str:
+    path = " ".join(f"{x:.1f},{y:.1f}" for x, y in points)
+    return (f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="{width}" '
+            f'stroke-dasharray="{dash or "none"}"/>')
+
+
+def svg_circle(x: float, y: float, r: float, color: str) -> str:
+    return f'<circle cx="{x:.1f}" cy="{y:.1f}" r="{r}" fill="{color}"/>'
+
+
+def svg_image(x: float, y: float, image: np.ndarray, width: float, height: float) -> str:
+    """An [H,W,3] uint8 raster panel as an embedded PNG, stretched to width x height px with its
+    pixels kept square-edged."""
+    data = base64.b64encode(tasks.png_bytes(image)).decode("ascii")
+    return (f'<image x="{x:.1f}" y="{y:.1f}" width="{width:.1f}" height="{height:.1f}" preserveAspectRatio="none" '
+            f'style="image-rendering:pixelated" href="data:image/png;base64,{data}"/>')
+
+
+def svg_axes(box: tuple, x_ticks: list, y_ticks: list, x_title: str, y_title: str) -> list[str]:
+    """A plot's frame, box = (left, top, right, bottom) in px; ticks are (px, label) pairs, the y
+    ones with a grey grid line across; the axis titles below and (turned) left of it."""
+    left, top, right, bottom = box
+    out = []
+    for y, label in y_ticks:
+        out += [svg_line(left, y, right, y, "#dddddd"), svg_text(left - 6, y + 4, label, 11, "end")]
+    for x, label in x_ticks:
+        out += [svg_line(x, bottom, x, bottom + 4), svg_text(x, bottom + 17, label, 11)]
+    out.append(f'<rect x="{left:.1f}" y="{top:.1f}" width="{right - left:.1f}" height="{bottom - top:.1f}" '
+               f'fill="none" stroke="black"/>')
+    out += [svg_text((left + right) / 2, bottom + 38, x_title), svg_text(left - 46, (top + bottom) / 2, y_title,
+                                                                         rotate=True)]
+    return out
+
+
+def svg_legend(x: float, y: float, entries: list, columns: int = 1, column_width: float = 400) -> list[str]:
+    """entries: (label, colour, 'line' or 'dot', dash) in rows of `columns`, 18 px apart."""
+    out = []
+    for n, (label, color, kind, dash) in enumerate(entries):
+        ex, ey = x + (n % columns) * column_width, y + 18 * (n // columns)
+        out.append(svg_line(ex, ey - 4, ex + 30, ey - 4, color, 2, dash) if kind == "line"
+                   else svg_circle(ex + 15, ey - 4, 5, color))
+        out.append(svg_text(ex + 38, ey, label, 12, "start"))
+    return out
+
+
+def svg_document(width: float, height: float, title: str, parts: list[str]) -> str:
+    """A whole SVG on white: `title` in bold along the top (and as its <title>), then the parts."""
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0f}" height="{height:.0f}" '
+            f'viewBox="0 0 {width:.0f} {height:.0f}" font-family="{SVG_FONT}">\n<title>{escape(title)}</title>\n'
+            f'<rect width="{width:.0f}" height="{height:.0f}" fill="white"/>\n'
+            + "\n".join([svg_text(width / 2, 20, title, 15, weight="bold")] + parts) + "\n</svg>\n")
+
+
+def svg_image_grid(title: str, cells: list, column_titles: list, row_titles=(), cell: int = 256, notes=(),
+                   legend=()) -> str:
+    """Raster panels in rows (cells[row][column], [H,W,3] uint8 each, drawn cell x cell px), a title
+    over each column, the row titles left of the rows, lines of text under each column
+    (notes[column] = [(text, colour), ...]) and a legend below."""
+    gap, top = 12, 54
+    left = 16 + (7 * max(map(len, row_titles)) if row_titles else 0)
+    n_cols = len(column_titles)
+    n_notes = max((len(n) for n in notes), default=0)
+    parts = [svg_text(left + c * (cell + gap) + cell / 2, top - 8, t, 13, weight="bold")
+             for c, t in enumerate(column_titles)]
+    for r, row in enumerate(cells):
+        y = top + r * (cell + gap)
+        if row_titles:
+            parts.append(svg_text(left - 8, y + cell / 2, row_titles[r], 12, "end", weight="bold"))
+        parts += [svg_image(left + c * (cell + gap), y, image, cell, cell) for c, image in enumerate(row)]
+    bottom = top + len(cells) * (cell + gap)
+    for c, lines in enumerate(notes):
+        parts += [svg_text(left + c * (cell + gap) + cell / 2, bottom + 8 + 16 * i, s, 12, color=color)
+                  for i, (s, color) in enumerate(lines)]
+    bottom += 16 * n_notes + (12 if legend else 0)
+    parts += svg_legend(left, bottom + 8, legend)
+    width = max([left + n_cols * (cell + gap) + 4, text_width(title, 15) + 24]
+                + [left + 46 + text_width(label) for label, *_ in legend])
+    return svg_document(width, bottom + 18 * len(legend) + 8, title, parts)
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures: Fig. 4 (rendered views), Fig. 5 (predicted against observed clouds), Table 5's curve
 # ----------------------------------------------------------------------------------------------
 
 def upscale(image: np.ndarray, factor: int) -> np.ndarray:
@@ -623,35 +732,40 @@ def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int) -> 
 
 FIG4_TASKS = ("stack_blocks", "close_jar")  # the paper's Fig. 4
 FIG5_TASKS = ("open_drawer", "turn_tap")  # the paper's Fig. 5
+RED, BLUE = (220, 40, 40), (40, 80, 220)  # Fig. 5: the foresight, the observation
+
+
+def hex_colour(rgb: tuple) -> str:
+    return "#" + "".join(f"{c:02x}" for c in rgb)
 CAPTIONS = {
-    "fig4": "Fig. 4, {task}: at the first key pose of test episode 0, left to right: the observed view "
-            "(supervision camera 1), the current Gaussians rendered into it, the foresight rendered into it, "
-            "and the view observed after the action.",
-    "fig5": "Fig. 5, {task}: the same step seen from the front camera: the foresight's means (red), the "
-            "observed next cloud (blue), and both together; the robot's own points are left out of both.",
-    "table5": "Table 5 as a curve: average success (y, 0-100 %) of each self-correcting condition against tau "
-              "(x, the swept values left to right, evenly spaced); one line per condition, in the colours "
-              "blue, red, green, orange in the order of the Table 5 columns.",
+    "fig4": "Fig. 4, {task}: the first key pose of test episode 0 seen by supervision camera 1: does the "
+            "foresight (third panel) look like the view observed after the action (fourth)?",
+    "fig5": "Fig. 5, {task}: the same step from the front camera, without the robot's points: where the "
+            "foresight's means (red) miss the observed next cloud (blue) is what d measures.",
+    "table5": "Table 5 as a curve: success (%) of each self-correcting condition against tau; a flat curve "
+              "means the threshold rarely changes an outcome.",
 }
 
 
-def curve_image(xs: list, series: list, size=(160, 240)) -> np.ndarray:
-    """Lines through (x index, y in [0, 100]) on a white canvas with a grey frame; no text."""
-    h, w = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    img[[0, -1], :] = 160
-    img[:, [0, -1]] = 160
-    colours = [(40, 80, 220), (220, 40, 40), (40, 160, 60), (240, 150, 20)]
-    for ys, col in zip(series, colours):
-        pts = [(int(8 + (w - 16) * i / max(len(xs) - 1, 1)), int(h - 8 - (h - 16) * y / 100.0))
-               for i, y in enumerate(ys)]
-        for (u0, v0), (u1, v1) in zip(pts, pts[1:]):
-            for t in np.linspace(0.0, 1.0, 4 * max(abs(u1 - u0), abs(v1 - v0), 1)):
-                u, v = int(round(u0 + t * (u1 - u0))), int(round(v0 + t * (v1 - v0)))
-                img[max(v - 1, 0):v + 1, max(u - 1, 0):u + 1] = col
-        for u, v in pts:
-            img[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3] = col
-    return img
+def curve_svg(taus: list, series: list, names: list, unit: str, episodes: int) -> str:
+    """Table 5 as a line chart: success (%, y) of each corrected condition against tau (x, linear)."""
+    left, top, right, bottom = 70, 44, 520, 314
+    x_max = 1.1 * max(taus)
+
+    def px(t, p):
+        return left + (right - left) * t / x_max, bottom - (bottom - top) * p / 100.0
+
+    parts = svg_axes((left, top, right, bottom), [(px(x_max * k / 4, 0)[0], f"{x_max * k / 4:.3g}") for k in range(5)],
+                     [(px(0, p)[1], f"{p}") for p in range(0, 101, 25)], f"tau, the threshold on d ({unit})",
+                     "success (%)")
+    for ys, color in zip(series, SERIES_COLOURS):
+        points = [px(t, y) for t, y in zip(taus, ys)]
+        parts += [svg_polyline(points, color)] + [svg_circle(x, y, 3.5, color) for x, y in points]
+    labels = [f"{n}: {ROW_MEANINGS.get(n, n)}" for n in names]
+    parts += svg_legend(left, bottom + 64, [(label, c, "line", "") for label, c in zip(labels, SERIES_COLOURS)])
+    title = f"Table 5 as a curve: success against tau ({episodes} episodes per task, seed 0)"
+    width = max([right + 24, text_width(title, 15) + 24] + [left + 46 + text_width(label) for label in labels])
+    return svg_document(width, bottom + 64 + 18 * len(names), title, parts)
 
 
 def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -> list:
@@ -675,24 +789,31 @@ def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -
             r0, r1 = (sgf.over_background(sgf.render_in_views(g, cam.K[None], cam.world_to_camera[None],
                                                               cfg.image_size, False)[0], cfg.background)
                       for g in (g0, g1))
-        panels = [obs["rgb"][view], to_uint8(r0), to_uint8(r1), after["rgb"][view]]
-        gap = np.full((cfg.image_size, 2, 3), 255, np.uint8)
-        fig4 = upscale(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], 1), 4)
-        p4 = os.path.join(out_dir, f"fig4_{task}.png")
-        if "fig4" in kinds:
-            tasks.write_png(p4, fig4)
+        fig4 = svg_image_grid(f'Fig. 4 at this scale, {task}: the first key pose of test episode 0 '
+                              f'("{obs["instruction"]}")',
+                              [[obs["rgb"][view], to_uint8(r0), to_uint8(r1), after["rgb"][view]]],
+                              [f"observed view (camera {view})", "current Gaussians rendered", "foresight rendered",
+                               "observed after the action"])
         size = 4 * cfg.image_size
         front = env.cameras[0]
         predicted = g1["means"][batch["foresight_mask"][0]] if "foresight_mask" in batch else g1["means"]
         observed = scene_cloud(after, front, args.ignore_robot)
-        gap = np.full((size, 4, 3), 255, np.uint8)
-        fig5 = np.concatenate([scatter_image([predicted], [(220, 40, 40)], front, size), gap,
-                               scatter_image([observed], [(40, 80, 220)], front, size), gap,
-                               scatter_image([observed, predicted], [(40, 80, 220), (220, 40, 40)], front, size)], 1)
-        p5 = os.path.join(out_dir, f"fig5_{task}.png")
-        if "fig5" in kinds:
-            tasks.write_png(p5, fig5)
-        return [p for p, k in ((p4, "fig4"), (p5, "fig5")) if k in kinds]
+        fig5 = svg_image_grid(f"Fig. 5 at this scale, {task}: the foresight against the next observed cloud, "
+                              f"front camera, robot left out",
+                              [[scatter_image([predicted], [RED], front, size),
+                                scatter_image([observed], [BLUE], front, size),
+                                scatter_image([observed, predicted], [BLUE, RED], front, size)]],
+                              ["foresight means", "observed next cloud", "both"], legend=[
+                                  ("foresight: the means of the predicted Gaussians (P~)", hex_colour(RED), "dot", ""),
+                                  ("observed: the front camera's cloud after the action (P+)", hex_colour(BLUE), "dot",
+                                   "")])
+        paths = []
+        for kind, text in (("fig4", fig4), ("fig5", fig5)):
+            if kind in kinds:
+                paths.append(os.path.join(out_dir, f"{kind}_{task}.svg"))
+                with open(paths[-1], "w") as f:
+                    f.write(text)
+        return paths
     finally:
         env.close()
 
@@ -834,23 +955,24 @@ def run_evaluation(args: Args) -> dict:
 
     report = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall)
     if args.figures:
-        figs = []
+        figs = []  # (path, caption)
         for task in names:
             kinds = [k for k, chosen in (("fig4", FIG4_TASKS), ("fig5", FIG5_TASKS)) if task in chosen]
             if not kinds and task == names[0] and not set(names) & set(FIG4_TASKS + FIG5_TASKS):
                 kinds = ["fig4", "fig5"]  # none of the paper's figure tasks: draw the first task's
-            figs += [(k, task, p) for k, p in zip(kinds, write_figures(args, task, args.out, kinds))] if kinds else []
+            paths = write_figures(args, task, args.out, kinds) if kinds else []
+            figs += [(p, CAPTIONS[k].format(task=task)) for k, p in zip(kinds, paths)]
         if sweep:
             swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=rows.index)
             series = [[100.0 * np.mean([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep]
                       for c in swept]
-            path = os.path.join(args.out, "table5_curve.png")
-            tasks.write_png(path, curve_image([t for t, _ in sweep], series))
-            figs.append(("table5", "", path))
+            path = os.path.join(args.out, "table5_curve.svg")
+            with open(path, "w") as f:
+                f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector], args.sweep_episodes))
+            figs.append((path, CAPTIONS["table5"]))
         with open(os.path.join(args.out, "results.md"), "a") as f:
-            f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {CAPTIONS[k].format(task=t)}\n"
-                                                  for k, t, p in figs))
-        print("figures: " + ", ".join(p for _, _, p in figs))
+            f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
+        print("figures: " + ", ".join(p for p, _ in figs))
     return report
 
 

@@ -6,15 +6,20 @@ transitions against iteration and against minutes, and the closed-loop success o
 
 Reads RUN/metrics.jsonl (train.py logs train_* and val_* accuracies every --eval-every
 iterations, and the elapsed time). --success takes ITERATION=PERCENT pairs measured with
-evaluate.py on snapshots of the run. SVG is plain text with real fonts: any browser and GitHub
-show it, and no plotting library is needed.
+evaluate.py on snapshots of the run. SVG is plain text with real fonts (evaluate.py's SVG writer): any
+browser and GitHub show it, and no plotting library is needed.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-from xml.sax.saxutils import escape
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from evaluate import svg_axes, svg_circle, svg_document, svg_legend, svg_polyline, svg_text  # noqa: E402
 
 PANEL_W, PANEL_H, LEFT, RIGHT, TOP, BOTTOM = 430, 300, 62, 16, 40, 52  # px
 SERIES = (("train_trans_1", "#1f3fa0", "", "training: translation within one voxel"),
@@ -34,39 +39,20 @@ def parse_success(spec: str) -> list[tuple[int, float]]:
     return points
 
 
-def text(x: float, y: float, s: str, size: int = 12, anchor: str = "middle", rotate: bool = False,
-         weight: str = "normal") -> str:
-    turn = f' transform="rotate(-90 {x:.1f} {y:.1f})"' if rotate else ""
-    return (f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size}" text-anchor="{anchor}" '
-            f'font-weight="{weight}"{turn}>{escape(s)}</text>')
-
-
 def panel(records: list[dict], success: list, x_of, x_max: float, x_title: str, title: str, dx: float) -> list[str]:
     """One plot: x_of(record) -> x value in [0, x_max]; the panel's left edge at dx."""
     x0, x1, y0, y1 = dx + LEFT, dx + PANEL_W - RIGHT, TOP + PANEL_H - BOTTOM, TOP + 10
     px = lambda x, p: (x0 + (x1 - x0) * x / x_max, y0 - (y0 - y1) * p / 100.0)  # noqa: E731
-    out = [text((x0 + x1) / 2, TOP - 8, title, 14, weight="bold")]
-    for p in range(0, 101, 25):
-        _, y = px(0, p)
-        out.append(f'<line x1="{x0}" y1="{y:.1f}" x2="{x1}" y2="{y:.1f}" stroke="#dddddd"/>')
-        out.append(text(x0 - 6, y + 4, f"{p}", 11, "end"))
-    for k in range(5):
-        x, _ = px(x_max * k / 4, 0)
-        out.append(f'<line x1="{x:.1f}" y1="{y0}" x2="{x:.1f}" y2="{y0 + 4}" stroke="black"/>')
-        out.append(text(x, y0 + 17, f"{x_max * k / 4:.0f}", 11))
-    out.append(f'<rect x="{x0}" y="{y1}" width="{x1 - x0}" height="{y0 - y1}" fill="none" stroke="black"/>')
-    out.append(text((x0 + x1) / 2, y0 + 38, x_title, 12))
-    out.append(text(dx + 16, (y0 + y1) / 2, "share of key poses / episodes (%)", 12, rotate=True))
+    out = [svg_text((x0 + x1) / 2, TOP - 8, title, 14, weight="bold")]
+    out += svg_axes((x0, y1, x1, y0), [(px(x_max * k / 4, 0)[0], f"{x_max * k / 4:.0f}") for k in range(5)],
+                    [(px(0, p)[1], f"{p}") for p in range(0, 101, 25)], x_title, "share of key poses / episodes (%)")
     for key, color, dash, _ in SERIES:
         points = [px(x_of(r), 100 * r[key]) for r in records if key in r]
         if points:
-            path = " ".join(f"{x:.1f},{y:.1f}" for x, y in points)
-            out.append(f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="2" '
-                       f'stroke-dasharray="{dash or "none"}"/>')
+            out.append(svg_polyline(points, color, 2, dash))
     for iteration, percent in success:
         nearest = min(records, key=lambda r: abs(r["iteration"] - iteration))
-        x, y = px(x_of(dict(nearest, iteration=iteration)), percent)
-        out.append(f'<circle cx="{x:.1f}" cy="{y:.1f}" r="5" fill="{SUCCESS[0]}"/>')
+        out.append(svg_circle(*px(x_of(dict(nearest, iteration=iteration)), percent), 5, SUCCESS[0]))
     return out
 
 
@@ -74,25 +60,16 @@ def svg(records: list[dict], success: list, run: str) -> str:
     iterations = max(r["iterations"] for r in records)
     minutes = max(r["elapsed_s"] for r in records) / 60
     width, legend_y = 2 * PANEL_W, TOP + PANEL_H + 8
-    parts = [text(width / 2, 18, f"Learning curve of {run}: action accuracy on held-out and training key poses", 15,
-                  weight="bold")]
-    parts += panel(records, success, lambda r: r["iteration"], iterations, "training iteration",
-                   "against iterations", 0)
+    parts = panel(records, success, lambda r: r["iteration"], iterations, "training iteration",
+                  "against iterations", 0)
     parts += panel(records, success, lambda r: r["elapsed_s"] / 60 if "elapsed_s" in r else 0.0, minutes,
                    "wall-clock minutes (two processes, two cores)", "against minutes", PANEL_W)
-    entries = [(c, d, label, "line") for _, c, d, label in SERIES] + ([(SUCCESS[0], "", SUCCESS[1], "dot")] if success else [])
-    for n, (color, dash, label, kind) in enumerate(entries):
-        x, y = 70 + (n % 2) * 400, legend_y + 18 * (n // 2)
-        if kind == "line":
-            parts.append(f'<line x1="{x}" y1="{y - 4}" x2="{x + 30}" y2="{y - 4}" stroke="{color}" stroke-width="2" '
-                         f'stroke-dasharray="{dash or "none"}"/>')
-        else:
-            parts.append(f'<circle cx="{x + 15}" cy="{y - 4}" r="5" fill="{color}"/>')
-        parts.append(text(x + 38, y, label, 12, "start"))
+    entries = [(label, c, "line", d) for _, c, d, label in SERIES] + ([(SUCCESS[1], SUCCESS[0], "dot", "")]
+                                                                       if success else [])
+    parts += svg_legend(70, legend_y, entries, columns=2, column_width=400)
     height = legend_y + 18 * ((len(entries) + 1) // 2) + 6
-    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
-            f'viewBox="0 0 {width} {height}" font-family="Helvetica, Arial, sans-serif">\n'
-            f'<rect width="{width}" height="{height}" fill="white"/>\n' + "\n".join(parts) + "\n</svg>\n")
+    return svg_document(width, height, f"Learning curve of {run}: action accuracy on held-out and training key poses",
+                        parts)
 
 
 def main(argv=None):

@@ -1,8 +1,10 @@
-"""evaluate.py: the detection metrics against brute force, the PNG writer against a decoder, and
-a subprocess smoke run on a tiny checkpoint whose tables parse, whose figures are valid PNGs and
-which resumes without rerunning episodes; missing and mismatched checkpoints stop with a message."""
+"""evaluate.py: the detection metrics against brute force, the PNG writer against a decoder, the
+SVG writer against an XML parser, and a subprocess smoke run on a tiny checkpoint whose tables
+parse, whose figures are well-formed SVGs and which resumes without rerunning episodes; missing and
+mismatched checkpoints stop with a message."""
 from __future__ import annotations
 
+import base64
 import csv
 import itertools
 import json
@@ -12,6 +14,7 @@ import struct
 import subprocess
 import sys
 import time
+import xml.etree.ElementTree as ET
 import zlib
 from pathlib import Path
 
@@ -97,7 +100,10 @@ def test_failure_ground_truth():
 
 def read_png(path: Path) -> np.ndarray:
     """Decode an 8-bit RGB, filter-0 PNG (what write_png writes), checking every chunk's CRC."""
-    data = path.read_bytes()
+    return decode_png(path.read_bytes())
+
+
+def decode_png(data: bytes) -> np.ndarray:
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     pos, chunks = 8, {}
     while pos < len(data):
@@ -120,6 +126,46 @@ def test_png_round_trip(tmp_path):
     image = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
     tasks.write_png(str(tmp_path / "x.png"), image)
     np.testing.assert_array_equal(read_png(tmp_path / "x.png"), image)
+
+
+# ----------------------------------------------------------------------------------------------
+# SVG
+# ----------------------------------------------------------------------------------------------
+
+SVG = "{http://www.w3.org/2000/svg}"
+
+
+def svg_texts(text: str) -> list[str]:
+    """Parse an SVG (ET raises on malformed XML) and give every <text>'s string, in order."""
+    return [t.text for t in ET.fromstring(text).iter(SVG + "text")]
+
+
+def test_the_svg_writer_is_well_formed_xml_with_the_titles_axes_and_legend_it_is_given():
+    box = (60, 40, 300, 200)
+    parts = evaluate.svg_axes(box, [(60, "0"), (300, "0.2")], [(200, "0"), (40, "100")], "tau <m^2> & more",
+                              "success (%)")
+    parts += [evaluate.svg_polyline([(60, 200), (300, 40)], "#2850dc")]
+    parts += evaluate.svg_legend(60, 240, [("on: Algorithm 1", "#2850dc", "line", ""), ("dots", "#dc2828", "dot", "")])
+    doc = evaluate.svg_document(400, 280, 'Fig. "x" < y', parts)
+    root = ET.fromstring(doc)
+    assert root.find(SVG + "title").text == 'Fig. "x" < y'
+    texts = svg_texts(doc)
+    assert texts[0] == 'Fig. "x" < y'  # drawn along the top, first
+    for s in ("tau <m^2> & more", "success (%)", "on: Algorithm 1", "dots", "0.2", "100"):
+        assert s in texts
+    assert [t.get("transform", "").startswith("rotate(-90") for t in root.iter(SVG + "text")
+            if t.text == "success (%)"] == [True]  # the y axis's title runs up the axis
+
+
+def test_an_embedded_panel_decodes_back_to_its_pixels():
+    image = np.random.default_rng(1).integers(0, 256, (6, 9, 3), dtype=np.uint8)
+    doc = evaluate.svg_image_grid("one panel", [[image]], ["its title"], cell=64)
+    (element,) = ET.fromstring(doc).iter(SVG + "image")
+    head, data = element.get("href").split(",", 1)
+    assert head == "data:image/png;base64"
+    np.testing.assert_array_equal(decode_png(base64.b64decode(data)), image)
+    assert (element.get("width"), element.get("height")) == ("64.0", "64.0")
+    assert svg_texts(doc) == ["one panel", "its title"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,17 +262,21 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
     assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
 
-    for name in (f"fig5_{TASK}.png", "table5_curve.png"):  # open_drawer is one of Fig. 5's tasks, not Fig. 4's
-        image = read_png(out / name)
-        assert image.shape[0] > 0 and image.std() > 0  # something was drawn
-    assert not (out / f"fig4_{TASK}.png").exists()
+    fig5 = svg_texts((out / f"fig5_{TASK}.svg").read_text())  # open_drawer is one of Fig. 5's tasks, not Fig. 4's
+    assert fig5[0].startswith(f"Fig. 5 at this scale, {TASK}") and {"foresight means", "observed next cloud",
+                                                                     "both"} <= set(fig5)
+    curve = svg_texts((out / "table5_curve.svg").read_text())
+    assert {"success (%)", "tau, the threshold on d (share of points)"} <= set(curve)
+    assert [t for t in curve if t.startswith(("on: ", "expert-on: "))] == [
+        f"{c}: {evaluate.ROW_MEANINGS[c]}" for c in ("on", "expert-on")]  # the legend, one line per swept row
+    assert not (out / f"fig4_{TASK}.svg").exists() and not list(out.glob("*.png"))
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     for c in ("on", "oracle", "expert-on", "expert-oracle"):  # how often each corrected row fired
         runs = [r for r in records if r["phase"] == "test" and r["condition"] == c]
         assert (f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes"
                 in (out / "results.md").read_text())
     figures = (out / "results.md").read_text().split("## Figures", 1)[1]
-    assert f"`fig5_{TASK}.png`: Fig. 5, {TASK}:" in figures and "`table5_curve.png`: Table 5 as a curve" in figures
+    assert f"`fig5_{TASK}.svg`: Fig. 5, {TASK}:" in figures and "`table5_curve.svg`: Table 5 as a curve" in figures
 
     episodes = (out / "episodes.jsonl").read_text().splitlines()
     # validation (the scripted expert, clean, no correction), test (six conditions x two seeds), the
