@@ -3,10 +3,11 @@
 Reproduces, at CPU scale on the PyBullet suite of tasks.py, the paper's Table 1 (success per task
 and category), Table 3 (without / with self-correction), Table 4 (visual perturbations), Table 5
 (the threshold tau) and the quality of failure detection against the injected ground truth, and
-writes the Fig. 4 / Fig. 5 style figures and Table 5's curve as SVG.
+writes the Fig. 4 / Fig. 5 style figures, Table 5's curve and one episode in pictures as SVG.
 
     python evaluate.py                                   # the committed reference run, the paper's protocol
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
+    python evaluate.py --show open_drawer:2 --out runs/show  # one test episode of Algorithm 1 as a strip
 
 Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
 Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
@@ -101,7 +102,10 @@ class Args:
                                             "(sgf.visible_outlier_distance)")
     budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
     workers: int = arg(2, "parallel episode processes")
-    figures: bool = arg(True, "write the figures as SVG: Fig. 4 / Fig. 5 style and Table 5's curve")
+    figures: bool = arg(True, "write the figures as SVG: Fig. 4 / Fig. 5 style, Table 5's curve, one test episode "
+                              "that rolled back in pictures")
+    show: str = arg("", "TASK:SEED: only run test episode SEED (0, 1, ...; seed s's episode i is 1000 s + i) of TASK "
+                        "with Algorithm 1 and write it as OUT/episode_TASK_SEED.svg, one column per key pose")
     out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv")
     train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
     quick: bool = arg(False, "the same tables in about 10 minutes: the QUICK episode counts, into OUT_quick")
@@ -198,6 +202,14 @@ def argument_problems(args: Args) -> list[str]:
                 problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
     except ValueError as e:
         problems.append(f"--baselines: {e}")
+    if args.show:
+        task, sep, seed = args.show.rpartition(":")
+        if not sep or not seed.isdigit():
+            problems.append(f"--show must be TASK:SEED with SEED a non-negative integer, e.g. close_jar:3; "
+                            f"got {args.show!r}")
+        elif task not in tasks.TASKS:
+            problems.append(f"--show: unknown task {task!r}; valid: "
+                            f"{', '.join(tasks.TASK_NAMES + tasks.TABLE2_TASK_NAMES)}")
     if args.detector not in DETECTORS:
         problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
     return problems
@@ -322,8 +334,10 @@ def expert_batch(a: tasks.Action) -> dict:
             "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
 
 
-def run_episode(job: dict) -> dict:
-    """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ..."""
+def run_episode(job: dict, on_step=None) -> dict:
+    """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
+    on_step, when given, is called after each key-pose step with its log entry plus what a picture
+    of it needs: tau, the observations before and after, the policy's input, the foresight cloud."""
     model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
     budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
         job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
@@ -352,7 +366,7 @@ def run_episode(job: dict) -> dict:
             def cloud_of(o):
                 return scene_cloud(o, env.cameras[0], job["ignore_robot"])
 
-            before, robot_before = cloud_of(obs), robot_pixels(obs)
+            o_before, before, robot_before = obs, cloud_of(obs), robot_pixels(obs)
 
             def visible_outliers(P_tilde, P_plus, o_plus):
                 return sgf.visible_outlier_distance(P_tilde, P_plus, env.cameras[0], robot_before, robot_pixels(o_plus))
@@ -365,9 +379,9 @@ def run_episode(job: dict) -> dict:
             else:
                 line14, used = None, "eq8"  # Eq. (8) itself
             tau = (ORACLE_TAU if detector == "oracle" else job["tau"]) if (detector != "off" and allow) else math.inf
+            o = policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
             try:
-                outcome = sgf.self_correcting_step(model, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"]),
-                                                   a_prev, execute, cloud_of, tau, generator,
+                outcome = sgf.self_correcting_step(model, o, a_prev, execute, cloud_of, tau, generator,
                                                    act=act if plan is not None else None, distance=line14)
             except StopIteration:  # the expert's plan is spent
                 break
@@ -387,6 +401,9 @@ def run_episode(job: dict) -> dict:
                                                   else float(visible_outliers(P_tilde, P_plus, after))),
                              "visible_outliers_free": float(visible_outliers(before, P_plus, after))})
             log.append(step)
+            if on_step is not None:
+                on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
+                         "camera": env.cameras[0]})
             if rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
                 if plan is not None:
@@ -666,20 +683,22 @@ def svg_legend(x: float, y: float, entries: list, columns: int = 1, column_width
     return out
 
 
-def svg_document(width: float, height: float, title: str, parts: list[str]) -> str:
-    """A whole SVG on white: `title` in bold along the top (and as its <title>), then the parts."""
+def svg_document(width: float, height: float, title: str, parts: list[str], subtitle: str = "") -> str:
+    """A whole SVG on white: `title` in bold along the top (and as its <title>), a subtitle line
+    under it when given (18 px more), then the parts."""
     return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0f}" height="{height:.0f}" '
             f'viewBox="0 0 {width:.0f} {height:.0f}" font-family="{SVG_FONT}">\n<title>{escape(title)}</title>\n'
             f'<rect width="{width:.0f}" height="{height:.0f}" fill="white"/>\n'
-            + "\n".join([svg_text(width / 2, 20, title, 15, weight="bold")] + parts) + "\n</svg>\n")
+            + "\n".join([svg_text(width / 2, 20, title, 15, weight="bold")]
+                        + ([svg_text(width / 2, 38, subtitle)] if subtitle else []) + parts) + "\n</svg>\n")
 
 
 def svg_image_grid(title: str, cells: list, column_titles: list, row_titles=(), cell: int = 256, notes=(),
-                   legend=()) -> str:
+                   legend=(), subtitle: str = "") -> str:
     """Raster panels in rows (cells[row][column], [H,W,3] uint8 each, drawn cell x cell px), a title
     over each column, the row titles left of the rows, lines of text under each column
     (notes[column] = [(text, colour), ...]) and a legend below."""
-    gap, top = 12, 54
+    gap, top = 12, 54 + (18 if subtitle else 0)
     left = 16 + (7 * max(map(len, row_titles)) if row_titles else 0)
     n_cols = len(column_titles)
     n_notes = max((len(n) for n in notes), default=0)
@@ -696,13 +715,14 @@ def svg_image_grid(title: str, cells: list, column_titles: list, row_titles=(), 
                   for i, (s, color) in enumerate(lines)]
     bottom += 16 * n_notes + (12 if legend else 0)
     parts += svg_legend(left, bottom + 8, legend)
-    width = max([left + n_cols * (cell + gap) + 4, text_width(title, 15) + 24]
+    width = max([left + n_cols * (cell + gap) + 4, text_width(title, 15) + 24, text_width(subtitle) + 24]
                 + [left + 46 + text_width(label) for label, *_ in legend])
-    return svg_document(width, bottom + 18 * len(legend) + 8, title, parts)
+    return svg_document(width, bottom + 18 * len(legend) + 8, title, parts, subtitle)
 
 
 # ----------------------------------------------------------------------------------------------
-# Figures: Fig. 4 (rendered views), Fig. 5 (predicted against observed clouds), Table 5's curve
+# Figures: Fig. 4 (rendered views), Fig. 5 (predicted against observed clouds), Table 5's curve,
+# and one episode of Algorithm 1 in pictures (Fig. 3 at this scale)
 # ----------------------------------------------------------------------------------------------
 
 def upscale(image: np.ndarray, factor: int) -> np.ndarray:
@@ -713,9 +733,11 @@ def to_uint8(x) -> np.ndarray:
     return (np.clip(np.asarray(x, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
 
 
-def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int) -> np.ndarray:
-    """Project world clouds into a camera and draw each point as a 2x2 dot."""
-    img = np.full((size, size, 3), 255, np.uint8)
+def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int, background=None) -> np.ndarray:
+    """Project world clouds into a camera and draw each point as a 2x2 dot, on white or on
+    `background` (that camera's [H,W,3] view, enlarged to size)."""
+    img = (np.full((size, size, 3), 255, np.uint8) if background is None
+           else upscale(np.asarray(background, np.uint8), size // background.shape[0]).copy())
     s = size / camera.width
     for pts, col in zip(clouds, colors):
         cam = sgf.transform_points(camera.world_to_camera, pts.float())
@@ -732,7 +754,7 @@ def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int) -> 
 
 FIG4_TASKS = ("stack_blocks", "close_jar")  # the paper's Fig. 4
 FIG5_TASKS = ("open_drawer", "turn_tap")  # the paper's Fig. 5
-RED, BLUE = (220, 40, 40), (40, 80, 220)  # Fig. 5: the foresight, the observation
+RED, BLUE = (220, 40, 40), (40, 80, 220)  # Fig. 5 and the episode strip: the foresight, the observation
 
 
 def hex_colour(rgb: tuple) -> str:
@@ -744,6 +766,8 @@ CAPTIONS = {
             "foresight's means (red) miss the observed next cloud (blue) is what d measures.",
     "table5": "Table 5 as a curve: success (%) of each self-correcting condition against tau; a flat curve "
               "means the threshold rarely changes an outcome.",
+    "episode": "Algorithm 1 in pictures, {task} test episode {seed} (re-run; {why}): per key pose, the front "
+               "view before, the foresight over the view after, the view after, d against tau and the decision.",
 }
 
 
@@ -818,6 +842,57 @@ def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -
         env.close()
 
 
+STATIC = [tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table")]  # left out of the strip's foresight
+
+
+def foresight_of_objects(frame: dict) -> torch.Tensor:
+    """[K,3] the foresight's means of the task's objects: P~ without the table and background, whose
+    thousand dots would hide the scene (d compares them too)."""
+    labels = frame["batch"]["point_labels"][0]  # [N], one per Gaussian
+    if "foresight_mask" in frame["batch"]:
+        labels = labels[frame["batch"]["foresight_mask"][0]]  # [N'], as P~
+    return frame["predicted"][~torch.isin(labels, torch.tensor(STATIC))]
+
+
+def episode_strip(record: dict, frames: list, job: dict) -> str:
+    """One episode of Algorithm 1 as a strip, one column per key-pose step (run_episode's on_step
+    frames of `job`): the front view before, the foresight of the objects over the view after, the
+    view after, d against tau and the decision; titled with the task, the instruction, the outcome,
+    the detector and any failure injection."""
+    cells = [[f["before"]["rgb"][0] for f in frames],
+             [scatter_image([foresight_of_objects(f)], [RED], f["camera"], 2 * f["camera"].width,
+                            f["after"]["rgb"][0] // 2 + 128) for f in frames],
+             [f["after"]["rgb"][0] for f in frames]]
+    notes = []
+    for f in frames:
+        if math.isinf(f["tau"]):
+            comparison = f"d = {f['d']:.3f} (no rollback left)"
+        else:
+            comparison = f"d = {f['d']:.3f} {'>' if f['d'] > f['tau'] else '<='} tau {f['tau']:.3f}"
+        lines = [(comparison, "black"), ("rolled back", "#dc2828") if f["rolled_back"] else ("kept", "#28a03c")]
+        notes.append(lines + ([("simulator: failed", "#dc2828")] if f["failure"] else []))
+    instruction = frames[0]["before"]["instruction"] if frames else ""
+    seed = record["env_seed"] - tasks.SPLIT_SEEDS["test"]
+    injected = ", ".join(f"{k.replace('_', ' ')} {job[k]}" for k in CLEAN if job[k])
+    title = f'{record["task"]}, test episode {seed}: "{instruction}" - {"success" if record["success"] else "failure"}'
+    subtitle = (f'{len(frames)} key poses, {record["rollbacks"]} rolled back; d: {job["detector"]} '
+                f'({TAU_UNITS[job["detector"]]})' + (f"; injected: {injected}" if injected else ""))
+    return svg_image_grid(title, cells, [f"key pose {n + 1}" for n in range(len(frames))],
+                          ["observed before", "foresight (red) on the view after", "observed after"], cell=160,
+                          notes=notes, subtitle=subtitle)
+
+
+def show_episode(job: dict, out_dir: str) -> tuple[str, dict]:
+    """Run one episode's job recording each step's pictures, and write its strip as
+    OUT/episode_<task>_<seed>.svg."""
+    frames = []
+    record = run_episode(job, on_step=frames.append)
+    path = os.path.join(out_dir, f"episode_{job['task']}_{job['env_seed'] - tasks.SPLIT_SEEDS['test']}.svg")
+    with open(path, "w") as f:
+        f.write(episode_strip(record, frames, job))
+    return path, record
+
+
 # ----------------------------------------------------------------------------------------------
 # The evaluation
 # ----------------------------------------------------------------------------------------------
@@ -855,8 +930,11 @@ def main(argv=None) -> dict:
     # command it puts in the background ('&') or as CI runners do
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return run_evaluation(args)
+        return show(args) if args.show else run_evaluation(args)
     except KeyboardInterrupt:
+        if args.show:
+            print("\ninterrupted: no strip was written", file=sys.stderr, flush=True)
+            raise SystemExit(train.EXIT_INTERRUPTED)
         print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
               f"the same command continues from there", file=sys.stderr, flush=True)
         raise SystemExit(train.EXIT_INTERRUPTED)
@@ -920,18 +998,16 @@ def run_evaluation(args: Args) -> dict:
                       "episodes per task over the taus at the " + ", ".join(f"{q:.0%}" for q in SWEEP_QUANTILES)
                       + " quantiles of d on the clean validation steps: " + ", ".join(
                           f"{t:.3g} -> {s:.1f} %" for t, s in zip(taus, success)))
-    if tau is None and args.detector == "eq8":
-        tau, tau_source = cfg.tau, "the checkpoint's Config.tau"
-    elif tau is None:
-        tau, tau_source = VISIBLE_OUTLIERS_TAU, "the reference run's value of the quantile rule"
+    if tau is None:
+        tau, tau_source = fallback_tau(args, cfg)
 
     rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
 
     def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
         return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
                                                                  tau, args, perturbation=perturbation, checkpoint=path)]
-    test = run_jobs(make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
-                    + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
+    test_jobs = make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
+    test = run_jobs(test_jobs + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
 
     sweep = []
     if args.sweep != "none" and corrected_rows:
@@ -970,10 +1046,42 @@ def run_evaluation(args: Args) -> dict:
             with open(path, "w") as f:
                 f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector], args.sweep_episodes))
             figs.append((path, CAPTIONS["table5"]))
+        # one test episode of Algorithm 1 that rolled back, a caught failure first, run again with its pictures
+        fired = [(not any(s["rolled_back"] and s["failure"] for s in r["steps"]), n) for n, r in enumerate(test)
+                 if r["condition"] == "on" and r["rollbacks"]]
+        if fired:
+            uncaught, n = min(fired)
+            path, _ = show_episode(next(j for j in test_jobs if j["key"] == test[n]["key"]), args.out)
+            figs.append((path, CAPTIONS["episode"].format(
+                task=test[n]["task"], seed=test[n]["env_seed"] - tasks.SPLIT_SEEDS["test"],
+                why="the first with a rollback" if uncaught else "a rollback that caught a failed step")))
         with open(os.path.join(args.out, "results.md"), "a") as f:
             f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
         print("figures: " + ", ".join(p for p, _ in figs))
     return report
+
+
+def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
+    """tau when neither --tau nor validation episodes give one: (tau, where it comes from)."""
+    if args.detector == "eq8":
+        return cfg.tau, "the checkpoint's Config.tau"
+    return VISIBLE_OUTLIERS_TAU, "the reference run's value of the quantile rule"
+
+
+def show(args: Args) -> str:
+    """--show TASK:SEED: one test episode of the learned policy with Algorithm 1 (--detector, and
+    --tau or fallback_tau, as the evaluation without validation episodes), drawn as a strip."""
+    task, _, seed = args.show.rpartition(":")
+    _, cfg, _ = check_checkpoint(args)
+    tau, tau_source = (args.tau, "given by --tau") if args.tau is not None else fallback_tau(args, cfg)
+    job = {**make_jobs("show", [task], [0], 1, ["on"], tau, args)[0], "episode": int(seed),
+           "env_seed": tasks.SPLIT_SEEDS["test"] + int(seed)}
+    os.makedirs(args.out, exist_ok=True)
+    path, record = show_episode(job, args.out)
+    print(f"{task} test episode {seed}: {'success' if record['success'] else 'failure'}, {len(record['steps'])} "
+          f"key poses, {record['rollbacks']} rolled back (tau {tau:.3g}: {tau_source})")
+    print(f"wrote {path}")
+    return path
 
 
 def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall) -> dict:

@@ -1,7 +1,7 @@
 """evaluate.py: the detection metrics against brute force, the PNG writer against a decoder, the
 SVG writer against an XML parser, and a subprocess smoke run on a tiny checkpoint whose tables
-parse, whose figures are well-formed SVGs and which resumes without rerunning episodes; missing and
-mismatched checkpoints stop with a message."""
+parse, whose figures are well-formed SVGs and which resumes without rerunning episodes; --show's
+episode strip against the episode's record; missing and mismatched checkpoints stop with a message."""
 from __future__ import annotations
 
 import base64
@@ -289,6 +289,45 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
 
 
+def test_the_report_draws_an_episode_that_rolled_back_and_show_draws_the_same_one(checkpoint, tmp_path):
+    """At tau 0 every step rolls back while rollbacks are left: the report's strip is test episode
+    0, run again; --show of that episode writes the same SVG, one column per key-pose step of the
+    episode's record, each with its d and decision, titled with the task and the outcome."""
+    out = tmp_path / "eval"
+    run = run_evaluate("--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0",
+                       "--self-correction", "on", "--val-episodes", "0", "--tau", "0", "--sweep", "none",
+                       "--perturbations", "none", "--workers", "1", "--out", str(out))
+    assert run.returncode == 0, run.stderr[-2000:]
+    (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert record["rollbacks"] > 0
+    strip = out / f"episode_{TASK}_0.svg"
+    assert f"- `{strip.name}`: Algorithm 1 in pictures" in (out / "results.md").read_text().split("## Figures", 1)[1]
+
+    shown = run_evaluate("--checkpoint", str(checkpoint), "--show", f"{TASK}:0", "--tau", "0", "--out",
+                         str(tmp_path / "show"))
+    assert shown.returncode == 0, shown.stderr[-2000:]
+    assert shown.stdout.strip().splitlines()[-1] == f"wrote {tmp_path / 'show' / strip.name}"
+    text = (tmp_path / "show" / strip.name).read_text()
+    assert text == strip.read_text()  # the same episode, the same pictures
+    texts, steps = svg_texts(text), record["steps"]
+    outcome = "success" if record["success"] else "failure"
+    assert texts[0].startswith(f"{TASK}, test episode 0: ") and texts[0].endswith(f" - {outcome}")
+    assert [t for t in texts if t.startswith("key pose ")] == [f"key pose {n + 1}" for n in range(len(steps))]
+    assert len(list(ET.fromstring(text).iter(SVG + "image"))) == 3 * len(steps)  # before, foresight, after
+    assert [t for t in texts if t in ("kept", "rolled back")] == ["rolled back" if s["rolled_back"] else "kept"
+                                                                  for s in steps]
+    d_lines = [t for t in texts if t.startswith("d = ")]
+    assert [t.split()[2] for t in d_lines] == [f"{s['d']:.3f}" for s in steps]
+    assert all(t.endswith("> tau 0.000") for t, s in zip(d_lines, steps) if s["rolled_back"])
+
+
+def test_a_bad_show_spec_is_one_error_line_and_exit_2():
+    run = run_evaluate("--show", "close_jar:x")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines()[-1] == ("evaluate.py: error: --show must be TASK:SEED with SEED a "
+                                                   "non-negative integer, e.g. close_jar:3; got 'close_jar:x'")
+
+
 @pytest.mark.parametrize("stop", ["Ctrl-C", "SIGTERM"])
 def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_resumes(stop, checkpoint, tmp_path):
     """Ctrl-C in a terminal reaches evaluate.py and its workers (one process group); SIGTERM (kill,
@@ -381,6 +420,8 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     (["--policy-actor", "off", "--expert-actor", "off"], "leave nothing to run"), (["--detector", "x"], "--detector"),
     (["--baselines", "peract"], "expected NAME=CHECKPOINT"), (["--baselines", "p=/no/such.pt"], "does not exist"),
     (["--baselines", "expert=README.md"], "reserved"), (["--baselines", "a=README.md,a=README.md"], "given twice"),
+    (["--show", "fly_to_the_moon:1"], "--show: unknown task 'fly_to_the_moon'"), (["--show", "close_jar"], "TASK:SEED"),
+    (["--show", "close_jar:-1"], "TASK:SEED"), (["--show", ":3"], "--show: unknown task ''"),
 ])
 def test_bad_arguments_get_one_error_line_and_exit_2(argv, phrase, capsys):
     with pytest.raises(SystemExit) as e:
