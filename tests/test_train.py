@@ -58,6 +58,15 @@ def finished_run(cache, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def launched_run(cache, tmp_path_factory) -> tuple[Path, dict]:
+    """The same 4-iteration run started as two ranks by --processes 2 (phase 3 in the launching
+    process), and the state dict main() returned, for the tests that compare against one."""
+    out = tmp_path_factory.mktemp("launched") / "out"
+    model = train.main(tiny_argv(cache, out, 4, "--processes", "2"))
+    return out, model.state_dict()
+
+
 def losses(out: Path) -> list[dict]:
     """metrics.jsonl without its timing fields."""
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -378,22 +387,21 @@ def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
     assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
 
 
-def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, tmp_path):
+def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, launched_run, tmp_path):
     """--processes 2 starts the two ranks itself: the same parameters as two ranks started
     with torchrun's environment (mp.spawn above), and main() returns the trained model. Phase 3
     runs once, in rank 0 under torchrun and in the launching process here (on both cores, so its
     f_predict may differ from rank 0's in the last bits)."""
     spawned = tmp_path / "spawned"
-    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 3), str(tmp_path)), nprocs=2)
-    launched = tmp_path / "launched"
-    model = train.main(tiny_argv(cache, launched, 3, "--processes", "2"))
+    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 4), str(tmp_path)), nprocs=2)
+    launched, model = launched_run
     want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
     got = torch.load(launched / "checkpoint.pt", weights_only=True)["model"]
     assert same_weights(want, got, f_predict=False)
-    assert all(torch.equal(model.state_dict()[name], got[name]) for name in got)
+    assert all(torch.equal(model[name], got[name]) for name in got)
     assert json.loads((launched / "config.json").read_text())["world_size"] == 2
     for run in (spawned, launched):
-        assert [r["iteration"] for r in losses(run)] == [1, 2, 3, 4, 5]
+        assert [r["iteration"] for r in losses(run)] == [1, 2, 3, 4, 5, 6]
         assert [r["phase"] for r in losses(run)][-PHASE3:] == [3] * PHASE3
 
 
@@ -401,7 +409,8 @@ def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
     """SIGINT to the launching process reaches each rank once: they finish the iteration, write
     a checkpoint and exit 130; --resume then finishes the run."""
     out = tmp_path / "ranks"
-    argv = tiny_argv(cache, out, 200, "--processes", "2", "--checkpoint-every", "1000")
+    n = 40  # room to stop in: the ranks are told within an iteration or two of the first logged one
+    argv = tiny_argv(cache, out, n, "--processes", "2", "--checkpoint-every", "1000")
     run = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     for line in run.stdout:  # wait for the first logged iteration
@@ -411,9 +420,9 @@ def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
     output = run.stdout.read()
     assert run.wait(timeout=120) == train.EXIT_INTERRUPTED, output
     stopped = torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
-    assert 1 <= stopped < 200 and "stopped at iteration" in output
-    train.main(tiny_argv(cache, out, 200, "--processes", "2", "--checkpoint-every", "1000", "--resume"))
-    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 200 + PHASE3
+    assert 1 <= stopped < n and "stopped at iteration" in output
+    train.main(tiny_argv(cache, out, n, "--processes", "2", "--checkpoint-every", "1000", "--resume"))
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == n + PHASE3
 
 
 def test_a_batch_that_does_not_split_over_the_processes_is_refused(cache, tmp_path, capsys):
@@ -459,12 +468,12 @@ def test_unknown_task_lists_the_valid_names(cache, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("processes", ["1", "2"])
-def test_stop_at_ends_early_with_a_resumable_checkpoint_and_the_full_schedule(cache, tmp_path, processes):
+def test_stop_at_ends_early_with_a_resumable_checkpoint_and_the_full_schedule(cache, tmp_path, processes, request):
     """--stop-at 2 of 4 iterations writes the checkpoint at 2 (exit 0) and runs no phase 3, in
     one process or from the launcher of two; --resume then finishes the 4-iteration run exactly
-    as one uninterrupted run."""
-    whole, split = tmp_path / "whole", tmp_path / "split"
-    train.main(tiny_argv(cache, whole, 4, "--processes", processes))
+    as one uninterrupted run (finished_run, or launched_run for two)."""
+    whole = request.getfixturevalue("finished_run") if processes == "1" else request.getfixturevalue("launched_run")[0]
+    split = tmp_path / "split"
     train.main(tiny_argv(cache, split, 4, "--stop-at", "2", "--processes", processes))
     assert torch.load(split / "checkpoint.pt", weights_only=True)["iteration"] == 2
     assert [r["phase"] for r in losses(split)] == [1, 1]
