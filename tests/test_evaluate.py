@@ -24,6 +24,7 @@ import evaluate
 import sgf
 import tasks
 import train
+from run_scripts import run_scripts
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
@@ -280,35 +281,48 @@ def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_re
         assert lines[:len(kept)] == kept and len({json.loads(line)["key"] for line in lines}) == len(lines) == 6
 
 
-def test_missing_checkpoint_is_a_clear_error(tmp_path):
-    r = run_evaluate("--checkpoint", str(tmp_path / "nope.pt"), "--tasks", TASK, "--out", str(tmp_path / "e"))
-    assert r.returncode != 0
-    assert "does not exist" in r.stderr
-    assert not (tmp_path / "e").exists()
-
-
-def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(b"not a checkpoint")
-    r = run_evaluate("--checkpoint", str(bad), "--tasks", TASK, "--out", str(tmp_path / "e"))
-    assert r.returncode != 0
-    assert "cannot use checkpoint" in r.stderr
-
-
-def test_mismatched_checkpoint_is_a_clear_error(checkpoint, tmp_path):
+@pytest.fixture(scope="module")
+def refused(checkpoint, tmp_path_factory) -> dict:
+    """{case: (the returncode, stdout and stderr of `python evaluate.py ...`, its --out)} for a
+    missing, a corrupt and a mismatched checkpoint and an unknown task, all in one interpreter."""
+    tmp = tmp_path_factory.mktemp("refused")
+    (tmp / "bad.pt").write_bytes(b"not a checkpoint")
     payload = torch.load(checkpoint, weights_only=True)
     payload["config"]["latent_dim"] = 48  # the weights no longer fit the model this config builds
-    other = tmp_path / "other.pt"
-    torch.save(payload, other)
-    r = run_evaluate("--checkpoint", str(other), "--tasks", TASK, "--out", str(tmp_path / "e"))
-    assert r.returncode != 0
-    assert "does not match" in r.stderr
+    torch.save(payload, tmp / "other.pt")
+    cases = {"missing": ["--checkpoint", str(tmp / "nope.pt"), "--tasks", TASK],
+             "corrupt": ["--checkpoint", str(tmp / "bad.pt"), "--tasks", TASK],
+             "mismatched": ["--checkpoint", str(tmp / "other.pt"), "--tasks", TASK],
+             "unknown task": ["--checkpoint", str(checkpoint), "--tasks", "fly_to_the_moon"]}
+    outs = {case: tmp / case.replace(" ", "_") / "e" for case in cases}
+    runs = run_scripts([["evaluate.py", *argv, "--out", str(outs[case])] for case, argv in cases.items()],
+                       tmp / "runs.json")
+    return {case: (run, outs[case]) for case, run in zip(cases, runs)}
 
 
-def test_unknown_task_is_a_clear_error(checkpoint, tmp_path):
-    r = run_evaluate("--checkpoint", str(checkpoint), "--tasks", "fly_to_the_moon", "--out", str(tmp_path / "e"))
-    assert r.returncode != 0
-    assert "unknown task" in r.stderr and "open_drawer" in r.stderr
+def test_missing_checkpoint_is_a_clear_error(refused):
+    r, out = refused["missing"]
+    assert r["returncode"] != 0
+    assert "does not exist" in r["stderr"]
+    assert not out.exists()
+
+
+def test_corrupt_checkpoint_is_a_clear_error(refused):
+    r, _ = refused["corrupt"]
+    assert r["returncode"] != 0
+    assert "cannot use checkpoint" in r["stderr"]
+
+
+def test_mismatched_checkpoint_is_a_clear_error(refused):
+    r, _ = refused["mismatched"]
+    assert r["returncode"] != 0
+    assert "does not match" in r["stderr"]
+
+
+def test_unknown_task_is_a_clear_error(refused):
+    r, _ = refused["unknown task"]
+    assert r["returncode"] != 0
+    assert "unknown task" in r["stderr"] and "open_drawer" in r["stderr"]
 
 
 def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):

@@ -1,0 +1,62 @@
+"""Several `python SCRIPT ARGS...` runs in one interpreter, so that torch and pybullet load once
+(about 3 s a run otherwise). Each runs as a fresh `__main__` as Python would run it: sys.argv and
+sys.path as for `python SCRIPT` (its folder first, not the repository root, not the current
+folder), the project's own modules imported anew, file descriptors 1 and 2 captured, and the exit
+status the interpreter would give for what it raised."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+RUN_EACH = r"""
+import json, os, runpy, sys, tempfile, traceback
+root, commands, result = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
+base = [p for p in sys.path if p not in ("", root)]
+out = []
+for script, *args in commands:
+    path = os.path.join(root, script)
+    sys.argv, sys.path[:] = [path, *args], [os.path.dirname(path)] + base
+    for name, module in list(sys.modules.items()):
+        if os.path.abspath(getattr(module, "__file__", None) or "/").startswith(root + os.sep):
+            del sys.modules[name]
+    captured, saved = [tempfile.TemporaryFile("w+") for _ in (1, 2)], [os.dup(1), os.dup(2)]
+    for fd, f in zip((1, 2), captured):
+        os.dup2(f.fileno(), fd)
+    try:
+        runpy.run_path(path, run_name="__main__")
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        for fd, copy in zip((1, 2), saved):
+            os.dup2(copy, fd)
+            os.close(copy)
+    texts = []
+    for f in captured:
+        f.seek(0)
+        texts.append(f.read())
+        f.close()
+    out.append({"returncode": code, "stdout": texts[0], "stderr": texts[1]})
+with open(result, "w") as f:
+    json.dump(out, f)
+"""
+
+
+def run_scripts(commands: list[list[str]], result: Path, timeout: float = 300) -> list[dict]:
+    """[{returncode, stdout, stderr}] of each command [script relative to the root, *args], run in
+    order in one interpreter started in the root; result is a scratch file for the answer."""
+    r = subprocess.run([sys.executable, "-c", RUN_EACH, str(ROOT), json.dumps(commands), str(result)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(result.read_text())
