@@ -1,6 +1,6 @@
-"""Hypothesis profiles, and the task tests' envs fixture. `ci` (the default profile) is
-derandomised and small, so every run checks the same examples; `dev` (HYPOTHESIS_PROFILE=dev)
-draws new, more examples on every run."""
+"""Hypothesis profiles, the task tests' envs fixture and a tiny trained checkpoint. `ci` (the
+default profile) is derandomised and small, so every run checks the same examples; `dev`
+(HYPOTHESIS_PROFILE=dev) draws new, more examples on every run."""
 import os
 
 import pytest
@@ -28,3 +28,28 @@ def envs():
     yield get
     for env in made.values():
         env.close()
+
+
+# A model small enough for a few steps a second on two cores.
+TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
+        "foresight_iterations=2", "foresight_batch=2"]
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """checkpoint.pt of train.py at TINY: 4 iterations (and phase 3's 2) on two open_drawer demos,
+    trained once per session for the tests that evaluate a checkpoint (its weights are not under
+    test there)."""
+    import torch
+    import train
+    cache = tmp_path_factory.mktemp("demos")
+    out = tmp_path_factory.mktemp("run") / "out"
+    threads = torch.get_num_threads()
+    argv = ["--tasks", "open_drawer", "--demos-per-task", "2", "--iterations", "4", "--cache", str(cache),
+            "--out", str(out), "--log-every", "2", "--workers", "1", "--processes", "1"]
+    for item in TINY:
+        argv += ["--set", item]
+    train.main(argv)
+    torch.set_num_threads(threads)
+    return out / "checkpoint.pt"

@@ -17,23 +17,12 @@ import synthetic
 import tasks
 import train
 
-TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
-        "foresight_iterations=2", "foresight_batch=2"]
 TASK = "open_drawer"
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "out"
-    threads = torch.get_num_threads()
-    argv = ["--tasks", TASK, "--demos-per-task", "1", "--iterations", "2", "--val-demos", "0",
-            "--cache", str(tmp_path_factory.mktemp("demos")), "--out", str(out), "--workers", "1", "--processes", "1"]
-    for item in TINY:
-        argv += ["--set", item]
-    train.main(argv)
-    torch.set_num_threads(threads)
-    return str(out / "checkpoint.pt")
+def checkpoint(tiny_checkpoint):
+    return str(tiny_checkpoint)  # an open_drawer policy: the expert acts, so its weights do not matter here
 
 
 def job(checkpoint, condition, tau=-1.0, disturbance_prob=0.0, task=TASK, env_seed=tasks.SPLIT_SEEDS["test"]):

@@ -23,13 +23,9 @@ from hypothesis import given, strategies as st
 import evaluate
 import sgf
 import tasks
-import train
 from run_scripts import run_scripts
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
-        "foresight_iterations=2", "foresight_batch=2"]
 TASK = "open_drawer"
 
 
@@ -163,17 +159,8 @@ def test_an_unreadable_line_inside_the_resume_log_is_reported_and_skipped(tmp_pa
 # ----------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    cache = tmp_path_factory.mktemp("demos")
-    out = tmp_path_factory.mktemp("run") / "out"
-    threads = torch.get_num_threads()
-    argv = ["--tasks", TASK, "--demos-per-task", "2", "--iterations", "4", "--cache", str(cache),
-            "--out", str(out), "--log-every", "2", "--workers", "1", "--processes", "1"]
-    for item in TINY:
-        argv += ["--set", item]
-    train.main(argv)
-    torch.set_num_threads(threads)
-    return out / "checkpoint.pt"
+def checkpoint(tiny_checkpoint) -> Path:
+    return tiny_checkpoint  # trained on TASK
 
 
 def run_evaluate(*argv: str) -> subprocess.CompletedProcess:
