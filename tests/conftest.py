@@ -1,9 +1,10 @@
-"""Hypothesis profiles, the task tests' envs fixture and a tiny trained checkpoint. `ci` (the
-default profile) is derandomised and small, so every run checks the same examples; `dev`
-(HYPOTHESIS_PROFILE=dev) draws new, more examples on every run."""
+"""Hypothesis profiles, one torch thread per test, the task tests' envs fixture and a tiny trained
+checkpoint. `ci` (the default profile) is derandomised and small, so every run checks the same
+examples; `dev` (HYPOTHESIS_PROFILE=dev) draws new, more examples on every run."""
 import os
 
 import pytest
+import torch
 from hypothesis import HealthCheck, settings
 
 settings.register_profile("ci", derandomize=True, max_examples=25, deadline=None,
@@ -11,6 +12,14 @@ settings.register_profile("ci", derandomize=True, max_examples=25, deadline=None
 settings.register_profile("dev", max_examples=50, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Every test starts on one torch thread: the tests' tensors are tiny and the machine's two
+    cores are shared, so two threads fighting over them are several times slower (3x for the
+    renderer's and the geometry's tests). train.main and the scripts set their own count."""
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +50,6 @@ def tiny_checkpoint(tmp_path_factory):
     """checkpoint.pt of train.py at TINY: 4 iterations (and phase 3's 2) on two open_drawer demos,
     trained once per session for the tests that evaluate a checkpoint (its weights are not under
     test there)."""
-    import torch
     import train
     cache = tmp_path_factory.mktemp("demos")
     out = tmp_path_factory.mktemp("run") / "out"

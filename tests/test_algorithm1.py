@@ -13,15 +13,6 @@ import sgf
 import synthetic
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors on two shared cores: one thread is ~10x faster than two fighting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @functools.lru_cache(maxsize=None)
 def setup():
     """A tiny policy whose f_predict really moves the scene, and one observation o."""

@@ -12,16 +12,6 @@ import sgf
 import synthetic
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny and the machine's two cores are shared: one thread is ~10x faster
-    than two threads fighting over them."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def cfg():
     return synthetic.tiny_config()
