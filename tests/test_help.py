@@ -1,11 +1,11 @@
 """Every script's --help: it exits 0 at once (a benchmark must not start), and every flag says
 what it does and its default."""
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from run_scripts import run_scripts
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ["train.py", "evaluate.py"] + sorted(str(p.relative_to(ROOT)) for p in (ROOT / "benchmarks").glob("*.py"))
@@ -27,15 +27,21 @@ def flag_helps(text: str) -> dict:
     return helps
 
 
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict:
+    """{script: the returncode, stdout and stderr of `python SCRIPT --help`}, all in one interpreter."""
+    result = run_scripts([[script, "--help"] for script in SCRIPTS], tmp_path_factory.mktemp("help") / "runs.json")
+    return dict(zip(SCRIPTS, result))
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_help_lists_every_flag_with_its_meaning_and_default(script):
-    r = subprocess.run([sys.executable, str(ROOT / script), "--help"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stdout.startswith("usage:"), r.stdout[:500]  # the help, and nothing run before it
-    helps = flag_helps(r.stdout)
+def test_help_lists_every_flag_with_its_meaning_and_default(script, runs):
+    r = runs[script]
+    assert r["returncode"] == 0, r["stderr"][-2000:]
+    assert r["stdout"].startswith("usage:"), r["stdout"][:500]  # the help, and nothing run before it
+    helps = flag_helps(r["stdout"])
     helps.pop("--help")
-    assert helps, r.stdout
+    assert helps, r["stdout"]
     for flag, text in helps.items():
         assert text, f"{script} {flag} has no help text"
         assert "default" in text or (script, flag) in NO_DEFAULT, f"{script} {flag} does not show its default: {text}"
