@@ -59,6 +59,7 @@ TABLE = tasks.SEMANTIC_CLASSES.index("table")
 STATIC = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in STATIC_CLASSES)
 EVENT_CATEGORIES = ("slip at grasp", "slip during a move", "disturbance", "pose noise", "carried lost grasp")
 CM2 = 1e4  # m^2 -> cm^2
+PER_OBJECT_MIN_POINTS = 20  # an object smaller than this on both sides is left out of the per-object detector
 
 
 # ----------------------------------------------------------------------------------------------
@@ -103,6 +104,21 @@ def on_visible_pixels(pixels: torch.Tensor, hidden: torch.Tensor) -> torch.Tenso
     keep = torch.zeros_like(ok)
     keep[ok] = ~flat[pixels[ok]]
     return keep
+
+
+def per_object_outliers(x: torch.Tensor, x_labels: torch.Tensor, post: "LabelledCloud", camera: sgf.Camera,
+                        robot_before: torch.Tensor, min_points: int = PER_OBJECT_MIN_POINTS) -> float:
+    """The largest sgf.visible_outlier_distance of one task object (a semantic class not in
+    STATIC_CLASSES) between x [N,3] (labels x_labels [N]) and the post cloud, over the objects
+    with at least min_points on one side; 0 when none has. An object seen on one side only
+    counts 1."""
+    worst = 0.0
+    for c in sorted((set(x_labels.tolist()) | set(post.labels.tolist())) - set(STATIC)):
+        a, b = x[x_labels == c], post.points[post.labels == c]
+        if max(len(a), len(b)) < min_points:
+            continue
+        worst = max(worst, float(sgf.visible_outlier_distance(a, b, camera, robot_before, post.robot)))
+    return worst
 
 
 def failure_categories(info: dict) -> list:
@@ -189,6 +205,8 @@ DETECTORS = (  # (record key, what it is); the ablation table's rows in this ord
     ("free_outliers_objects_visible", "f'. objects + visibility + outlier share, model-free"),
     ("sgf_visible_outliers", "g. sgf.visible_outlier_distance: both clouds off the arm's pixels of either frame, outlier share"),
     ("free_sgf_visible_outliers", "g'. the same, model-free (pre vs post)"),
+    ("per_object_outliers", "h. the largest sgf.visible_outlier_distance of one object (>= 20 points)"),
+    ("free_per_object_outliers", "h'. the same, model-free (pre vs post)"),
     ("cf_objects", "ceiling: counterfactual objects Chamfer (post vs clean post)"),
     ("cf_outliers_objects", "ceiling: counterfactual objects outlier share"),
 )
@@ -239,6 +257,8 @@ def measure_step(pre: LabelledCloud, post: LabelledCloud, current: torch.Tensor,
     r["visible_kept"] = 0.5 * (t_visible.float().mean().item() + post_visible.float().mean().item())
     r["sgf_visible_outliers"] = float(sgf.visible_outlier_distance(P_tilde, P_plus, camera, pre.robot, post.robot))
     r["free_sgf_visible_outliers"] = float(sgf.visible_outlier_distance(pre.points, P_plus, camera, pre.robot, post.robot))
+    r["per_object_outliers"] = per_object_outliers(P_tilde, P_labels, post, camera, pre.robot)
+    r["free_per_object_outliers"] = per_object_outliers(pre.points, pre.labels, post, camera, pre.robot)
 
     # the simulator's counterfactual: the same step index of the same seed without injection
     if clean_post is not None:

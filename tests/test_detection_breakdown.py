@@ -110,3 +110,25 @@ def test_on_visible_pixels():
 def test_failure_categories(info, expected):
     assert db.failure_categories(info) == expected
     assert bool(expected) == db.evaluate.is_failure(info)
+
+
+def test_per_object_outliers_is_the_worst_objects_share_and_skips_small_and_static_classes():
+    """Two task objects and the table: only the object that moved counts, at the share the
+    loop oracle gives it; an object below min_points and the static classes never count."""
+    cam = camera(64)
+    block, lid, table = 3, 8, db.TABLE
+    rng = np.random.default_rng(0)
+    base = torch.tensor([0.4, 0.0, 0.05], dtype=D)
+    part = lambda n, at: base + torch.tensor(at, dtype=D) + torch.from_numpy(rng.uniform(-0.02, 0.02, (n, 3)))  # noqa: E731
+    pre_block, pre_lid, pre_table = part(30, (0, -0.1, 0)), part(25, (0, 0.1, 0)), part(40, (0.05, 0, -0.04))
+    moved_lid = pre_lid + torch.tensor([0.0, 0.03, 0.0], dtype=D)
+    x = torch.cat([pre_block, pre_lid, pre_table])
+    x_labels = torch.tensor([block] * 30 + [lid] * 25 + [table] * 40)
+    post_points = torch.cat([pre_block, moved_lid, pre_table + 0.5])  # the table "moves" too: static, ignored
+    nothing = torch.zeros(64, 64, dtype=torch.bool)
+    post = db.LabelledCloud(points=post_points, labels=x_labels.clone(), pixels=torch.zeros(95, dtype=torch.long),
+                            robot=nothing)
+    got = db.per_object_outliers(x, x_labels, post, cam, nothing, min_points=20)
+    assert got == pytest.approx(outlier_share_loop(pre_lid, moved_lid, db.OUTLIER_M), abs=1e-12)
+    assert got > 0.5
+    assert db.per_object_outliers(x, x_labels, post, cam, nothing, min_points=26) == 0.0  # the lid is too small now
