@@ -45,15 +45,19 @@ TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 # actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
 # followed blindly, re-planned from the live state after a rollback); detector "off" (never roll
 # back), "on" (the foresight, Algorithm 1) or "oracle" (the simulator's ground truth)
-DETECTORS = ("eq8", "visible-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
-DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers"}  # -> the key of each step's log
-TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points"}
-VISIBLE_OUTLIERS_TAU = 0.095  # without validation episodes: the quantile rule's value for reference/ (105 clean steps)
+DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
+DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
+                 "object-outliers": "object_outliers"}
+TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points", "object-outliers": "share of an object's points"}
+FALLBACK_TAU = {"visible-outliers": 0.095, "object-outliers": 0.72}  # without validation episodes: the quantile
+# rule's value for reference/ on the 166 clean validation steps of 40 expert episodes
 ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
                  ("d_free", "model-free: Chamfer(pre, post) (m^2)"),
-                 ("visible_outliers_free", "model-free: visible outlier share(pre, post)"))
+                 ("visible_outliers_free", "model-free: visible outlier share(pre, post)"),
+                 ("object_outliers", "foresight, the largest visible outlier share of one object (not Eq. 8)"),
+                 ("object_outliers_free", "model-free: the largest visible outlier share of one object(pre, post)"))
 CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
 ROW_MEANINGS = {  # the report's legend of its rows
     "off": "the checkpoint's policy without self-correction (for the full Eq. (11) training: ManiGaussian-style)",
@@ -98,8 +102,9 @@ class Args:
     policy_actor: bool = arg(True, "run the learned policy's conditions (off, on, oracle)")
     expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
     ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
-    detector: str = arg("visible-outliers", "d: 'eq8' (the paper's Chamfer) or 'visible-outliers' "
-                                            "(sgf.visible_outlier_distance)")
+    detector: str = arg("visible-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
+                                            "(sgf.visible_outlier_distance) or 'object-outliers' "
+                                            "(sgf.object_outlier_distance, per task object)")
     budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
     workers: int = arg(2, "parallel episode processes")
     figures: bool = arg(True, "write the figures as SVG: Fig. 4 / Fig. 5 style, Table 5's curve, one test episode "
@@ -281,6 +286,14 @@ def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool) -> torch.Tens
     return points[keep]
 
 
+def scene_labels(obs: dict, camera: sgf.Camera, ignore_robot: bool) -> torch.Tensor:
+    """The semantic label of each point of scene_cloud(obs, camera, ignore_robot), in its order."""
+    points = sgf.depth_to_points(torch.as_tensor(obs["depth"][0]), camera)
+    labels = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
+    keep = sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS) & ((labels != ROBOT) if ignore_robot else True)
+    return labels[keep]
+
+
 def to_env_action(a: dict) -> tasks.Action:
     return tasks.Action(position=np.asarray(a["position"], dtype=np.float64),
                         quaternion=np.asarray(a["quaternion"], dtype=np.float64),
@@ -371,15 +384,26 @@ def run_episode(job: dict, on_step=None) -> dict:
             def visible_outliers(P_tilde, P_plus, o_plus):
                 return sgf.visible_outlier_distance(P_tilde, P_plus, env.cameras[0], robot_before, robot_pixels(o_plus))
 
+            o = policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
+            labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
+            tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
+            before_labels = scene_labels(obs, env.cameras[0], job["ignore_robot"])
+
+            def object_outliers(P_tilde, P_plus, o_plus, P_labels=tilde_labels):
+                return sgf.object_outlier_distance(P_tilde, P_labels, P_plus,
+                                                   scene_labels(o_plus, env.cameras[0], job["ignore_robot"]),
+                                                   env.cameras[0], robot_before, robot_pixels(o_plus))
+
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
             if detector == "oracle":  # the simulator's truth as line 14's d: 1 on a failed step, else 0
                 line14, used = (lambda P_tilde, P_plus, o_plus: float(is_failure(infos[0]))), "oracle"
             elif job["detector"] == "visible-outliers":
                 line14, used = visible_outliers, "visible-outliers"
+            elif job["detector"] == "object-outliers":
+                line14, used = object_outliers, "object-outliers"
             else:
                 line14, used = None, "eq8"  # Eq. (8) itself
             tau = (ORACLE_TAU if detector == "oracle" else job["tau"]) if (detector != "off" and allow) else math.inf
-            o = policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
             try:
                 outcome = sgf.self_correcting_step(model, o, a_prev, execute, cloud_of, tau, generator,
                                                    act=act if plan is not None else None, distance=line14)
@@ -399,7 +423,10 @@ def run_episode(job: dict, on_step=None) -> dict:
                              "eq8": outcome.d if used == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
                              "visible_outliers": (outcome.d if used == "visible-outliers"
                                                   else float(visible_outliers(P_tilde, P_plus, after))),
-                             "visible_outliers_free": float(visible_outliers(before, P_plus, after))})
+                             "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
+                             "object_outliers": (outcome.d if used == "object-outliers"
+                                                 else float(object_outliers(P_tilde, P_plus, after))),
+                             "object_outliers_free": float(object_outliers(before, P_plus, after, before_labels))})
             log.append(step)
             if on_step is not None:
                 on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
@@ -1065,7 +1092,7 @@ def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
     """tau when neither --tau nor validation episodes give one: (tau, where it comes from)."""
     if args.detector == "eq8":
         return cfg.tau, "the checkpoint's Config.tau"
-    return VISIBLE_OUTLIERS_TAU, "the reference run's value of the quantile rule"
+    return FALLBACK_TAU[args.detector], "the reference run's value of the quantile rule"
 
 
 def show(args: Args) -> str:

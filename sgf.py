@@ -22,7 +22,8 @@ the plumbing below the last of them):
   augmentation;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper;
 - visible_outlier_distance: an extension, not in the paper: the detector evaluate.py uses by
-  default beside Eq. (8) (the share of points off by 1.5 cm where the camera sees both frames);
+  default beside Eq. (8) (the share of points off by 1.5 cm where the camera sees both frames),
+  and object_outlier_distance, the same share per task object, the largest;
 - plumbing: the input checks (every public function names the argument that is wrong, Config
   its field), and the exact, memory-bounded nearest-neighbour search chamfer_distance uses (a
   uniform grid picks the pairs to compare).
@@ -78,6 +79,8 @@ ROBOT_LABEL = 2  # tasks.SEMANTIC_CLASSES.index("robot") (a test keeps the two e
 INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
 MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
 COLOR_CLAMP = 0.02  # f_reg: a pixel colour is clamped to [0.02, 0.98] before its logit (0 and 1 have none)
+OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off" (the detector's
+# resolution, about a pixel of the front camera at the table; phase 3 calls a point moving beyond it)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -549,7 +552,7 @@ class Config:
     foresight_batch: int = 8  # transitions per phase-3 step
     foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
     lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
-    lambda_flow: float = 0.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class
+    lambda_flow: float = 0.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0
@@ -1035,7 +1038,9 @@ def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
     compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
     lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
     motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
-    link poses, training only, as the labels are), averaged per class.
+    link poses, training only, as the labels are), averaged over what moves more than
+    OUTLIER_RADIUS and what does not in each class, so that one carried block among several
+    weighs as much as the blocks that stay.
 
     Detection compares the foresight of the scene with the observed scene where the front camera
     sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
@@ -1065,7 +1070,9 @@ def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
             still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
         if cfg.lambda_flow > 0 and bool(scene.any()):
             error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
-            flow = flow + torch.stack([error[labels == c].mean() for c in torch.unique(labels[scene]).tolist()]).mean()
+            moving = batch["point_flow"][b].norm(dim=-1) > OUTLIER_RADIUS  # [N]
+            group = labels * 2 + moving.long()  # each class split into what moves and what stays
+            flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
     chamfer, still, flow = chamfer / B, still / B, flow / B
     return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still + cfg.lambda_flow * flow),
             "fit_chamfer": chamfer, "fit_still": still, "fit_flow": flow}
@@ -1405,7 +1412,6 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
 # An extension, not in the paper: a visibility-aware, robust detector beside Eq. (8) (evaluate.py's default d)
 # ----------------------------------------------------------------------------------------------
 
-OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off"
 ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
 
 
@@ -1470,6 +1476,28 @@ def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera
     _check_mask("robot_after", robot_after, camera)
     hidden = robot_before | robot_after  # [H,W]
     return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
+
+
+STATIC_LABELS = (0, 1, ROBOT_LABEL)  # background, table, robot: tasks.SEMANTIC_CLASSES[:3], not task objects
+OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
+
+
+def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
+                            plus_labels: torch.Tensor, camera: Camera, robot_before: torch.Tensor,
+                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
+    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
+    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
+    points, plus_labels [M]) other than STATIC_LABELS; one with fewer than min_points on both
+    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
+    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
+    _check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
+    _check("plus_labels", plus_labels, (P_plus.shape[0],))
+    worst = P_tilde.new_zeros(())
+    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(STATIC_LABELS)):
+        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
+        if max(a.shape[0], b.shape[0]) >= min_points:
+            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
+    return worst
 
 
 # ==============================================================================================

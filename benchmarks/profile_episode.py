@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--tasks", default="open_drawer,stack_blocks,sweep_to_dustpan", help="comma-separated tasks")
     parser.add_argument("--episodes", type=int, default=2, help="test episodes per task (seed 0)")
     parser.add_argument("--condition", default="on", help="off or on (self-correction, Algorithm 1)")
-    parser.add_argument("--tau", type=float, default=evaluate.VISIBLE_OUTLIERS_TAU, help="threshold of the 'on' rows")
+    parser.add_argument("--tau", type=float, default=evaluate.FALLBACK_TAU["visible-outliers"], help="threshold of the 'on' rows")
     a = parser.parse_args()
     torch.set_num_threads(1)
     args = evaluate.parse_args(["--checkpoint", a.checkpoint, "--tau", str(a.tau)])

@@ -149,11 +149,11 @@ def test_no_rollback_without_the_detector_firing(checkpoint, recorded):
 
 
 def test_a_step_logs_every_detector_only_when_the_job_asks(checkpoint):
-    """every_detector (runs that score the detectors) logs all four distances per step; without
+    """every_detector (runs that score the detectors) logs all six distances per step; without
     it only Algorithm 1's d, the same value, and the same episode."""
     every = evaluate.run_episode(job(checkpoint, "expert-on", tau=np.inf))
     alone = evaluate.run_episode({**job(checkpoint, "expert-on", tau=np.inf), "every_detector": False})
-    keys = {"d_free", "eq8", "visible_outliers", "visible_outliers_free"}
+    keys = {"d_free", "eq8", "visible_outliers", "visible_outliers_free", "object_outliers", "object_outliers_free"}
     assert all(keys <= set(s) and s["d"] == s["visible_outliers"] for s in every["steps"])
     assert all(not keys & set(s) for s in alone["steps"])
     assert [s["d"] for s in alone["steps"]] == [s["d"] for s in every["steps"]]
@@ -181,3 +181,16 @@ def test_the_oracle_never_rolls_back_a_clean_run(checkpoint, recorded):
     result = evaluate.run_episode(job(checkpoint, "expert-oracle"))
     assert len(calls) > 0 and not any(s["failure"] for s in result["steps"])
     assert result["rollbacks"] == 0 and result["success"]
+
+
+def test_the_per_object_detector_is_line_14s_d_and_fires_on_a_nudged_object(checkpoint):
+    """--detector object-outliers: Algorithm 1 thresholds sgf.object_outlier_distance (the step's
+    d is the logged object_outliers), and with a nudge after every step it rolls back at tau 0.1
+    where the clean run of the same seed does not (the tiny camera sees few points per object)."""
+    nudged = evaluate.run_episode({**job(checkpoint, "expert-on", tau=0.1, disturbance_prob=1.0,
+                                         task="slide_block_to_target"), "detector": "object-outliers"})
+    assert all(s["d"] == s["object_outliers"] for s in nudged["steps"])
+    assert nudged["rollbacks"] > 0
+    clean = evaluate.run_episode({**job(checkpoint, "expert-on", tau=0.1, task="slide_block_to_target"),
+                                  "detector": "object-outliers"})
+    assert clean["rollbacks"] == 0 and clean["success"]

@@ -11,6 +11,7 @@ from hypothesis import given, settings, strategies as st
 
 import sgf
 import synthetic
+import tasks
 
 SIZE = 16
 
@@ -123,6 +124,37 @@ def test_the_arm_revealing_the_table_costs_nothing_and_a_moved_object_costs_its_
     moved = table_and_box(cam, range(6, 10), range(1, 5))  # the box is elsewhere in the observation
     d = sgf.visible_outlier_distance(foresight, moved, cam, arm_before, arm_after).item()
     assert d > 0.05
+
+
+def box_labels(box_rows, box_cols, box: int, table: int = 1) -> torch.Tensor:
+    """table_and_box's labels, pixel by pixel: `box` on the block, `table` elsewhere."""
+    return torch.tensor([box if (r in box_rows and c in box_cols) else table for r in range(SIZE) for c in range(SIZE)])
+
+
+def test_the_per_object_detector_is_the_worst_objects_own_share():
+    """A 5x5 box moved across a 16x16 table: a small share of the scene's points, most of its
+    own. The largest per-object share is that object's visible_outlier_distance; the table
+    (static) never counts, an object below min_points is skipped, and labels must fit the clouds."""
+    cam = camera()
+    nothing = torch.zeros(SIZE, SIZE, dtype=torch.bool)
+    here, there = (range(5, 10), range(6, 11)), (range(5, 10), range(0, 5))
+    P_tilde, tilde_labels = table_and_box(cam, *here), box_labels(*here, box=3)
+    P_plus, plus_labels = table_and_box(cam, *there), box_labels(*there, box=3)
+    flat = torch.tensor([r >= 11 and c >= 11 for r in range(SIZE) for c in range(SIZE)])
+    tilde_labels[flat], plus_labels[flat] = 5, 5  # a flat object on the table that stays (25 points)
+    box_alone = sgf.visible_outlier_distance(P_tilde[tilde_labels == 3], P_plus[plus_labels == 3], cam, nothing, nothing)
+    d = sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels, cam, nothing, nothing)
+    assert d.item() == box_alone.item() > 0.9  # the box moved by more than its width
+    scene_share = sgf.visible_outlier_distance(P_tilde, P_plus, cam, nothing, nothing).item()
+    assert scene_share < 0.2 < d.item()
+    still = sgf.object_outlier_distance(P_tilde, tilde_labels, P_tilde + 0.5 * (tilde_labels == 1)[:, None],
+                                        tilde_labels, cam, nothing, nothing)
+    assert still.item() == 0.0  # only the table moved: not an object
+    assert sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels, cam, nothing, nothing,
+                                       min_points=26).item() == 0.0  # 25 box points on each side
+    with pytest.raises(ValueError, match="plus_labels"):
+        sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels[:-1], cam, nothing, nothing)
+    assert sgf.STATIC_LABELS == tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
 
 
 def setup_policy():
