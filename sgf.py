@@ -5,7 +5,8 @@ The pieces, in the order this file defines them (each section uses only those ab
 the plumbing below the last of them):
 
 - geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV
-  convention, built from PyBullet's matrices), depth -> world point clouds, the voxel grid;
+  convention; tasks.camera_from_pybullet builds them from PyBullet's matrices), depth -> world
+  point clouds, the voxel grid;
 - render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
   the original 3DGS rasteriser (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
 - chamfer_distance: Eq. (8), three lines;
@@ -195,44 +196,6 @@ class Camera:
                       world_to_camera=self.world_to_camera.to(device=device, dtype=dtype),
                       width=self.width, height=self.height)
 
-    @staticmethod
-    def from_pybullet(view_matrix, projection_matrix, width: int, height: int,
-                      dtype=torch.float32) -> "Camera":
-        """A camera that reproduces PyBullet's ER_TINY_RENDERER image for these matrices.
-
-        PyBullet gives OpenGL matrices as 16 floats in column-major order. OpenGL's camera looks
-        down -z with y up; OpenCV's looks down +z with y down, so world_to_camera = diag(1,-1,-1,1)
-        @ view. The tiny renderer samples column c at x_ndc = 2c/W - 1 and row r (top = 0) at
-        y_ndc = 2(H-1-r)/H - 1 (measured), not at pixel centres; matching that with pixel centres
-        at (c+.5, r+.5) puts the principal point at (W/2 + 1/2, H/2 - 1/2).
-        """
-        view = torch.tensor(view_matrix, dtype=torch.float64).reshape(4, 4).T  # column-major
-        proj = torch.tensor(projection_matrix, dtype=torch.float64).reshape(4, 4).T
-        flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
-        fx = proj[0, 0] * width / 2
-        fy = proj[1, 1] * height / 2
-        K = torch.tensor([[fx, 0.0, width / 2 + 0.5], [0.0, fy, height / 2 - 0.5], [0.0, 0.0, 1.0]],
-                         dtype=torch.float64)
-        return Camera(K=K.to(dtype), world_to_camera=(flip @ view).to(dtype), width=width, height=height)
-
-    @staticmethod
-    def look_at(eye, target, up=(0.0, 0.0, 1.0), fov_deg: float = 60.0, width: int = 64,
-                height: int = 64, dtype=torch.float32) -> "Camera":
-        """A camera at `eye` looking at `target`, vertical field of view `fov_deg`, centred pixels."""
-        eye, target, up = (torch.as_tensor(v, dtype=torch.float64) for v in (eye, target, up))
-        z = F.normalize(target - eye, dim=0)  # forward
-        x = torch.linalg.cross(z, F.normalize(up, dim=0))
-        if x.norm() < 1e-9:
-            raise ValueError("up must not be parallel to the viewing direction")
-        x = F.normalize(x, dim=0)  # right
-        y = torch.linalg.cross(z, x)  # down
-        Rcw = torch.stack([x, y, z])  # rows: camera axes in world coordinates
-        T = torch.eye(4, dtype=torch.float64)
-        T[:3, :3] = Rcw
-        T[:3, 3] = -Rcw @ eye
-        f = height / 2 / math.tan(math.radians(fov_deg) / 2)
-        K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
-        return Camera(K=K.to(dtype), world_to_camera=T.to(dtype), width=width, height=height)
 
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -240,16 +203,6 @@ def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     _check("points", points, (None, 3), finite=False, floating=True)  # on the hot path: no sync
     _check("T", T, (4, 4), finite=False, like=("points", points))
     return points @ T[:3, :3].T + T[:3, 3]
-
-
-def pybullet_depth_to_metric(depth_buffer: torch.Tensor, projection_matrix) -> torch.Tensor:
-    """PyBullet's non-linear [0,1] depth buffer [H,W] -> camera z in metres [H,W]."""
-    proj = torch.tensor(projection_matrix, dtype=torch.float64).reshape(4, 4).T
-    near = proj[2, 3] / (proj[2, 2] - 1)  # OpenGL perspective matrix entries
-    far = proj[2, 3] / (proj[2, 2] + 1)
-    d = depth_buffer.to(torch.float64)
-    z = far * near / (far - (far - near) * d)
-    return z.to(depth_buffer.dtype if depth_buffer.is_floating_point() else torch.float32)
 
 
 def depth_to_points(depth: torch.Tensor, camera: Camera) -> torch.Tensor:

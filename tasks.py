@@ -163,6 +163,38 @@ def _wxyz(q_xyzw) -> tuple:
     return (w, x, y, z)
 
 
+# PyBullet's OpenGL cameras as sgf.Camera (OpenCV), and its depth buffer in metres ----------------
+
+def camera_from_pybullet(view_matrix, projection_matrix, width: int, height: int,
+                  dtype=torch.float32) -> sgf.Camera:
+    """A camera that reproduces PyBullet's ER_TINY_RENDERER image for these matrices.
+
+    PyBullet gives OpenGL matrices as 16 floats in column-major order. OpenGL's camera looks
+    down -z with y up; OpenCV's looks down +z with y down, so world_to_camera = diag(1,-1,-1,1)
+    @ view. The tiny renderer samples column c at x_ndc = 2c/W - 1 and row r (top = 0) at
+    y_ndc = 2(H-1-r)/H - 1 (measured), not at pixel centres; matching that with pixel centres
+    at (c+.5, r+.5) puts the principal point at (W/2 + 1/2, H/2 - 1/2).
+    """
+    view = torch.tensor(view_matrix, dtype=torch.float64).reshape(4, 4).T  # column-major
+    proj = torch.tensor(projection_matrix, dtype=torch.float64).reshape(4, 4).T
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+    fx = proj[0, 0] * width / 2
+    fy = proj[1, 1] * height / 2
+    K = torch.tensor([[fx, 0.0, width / 2 + 0.5], [0.0, fy, height / 2 - 0.5], [0.0, 0.0, 1.0]],
+                     dtype=torch.float64)
+    return sgf.Camera(K=K.to(dtype), world_to_camera=(flip @ view).to(dtype), width=width, height=height)
+
+
+def pybullet_depth_to_metric(depth_buffer: torch.Tensor, projection_matrix) -> torch.Tensor:
+    """PyBullet's non-linear [0,1] depth buffer [H,W] -> camera z in metres [H,W]."""
+    proj = torch.tensor(projection_matrix, dtype=torch.float64).reshape(4, 4).T
+    near = proj[2, 3] / (proj[2, 2] - 1)  # OpenGL perspective matrix entries
+    far = proj[2, 3] / (proj[2, 2] + 1)
+    d = depth_buffer.to(torch.float64)
+    z = far * near / (far - (far - near) * d)
+    return z.to(depth_buffer.dtype if depth_buffer.is_floating_point() else torch.float32)
+
+
 def _half_turn(yaw: float) -> float:
     """The gripper is symmetric under a half turn: wrap a yaw into [-pi/2, pi/2)."""
     return (yaw + math.pi / 2) % math.pi - math.pi / 2
@@ -608,7 +640,7 @@ class _Observation:
                 lightDirection=LIGHT_DIRECTION, lightColor=self._light_color)
             rgbs.append(np.asarray(px, np.uint8).reshape(H, W, 4)[..., :3])
             dbuf = torch.from_numpy(np.asarray(dbuf, np.float32).reshape(H, W))
-            depths.append(sgf.pybullet_depth_to_metric(dbuf, proj).numpy())
+            depths.append(pybullet_depth_to_metric(dbuf, proj).numpy())
             raw = np.asarray(sbuf, np.int64).reshape(H, W)
             if not segs:
                 self.front_link_ids = raw  # [H,W] body + ((link + 1) << 24), -1 off every body
@@ -808,7 +840,7 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
         self._urdf_count = 0
         self._panda_path = self._write("panda", _panda_urdf_text())
         self._views = self._camera_matrices()
-        self.cameras = [sgf.Camera.from_pybullet(v, pr, self.image_size, self.image_size)
+        self.cameras = [camera_from_pybullet(v, pr, self.image_size, self.image_size)
                         for v, pr in self._views]
         self.robot = None
         self.variation = None

@@ -69,9 +69,9 @@ def tabletop_gaussians(n: int, seed: int = 0):
 
 
 def tabletop_camera():
-    import sgf
+    import synthetic  # tests/synthetic.py: look-at cameras
     d = 0.8 / math.sqrt(2)
-    return sgf.Camera.look_at((0.0, -d, d), (0.0, 0.0, 0.0), fov_deg=60.0, width=64, height=64)
+    return synthetic.look_at((0.0, -d, d), (0.0, 0.0, 0.0), fov_deg=60.0, width=64, height=64)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -2,11 +2,13 @@
 
 The scene is a table top that fills the workspace's x-y extent at z = 0, a red box on it and a
 blue spherical "gripper" that moves to each keyframe action's position, so consecutive clouds
-really differ. Cameras come from sgf.Camera.look_at: camera 0 is the front camera, the others
+really differ. Cameras come from look_at (below): camera 0 is the front camera, the others
 are supervision views. Depth is camera z in metres; rays that miss everything read FAR_DEPTH,
 which unprojects far outside the workspace.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -32,11 +34,30 @@ def tiny_config(**overrides) -> sgf.Config:
     return sgf.Config(**values)
 
 
+def look_at(eye, target, up=(0.0, 0.0, 1.0), fov_deg: float = 60.0, width: int = 64,
+            height: int = 64, dtype=torch.float32) -> sgf.Camera:
+    """A camera at `eye` looking at `target`, vertical field of view `fov_deg`, centred pixels."""
+    eye, target, up = (torch.as_tensor(v, dtype=torch.float64) for v in (eye, target, up))
+    z = torch.nn.functional.normalize(target - eye, dim=0)  # forward
+    x = torch.linalg.cross(z, torch.nn.functional.normalize(up, dim=0))
+    if x.norm() < 1e-9:
+        raise ValueError("up must not be parallel to the viewing direction")
+    x = torch.nn.functional.normalize(x, dim=0)  # right
+    y = torch.linalg.cross(z, x)  # down
+    Rcw = torch.stack([x, y, z])  # rows: camera axes in world coordinates
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = Rcw
+    T[:3, 3] = -Rcw @ eye
+    f = height / 2 / math.tan(math.radians(fov_deg) / 2)
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    return sgf.Camera(K=K.to(dtype), world_to_camera=T.to(dtype), width=width, height=height)
+
+
 def cameras(size: int = 16) -> list:
     """Front camera first, then two supervision views from the front-left and front-right."""
     target = (0.47, 0.0, 0.03)
     eyes = [(1.05, 0.0, 0.65), (0.95, 0.3, 0.7), (0.95, -0.3, 0.7)]
-    return [sgf.Camera.look_at(eye, target, fov_deg=45.0, width=size, height=size, dtype=torch.float64)
+    return [look_at(eye, target, fov_deg=45.0, width=size, height=size, dtype=torch.float64)
             for eye in eyes]
 
 

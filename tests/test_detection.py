@@ -17,7 +17,7 @@ SIZE = 16
 
 
 def camera() -> sgf.Camera:
-    return sgf.Camera.look_at((1.0, 0.0, 0.8), (0.45, 0.0, 0.0), fov_deg=60.0, width=SIZE, height=SIZE,
+    return synthetic.look_at((1.0, 0.0, 0.8), (0.45, 0.0, 0.0), fov_deg=60.0, width=SIZE, height=SIZE,
                               dtype=torch.float64)
 
 

@@ -8,6 +8,7 @@ import torch
 from hypothesis import given, strategies as st
 
 import sgf
+import synthetic
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
 import detection_breakdown as db  # noqa: E402
@@ -20,7 +21,7 @@ def cloud(seed, n, spread=0.05):
 
 
 def camera(size=8):
-    return sgf.Camera.look_at((1.0, 0.0, 0.5), (0.4, 0.0, 0.0), width=size, height=size, dtype=D)
+    return synthetic.look_at((1.0, 0.0, 0.5), (0.4, 0.0, 0.0), width=size, height=size, dtype=D)
 
 
 def outlier_share_loop(x, y, radius):

@@ -8,6 +8,8 @@ from hypothesis import given, settings, strategies as st
 
 import oracles
 import sgf
+import synthetic
+import tasks
 
 D = torch.float64
 quaternions = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
@@ -188,7 +190,7 @@ def project(points: torch.Tensor, cam) -> torch.Tensor:
 
 def test_look_at():
     eye, target = (0.3, -0.5, 0.7), (0.05, 0.1, 0.0)
-    cam = sgf.Camera.look_at(eye, target, fov_deg=50.0, width=33, height=21, dtype=D)
+    cam = synthetic.look_at(eye, target, fov_deg=50.0, width=33, height=21, dtype=D)
     T = cam.world_to_camera
     assert torch.allclose(T[:3, :3] @ T[:3, :3].T, torch.eye(3, dtype=D), atol=1e-12)
     assert torch.linalg.det(T[:3, :3]).item() == pytest.approx(1.0)
@@ -203,7 +205,7 @@ def test_look_at():
 
 def test_depth_to_points_matches_per_pixel_unprojection():
     rng = np.random.default_rng(0)
-    cam = sgf.Camera.look_at((0.4, -0.3, 0.5), (0, 0, 0), width=7, height=5, dtype=D)
+    cam = synthetic.look_at((0.4, -0.3, 0.5), (0, 0, 0), width=7, height=5, dtype=D)
     depth = torch.from_numpy(rng.uniform(0.2, 2.0, (5, 7)))
     pts = sgf.depth_to_points(depth, cam)
     assert pts.shape == (35, 3)
@@ -220,20 +222,20 @@ def test_depth_to_points_matches_per_pixel_unprojection():
 
 
 def test_depth_to_points_bad_shape():
-    cam = sgf.Camera.look_at((0.4, -0.3, 0.5), (0, 0, 0), width=7, height=5)
+    cam = synthetic.look_at((0.4, -0.3, 0.5), (0, 0, 0), width=7, height=5)
     with pytest.raises(ValueError, match="depth"):
         sgf.depth_to_points(torch.ones(7, 5), cam)
 
 
 # ----------------------------------------------------------------------------------------------
-# Cameras: Camera.from_pybullet against PyBullet's own renderer
+# Cameras: tasks.camera_from_pybullet against PyBullet's own renderer
 # ----------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def pybullet_points():
     shot = oracles.pybullet_tabletop(64, 64)
-    cam = sgf.Camera.from_pybullet(shot["view"], shot["projection"], 64, 64, dtype=D)
-    depth = sgf.pybullet_depth_to_metric(torch.from_numpy(shot["depth_buffer"]).to(D),
+    cam = tasks.camera_from_pybullet(shot["view"], shot["projection"], 64, 64, dtype=D)
+    depth = tasks.pybullet_depth_to_metric(torch.from_numpy(shot["depth_buffer"]).to(D),
                                          shot["projection"])
     return sgf.depth_to_points(depth, cam).numpy(), shot["segmentation"].reshape(-1), cam, shot
 
@@ -284,7 +286,7 @@ def test_pybullet_depth_to_metric_known_values():
     proj = p.computeProjectionMatrixFOV(60, 1.0, near, far)
     z = torch.tensor([near, 0.5, 1.0, far], dtype=D)
     buf = far * (z - near) / (z * (far - near))  # the OpenGL depth buffer, mapped to [0, 1]
-    assert torch.allclose(sgf.pybullet_depth_to_metric(buf, proj), z, rtol=1e-5)
+    assert torch.allclose(tasks.pybullet_depth_to_metric(buf, proj), z, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -384,7 +386,7 @@ def test_voxelize_bad_input(args, name):
 
 UNIT = ((0, 0, 0), (1, 1, 1))
 CLOUD = torch.rand(5, 3, generator=torch.Generator().manual_seed(0))  # float32
-CAM8 = sgf.Camera.look_at((1.0, 0.0, 0.8), (0.45, 0.0, 0.0), width=8, height=8)  # float32
+CAM8 = synthetic.look_at((1.0, 0.0, 0.8), (0.45, 0.0, 0.0), width=8, height=8)  # float32
 
 
 @pytest.mark.parametrize("call,name", [

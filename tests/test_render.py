@@ -8,6 +8,8 @@ from hypothesis import example, given, settings, strategies as st
 
 import oracles
 import sgf
+import synthetic
+import tasks
 
 OUTPUTS = ("rgb", "alpha", "depth", "features")
 
@@ -488,7 +490,7 @@ def tabletop_scene(seed, n, size, dtype=torch.float64):
     means = np.stack([faces[i][0] + s * faces[i][1] + t * faces[i][2] for i, (s, t) in zip(k, on_face)])
     d = 0.8 / math.sqrt(2)
     eye = np.array([0.0, -d, d]) + rng.uniform(-0.05, 0.05, 3)
-    camera = sgf.Camera.look_at(tuple(eye), (0.0, 0.0, 0.0), fov_deg=60.0, width=size, height=size,
+    camera = synthetic.look_at(tuple(eye), (0.0, 0.0, 0.0), fov_deg=60.0, width=size, height=size,
                                 dtype=dtype)
     t = lambda a: torch.tensor(a, dtype=dtype)
     return dict(means=t(means), quats=t(rng.normal(size=(n, 4))), scales=t(rng.uniform(0.003, 0.012, (n, 3))),
@@ -590,8 +592,8 @@ def test_pybullet_scene_renders_back():
     # from its neighbours', whose splats overlap it (by design: the 0.3 px^2 low-pass alone
     # spreads a splat over ~0.55 px)
     shot = oracles.pybullet_tabletop(64, 64, eye=(0.0, -0.3, 0.8), target=(0.0, 0.0, 0.02))
-    cam = sgf.Camera.from_pybullet(shot["view"], shot["projection"], 64, 64, dtype=torch.float64)
-    depth = sgf.pybullet_depth_to_metric(torch.from_numpy(shot["depth_buffer"]).to(torch.float64),
+    cam = tasks.camera_from_pybullet(shot["view"], shot["projection"], 64, 64, dtype=torch.float64)
+    depth = tasks.pybullet_depth_to_metric(torch.from_numpy(shot["depth_buffer"]).to(torch.float64),
                                          shot["projection"])
     points = sgf.depth_to_points(depth, cam)  # [4096,3]
     z = depth.reshape(-1)
