@@ -49,7 +49,7 @@ DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorit
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
                  "object-outliers": "object_outliers"}
 TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points", "object-outliers": "share of an object's points"}
-FALLBACK_TAU = {"visible-outliers": 0.095, "object-outliers": 0.72}  # without validation episodes: the quantile
+FALLBACK_TAU = {"visible-outliers": 0.0403, "object-outliers": 0.716}  # without validation episodes: the quantile
 # rule's value for reference/ on the 166 clean validation steps of 40 expert episodes
 ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
@@ -82,7 +82,7 @@ class Args:
                          "Table 1's ten (tasks.TASK_NAMES)")
     episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
     seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
-    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers); "
+    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
                                   "None: chosen on the validation episodes")
     self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
     slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips")
@@ -102,7 +102,7 @@ class Args:
     policy_actor: bool = arg(True, "run the learned policy's conditions (off, on, oracle)")
     expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
     ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
-    detector: str = arg("visible-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
+    detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
                                             "(sgf.visible_outlier_distance) or 'object-outliers' "
                                             "(sgf.object_outlier_distance, per task object)")
     budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")

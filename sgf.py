@@ -505,7 +505,7 @@ class Config:
     foresight_batch: int = 8  # transitions per phase-3 step
     foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
     lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
-    lambda_flow: float = 0.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
+    lambda_flow: float = 1.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
     lambda_cur: float = 1.0

@@ -556,7 +556,8 @@ def export_and_report(checkpoint: Path) -> None:
 
 # Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
 # the value given here (the behaviour before the field existed), whatever today's default is.
-LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0}
+LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0,
+                 "lambda_flow": 0.0}
 
 
 def load_checkpoint(path, device="cpu"):

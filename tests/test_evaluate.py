@@ -442,16 +442,16 @@ def test_out_that_is_a_file_is_refused_before_anything_is_written(tmp_path, caps
 def test_the_default_protocol_is_the_papers():
     """No failure injection, 25 test episodes x 3 seeds, the learned policy with and without
     self-correction; the committed reference run; the detector the README and design.md name
-    (visible_outlier_distance, not Eq. 8) on the scene without the robot, tau by the label-free
+    (object_outlier_distance, not Eq. 8) on the scene without the robot, tau by the label-free
     95 % quantile of d on clean validation steps of the expert, rollback noise 1 mm."""
     a = evaluate.parse_args([])
     assert (a.slip_prob, a.disturbance_prob, a.pose_noise) == (0.0, 0.0, 0.0)
     assert (a.episodes, a.seeds, a.self_correction) == (25, "0,1,2", "both")
     assert a.checkpoint == "reference/weights.pt" and (ROOT / a.checkpoint).is_file()
-    assert (a.detector, a.ignore_robot, a.tau, a.tau_rule, a.tau_quantile) == ("visible-outliers", True, None,
+    assert (a.detector, a.ignore_robot, a.tau, a.tau_rule, a.tau_quantile) == ("object-outliers", True, None,
                                                                                "quantile", 0.95)
     assert a.val_episodes > 0 and sgf.Config().rollback_noise == 0.001
-    assert "`--detector visible-outliers` (default, not Eq. 8)" in (ROOT / "docs" / "design.md").read_text()
+    assert "`--detector object-outliers` (default, not Eq. 8)" in (ROOT / "docs" / "design.md").read_text()
 
 
 def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):

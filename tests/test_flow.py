@@ -109,26 +109,40 @@ def with_flow(seed: int):
     predicted, batch, cam = scene(seed)
     g = torch.Generator().manual_seed(seed + 1)
     n = predicted["means"].shape[1]
-    batch["point_flow"] = 0.05 * torch.randn(1, n, 3, generator=g, dtype=torch.float64)
+    batch["point_flow"] = 0.01 * torch.randn(1, n, 3, generator=g, dtype=torch.float64)  # some beyond 1.5 cm
     predicted["motion"] = batch["point_flow"].clone()
     return predicted, batch
 
 
+def expected_flow(predicted, batch) -> float:
+    """The flow term by numpy: each class's moving (> OUTLIER_RADIUS) and still points are a
+    group of their own; the mean squared error of each group, averaged over groups."""
+    error = ((predicted["motion"][0] - batch["point_flow"][0]).numpy() ** 2).sum(-1)
+    labels = batch["point_labels"][0].numpy()
+    moving = np.linalg.norm(batch["point_flow"][0].numpy(), axis=-1) > sgf.OUTLIER_RADIUS
+    groups = [error[(labels == c) & (moving == m)] for c in set(labels.tolist()) - {ROBOT} for m in (False, True)]
+    return float(np.mean([g.mean() for g in groups if len(g)]))
+
+
 @given(seed=st.integers(0, 2 ** 31 - 1), shift=st.floats(0.001, 0.1))
-def test_the_flow_term_is_the_mean_over_classes_of_each_class_squared_motion_error(seed, shift):
+def test_the_flow_term_averages_each_class_moving_and_still_parts_squared_motion_error(seed, shift):
     predicted, batch = with_flow(seed)
     cfg = dataclasses.replace(synthetic.tiny_config(), lambda_flow=2.0)
     exact = sgf.scene_foresight_loss(predicted, batch, cfg)
     assert exact["fit_flow"].item() == 0.0
     labels = batch["point_labels"][0]
     classes = sorted(set(labels.tolist()) - {ROBOT})
+    still = batch["point_flow"][0].norm(dim=-1) <= sgf.OUTLIER_RADIUS
+    assert still.any() and (~still).any()  # both kinds of group are drawn
     off = {k: v.clone() for k, v in predicted.items()}
     off["motion"][0, labels == classes[0], 0] += shift  # one class moves `shift` too far
+    off["motion"][0, still & (labels == classes[-1]), 1] -= 2 * shift  # another class's still points drift
     off["motion"][0, labels == ROBOT] += 1.0  # the robot's Gaussians are not judged
     out = sgf.scene_foresight_loss(off, batch, cfg)
-    assert out["fit_flow"].item() == pytest.approx(shift ** 2 / len(classes), rel=1e-9)
+    assert out["fit_flow"].item() == pytest.approx(expected_flow(off, batch), rel=1e-9)
+    assert out["fit_flow"].item() > 0
     assert out["fit"].item() == pytest.approx(cfg.lambda_p * (out["fit_chamfer"].item() + cfg.lambda_still *
-                                                              out["fit_still"].item() + 2.0 * shift ** 2 / len(classes)),
+                                                              out["fit_still"].item() + 2.0 * out["fit_flow"].item()),
                                               rel=1e-9)
 
 
@@ -138,7 +152,8 @@ def test_a_flow_weight_without_flow_in_the_batch_is_refused_by_name():
     cfg = dataclasses.replace(synthetic.tiny_config(), lambda_flow=1.0)
     with pytest.raises(ValueError, match="point_flow"):
         sgf.scene_foresight_loss(predicted, batch, cfg)
-    assert sgf.scene_foresight_loss(predicted, batch, synthetic.tiny_config())["fit_flow"].item() == 0.0
+    without = dataclasses.replace(synthetic.tiny_config(), lambda_flow=0.0)
+    assert sgf.scene_foresight_loss(predicted, batch, without)["fit_flow"].item() == 0.0
     with pytest.raises(ValueError, match="lambda_flow"):
         sgf.Config(lambda_flow=-1.0)
 

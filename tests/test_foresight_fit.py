@@ -1,6 +1,8 @@
 """Phase 3 (not in the paper): sgf.scene_foresight_loss, Eq. (7)'s Chamfer term on what failure
 detection compares (the scene without the robot, where the front camera sees it before and after),
 per semantic class, checked against a brute-force numpy Chamfer."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,11 @@ import tasks
 
 H = W = 16
 ROBOT = sgf.ROBOT_LABEL
+
+
+def chamfer_config():
+    """The tiny config without the flow term (tests/test_flow.py checks that one)."""
+    return dataclasses.replace(synthetic.tiny_config(), lambda_flow=0.0)
 
 
 def scene(seed: int, n: int = 40, m: int = 36, classes=(1, 3, 5)):
@@ -43,7 +50,7 @@ def expected_chamfer(predicted, batch) -> float:
 @given(seed=st.integers(0, 2 ** 31 - 1))
 def test_loss_is_the_mean_over_classes_of_each_class_chamfer_without_the_robot(seed):
     predicted, batch, _ = scene(seed)
-    cfg = synthetic.tiny_config()
+    cfg = chamfer_config()
     out = sgf.scene_foresight_loss(predicted, batch, cfg)
     assert out["fit_chamfer"].item() == pytest.approx(expected_chamfer(predicted, batch), rel=1e-9)
     scene_mask = batch["point_labels"][0] != ROBOT
@@ -55,7 +62,7 @@ def test_loss_is_the_mean_over_classes_of_each_class_chamfer_without_the_robot(s
 
 def test_the_robots_gaussians_and_a_class_seen_on_one_side_only_do_not_count():
     predicted, batch, _ = scene(1)
-    cfg = synthetic.tiny_config()
+    cfg = chamfer_config()
     before = sgf.scene_foresight_loss(predicted, batch, cfg)
     moved = {k: v.clone() for k, v in predicted.items()}
     robot = batch["point_labels"][0] == ROBOT
@@ -78,7 +85,7 @@ def test_what_lies_on_the_arms_pixels_before_or_after_does_not_count():
     """A foresight Gaussian (or an observed point) on a pixel the arm covers in either frame is
     left out, as visible_outlier_distance leaves it out at detection."""
     predicted, batch, cam = scene(2)
-    cfg = synthetic.tiny_config()
+    cfg = chamfer_config()
     far = predicted["means"].clone()
     i = int(torch.nonzero(batch["point_labels"][0] != ROBOT)[0])
     far[0, i] = far[0, i] + torch.tensor([0.0, 0.0, 0.002], dtype=far.dtype)  # stays on its pixel
@@ -104,7 +111,7 @@ def test_the_loss_pulls_a_left_behind_object_onto_where_it_went():
     predicted, batch, _ = scene(3, classes=(3, 5))
     means = predicted["means"].clone().requires_grad_(True)
     sgf.scene_foresight_loss({"means": means, "residual": predicted["residual"]}, batch,
-                             synthetic.tiny_config())["fit"].backward()
+                             chamfer_config())["fit"].backward()
     stepped = means.detach() - 1e-3 * means.grad
     before = expected_chamfer(predicted, batch)
     assert expected_chamfer({"means": stepped, "residual": predicted["residual"]}, batch) < before
