@@ -347,6 +347,45 @@ def expert_batch(a: tasks.Action) -> dict:
             "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
 
 
+class StepDistances:
+    """The distances of one key-pose step that start from observation `obs` (`o`: its policy
+    input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
+    (P~, P+, o+) as sgf.self_correcting_step's `distance` takes them."""
+
+    def __init__(self, camera: sgf.Camera, obs: dict, o: dict, ignore_robot: bool):
+        self.camera, self.ignore_robot = camera, ignore_robot
+        self.before, self.before_labels = self.cloud_of(obs), scene_labels(obs, camera, ignore_robot)
+        self.robot_before = robot_pixels(obs)
+        labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
+        self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
+
+    def cloud_of(self, o: dict) -> torch.Tensor:
+        return scene_cloud(o, self.camera, self.ignore_robot)
+
+    def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
+        return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
+
+    def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
+        """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
+        return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
+                                           scene_labels(o_plus, self.camera, self.ignore_robot), self.camera,
+                                           self.robot_before, robot_pixels(o_plus))
+
+    def line14(self, detector: str):
+        """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""
+        return {"eq8": None, "visible-outliers": self.visible_outliers, "object-outliers": self.object_outliers}[detector]
+
+    def every(self, P_tilde, P_plus, o_plus, known: dict) -> dict:
+        """Every detector's d for the detection table (the ones in `known` are not computed again)."""
+        pick = lambda key, f: known[key] if key in known else float(f())  # noqa: E731
+        return {"d_free": float(sgf.chamfer_distance(self.before, P_plus)),
+                "eq8": pick("eq8", lambda: sgf.chamfer_distance(P_tilde, P_plus)),
+                "visible_outliers": pick("visible_outliers", lambda: self.visible_outliers(P_tilde, P_plus, o_plus)),
+                "visible_outliers_free": float(self.visible_outliers(self.before, P_plus, o_plus)),
+                "object_outliers": pick("object_outliers", lambda: self.object_outliers(P_tilde, P_plus, o_plus)),
+                "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
+
+
 def run_episode(job: dict, on_step=None) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
     on_step, when given, is called after each key-pose step with its log entry plus what a picture
@@ -376,36 +415,16 @@ def run_episode(job: dict, on_step=None) -> dict:
                 infos.append({**info, "observation": o})
                 return o
 
-            def cloud_of(o):
-                return scene_cloud(o, env.cameras[0], job["ignore_robot"])
-
-            o_before, before, robot_before = obs, cloud_of(obs), robot_pixels(obs)
-
-            def visible_outliers(P_tilde, P_plus, o_plus):
-                return sgf.visible_outlier_distance(P_tilde, P_plus, env.cameras[0], robot_before, robot_pixels(o_plus))
-
-            o = policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
-            labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
-            tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
-            before_labels = scene_labels(obs, env.cameras[0], job["ignore_robot"])
-
-            def object_outliers(P_tilde, P_plus, o_plus, P_labels=tilde_labels):
-                return sgf.object_outlier_distance(P_tilde, P_labels, P_plus,
-                                                   scene_labels(o_plus, env.cameras[0], job["ignore_robot"]),
-                                                   env.cameras[0], robot_before, robot_pixels(o_plus))
-
+            o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
+            step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
             if detector == "oracle":  # the simulator's truth as line 14's d: 1 on a failed step, else 0
                 line14, used = (lambda P_tilde, P_plus, o_plus: float(is_failure(infos[0]))), "oracle"
-            elif job["detector"] == "visible-outliers":
-                line14, used = visible_outliers, "visible-outliers"
-            elif job["detector"] == "object-outliers":
-                line14, used = object_outliers, "object-outliers"
             else:
-                line14, used = None, "eq8"  # Eq. (8) itself
+                line14, used = step_d.line14(job["detector"]), job["detector"]
             tau = (ORACLE_TAU if detector == "oracle" else job["tau"]) if (detector != "off" and allow) else math.inf
             try:
-                outcome = sgf.self_correcting_step(model, o, a_prev, execute, cloud_of, tau, generator,
+                outcome = sgf.self_correcting_step(model, o, a_prev, execute, step_d.cloud_of, tau, generator,
                                                    act=act if plan is not None else None, distance=line14)
             except StopIteration:  # the expert's plan is spent
                 break
@@ -419,14 +438,7 @@ def run_episode(job: dict, on_step=None) -> dict:
                     "grasp_lost": bool(infos[0].get("grasp_lost")), "rolled_back": rolled_back,
                     "ok": bool(infos[0].get("ok", True))}
             if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
-                step.update({"d_free": float(sgf.chamfer_distance(before, P_plus)),
-                             "eq8": outcome.d if used == "eq8" else float(sgf.chamfer_distance(P_tilde, P_plus)),
-                             "visible_outliers": (outcome.d if used == "visible-outliers"
-                                                  else float(visible_outliers(P_tilde, P_plus, after))),
-                             "visible_outliers_free": float(visible_outliers(before, P_plus, after)),
-                             "object_outliers": (outcome.d if used == "object-outliers"
-                                                 else float(object_outliers(P_tilde, P_plus, after))),
-                             "object_outliers_free": float(object_outliers(before, P_plus, after, before_labels))})
+                step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
             if on_step is not None:
                 on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
