@@ -192,87 +192,6 @@ def check_args(args: Args, cfg: sgf.Config) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# Distributed setup: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK; without them this is one process
-# ----------------------------------------------------------------------------------------------
-
-@dataclass
-class Dist:
-    rank: int = 0
-    local_rank: int = 0
-    world_size: int = 1
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device_kind: str) -> Dist:
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size <= 1:
-        return Dist()
-    d = Dist(rank=int(os.environ["RANK"]), local_rank=int(os.environ.get("LOCAL_RANK", "0")),
-             world_size=world_size)
-    if device_kind == "cuda":
-        torch.cuda.set_device(d.local_rank)
-    else:  # share the cores between the ranks on this machine instead of oversubscribing them
-        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world_size))
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
-    dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
-    return d
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def launch_ranks(argv: list[str], n: int) -> int:
-    """Run this script as n data-parallel ranks on this machine, as `torchrun --nproc_per_node n`
-    would, and wait for them. Returns their exit code (the first that is not 0). The ranks have a
-    process group of their own, so a Ctrl-C reaches them once, forwarded from here: they finish
-    the iteration and checkpoint; a second Ctrl-C aborts them. If one rank fails, the others stop."""
-    env = {**os.environ, LAUNCHED_ENV: "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
-           "WORLD_SIZE": str(n), "LOCAL_WORLD_SIZE": str(n)}
-    ranks = [subprocess.Popen([sys.executable, os.path.abspath(__file__), *argv], start_new_session=True,
-                              env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}) for r in range(n)]
-
-    def forward(signum, frame):
-        for p in ranks:
-            if p.poll() is None:
-                p.send_signal(signum)
-
-    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        while any(p.poll() is None for p in ranks):
-            failed = [p for p in ranks if p.poll() not in (None, 0, EXIT_INTERRUPTED)]  # 130: stopped, checkpointing
-            if failed:  # a rank that died leaves the others waiting in an all-reduce
-                for p in ranks:
-                    if p.poll() is None:
-                        p.kill()
-            time.sleep(0.2)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return next((p.returncode for p in ranks if p.returncode != 0), 0)
-
-
-def pick_device(args: Args, d: Dist) -> torch.device:
-    if args.device == "cuda":
-        return torch.device("cuda", d.local_rank if d.enabled else torch.cuda.current_device())
-    return torch.device("cpu")
-
-
-def barrier(d: Dist) -> None:
-    if d.enabled:
-        dist.barrier()
-
-
-# ----------------------------------------------------------------------------------------------
 # Seeding: the only places that seed anything
 # ----------------------------------------------------------------------------------------------
 
@@ -519,230 +438,6 @@ def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict
         nn.utils.clip_grad_norm_([p for g in optimizer.param_groups for p in g["params"]], grad_clip)
     optimizer.step()
     return {k: v.detach() for k, v in losses.items()}
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints
-# ----------------------------------------------------------------------------------------------
-
-def atomic_write(path: Path, write) -> None:
-    """write(tmp_path), then rename over `path`: a reader sees the old file or the new one, never half."""
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def save_checkpoint(path: Path, model, optimizer, iteration: int, cfg, vocab, args: Args) -> None:
-    payload = dict(model=model.state_dict(), optimizer=optimizer.state_dict(), iteration=iteration,
-                   config=dataclasses.asdict(cfg), vocab=list(vocab.words), args=dataclasses.asdict(args),
-                   threads=torch.get_num_threads())
-    atomic_write(path, lambda tmp: torch.save(payload, tmp))
-
-
-def export_weights(checkpoint: Path, weights: Path) -> None:
-    """Write the checkpoint without its optimiser state (weights only, loadable by
-    load_checkpoint and evaluate.py, not resumable)."""
-    payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    payload.pop("optimizer", None)
-    atomic_write(weights, lambda tmp: torch.save(payload, tmp))
-
-
-def export_and_report(checkpoint: Path) -> None:
-    """A finished run's last step: weights.pt beside the checkpoint, and where both are."""
-    export_weights(checkpoint, checkpoint.parent / WEIGHTS_NAME)
-    print(f"done: {checkpoint} (resumable) and {checkpoint.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
-          flush=True)
-
-
-# Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
-# the value given here (the behaviour before the field existed), whatever today's default is.
-LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0,
-                 "lambda_flow": 0.0}
-
-
-def load_checkpoint(path, device="cpu"):
-    """(model, cfg, vocab, payload) from a train.py checkpoint; FileNotFoundError if it is missing,
-    ValueError if it is unreadable, incomplete or does not fit this sgf.ForesightPolicy."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        payload = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # torch raises several types for a truncated or foreign file
-        raise ValueError(f"{path} is not a readable checkpoint: {type(e).__name__}: {e}") from e
-    missing = [k for k in CHECKPOINT_KEYS if not isinstance(payload, dict) or k not in payload]
-    if missing:
-        raise ValueError(f"{path} is not a train.py checkpoint: missing {missing}")
-    try:
-        cfg = sgf.Config(**{**LEGACY_CONFIG, **payload["config"]})
-        vocab = sgf.Vocabulary(list(payload["vocab"]))
-        model = sgf.ForesightPolicy(cfg, vocab).to(device)
-        model.load_state_dict(payload["model"])
-    except (TypeError, RuntimeError, ValueError) as e:
-        raise ValueError(f"{path} does not match this version of sgf.ForesightPolicy: {e}") from e
-    return model, cfg, vocab, payload
-
-
-def comparable(d: dict) -> dict:
-    """JSON round trip, so that tuples and lists (checkpoint vs command line) compare equal."""
-    return json.loads(json.dumps(d))
-
-
-RUN_DEFINING_ARGS = ("tasks", "demos_per_task", "seed")
-PHASE2_ONLY_FIELDS = ("lambda_cur", "lambda_pre", "lambda_sem", "lambda_p")  # no effect on phase 1
-
-
-def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: str) -> None:
-    """--branch-from: the checkpoint is this run's own phase 1, so that branching from it gives
-    the run from scratch exactly: same Config but phase 2's loss weights, same vocabulary, tasks,
-    demos and seed, and an iteration inside phase 1."""
-    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE2_ONLY_FIELDS)
-    if diffs:
-        fail(f"--branch-from {path}: it was trained with other settings than phase 2's loss weights:\n  "
-             + "\n  ".join(diffs))
-    if "optimizer" not in payload:
-        fail(f"--branch-from {path}: it holds weights only (no optimiser state)")
-    if int(payload["iteration"]) > round(cfg.phase1_fraction * cfg.iterations):
-        fail(f"--branch-from {path}: its iteration {payload['iteration']} is past phase 1 "
-             f"(which ends at {round(cfg.phase1_fraction * cfg.iterations)})")
-
-
-def settings_diffs(payload: dict, cfg: sgf.Config, vocab, args: Args, ignore=()) -> list[str]:
-    """How a checkpoint's run differs from this one: Config fields (but `ignore`), the
-    run-defining arguments and the vocabulary, one line each."""
-    saved_cfg, want_cfg = comparable({**LEGACY_CONFIG, **payload["config"]}), comparable(dataclasses.asdict(cfg))
-    diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
-             for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k) and k not in ignore]
-    diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"
-              for k in RUN_DEFINING_ARGS if payload["args"].get(k) != getattr(args, k)]
-    if list(payload["vocab"]) != list(vocab.words):
-        diffs.append("instruction vocabulary differs from tasks.instruction_vocabulary()")
-    return diffs
-
-
-def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path: Path) -> None:
-    """Resuming continues the same run: same Config, vocabulary, tasks, demos and seed."""
-    diffs = settings_diffs(payload, cfg, vocab, args)
-    if diffs:
-        fail(f"--resume: {path} was trained with different settings; pass the original flags "
-             f"(or use another --out):\n  " + "\n  ".join(diffs))
-    if payload.get("threads", torch.get_num_threads()) != torch.get_num_threads():
-        print(f"warning: the checkpoint was written with {payload['threads']} torch threads and this run has "
-              f"{torch.get_num_threads()}; CPU results are bitwise repeatable only at the same thread count",
-              flush=True)
-
-
-def out_folder_problem(out: Path) -> str | None:
-    """Why `out` cannot become an output folder (the nearest part of it that exists is a file,
-    or is not writable), or None."""
-    out = Path(os.path.abspath(out))
-    existing = next((p for p in (out, *out.parents) if p.exists()), None)
-    if existing is not None and not existing.is_dir():
-        return f"{existing} is a file, not a folder"
-    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
-        return f"{existing} is not writable"
-    return None
-
-
-def prepare_out(args: Args) -> Path:
-    """Refuse to overwrite an earlier run unless asked to resume it."""
-    out = Path(args.out)
-    path = out / CHECKPOINT_NAME
-    problem = out_folder_problem(out)
-    if problem:
-        fail(f"--out {args.out}: {problem}")
-    if path.exists() and not args.resume:
-        fail(f"{path} already exists; pass --resume to continue that run or --out for a new one")
-    if args.resume and not path.is_file():
-        fail(f"--resume: no checkpoint at {path}")
-    if args.resume and args.branch_from:
-        fail("--resume and --branch-from: give one (--resume continues OUT's own run)")
-    return path
-
-
-# ----------------------------------------------------------------------------------------------
-# Logging: config.json once, metrics.jsonl one line per logged iteration, a progress line
-# ----------------------------------------------------------------------------------------------
-
-def write_config(out: Path, cfg, vocab, args: Args, d: Dist) -> None:
-    record = dict(config=dataclasses.asdict(cfg), args=dataclasses.asdict(args), vocab=list(vocab.words),
-                  world_size=d.world_size, threads=torch.get_num_threads(), torch=torch.__version__)
-    atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
-
-
-def open_metrics(out: Path, start_iteration: int):
-    """metrics.jsonl, cut back to the checkpoint's iteration on resume so no record appears twice."""
-    path = out / "metrics.jsonl"
-    kept = []
-    if start_iteration > 0 and path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                if json.loads(line)["iteration"] <= start_iteration:
-                    kept.append(line + "\n")
-            except (json.JSONDecodeError, KeyError):  # a line cut short by a crash
-                continue
-    atomic_write(path, lambda tmp: tmp.write_text("".join(kept)))
-    return open(path, "a", buffering=1)
-
-
-def mean_over_ranks(values: dict[str, torch.Tensor], d: Dist) -> dict[str, float]:
-    if d.enabled:
-        names = sorted(values)
-        stacked = torch.stack([values[k].float() for k in names])
-        dist.all_reduce(stacked)
-        return {k: float(v) / d.world_size for k, v in zip(names, stacked)}
-    return {k: float(v) for k, v in values.items()}
-
-
-def progress_line(record: dict) -> str:
-    losses = " ".join(f"{k} {record['loss_' + k]:.4f}" for k in record_losses(record))
-    eta = round(record["eta_s"])
-    accuracy = "".join(f" | {name} voxel<=1 {100 * record[name + '_trans_1']:.0f}% rot<=1 {100 * record[name + '_rot_1']:.0f}%"
-                       for name in ("train", "val") if name + "_trans_1" in record)
-    return (f"it {record['iteration']:>6}/{record['iterations']} | phase {record['phase']} | {losses} | "
-            f"lr {record['lr']:.2e} | {record['it_per_s']:.2f} it/s | ETA {eta // 60}m{eta % 60:02d}s{accuracy}")
-
-
-def record_losses(record: dict) -> list[str]:
-    """Loss names, Eq. (11)'s total and its terms first, then the four action terms."""
-    names = [k[len("loss_"):] for k in record if k.startswith("loss_")]
-    first = [n for n in ("total", "action", "cur", "pre") if n in names]
-    return first + [n for n in names if n not in first]
-
-
-# ----------------------------------------------------------------------------------------------
-# Ctrl-C: finish the iteration, checkpoint, exit (a second Ctrl-C stops at once)
-# ----------------------------------------------------------------------------------------------
-
-class StopRequest:
-    """SIGINT/SIGTERM set a flag that the loop checks between iterations, so a checkpoint never
-    holds a half-applied optimiser step. Under torchrun the ranks agree on the flag each step."""
-
-    def __init__(self):
-        self.requested = False
-        self.previous = {}
-
-    def __enter__(self):
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self.previous[sig] = signal.signal(sig, self.handle)
-        return self
-
-    def __exit__(self, *exc):
-        for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
-
-    def handle(self, signum, frame):
-        print("\ninterrupt: stopping after this iteration (Ctrl-C again to abort without a checkpoint)",
-              file=sys.stderr, flush=True)
-        self.requested = True
-        signal.signal(signum, self.previous[signum])
-
-    def agreed(self, d: Dist, device: torch.device) -> bool:
-        if not d.enabled:
-            return self.requested
-        flag = torch.tensor([float(self.requested)], device=device)
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        return bool(flag.item())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1054,6 +749,316 @@ def main(argv: list[str] | None = None) -> nn.Module:
         if not cfg.foresight_iterations:
             export_and_report(ckpt_path)
     return model
+
+
+# ==============================================================================================
+# Plumbing: processes, checkpoints, logging and Ctrl-C, which the loop and main call
+# ==============================================================================================
+
+
+# ----------------------------------------------------------------------------------------------
+# Distributed setup: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK; without them this is one process
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Dist:
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device_kind: str) -> Dist:
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size <= 1:
+        return Dist()
+    d = Dist(rank=int(os.environ["RANK"]), local_rank=int(os.environ.get("LOCAL_RANK", "0")),
+             world_size=world_size)
+    if device_kind == "cuda":
+        torch.cuda.set_device(d.local_rank)
+    else:  # share the cores between the ranks on this machine instead of oversubscribing them
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world_size))
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
+    dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
+    return d
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch_ranks(argv: list[str], n: int) -> int:
+    """Run this script as n data-parallel ranks on this machine, as `torchrun --nproc_per_node n`
+    would, and wait for them. Returns their exit code (the first that is not 0). The ranks have a
+    process group of their own, so a Ctrl-C reaches them once, forwarded from here: they finish
+    the iteration and checkpoint; a second Ctrl-C aborts them. If one rank fails, the others stop."""
+    env = {**os.environ, LAUNCHED_ENV: "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
+           "WORLD_SIZE": str(n), "LOCAL_WORLD_SIZE": str(n)}
+    ranks = [subprocess.Popen([sys.executable, os.path.abspath(__file__), *argv], start_new_session=True,
+                              env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}) for r in range(n)]
+
+    def forward(signum, frame):
+        for p in ranks:
+            if p.poll() is None:
+                p.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while any(p.poll() is None for p in ranks):
+            failed = [p for p in ranks if p.poll() not in (None, 0, EXIT_INTERRUPTED)]  # 130: stopped, checkpointing
+            if failed:  # a rank that died leaves the others waiting in an all-reduce
+                for p in ranks:
+                    if p.poll() is None:
+                        p.kill()
+            time.sleep(0.2)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return next((p.returncode for p in ranks if p.returncode != 0), 0)
+
+
+def pick_device(args: Args, d: Dist) -> torch.device:
+    if args.device == "cuda":
+        return torch.device("cuda", d.local_rank if d.enabled else torch.cuda.current_device())
+    return torch.device("cpu")
+
+
+def barrier(d: Dist) -> None:
+    if d.enabled:
+        dist.barrier()
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp_path), then rename over `path`: a reader sees the old file or the new one, never half."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: Path, model, optimizer, iteration: int, cfg, vocab, args: Args) -> None:
+    payload = dict(model=model.state_dict(), optimizer=optimizer.state_dict(), iteration=iteration,
+                   config=dataclasses.asdict(cfg), vocab=list(vocab.words), args=dataclasses.asdict(args),
+                   threads=torch.get_num_threads())
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def export_weights(checkpoint: Path, weights: Path) -> None:
+    """Write the checkpoint without its optimiser state (weights only, loadable by
+    load_checkpoint and evaluate.py, not resumable)."""
+    payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    payload.pop("optimizer", None)
+    atomic_write(weights, lambda tmp: torch.save(payload, tmp))
+
+
+def export_and_report(checkpoint: Path) -> None:
+    """A finished run's last step: weights.pt beside the checkpoint, and where both are."""
+    export_weights(checkpoint, checkpoint.parent / WEIGHTS_NAME)
+    print(f"done: {checkpoint} (resumable) and {checkpoint.parent / WEIGHTS_NAME} (weights only, for evaluate.py)",
+          flush=True)
+
+
+# Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
+# the value given here (the behaviour before the field existed), whatever today's default is.
+LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0,
+                 "lambda_flow": 0.0}
+
+
+def load_checkpoint(path, device="cpu"):
+    """(model, cfg, vocab, payload) from a train.py checkpoint; FileNotFoundError if it is missing,
+    ValueError if it is unreadable, incomplete or does not fit this sgf.ForesightPolicy."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # torch raises several types for a truncated or foreign file
+        raise ValueError(f"{path} is not a readable checkpoint: {type(e).__name__}: {e}") from e
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(payload, dict) or k not in payload]
+    if missing:
+        raise ValueError(f"{path} is not a train.py checkpoint: missing {missing}")
+    try:
+        cfg = sgf.Config(**{**LEGACY_CONFIG, **payload["config"]})
+        vocab = sgf.Vocabulary(list(payload["vocab"]))
+        model = sgf.ForesightPolicy(cfg, vocab).to(device)
+        model.load_state_dict(payload["model"])
+    except (TypeError, RuntimeError, ValueError) as e:
+        raise ValueError(f"{path} does not match this version of sgf.ForesightPolicy: {e}") from e
+    return model, cfg, vocab, payload
+
+
+def comparable(d: dict) -> dict:
+    """JSON round trip, so that tuples and lists (checkpoint vs command line) compare equal."""
+    return json.loads(json.dumps(d))
+
+
+RUN_DEFINING_ARGS = ("tasks", "demos_per_task", "seed")
+PHASE2_ONLY_FIELDS = ("lambda_cur", "lambda_pre", "lambda_sem", "lambda_p")  # no effect on phase 1
+
+
+def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: str) -> None:
+    """--branch-from: the checkpoint is this run's own phase 1, so that branching from it gives
+    the run from scratch exactly: same Config but phase 2's loss weights, same vocabulary, tasks,
+    demos and seed, and an iteration inside phase 1."""
+    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE2_ONLY_FIELDS)
+    if diffs:
+        fail(f"--branch-from {path}: it was trained with other settings than phase 2's loss weights:\n  "
+             + "\n  ".join(diffs))
+    if "optimizer" not in payload:
+        fail(f"--branch-from {path}: it holds weights only (no optimiser state)")
+    if int(payload["iteration"]) > round(cfg.phase1_fraction * cfg.iterations):
+        fail(f"--branch-from {path}: its iteration {payload['iteration']} is past phase 1 "
+             f"(which ends at {round(cfg.phase1_fraction * cfg.iterations)})")
+
+
+def settings_diffs(payload: dict, cfg: sgf.Config, vocab, args: Args, ignore=()) -> list[str]:
+    """How a checkpoint's run differs from this one: Config fields (but `ignore`), the
+    run-defining arguments and the vocabulary, one line each."""
+    saved_cfg, want_cfg = comparable({**LEGACY_CONFIG, **payload["config"]}), comparable(dataclasses.asdict(cfg))
+    diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
+             for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k) and k not in ignore]
+    diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"
+              for k in RUN_DEFINING_ARGS if payload["args"].get(k) != getattr(args, k)]
+    if list(payload["vocab"]) != list(vocab.words):
+        diffs.append("instruction vocabulary differs from tasks.instruction_vocabulary()")
+    return diffs
+
+
+def check_resume_matches(payload: dict, cfg: sgf.Config, vocab, args: Args, path: Path) -> None:
+    """Resuming continues the same run: same Config, vocabulary, tasks, demos and seed."""
+    diffs = settings_diffs(payload, cfg, vocab, args)
+    if diffs:
+        fail(f"--resume: {path} was trained with different settings; pass the original flags "
+             f"(or use another --out):\n  " + "\n  ".join(diffs))
+    if payload.get("threads", torch.get_num_threads()) != torch.get_num_threads():
+        print(f"warning: the checkpoint was written with {payload['threads']} torch threads and this run has "
+              f"{torch.get_num_threads()}; CPU results are bitwise repeatable only at the same thread count",
+              flush=True)
+
+
+def out_folder_problem(out: Path) -> str | None:
+    """Why `out` cannot become an output folder (the nearest part of it that exists is a file,
+    or is not writable), or None."""
+    out = Path(os.path.abspath(out))
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        return f"{existing} is a file, not a folder"
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
+
+
+def prepare_out(args: Args) -> Path:
+    """Refuse to overwrite an earlier run unless asked to resume it."""
+    out = Path(args.out)
+    path = out / CHECKPOINT_NAME
+    problem = out_folder_problem(out)
+    if problem:
+        fail(f"--out {args.out}: {problem}")
+    if path.exists() and not args.resume:
+        fail(f"{path} already exists; pass --resume to continue that run or --out for a new one")
+    if args.resume and not path.is_file():
+        fail(f"--resume: no checkpoint at {path}")
+    if args.resume and args.branch_from:
+        fail("--resume and --branch-from: give one (--resume continues OUT's own run)")
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# Logging: config.json once, metrics.jsonl one line per logged iteration, a progress line
+# ----------------------------------------------------------------------------------------------
+
+def write_config(out: Path, cfg, vocab, args: Args, d: Dist) -> None:
+    record = dict(config=dataclasses.asdict(cfg), args=dataclasses.asdict(args), vocab=list(vocab.words),
+                  world_size=d.world_size, threads=torch.get_num_threads(), torch=torch.__version__)
+    atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
+
+
+def open_metrics(out: Path, start_iteration: int):
+    """metrics.jsonl, cut back to the checkpoint's iteration on resume so no record appears twice."""
+    path = out / "metrics.jsonl"
+    kept = []
+    if start_iteration > 0 and path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                if json.loads(line)["iteration"] <= start_iteration:
+                    kept.append(line + "\n")
+            except (json.JSONDecodeError, KeyError):  # a line cut short by a crash
+                continue
+    atomic_write(path, lambda tmp: tmp.write_text("".join(kept)))
+    return open(path, "a", buffering=1)
+
+
+def mean_over_ranks(values: dict[str, torch.Tensor], d: Dist) -> dict[str, float]:
+    if d.enabled:
+        names = sorted(values)
+        stacked = torch.stack([values[k].float() for k in names])
+        dist.all_reduce(stacked)
+        return {k: float(v) / d.world_size for k, v in zip(names, stacked)}
+    return {k: float(v) for k, v in values.items()}
+
+
+def progress_line(record: dict) -> str:
+    losses = " ".join(f"{k} {record['loss_' + k]:.4f}" for k in record_losses(record))
+    eta = round(record["eta_s"])
+    accuracy = "".join(f" | {name} voxel<=1 {100 * record[name + '_trans_1']:.0f}% rot<=1 {100 * record[name + '_rot_1']:.0f}%"
+                       for name in ("train", "val") if name + "_trans_1" in record)
+    return (f"it {record['iteration']:>6}/{record['iterations']} | phase {record['phase']} | {losses} | "
+            f"lr {record['lr']:.2e} | {record['it_per_s']:.2f} it/s | ETA {eta // 60}m{eta % 60:02d}s{accuracy}")
+
+
+def record_losses(record: dict) -> list[str]:
+    """Loss names, Eq. (11)'s total and its terms first, then the four action terms."""
+    names = [k[len("loss_"):] for k in record if k.startswith("loss_")]
+    first = [n for n in ("total", "action", "cur", "pre") if n in names]
+    return first + [n for n in names if n not in first]
+
+
+# ----------------------------------------------------------------------------------------------
+# Ctrl-C: finish the iteration, checkpoint, exit (a second Ctrl-C stops at once)
+# ----------------------------------------------------------------------------------------------
+
+class StopRequest:
+    """SIGINT/SIGTERM set a flag that the loop checks between iterations, so a checkpoint never
+    holds a half-applied optimiser step. Under torchrun the ranks agree on the flag each step."""
+
+    def __init__(self):
+        self.requested = False
+        self.previous = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self.handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    def handle(self, signum, frame):
+        print("\ninterrupt: stopping after this iteration (Ctrl-C again to abort without a checkpoint)",
+              file=sys.stderr, flush=True)
+        self.requested = True
+        signal.signal(signum, self.previous[signum])
+
+    def agreed(self, d: Dist, device: torch.device) -> bool:
+        if not d.enabled:
+            return self.requested
+        flag = torch.tensor([float(self.requested)], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
 
 
 if __name__ == "__main__":
