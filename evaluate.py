@@ -500,9 +500,45 @@ PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test"
 WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
 
 
+TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
+
+
+def pair_of(job: dict) -> tuple:
+    """What two jobs share when they run the same episode, one with and one without rollbacks."""
+    fields = job["key"].split("|")  # phase|condition|task|seed|episode|tau|...
+    return (fields[0], TWINS.get(job["condition"], job["condition"]), *fields[2:5], *fields[6:])
+
+
 def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
+    """Run the jobs not in `done` (appending each result to results_path as it comes). An 'off'
+    episode is the same episode as its 'on' twin (same seed, same actions, the same d at every
+    step) until the twin's first rollback, so an 'off' job whose twin ran without rolling back is
+    not run again: its result is the twin's, marked `repeats` (the twin's key)."""
     todo = [j for j in jobs if j["key"] not in done]
     out = [done[j["key"]] for j in jobs if j["key"] in done]
+    if not todo:
+        return out
+    twins = {pair_of(j): j["key"] for j in jobs if j["condition"] in TWINS.values()}
+    later = [j for j in todo if j["condition"] in TWINS and pair_of(j) in twins]
+    waiting = {j["key"] for j in later}
+    out += _run(args, results_path, done, [j for j in todo if j["key"] not in waiting])
+    copies, rest = [], []
+    for j in later:
+        twin = done.get(twins[pair_of(j)])
+        if twin is not None and twin["rollbacks"] == 0:
+            copies.append({**twin, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": twin["key"]})
+        else:
+            rest.append(j)
+    with open(results_path, "a") as f:
+        for r in copies:
+            f.write(json.dumps(r) + "\n")
+            done[r["key"]] = r
+    return out + copies + _run(args, results_path, done, rest)
+
+
+def _run(args: Args, results_path: str, done: dict, todo: list) -> list:
+    """run_episode on each of `todo`, in --workers processes, with a progress line."""
+    out = []
     if not todo:
         return out
     start = time.perf_counter()
@@ -1250,10 +1286,13 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
                   + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
 
     n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
+    ran = [r for r in test if "repeats" not in r]
+    repeated = sum("repeats" in r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs)
     md.append(f"Wall time {wall / 60:.1f} min for the episodes run now; "
-              f"{np.mean([r['wall_s'] for r in test]):.1f} s per test episode in a worker, "
-              f"{len(test) / max(sum(r['wall_s'] for r in test), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-              f"with {args.workers} workers ({n_eps} episodes in all).\n")
+              f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
+              f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
+              f"with {args.workers} workers ({n_eps} episodes in all; {repeated} episodes without self-correction "
+              f"repeat their twin with it, which never rolled back, and were not run twice).\n")
     if WALL_BY_PHASE:
         md.append("Wall time by part (episodes run now): " + ", ".join(
             f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")

@@ -8,6 +8,7 @@ import base64
 import csv
 import itertools
 import json
+import math
 import os
 import signal
 import struct
@@ -569,3 +570,24 @@ def test_only_runs_with_injected_failures_log_every_detector(tmp_path):
         test = evaluate.make_jobs("test", ["open_drawer"], [0], 1, ["off", "on"], 0.1, args)
         val = evaluate.make_jobs("val", ["open_drawer"], [0], 1, ["expert-off"], None, args, injection=evaluate.CLEAN)
         assert [j["every_detector"] for j in test] == [want, want] and val[0]["every_detector"]
+
+
+@pytest.mark.parametrize("tau, copied", [(math.inf, True), (-1.0, False)])
+def test_an_off_episode_is_its_on_twin_when_the_twin_never_rolled_back(checkpoint, tmp_path, tau, copied):
+    """run_jobs does not run an 'off' episode again when its 'on' twin (same episode) never rolled
+    back: the copy equals what running it gives, but for its key, condition and wall time. A twin
+    that rolled back leaves the 'off' episode to run for real."""
+    args = evaluate.parse_args(["--checkpoint", str(checkpoint), "--workers", "1", "--out", str(tmp_path / "e")])
+    jobs = evaluate.make_jobs("test", [TASK], [0], 1, ["off", "on"], tau, args)
+    done = {}
+    results = {r["condition"]: r for r in evaluate.run_jobs(jobs, args, str(tmp_path / "episodes.jsonl"), done)}
+    assert set(results) == {"off", "on"} and set(done) == {j["key"] for j in jobs}
+    assert (results["on"]["rollbacks"] == 0) == copied
+    assert ("repeats" in results["off"]) == copied
+    if copied:
+        assert results["off"]["repeats"] == results["on"]["key"]
+        real = evaluate.run_episode(next(j for j in jobs if j["condition"] == "off"))
+        drop = {"repeats", "wall_s"}
+        assert {k: v for k, v in results["off"].items() if k not in drop} == {k: v for k, v in real.items() if k != "wall_s"}
+    lines = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["key"] for r in lines) == sorted(done)  # the copy is kept for a resumed run too
