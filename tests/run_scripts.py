@@ -20,8 +20,9 @@ out = []
 for script, *args in commands:
     path = os.path.join(root, script)
     sys.argv, sys.path[:] = [path, *args], [os.path.dirname(path)] + base
-    for name, module in list(sys.modules.items()):
-        if os.path.abspath(getattr(module, "__file__", None) or "/").startswith(root + os.sep):
+    for name, module in list(sys.modules.items()):  # the project's modules, not those of a venv inside it
+        file = os.path.abspath(getattr(module, "__file__", None) or "/")
+        if file.startswith(root + os.sep) and not file.startswith(os.path.abspath(sys.prefix) + os.sep):
             del sys.modules[name]
     captured, saved = [tempfile.TemporaryFile("w+") for _ in (1, 2)], [os.dup(1), os.dup(2)]
     for fd, f in zip((1, 2), captured):
