@@ -518,8 +518,8 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
     out = [done[j["key"]] for j in jobs if j["key"] in done]
     if not todo:
         return out
-    twins = {pair_of(j): j["key"] for j in jobs if j["condition"] in TWINS.values()}
-    later = [j for j in todo if j["condition"] in TWINS and pair_of(j) in twins]
+    twins = {pair_of(j): j["key"] for j in jobs if j.get("condition") in TWINS.values()}
+    later = [j for j in todo if j.get("condition") in TWINS and pair_of(j) in twins]
     waiting = {j["key"] for j in later}
     out += _run(args, results_path, done, [j for j in todo if j["key"] not in waiting])
     copies, rest = [], []

@@ -255,7 +255,7 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     assert fig5[0].startswith(f"Fig. 5 at this scale, {TASK}") and {"foresight means", "observed next cloud",
                                                                      "both"} <= set(fig5)
     curve = svg_texts((out / "table5_curve.svg").read_text())
-    assert {"success (%)", "tau, the threshold on d (share of points)"} <= set(curve)
+    assert {"success (%)", f"tau, the threshold on d ({evaluate.TAU_UNITS[evaluate.parse_args([]).detector]})"} <= set(curve)
     assert [t for t in curve if t.startswith(("on: ", "expert-on: "))] == [
         f"{c}: {evaluate.ROW_MEANINGS[c]}" for c in ("on", "expert-on")]  # the legend, one line per swept row
     assert not (out / f"fig4_{TASK}.svg").exists() and not list(out.glob("*.png"))
