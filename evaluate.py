@@ -276,22 +276,16 @@ def robot_pixels(obs: dict) -> torch.Tensor:
     return torch.as_tensor(obs["seg"][0].astype(np.int64)) == ROBOT
 
 
-def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool) -> torch.Tensor:
+def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool = False):
     """The front camera's world cloud inside the workspace, without the robot's own points when
-    ignore_robot (what a real robot does by self-filtering with its forward kinematics)."""
+    ignore_robot (what a real robot does by self-filtering with its forward kinematics); with
+    `labels`, (cloud, the semantic label of each of its points)."""
     points = sgf.depth_to_points(torch.as_tensor(obs["depth"][0]), camera)
+    seg = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
     keep = sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS)
     if ignore_robot:
-        keep &= torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1) != ROBOT
-    return points[keep]
-
-
-def scene_labels(obs: dict, camera: sgf.Camera, ignore_robot: bool) -> torch.Tensor:
-    """The semantic label of each point of scene_cloud(obs, camera, ignore_robot), in its order."""
-    points = sgf.depth_to_points(torch.as_tensor(obs["depth"][0]), camera)
-    labels = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
-    keep = sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS) & ((labels != ROBOT) if ignore_robot else True)
-    return labels[keep]
+        keep &= seg != ROBOT
+    return (points[keep], seg[keep]) if labels else points[keep]
 
 
 def to_env_action(a: dict) -> tasks.Action:
@@ -354,7 +348,7 @@ class StepDistances:
 
     def __init__(self, camera: sgf.Camera, obs: dict, o: dict, ignore_robot: bool):
         self.camera, self.ignore_robot = camera, ignore_robot
-        self.before, self.before_labels = self.cloud_of(obs), scene_labels(obs, camera, ignore_robot)
+        self.before, self.before_labels = scene_cloud(obs, camera, ignore_robot, labels=True)
         self.robot_before = robot_pixels(obs)
         labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
         self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
@@ -368,8 +362,8 @@ class StepDistances:
     def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
         """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
         return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
-                                           scene_labels(o_plus, self.camera, self.ignore_robot), self.camera,
-                                           self.robot_before, robot_pixels(o_plus))
+                                           scene_cloud(o_plus, self.camera, self.ignore_robot, labels=True)[1],
+                                           self.camera, self.robot_before, robot_pixels(o_plus))
 
     def line14(self, detector: str):
         """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""

@@ -59,7 +59,7 @@ TABLE = tasks.SEMANTIC_CLASSES.index("table")
 STATIC = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in STATIC_CLASSES)
 EVENT_CATEGORIES = ("slip at grasp", "slip during a move", "disturbance", "pose noise", "carried lost grasp")
 CM2 = 1e4  # m^2 -> cm^2
-PER_OBJECT_MIN_POINTS = 20  # an object smaller than this on both sides is left out of the per-object detector
+PER_OBJECT_MIN_POINTS = sgf.OBJECT_MIN_POINTS  # an object smaller than this on both sides is left out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,17 +108,9 @@ def on_visible_pixels(pixels: torch.Tensor, hidden: torch.Tensor) -> torch.Tenso
 
 def per_object_outliers(x: torch.Tensor, x_labels: torch.Tensor, post: "LabelledCloud", camera: sgf.Camera,
                         robot_before: torch.Tensor, min_points: int = PER_OBJECT_MIN_POINTS) -> float:
-    """The largest sgf.visible_outlier_distance of one task object (a semantic class not in
-    STATIC_CLASSES) between x [N,3] (labels x_labels [N]) and the post cloud, over the objects
-    with at least min_points on one side; 0 when none has. An object seen on one side only
-    counts 1."""
-    worst = 0.0
-    for c in sorted((set(x_labels.tolist()) | set(post.labels.tolist())) - set(STATIC)):
-        a, b = x[x_labels == c], post.points[post.labels == c]
-        if max(len(a), len(b)) < min_points:
-            continue
-        worst = max(worst, float(sgf.visible_outlier_distance(a, b, camera, robot_before, post.robot)))
-    return worst
+    """sgf.object_outlier_distance between x [N,3] (labels x_labels [N]) and the post cloud, as a float."""
+    return float(sgf.object_outlier_distance(x, x_labels, post.points, post.labels, camera, robot_before, post.robot,
+                                             min_points))
 
 
 def failure_categories(info: dict) -> list:
