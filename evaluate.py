@@ -44,7 +44,9 @@ except KeyboardInterrupt:
 TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 # actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
 # followed blindly, re-planned from the live state after a rollback); detector "off" (never roll
-# back), "on" (the foresight, Algorithm 1) or "oracle" (the simulator's ground truth)
+# back), "on" (the foresight, Algorithm 1), "oracle" (the simulator's truth about injected failures)
+# or "policy-oracle" (the scripted expert tried from before and after each step: the truth about
+# the actor's own failures, see policy_failure)
 DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
                  "object-outliers": "object_outliers"}
@@ -58,11 +60,14 @@ DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers_free", "model-free: visible outlier share(pre, post)"),
                  ("object_outliers", "foresight, the largest visible outlier share of one object (not Eq. 8)"),
                  ("object_outliers_free", "model-free: the largest visible outlier share of one object(pre, post)"))
-CONDITIONS = ("off", "on", "oracle", "expert-off", "expert-on", "expert-oracle")
+CONDITIONS = ("off", "on", "oracle", "policy-oracle", "expert-off", "expert-on", "expert-oracle")
 ROW_MEANINGS = {  # the report's legend of its rows
     "off": "the checkpoint's policy without self-correction (for the full Eq. (11) training: ManiGaussian-style)",
     "on": "the same policy with Algorithm 1 (self-correction)",
     "oracle": "Algorithm 1 with the simulator's truth as d (the ceiling; it sees injected failures only)",
+    "policy-oracle": "Algorithm 1 with the policy-failure oracle as d (a step failed when the scripted expert could "
+                     "finish from before it but not after it, or the hand closed on nothing where the expert's next "
+                     "key pose grasps; the ceiling on the clean protocol)",
     "expert-off": "the scripted expert's plan, made at reset and followed blindly",
     "expert-on": "that plan wrapped in Algorithm 1",
     "expert-oracle": "that plan with the simulator's truth as d",
@@ -99,6 +104,9 @@ class Args:
     sweep: str = arg("auto", "Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'")
     sweep_episodes: int = arg(4, "episodes per task for each swept tau (seed 0 only)")
     oracle: bool = arg(False, "also run the ground-truth detector (the ceiling; it sees only injected failures)")
+    policy_oracle: bool = arg(False, "label every test step with the policy-failure oracle (the scripted expert "
+                                     "tried from before and after it, tasks.expert_probe: ~0.2 s a step), score "
+                                     "the detectors against it and add the row 'policy-oracle' (it as d)")
     policy_actor: bool = arg(True, "run the learned policy's conditions (off, on, oracle)")
     expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
     ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
@@ -341,6 +349,24 @@ def expert_batch(a: tasks.Action) -> dict:
             "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
 
 
+def parts_of(condition: str) -> tuple[str, str]:
+    """(actor, detector) of a condition: 'expert-on' -> ('expert', 'on'), 'on' -> ('', 'on'),
+    'expert-policy-oracle' -> ('expert', 'policy-oracle')."""
+    if condition.endswith("policy-oracle"):
+        return condition[:-len("policy-oracle")].rstrip("-"), "policy-oracle"
+    actor, _, detector = condition.rpartition("-")
+    return actor, detector
+
+
+def policy_failure(before: dict, after: dict) -> bool:
+    """The policy-failure oracle's verdict on one executed step, from tasks.expert_probe of the
+    states before and after it (`after`: the step's info with its probe and closed_on_nothing):
+    the step failed when the expert could finish from before it but no longer from after it, or
+    when the hand closed on nothing where the expert's own next key pose would have grasped."""
+    lost = before["finishes"] and not after["probe"]["finishes"]
+    return bool(lost or (after["closed_on_nothing"] and before["first_grasps"]))
+
+
 class StepDistances:
     """The distances of one key-pose step that start from observation `obs` (`o`: its policy
     input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
@@ -395,8 +421,10 @@ def run_episode(job: dict, on_step=None) -> dict:
         generator = torch.Generator().manual_seed(job["env_seed"])
         a_prev = start_pose(obs)
         timestep, executed, rollbacks, log = 0, 0, 0, []
-        actor, _, detector = job["condition"].rpartition("-")  # "expert-on" -> ("expert", "on")
+        actor, detector = parts_of(job["condition"])
         plan = env.expert() if actor == "expert" else None
+        labels = job.get("label_policy", False) or detector == "policy-oracle"
+        probe = env.expert_probe() if labels else None  # from the state before the next step
 
         def act():
             return expert_batch(next(plan))
@@ -405,7 +433,11 @@ def run_episode(job: dict, on_step=None) -> dict:
             infos = []
 
             def execute(a):
-                o, info = env.step(to_env_action(a))
+                action, was_open = to_env_action(a), env.robot.gripper_open
+                o, info = env.step(action)
+                if labels:  # the expert tried from the state this left; did the hand close on nothing?
+                    info = {**info, "probe": env.expert_probe(),
+                            "closed_on_nothing": bool(was_open and not action.gripper_open and env.held() is None)}
                 infos.append({**info, "observation": o})
                 return o
 
@@ -414,9 +446,11 @@ def run_episode(job: dict, on_step=None) -> dict:
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
             if detector == "oracle":  # the simulator's truth as line 14's d: 1 on a failed step, else 0
                 line14, used = (lambda P_tilde, P_plus, o_plus: float(is_failure(infos[0]))), "oracle"
+            elif detector == "policy-oracle":  # the same with the expert's verdict on this step
+                line14, used = (lambda P_tilde, P_plus, o_plus: float(policy_failure(probe, infos[0]))), "policy-oracle"
             else:
                 line14, used = step_d.line14(job["detector"]), job["detector"]
-            tau = (ORACLE_TAU if detector == "oracle" else job["tau"]) if (detector != "off" and allow) else math.inf
+            tau = (ORACLE_TAU if detector.endswith("oracle") else job["tau"]) if (detector != "off" and allow) else math.inf
             try:
                 outcome = sgf.self_correcting_step(model, o, a_prev, execute, step_d.cloud_of, tau, generator,
                                                    act=act if plan is not None else None, distance=line14)
@@ -431,6 +465,11 @@ def run_episode(job: dict, on_step=None) -> dict:
             step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
                     "grasp_lost": bool(infos[0].get("grasp_lost")), "rolled_back": rolled_back,
                     "ok": bool(infos[0].get("ok", True))}
+            if labels:
+                step.update({"policy_failure": policy_failure(probe, infos[0]), "expert_could_finish": probe["finishes"],
+                             "expert_can_finish": infos[0]["probe"]["finishes"],
+                             "closed_on_nothing": infos[0]["closed_on_nothing"]})
+                probe = infos[-1]["probe"]  # after the step, or after its rollback
             if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
                 step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
@@ -596,9 +635,11 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
                            f"{args.detector}" + (f"|{checkpoint}" if checkpoint else ""))
                     # the detection table scores every detector on the test steps of runs with an
                     # injected failure, with thresholds from the validation steps; elsewhere d alone
-                    every = phase == "val" or any(inj[k] for k in CLEAN)
+                    label = bool(getattr(args, "policy_oracle", False)) and phase == "test"
+                    key += "|policy-labels" if label else ""
+                    every = phase == "val" or any(inj[k] for k in CLEAN) or label
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
-                                 "every_detector": every,
+                                 "every_detector": every, "label_policy": label,
                                  "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
                                  "checkpoint": checkpoint or args.checkpoint, "device": args.device, **inj,
                                  "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot,
@@ -1043,6 +1084,8 @@ def run_evaluation(args: Args) -> dict:
     detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
     if args.oracle:
         detectors = detectors + ["oracle"]
+    if args.policy_oracle:
+        detectors = detectors + ["policy-oracle"]
     conditions = ((detectors if args.policy_actor else [])
                   + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
     tau, val_steps = args.tau, []
@@ -1090,7 +1133,7 @@ def run_evaluation(args: Args) -> dict:
     perts = [] if args.perturbations == "none" else (
         list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
     p_tasks = [t for t in TABLE4_TASKS if t in names]
-    policy_rows = [c for c in conditions if not c.startswith("expert-") and c != "oracle"] or conditions[:1]
+    policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
     for p in perts:
         perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
                                                 policy_rows, tau, args, perturbation=p)
@@ -1213,25 +1256,38 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
         base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
         if not base:
             continue
-        y = [s["failure"] for s in base]
-        if not any(y):  # the clean protocol: the policy's own failures carry no label to score d against
-            md.append(f"No failure was injected into the {actor}'s {len(y)} key-pose steps, so there is no label to "
-                      "score the detectors against (the failure-detection table needs --slip-prob, --pose-noise or "
-                      "--disturbance-prob).\n")
+        injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
+        if not (injected or labelled):  # the clean protocol without --policy-oracle: nothing to score d against
+            md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
+                      "to score the detectors against (the failure-detection table needs --slip-prob, --pose-noise "
+                      "or --disturbance-prob, or --policy-oracle for the actor's own failures).\n")
             continue
-        det = []
-        for key, label in DETECTOR_ROWS:
-            scores = [s[key] for s in base]
-            threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
-            p, r = precision_recall(np.array(scores) > threshold, y)
-            det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
-                        fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
-            summary[f"{prefix}auroc_{key}"] = auroc(scores, y)
-            rows_csv.append({"table": "detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
-                             "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
-                             "auroc": det[-1][4]})
-        md.append(f"## Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)\n\n"
-                  + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+        for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
+            y = [s[label_key] for s in base]
+            det = []
+            for key, label in DETECTOR_ROWS:
+                scores = [s[key] for s in base]
+                threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
+                p, r = precision_recall(np.array(scores) > threshold, y)
+                det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
+                            fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
+                summary[f"{prefix}{tag}auroc_{key}"] = auroc(scores, y)
+                rows_csv.append({"table": f"{tag}detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
+                                 "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
+                                 "auroc": det[-1][4]})
+            if label_key == "failure":
+                title = f"Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)"
+            else:
+                lost = sum(s["expert_could_finish"] and not s["expert_can_finish"] for s in base)
+                nothing = sum(s["policy_failure"] for s in base) - lost
+                title = (f"Detecting the {actor}'s own failures without correction (the policy-failure oracle: {sum(y)} "
+                         f"of {len(y)} key-pose steps failed; after {lost} the expert could no longer finish, "
+                         f"{nothing} closed the hand on nothing)")
+            md.append(f"## {title}\n\n"
+                      + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+            summary[prefix + tag + "auroc"] = summary[f"{prefix}{tag}auroc_{DETECTOR_KEYS[args.detector]}"]
+        if not injected:
+            continue
         by_event = []  # each kind of failure against the correct steps
         correct = [s for s in base if not s["failure"]]
         for event in FAILURE_EVENTS:
@@ -1243,7 +1299,6 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
         if by_event:
             md.append(f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
                       + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n")
-        summary[prefix + "auroc"] = summary[f"{prefix}auroc_{DETECTOR_KEYS[args.detector]}"]
 
     # Table 5: the threshold sweep
     if sweep:

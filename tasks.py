@@ -29,6 +29,7 @@ again.
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import math
 import multiprocessing
@@ -134,6 +135,7 @@ ACTION_MARGIN = 0.1  # m: a commanded position this far outside WORKSPACE_BOUNDS
 # Failure injection
 DISTURBANCE_RANGE = (0.02, 0.04)  # m: an object is nudged this far in a random direction
 MOVE_SLIP_FRACTION = (0.05, 0.25)  # a held object drops this far into a move: near where it was
+EXPERT_PROBE_STEPS = 20  # key poses the expert may take to finish from a saved state (its plans take 2-12)
 
 
 class Action(NamedTuple):
@@ -342,6 +344,7 @@ class Robot:
         self.upper = [info[j][9] for j in self.movable]
         self.gripper_open = True
         self.held = None  # (body id, constraint id) of the attached object
+        self.arm_target, self.finger_target = None, None  # the motors' last targets (a snapshot re-applies them)
         self.hold_targets(list(HOME_JOINTS))
         self.set_fingers(FINGER_OPEN)
 
@@ -362,10 +365,12 @@ class Robot:
 
     # control ----------------------------------------------------------------------------------
     def hold_targets(self, arm_q) -> None:
+        self.arm_target = list(arm_q)[:7]
         self.p.setJointMotorControlArray(self.id, ARM_JOINTS, self.p.POSITION_CONTROL,
                                          targetPositions=list(arm_q)[:7], forces=[ARM_FORCE] * 7)
 
     def set_fingers(self, width: float) -> None:
+        self.finger_target = width
         self.p.setJointMotorControlArray(self.id, FINGER_JOINTS, self.p.POSITION_CONTROL,
                                          targetPositions=[width, width], forces=[FINGER_FORCE] * 2)
 
@@ -759,6 +764,78 @@ class _Perturbations:
         return path
 
 
+class _Snapshots:
+    """Saving the world and putting it back, for the policy-failure oracle (evaluate.py): would
+    the scripted expert still finish from here? PyBullet's saveState keeps the bodies, joints and
+    contacts but neither the motors' targets nor the constraints made or removed since, so those
+    are re-applied by hand, with the Python-side state (the hand's belief, the task's latches).
+    Uses the env's p, robot, task, timestep, grasp_lost and random streams."""
+
+    def snapshot(self) -> dict:
+        self._require("snapshot")
+        robot = self.robot
+        held = None
+        if robot.held is not None:  # the grasp constraint's frames, to make it again exactly
+            info = self.p.getConstraintInfo(robot.held[1])
+            held = (robot.held, info[6], info[7], info[8], info[9], info[10])
+        return {"state": self.p.saveState(), "held": held, "gripper_open": robot.gripper_open,
+                "arm_target": list(robot.arm_target), "finger_target": robot.finger_target,
+                "timestep": self.timestep, "grasp_lost": self.grasp_lost,
+                "task_state": copy.deepcopy(self.task.state), "inject_rng": copy.deepcopy(self._inject_rng)}
+
+    def restore(self, snap: dict) -> None:
+        """Put the world back as `snapshot` saw it; the snapshot stays usable."""
+        self._require("restore")
+        robot = self.robot
+        saved = snap["held"][0] if snap["held"] is not None else None
+        if robot.held is not None and robot.held != saved:
+            self.p.removeConstraint(robot.held[1])
+            robot.held = None
+        self.p.restoreState(snap["state"])
+        if saved is not None and robot.held != saved:
+            (body, _), pivot_parent, pivot_child, orn_parent, orn_child, force = snap["held"]
+            cid = self.p.createConstraint(robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
+                                          pivot_parent, pivot_child, orn_parent, orn_child)
+            self.p.changeConstraint(cid, maxForce=force)
+            robot.held = (body, cid)
+            snap["held"] = (robot.held, *snap["held"][1:])  # the constraint's new id
+        robot.gripper_open = snap["gripper_open"]
+        robot.hold_targets(snap["arm_target"])
+        robot.set_fingers(snap["finger_target"])
+        self.timestep, self.grasp_lost = snap["timestep"], snap["grasp_lost"]
+        self.task.state = copy.deepcopy(snap["task_state"])
+        self._inject_rng = copy.deepcopy(snap["inject_rng"])
+
+    def forget(self, snap: dict) -> None:
+        """Free a snapshot's memory in the physics server."""
+        self.p.removeState(snap["state"])
+
+    def expert_probe(self, max_steps: int = EXPERT_PROBE_STEPS) -> dict:
+        """What the scripted expert would do from the live state, tried and undone: 'finishes'
+        (the task succeeds within max_steps key poses of its plan, no failures injected, no step
+        budget), 'steps' (key poses it took) and 'first_grasps' (its first key pose closes the hand
+        on an object). The world is put back afterwards."""
+        snap = self.snapshot()
+        injection = self.slip_prob, self.pose_noise, self.disturbance_prob, self.max_steps
+        self.slip_prob, self.pose_noise, self.disturbance_prob, self.max_steps = 0.0, 0.0, 0.0, 10 ** 9
+        try:
+            plan, steps, first_grasps = self.expert(), 0, False
+            while not self.success() and steps < max_steps:
+                action = next(plan, None)
+                if action is None:
+                    break
+                was_open = self.robot.gripper_open
+                self._execute(action)
+                if steps == 0:
+                    first_grasps = bool(was_open and not action.gripper_open and self.robot.held is not None)
+                steps += 1
+            return {"finishes": self.success(), "steps": steps, "first_grasps": first_grasps}
+        finally:
+            self.slip_prob, self.pose_noise, self.disturbance_prob, self.max_steps = injection
+            self.restore(snap)
+            self.forget(snap)
+
+
 def png_bytes(image: np.ndarray) -> bytes:
     """An [H,W,3] uint8 image as PNG bytes with the standard library only (zlib; one filter-0
     scanline a row). The one PNG encoder here: textures, and evaluate.py's figures (files and the
@@ -810,7 +887,8 @@ def _import_pybullet():
     return sys.modules["pybullet"]
 
 
-class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjection, _Perturbations):
+class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjection, _Perturbations,
+           _Snapshots):
     """One PyBullet world running one task; built by `make`. The parts above do the work; this class
     holds the state they share (the client p, the robot, the body records, the episode's seed and
     random streams) and strings them into reset and step."""
@@ -900,10 +978,14 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
         info['ok'] = False with the reason in info['error'] (a step before reset() or after close()
         is a RuntimeError)."""
         self._require("step")
+        return self._finish(self._execute(action))
+
+    def _execute(self, action) -> dict:
+        """step() without the observation: the move, the hand, the settling; returns the info."""
         info = {"ok": False, "error": None, "events": [], "success": False, "timestep": self.timestep}
         position, quaternion, gripper_open, avoid, info["error"] = self._parse_action(action)
         if info["error"] is not None:
-            return self._finish(info)
+            return self._conclude(info)
         self.timestep += 1
         info["lost_at_start"] = self.grasp_lost
         events = info["events"]
@@ -935,7 +1017,7 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
             info["error"] = f"unreachable: key pose missed by {err:.3f} m, {math.degrees(ang):.1f} deg"
         info["ok"] = info["error"] is None
         info["position_error"] = err
-        return self._finish(info)
+        return self._conclude(info)
 
     def _parse_action(self, action) -> tuple:
         """(position [3], quaternion [4], gripper_open, avoid_collisions, error) of an action; error
@@ -961,6 +1043,9 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
         return position, quaternion, gripper_open, avoid, error
 
     def _finish(self, info: dict) -> tuple:
+        return self.observe(), info
+
+    def _conclude(self, info: dict) -> dict:
         # ground truth: during this step the hand believed it held what it had lost (a release at
         # the end of the step clears grasp_lost, but the step still carried nothing)
         lost_at_start = info.pop("lost_at_start", False)
@@ -968,7 +1053,7 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
         info["success"] = self.success()
         info["timestep"] = self.timestep
         info["done"] = info["success"] or self.timestep >= self.max_steps
-        return self.observe(), info
+        return info
 
     def success(self) -> bool:
         """The paper's reward 1.0: the task's goal condition holds and nothing is held."""

@@ -241,13 +241,14 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
         assert len(table) >= 3 and all(len(row) == len(table[0]) for row in table)
         assert set(table[1]) == {"---"}
     table1 = tables[0]
-    assert [row[0] for row in table1[2:]] == list(evaluate.CONDITIONS)
+    run = [c for c in evaluate.CONDITIONS if c != "policy-oracle"]  # every row but the one --policy-oracle adds
+    assert [row[0] for row in table1[2:]] == run
     for row in table1[2:]:
         assert 0.0 <= float(row[1]) <= 100.0
 
     rows = list(csv.DictReader(open(out / "results.csv")))
     t1 = [r for r in rows if r["table"] == "1"]
-    assert {(r["condition"], r["seed"]) for r in t1} == {(c, s) for c in evaluate.CONDITIONS for s in ("0", "1")}
+    assert {(r["condition"], r["seed"]) for r in t1} == {(c, s) for c in run for s in ("0", "1")}
     assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
     assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
 
