@@ -2,11 +2,13 @@
 
 Reproduces, at CPU scale on the PyBullet suite of tasks.py, the paper's Table 1 (success per task
 and category), Table 3 (without / with self-correction), Table 4 (visual perturbations), Table 5
-(the threshold tau) and the quality of failure detection against the injected ground truth, and
-writes the Fig. 4 / Fig. 5 style figures, Table 5's curve and one episode in pictures as SVG.
+(the threshold tau) and the quality of failure detection against the injected ground truth (or,
+with --policy-oracle, against the actor's own failures), and writes the Fig. 4 / Fig. 5 style
+figures, Table 5's curve and one episode in pictures as SVG.
 
     python evaluate.py                                   # the committed reference run, the paper's protocol
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
+    python evaluate.py --policy-oracle --episodes 10 --out runs/oracle  # + the policy-failure oracle's row
     python evaluate.py --show open_drawer:2 --out runs/show  # one test episode of Algorithm 1 as a strip
 
 Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
@@ -378,9 +380,15 @@ class StepDistances:
         self.robot_before = robot_pixels(obs)
         labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
         self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
+        self._seen = (None, None, None)  # (observation, its scene cloud, their labels): the last one asked for
+
+    def cloud_and_labels(self, o: dict) -> tuple:
+        if self._seen[0] is not o:
+            self._seen = (o, *scene_cloud(o, self.camera, self.ignore_robot, labels=True))
+        return self._seen[1:]
 
     def cloud_of(self, o: dict) -> torch.Tensor:
-        return scene_cloud(o, self.camera, self.ignore_robot)
+        return self.cloud_and_labels(o)[0]
 
     def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
         return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
@@ -388,8 +396,8 @@ class StepDistances:
     def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
         """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
         return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
-                                           scene_cloud(o_plus, self.camera, self.ignore_robot, labels=True)[1],
-                                           self.camera, self.robot_before, robot_pixels(o_plus))
+                                           self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
+                                           robot_pixels(o_plus))
 
     def line14(self, detector: str):
         """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""

@@ -194,3 +194,29 @@ def test_the_per_object_detector_is_line_14s_d_and_fires_on_a_nudged_object(chec
     clean = evaluate.run_episode({**job(checkpoint, "expert-on", tau=0.1, task="slide_block_to_target"),
                                   "detector": "object-outliers"})
     assert clean["rollbacks"] == 0 and clean["success"]
+
+
+def test_step_distances_are_the_sgf_detectors_on_the_observed_clouds():
+    """StepDistances keeps the last observation's cloud and labels for the per-object share: its
+    d equals sgf.object_outlier_distance on scene_cloud of that observation, also when another
+    observation's cloud was asked for in between."""
+    env = tasks.make("slide_block_to_target", image_size=64, n_views=0, disturbance_prob=1.0)
+    try:
+        obs = env.reset(tasks.SPLIT_SEEDS["test"])
+        camera, plan = env.cameras[0], env.expert()
+        distances = evaluate.StepDistances(camera, obs, {"point_labels": torch.zeros(1, 1)}, True)
+        after, _ = env.step(next(plan))
+        later, _ = env.step(next(plan))
+        ds = []
+        for o_plus, other in ((after, later), (later, after)):
+            P_plus = distances.cloud_of(o_plus)
+            distances.cloud_of(other)
+            cloud, labels = evaluate.scene_cloud(o_plus, camera, True, labels=True)
+            want = sgf.object_outlier_distance(distances.before, distances.before_labels, cloud, labels, camera,
+                                               distances.robot_before, evaluate.robot_pixels(o_plus))
+            got = distances.object_outliers(distances.before, P_plus, o_plus, distances.before_labels)
+            assert torch.equal(P_plus, cloud) and float(got) == float(want)
+            ds.append(float(want))
+        assert ds[0] != ds[1]  # two nudges, two different d: a stale cloud would give the first twice
+    finally:
+        env.close()
