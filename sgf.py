@@ -501,7 +501,8 @@ class Config:
     foresight: str = "held"  # f_predict: 'free' (Eq. 5-6 as first built here: a clamped gate, an unbounded residual)
     # or 'held' (a sigmoid gate that reads where the Gaussian sits in the hand, a residual within residual_bound)
     residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
-    foresight_iterations: int = 1500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3)
+    foresight_iterations: int = 4500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3);
+    # 1500 left moved objects' foresight no closer than doing nothing (median 1.1x), 4500 3.6x (docs/learning_probes.md)
     foresight_batch: int = 8  # transitions per phase-3 step
     foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
     lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
