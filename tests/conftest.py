@@ -1,7 +1,13 @@
-"""Hypothesis profiles, one torch thread per test, the task tests' envs fixture and a tiny trained
-checkpoint. `ci` (the default profile) is derandomised and small, so every run checks the same
-examples; `dev` (HYPOTHESIS_PROFILE=dev) draws new, more examples on every run."""
+"""Hypothesis profiles, one torch thread per test, the task tests' envs fixture, a tiny trained
+checkpoint, and slow subprocess work started early. `ci` (the default profile) is derandomised
+and small, so every run checks the same examples; `dev` (HYPOTHESIS_PROFILE=dev) draws new, more
+examples on every run."""
 import os
+import shutil
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 import torch
@@ -61,3 +67,43 @@ def tiny_checkpoint(tmp_path_factory):
     train.main(argv)
     torch.set_num_threads(threads)
     return out / "checkpoint.pt"
+
+
+# Slow subprocess work started early. The tests run one at a time on one thread, so one of the
+# machine's two cores idles; a test marked starts_early(body) has its body(folder, stop) -- a
+# training or a fresh clone running the README's command, which only waits on subprocesses --
+# started in a thread as soon as the suite is collected. The test itself runs last and checks what
+# body returned (the `started` fixture). `stop` is set when the session ends, so an unfinished body
+# stops its subprocess rather than outlive the run.
+_EARLY = {}  # test node id -> (future of body's result, its folder)
+_STOP = threading.Event()
+_POOL = None
+
+
+@pytest.hookimpl(trylast=True)  # after -k / -m deselected what will not run
+def pytest_collection_modifyitems(session, config, items):
+    global _POOL
+    early = [item for item in items if item.get_closest_marker("starts_early")]
+    if not early:
+        return
+    _POOL = ThreadPoolExecutor(max_workers=len(early), thread_name_prefix="starts_early")
+    for item in early:
+        folder = Path(tempfile.mkdtemp(prefix="sgf_early_"))
+        body = item.get_closest_marker("starts_early").kwargs["body"]
+        _EARLY[item.nodeid] = (_POOL.submit(body, folder, _STOP), folder)
+    items[:] = [i for i in items if i not in early] + early  # last: their work ran beside the others
+
+
+def pytest_unconfigure(config):
+    _STOP.set()
+    if _POOL is not None:
+        _POOL.shutdown(wait=True)
+    for _, folder in _EARLY.values():
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture
+def started(request):
+    """What this test's starts_early body returned (it re-raises what the body raised)."""
+    future, _ = _EARLY[request.node.nodeid]
+    return future.result()

@@ -6,8 +6,11 @@ status the interpreter would give for what it raised."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -61,3 +64,19 @@ def run_scripts(commands: list[list[str]], result: Path, timeout: float = 300) -
                        capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(result.read_text())
+
+
+def wait_or_stop(proc: subprocess.Popen, stop, timeout: float, until=None) -> int | None:
+    """Wait for proc (started with start_new_session=True) to exit, or for until() to be true,
+    within timeout seconds; on stop.set() or the timeout its whole process group is killed.
+    Returns its exit status, or None when until() came first (proc still running)."""
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None:
+        if until is not None and until():
+            return None
+        if stop.is_set() or time.monotonic() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            break
+        time.sleep(0.5)
+    return proc.returncode

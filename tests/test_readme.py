@@ -8,8 +8,11 @@ import os
 import re
 import signal
 import subprocess
-import time
 from pathlib import Path
+
+import pytest
+
+from run_scripts import wait_or_stop
 
 ROOT = Path(__file__).resolve().parent.parent
 EVAL_OUT = Path("runs/reference/eval")  # evaluate.py's default --out
@@ -31,34 +34,39 @@ def test_the_readme_gives_two_commands_and_ci_runs_the_test_command():
     assert main.split(" && ")[:2] == tests.split(" && ")[:2]  # the same set-up
 
 
-def test_the_main_command_runs_as_pasted_in_a_fresh_clone(tmp_path):
-    clone = tmp_path / "sgf"
+def main_command_in_a_fresh_clone(folder: Path, stop) -> dict:
+    """The README's main command pasted into a fresh clone, stopped by Ctrl-C to its process group
+    (as a terminal sends it) once two episodes are kept; started when the suite is collected
+    (conftest.py's starts_early)."""
+    clone = folder / "sgf"
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=120)
-    main = readme_commands()[0].strip()
-    log_out, log_err = open(tmp_path / "stdout", "w"), open(tmp_path / "stderr", "w")
-    proc = subprocess.Popen(["bash", "-c", main], cwd=clone, stdout=log_out, stderr=log_err,
-                            start_new_session=True, env={k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"})
     episodes = clone / EVAL_OUT / "episodes.jsonl"
-    deadline = time.monotonic() + 600
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if episodes.exists() and len(episodes.read_text().splitlines()) >= 2:
-                break
-            time.sleep(1)
-        assert proc.poll() is None, (tmp_path / "stderr").read_text()[-3000:]  # still running: no usage error
-        assert episodes.exists(), "no episode finished within 10 minutes"
-        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C in the terminal reaches the whole group
-        rc = proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        log_out.close()
-        log_err.close()
-    err = (tmp_path / "stderr").read_text()
-    assert rc == 130, err[-3000:]
-    assert "Traceback" not in err and "error:" not in err, err[-3000:]
-    kept = episodes.read_text().splitlines()
-    assert len(kept) >= 2 and all(line.startswith("{") for line in kept)
+    kept = lambda: episodes.exists() and len(episodes.read_text().splitlines()) >= 2  # noqa: E731
+    with open(folder / "stdout", "w") as out, open(folder / "stderr", "w") as err:
+        proc = subprocess.Popen(["bash", "-c", readme_commands()[0].strip()], cwd=clone, stdout=out, stderr=err,
+                                start_new_session=True,
+                                env={k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"})
+        before = wait_or_stop(proc, stop, timeout=600, until=kept)  # None: still running, two episodes kept
+        rc = None
+        if before is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                rc = proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    return {"exit_before_ctrl_c": before, "rc": rc, "stderr": (folder / "stderr").read_text()[-3000:],
+            "kept": episodes.read_text().splitlines() if episodes.exists() else []}
+
+
+@pytest.mark.starts_early(body=main_command_in_a_fresh_clone)
+def test_the_main_command_runs_as_pasted_in_a_fresh_clone(started):
+    err = started["stderr"]
+    assert started["exit_before_ctrl_c"] is None, (started["exit_before_ctrl_c"], err)  # no usage error, no
+    # crash, two episodes within 10 minutes
+    assert started["rc"] == 130, err
+    assert "Traceback" not in err and "error:" not in err, err
+    assert len(started["kept"]) >= 2 and all(line.startswith("{") for line in started["kept"])
 
 
 def test_every_test_the_readme_names_exists():

@@ -11,10 +11,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 import sgf
 import train
+from run_scripts import wait_or_stop
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "reference"
@@ -53,16 +55,26 @@ LOSS_RTOL = 1e-4  # torch's CPU kernels differ by instruction set: ~1e-6 relativ
 # at iteration 50 by far more than 1e-4
 
 
-def test_default_command_repeats_the_first_100_iterations(tmp_path):
+def default_run(folder: Path, stop) -> dict:
+    """`python train.py --stop-at 100` into folder (its demos generated there too, as on a fresh
+    clone), started when the suite is collected (conftest.py's starts_early)."""
+    out = folder / "default"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    with open(folder / "log", "w") as log:
+        proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)],
+                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        rc = wait_or_stop(proc, stop, timeout=900)
+    metrics = out / "metrics.jsonl"
+    return {"rc": rc, "log": (folder / "log").read_text()[-3000:], "records": records(metrics) if metrics.exists() else []}
+
+
+@pytest.mark.starts_early(body=default_run)
+def test_default_command_repeats_the_first_100_iterations(started):
     """`python train.py` stopped after 100 iterations (same demos, two processes of one thread):
     every iteration, phase and learning rate logged so far equals the reference run's, every
     accuracy too, and every loss within LOSS_RTOL (bit for bit on the machine that trained it)."""
-    out = tmp_path / "default"
-    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    run = subprocess.run([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
-    assert run.returncode == 0, run.stderr[-3000:]
-    got = [{k: v for k, v in r.items() if k not in TIMING} for r in records(out / "metrics.jsonl")]
+    assert started["rc"] == 0, started["log"]
+    got = [{k: v for k, v in r.items() if k not in TIMING} for r in started["records"]]
     want = [{k: v for k, v in r.items() if k not in TIMING} for r in records(REFERENCE / "metrics.jsonl")
             if r["iteration"] <= 100]
     assert len(got) == len(want) == 2
