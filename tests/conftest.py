@@ -13,6 +13,8 @@ import pytest
 import torch
 from hypothesis import HealthCheck, settings
 
+from run_scripts import SCRATCH, tiny_checkpoint_path
+
 settings.register_profile("ci", derandomize=True, max_examples=25, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("dev", max_examples=50, deadline=None,
@@ -45,28 +47,13 @@ def envs():
         env.close()
 
 
-# A model small enough for a few steps a second on two cores.
-TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
-        "foresight_iterations=2", "foresight_batch=2"]
-
-
 @pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory):
-    """checkpoint.pt of train.py at TINY: 4 iterations (and phase 3's 2) on two open_drawer demos,
-    trained once per session for the tests that evaluate a checkpoint (its weights are not under
-    test there)."""
-    import train
-    cache = tmp_path_factory.mktemp("demos")
-    out = tmp_path_factory.mktemp("run") / "out"
-    threads = torch.get_num_threads()
-    argv = ["--tasks", "open_drawer", "--demos-per-task", "2", "--iterations", "4", "--cache", str(cache),
-            "--out", str(out), "--log-every", "2", "--workers", "1", "--processes", "1"]
-    for item in TINY:
-        argv += ["--set", item]
-    train.main(argv)
-    torch.set_num_threads(threads)
-    return out / "checkpoint.pt"
+def tiny_checkpoint():
+    """checkpoint.pt of train.py at run_scripts.TINY: 4 iterations (and phase 3's 2) on two
+    open_drawer demos, trained once per session for the tests that evaluate a checkpoint (its
+    weights are not under test there), by whichever asks first: this fixture or a test's early
+    work (run_scripts.tiny_checkpoint_path)."""
+    return tiny_checkpoint_path()
 
 
 # Slow subprocess work started early. The tests run one at a time on one thread, so one of the
@@ -86,8 +73,8 @@ def pytest_collection_modifyitems(session, config, items):
     early = [item for item in items if item.get_closest_marker("starts_early")]
     if not early:
         return
-    _POOL = ThreadPoolExecutor(max_workers=len(early), thread_name_prefix="starts_early")
-    for item in early:
+    _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="starts_early")  # two at a time, the longest first
+    for item in sorted(early, key=lambda i: -i.get_closest_marker("starts_early").kwargs.get("seconds", 0)):
         folder = Path(tempfile.mkdtemp(prefix="sgf_early_"))
         body = item.get_closest_marker("starts_early").kwargs["body"]
         _EARLY[item.nodeid] = (_POOL.submit(body, folder, _STOP), folder)
@@ -98,7 +85,7 @@ def pytest_unconfigure(config):
     _STOP.set()
     if _POOL is not None:
         _POOL.shutdown(wait=True)
-    for _, folder in _EARLY.values():
+    for folder in [f for _, f in _EARLY.values()] + SCRATCH:
         shutil.rmtree(folder, ignore_errors=True)
 
 

@@ -10,6 +10,8 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -80,3 +82,44 @@ def wait_or_stop(proc: subprocess.Popen, stop, timeout: float, until=None) -> in
             break
         time.sleep(0.5)
     return proc.returncode
+
+
+def run_until_stopped(command: list, stop, timeout: float = 600, cwd=ROOT) -> subprocess.CompletedProcess:
+    """subprocess.run(command, capture_output=True, text=True) for a test's early work: killed when
+    `stop` is set (the session ended) or after timeout seconds (returncode then -9)."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(command, cwd=cwd, stdout=out, stderr=err, text=True, start_new_session=True)
+        code = wait_or_stop(proc, stop, timeout)
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(command, code, out.read(), err.read())
+
+
+# A model small enough for a few steps a second on two cores.
+TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
+        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
+        "foresight_iterations=2", "foresight_batch=2"]
+SCRATCH = []  # folders made here, removed when the session ends (conftest.py)
+_TINY = {}
+_TINY_LOCK = threading.Lock()
+
+
+def tiny_checkpoint_path() -> Path:
+    """checkpoint.pt of `train.py` at TINY (4 iterations and phase 3's 2, two open_drawer demos),
+    trained in a subprocess by the first caller of the session; later callers, in any thread,
+    wait for it and get the same file."""
+    with _TINY_LOCK:
+        if "path" not in _TINY:
+            folder = Path(tempfile.mkdtemp(prefix="sgf_tiny_"))
+            SCRATCH.append(folder)
+            argv = ["--tasks", "open_drawer", "--demos-per-task", "2", "--iterations", "4", "--cache",
+                    str(folder / "demos"), "--out", str(folder / "out"), "--log-every", "2", "--workers", "1",
+                    "--processes", "1"]
+            for item in TINY:
+                argv += ["--set", item]
+            run = subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
+                                 text=True, timeout=600)
+            if run.returncode != 0:
+                raise RuntimeError(f"the tiny checkpoint did not train:\n{run.stderr[-3000:]}")
+            _TINY["path"] = folder / "out" / "checkpoint.pt"
+        return _TINY["path"]

@@ -27,7 +27,7 @@ from hypothesis import given, strategies as st
 import evaluate
 import sgf
 import tasks
-from run_scripts import run_scripts
+from run_scripts import run_scripts, run_until_stopped, tiny_checkpoint_path
 
 ROOT = Path(__file__).resolve().parent.parent
 TASK = "open_drawer"
@@ -210,6 +210,11 @@ def checkpoint(tiny_checkpoint) -> Path:
     return tiny_checkpoint  # trained on TASK
 
 
+def evaluate_until_stopped(stop, *argv: str) -> subprocess.CompletedProcess:
+    """run_evaluate for a test's early work (conftest.py's starts_early): killed if the session ends."""
+    return run_until_stopped([sys.executable, str(ROOT / "evaluate.py"), *argv], stop)
+
+
 def run_evaluate(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *argv], cwd=ROOT, capture_output=True,
                           text=True, timeout=600)
@@ -226,13 +231,22 @@ def parse_markdown_tables(text: str) -> list:
     return tables
 
 
-def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
-    out = tmp_path / "eval"
-    argv = ["--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0,1",
+def smoke_runs(folder: Path, stop) -> dict:
+    """The smoke run and the same command again (early work: conftest.py's starts_early)."""
+    out = folder / "eval"
+    argv = ["--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK, "--episodes", "1", "--seeds", "0,1",
             "--val-episodes", "1", "--sweep", "auto", "--sweep-episodes", "1", "--perturbations", "light_color",
             "--perturbation-episodes", "1", "--slip-prob", "0.5", "--pose-noise", "0.05", "--oracle", "--expert-actor",
             "--workers", "1", "--out", str(out)]
-    first = run_evaluate(*argv)
+    first = evaluate_until_stopped(stop, *argv)
+    episodes = (out / "episodes.jsonl").read_text().splitlines() if first.returncode == 0 else []
+    return {"out": out, "first": first, "episodes": episodes,
+            "second": evaluate_until_stopped(stop, *argv) if first.returncode == 0 else None}
+
+
+@pytest.mark.starts_early(body=smoke_runs, seconds=35)
+def test_smoke_run_writes_tables_and_figures_and_resumes(started):
+    out, first = started["out"], started["first"]
     assert first.returncode == 0, first.stderr[-2000:]
 
     tables = parse_markdown_tables((out / "results.md").read_text())
@@ -268,33 +282,40 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(checkpoint, tmp_path):
     figures = (out / "results.md").read_text().split("## Figures", 1)[1]
     assert f"`fig5_{TASK}.svg`: Fig. 5, {TASK}:" in figures and "`table5_curve.svg`: Table 5 as a curve" in figures
 
-    episodes = (out / "episodes.jsonl").read_text().splitlines()
+    episodes = started["episodes"]  # as the first run left them
     # validation (the scripted expert, clean, no correction), test (six conditions x two seeds), the
     # sweep (six taus x two corrected conditions) and the perturbation (two corrected conditions)
     assert len(episodes) == 1 + 6 * 2 + 6 * 2 + 2
     val = [json.loads(line) for line in episodes if json.loads(line)["phase"] == "val"]
     assert [r["condition"] for r in val] == ["expert-off"] and "|0.0|0.0|0.0|" in val[0]["key"]  # no injection
-    second = run_evaluate(*argv)
+    second = started["second"]
     assert second.returncode == 0, second.stderr[-2000:]
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
 
 
-def test_the_report_draws_an_episode_that_rolled_back_and_show_draws_the_same_one(checkpoint, tmp_path):
+def report_and_show_runs(folder: Path, stop) -> dict:
+    checkpoint = str(tiny_checkpoint_path())
+    run = evaluate_until_stopped(stop, "--checkpoint", checkpoint, "--tasks", TASK, "--episodes", "1", "--seeds", "0",
+                                 "--self-correction", "on", "--val-episodes", "0", "--tau", "0", "--sweep", "none",
+                                 "--perturbations", "none", "--workers", "1", "--out", str(folder / "eval"))
+    shown = evaluate_until_stopped(stop, "--checkpoint", checkpoint, "--show", f"{TASK}:0", "--tau", "0", "--out",
+                                   str(folder / "show"))
+    return {"folder": folder, "run": run, "shown": shown}
+
+
+@pytest.mark.starts_early(body=report_and_show_runs, seconds=18)
+def test_the_report_draws_an_episode_that_rolled_back_and_show_draws_the_same_one(started):
     """At tau 0 every step rolls back while rollbacks are left: the report's strip is test episode
     0, run again; --show of that episode writes the same SVG, one column per key-pose step of the
     episode's record, each with its d and decision, titled with the task and the outcome."""
+    tmp_path, run, shown = started["folder"], started["run"], started["shown"]
     out = tmp_path / "eval"
-    run = run_evaluate("--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0",
-                       "--self-correction", "on", "--val-episodes", "0", "--tau", "0", "--sweep", "none",
-                       "--perturbations", "none", "--workers", "1", "--out", str(out))
     assert run.returncode == 0, run.stderr[-2000:]
     (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert record["rollbacks"] > 0
     strip = out / f"episode_{TASK}_0.svg"
     assert f"- `{strip.name}`: Algorithm 1 in pictures" in (out / "results.md").read_text().split("## Figures", 1)[1]
 
-    shown = run_evaluate("--checkpoint", str(checkpoint), "--show", f"{TASK}:0", "--tau", "0", "--out",
-                         str(tmp_path / "show"))
     assert shown.returncode == 0, shown.stderr[-2000:]
     assert shown.stdout.strip().splitlines()[-1] == f"wrote {tmp_path / 'show' / strip.name}"
     text = (tmp_path / "show" / strip.name).read_text()
@@ -456,17 +477,24 @@ def test_the_default_protocol_is_the_papers():
     assert "`--detector object-outliers` (default, not Eq. 8)" in (ROOT / "docs" / "design.md").read_text()
 
 
-def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):
+def baselines_run(folder: Path, stop) -> dict:
+    checkpoint, out = tiny_checkpoint_path(), folder / "eval"
+    first = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}",
+                                   "--tasks", f"{TASK},{tasks.TABLE2_TASK_NAMES[1]}", "--episodes", "1", "--seeds", "0",
+                                   "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations",
+                                   "light_color", "--perturbation-episodes", "1", "--workers", "1", "--figures", "off",
+                                   "--out", str(out))
+    return {"out": out, "checkpoint": checkpoint, "first": first}
+
+
+@pytest.mark.starts_early(body=baselines_run, seconds=9)
+def test_baselines_are_rows_of_tables_1_2_3_and_4(started):
     """A second checkpoint given as a baseline runs without self-correction beside the main
     conditions, in Table 1, Table 2 (a task of HiveFormer's six gets a table of its own), Table 3
     and every Table 4 cell, including the unperturbed one; and a run left at the default protocol
     injects no failure into any episode."""
-    out = tmp_path / "eval"
+    out, checkpoint, first = started["out"], started["checkpoint"], started["first"]
     second = tasks.TABLE2_TASK_NAMES[1]
-    first = run_evaluate("--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}", "--tasks",
-                         f"{TASK},{second}", "--episodes", "1", "--seeds", "0", "--val-episodes", "0", "--tau", "0.1",
-                         "--sweep", "none", "--perturbations", "light_color", "--perturbation-episodes", "1",
-                         "--workers", "1", "--figures", "off", "--out", str(out))
     assert first.returncode == 0, first.stderr[-2000:]
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     # run with the default injection: no step of any episode saw a slip, a disturbance or pose noise
@@ -490,20 +518,30 @@ def test_baselines_are_rows_of_tables_1_2_3_and_4(checkpoint, tmp_path):
     assert {(r["table"], r["task"]) for r in rows if r["table"] in ("1", "2")} == {("1", TASK), ("2", second)}
 
 
-def test_baselines_alone_run_only_their_rows(checkpoint, tmp_path):
-    """--policy-actor off with --baselines runs the baselines' episodes only: the same resume log
-    then serves a later run with every row (the keys do not depend on the other rows)."""
-    out = tmp_path / "eval"
+def baselines_alone_then_every_row(folder: Path, stop) -> dict:
+    checkpoint, out = tiny_checkpoint_path(), folder / "eval"
     common = ["--baselines", f"peract={checkpoint}", "--tasks", TASK, "--episodes", "1", "--seeds", "0",
               "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations", "light_color",
               "--perturbation-episodes", "1", "--workers", "1", "--figures", "off", "--out", str(out)]
-    alone = run_evaluate("--checkpoint", str(checkpoint), "--policy-actor", "off", *common)
+    alone = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--policy-actor", "off", *common)
+    if alone.returncode != 0:
+        return {"alone": alone}
+    left = {"log": (out / "episodes.jsonl").read_text(), "report": (out / "results.md").read_text()}
+    return {"alone": alone, **left, "out": out, "every": evaluate_until_stopped(stop, "--checkpoint", str(checkpoint),
+                                                                                *common)}
+
+
+@pytest.mark.starts_early(body=baselines_alone_then_every_row, seconds=16)
+def test_baselines_alone_run_only_their_rows(started):
+    """--policy-actor off with --baselines runs the baselines' episodes only: the same resume log
+    then serves a later run with every row (the keys do not depend on the other rows)."""
+    alone = started["alone"]
     assert alone.returncode == 0, alone.stderr[-2000:]
-    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in started["log"].splitlines()]
     assert {(r["phase"], r["condition"]) for r in records} == {("test", "peract-off"), ("perturb", "peract-off")}
-    table1 = parse_markdown_tables((out / "results.md").read_text())[0]
+    table1 = parse_markdown_tables(started["report"])[0]
     assert [r[0] for r in table1[2:]] == ["peract-off"]
-    every = run_evaluate("--checkpoint", str(checkpoint), *common)
+    out, every = started["out"], started["every"]
     assert every.returncode == 0, every.stderr[-2000:]
     again = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert again[:len(records)] == records and not [r for r in again[len(records):] if r["condition"] == "peract-off"]
@@ -523,13 +561,20 @@ def test_best_tau_takes_the_best_success_and_of_ties_the_largest_tau():
     assert evaluate.best_tau([0.1, 0.2, 0.3], [60.0, 50.0, 60.0]) == 0.3
 
 
-def test_the_val_sweep_rule_picks_tau_by_validation_success(checkpoint, tmp_path):
+def val_sweep_run(folder: Path, stop) -> dict:
+    out = folder / "eval"
+    run = evaluate_until_stopped(stop, "--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK, "--episodes",
+                                 "1", "--seeds", "0", "--val-episodes", "1", "--tau-rule", "val-sweep", "--sweep",
+                                 "none", "--perturbations", "none", "--self-correction", "on", "--workers", "1",
+                                 "--figures", "off", "--out", str(out))
+    return {"out": out, "run": run}
+
+
+@pytest.mark.starts_early(body=val_sweep_run, seconds=9)
+def test_the_val_sweep_rule_picks_tau_by_validation_success(started):
     """--tau-rule val-sweep runs the corrected condition on validation episodes (never test) at
     each candidate tau and reports the tau whose success was best."""
-    out = tmp_path / "eval"
-    run = run_evaluate("--checkpoint", str(checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0",
-                       "--val-episodes", "1", "--tau-rule", "val-sweep", "--sweep", "none", "--perturbations", "none",
-                       "--self-correction", "on", "--workers", "1", "--figures", "off", "--out", str(out))
+    out, run = started["out"], started["run"]
     assert run.returncode == 0, run.stderr[-2000:]
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     swept = [r for r in records if r["phase"] == "valsweep"]

@@ -59,7 +59,7 @@ def main_command_in_a_fresh_clone(folder: Path, stop) -> dict:
             "kept": episodes.read_text().splitlines() if episodes.exists() else []}
 
 
-@pytest.mark.starts_early(body=main_command_in_a_fresh_clone)
+@pytest.mark.starts_early(body=main_command_in_a_fresh_clone, seconds=60)
 def test_the_main_command_runs_as_pasted_in_a_fresh_clone(started):
     err = started["stderr"]
     assert started["exit_before_ctrl_c"] is None, (started["exit_before_ctrl_c"], err)  # no usage error, no

@@ -68,7 +68,7 @@ def default_run(folder: Path, stop) -> dict:
     return {"rc": rc, "log": (folder / "log").read_text()[-3000:], "records": records(metrics) if metrics.exists() else []}
 
 
-@pytest.mark.starts_early(body=default_run)
+@pytest.mark.starts_early(body=default_run, seconds=150)
 def test_default_command_repeats_the_first_100_iterations(started):
     """`python train.py` stopped after 100 iterations (same demos, two processes of one thread):
     every iteration, phase and learning rate logged so far equals the reference run's, every

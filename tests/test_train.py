@@ -19,13 +19,10 @@ import torch.multiprocessing as mp
 
 import tasks
 import train
+from run_scripts import TINY  # a model small enough for a few steps a second on two cores
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# A model small enough for a few steps a second on two cores.
-TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
-        "foresight_iterations=2", "foresight_batch=2"]
 PHASE3 = 2  # TINY's phase-3 steps
 TASK = tasks.TASK_NAMES[0]
 
