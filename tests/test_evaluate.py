@@ -339,45 +339,79 @@ def test_a_bad_show_spec_is_one_error_line_and_exit_2():
                                                    "non-negative integer, e.g. close_jar:3; got 'close_jar:x'")
 
 
-@pytest.mark.parametrize("stop", ["Ctrl-C", "SIGTERM"])
-def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_resumes(stop, checkpoint, tmp_path):
-    """Ctrl-C in a terminal reaches evaluate.py and its workers (one process group); SIGTERM (kill,
-    a scheduler) reaches evaluate.py alone. Either way: the running episodes are cancelled, no
-    traceback, one line saying how to go on, exit 130 at once; the rerun runs only what is left."""
-    out = tmp_path / "eval"
+def interrupted_run(folder: Path, stop_session, signal_name: str) -> dict:
+    """evaluate.py stopped by `signal_name` once it recorded an episode, then (after Ctrl-C) the
+    same command again; early work (conftest.py's starts_early)."""
+    out = folder / "eval"
     log = out / "episodes.jsonl"
-    argv = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(checkpoint), "--tasks", TASK,
+    argv = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK,
             "--episodes", "6", "--seeds", "0", "--self-correction", "off", "--val-episodes", "0", "--sweep", "none",
             "--perturbations", "none", "--figures", "off", "--workers", "2", "--out", str(out)]
     run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            start_new_session=True)
+    result = {"log": log, "recorded": False, "waited": math.inf, "returncode": None, "err": ""}
     try:
         deadline = time.monotonic() + 120
-        while run.poll() is None and time.monotonic() < deadline and not (log.exists() and "\n" in log.read_text()):
+        while (run.poll() is None and time.monotonic() < deadline and not stop_session.is_set()
+               and not (log.exists() and "\n" in log.read_text())):
             time.sleep(0.05)
-        assert run.poll() is None and log.exists(), "the run ended before it recorded an episode"
-        if stop == "Ctrl-C":
-            os.killpg(run.pid, signal.SIGINT)
-        else:
-            run.send_signal(signal.SIGTERM)
-        sent = time.monotonic()
-        _, err = run.communicate(timeout=10)
-        waited = time.monotonic() - sent
+        result["recorded"] = run.poll() is None and log.exists()
+        if result["recorded"] and not stop_session.is_set():
+            if signal_name == "Ctrl-C":
+                os.killpg(run.pid, signal.SIGINT)
+            else:
+                run.send_signal(signal.SIGTERM)
+            sent = time.monotonic()
+            _, result["err"] = run.communicate(timeout=10)
+            result["waited"] = time.monotonic() - sent
+    except subprocess.TimeoutExpired:
+        pass
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
             run.communicate()
-    assert run.returncode == 130 and waited < 10, err[-2000:]
+    result["returncode"] = run.returncode
+    result["kept"] = log.read_text().splitlines() if log.exists() else []
+    if signal_name == "Ctrl-C" and result["returncode"] == 130:
+        result["again"] = run_until_stopped(argv, stop_session, timeout=300)
+        result["lines"] = log.read_text().splitlines()
+    return result
+
+
+def interrupted_by_ctrl_c(folder: Path, stop) -> dict:
+    return interrupted_run(folder, stop, "Ctrl-C")
+
+
+def interrupted_by_sigterm(folder: Path, stop) -> dict:
+    return interrupted_run(folder, stop, "SIGTERM")
+
+
+def check_interrupted_run(started: dict, signal_name: str) -> None:
+    """Ctrl-C in a terminal reaches evaluate.py and its workers (one process group); SIGTERM (kill,
+    a scheduler) reaches evaluate.py alone. Either way: the running episodes are cancelled, no
+    traceback, one line saying how to go on, exit 130 at once; the rerun runs only what is left."""
+    err, log = started["err"], started["log"]
+    assert started["recorded"], "the run ended before it recorded an episode"
+    assert started["returncode"] == 130 and started["waited"] < 10, err[-2000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-2000:]
     assert err.strip().splitlines()[-1] == (f"interrupted: every finished episode is kept in {log}; "
                                             f"the same command continues from there")
-    kept = log.read_text().splitlines()
+    kept = started["kept"]
     assert 1 <= len(kept) < 6  # the finished ones, and not the rest of the queue
-    if stop == "Ctrl-C":
-        again = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if signal_name == "Ctrl-C":
+        again, lines = started["again"], started["lines"]
         assert again.returncode == 0, again.stderr[-2000:]
-        lines = log.read_text().splitlines()
         assert lines[:len(kept)] == kept and len({json.loads(line)["key"] for line in lines}) == len(lines) == 6
+
+
+@pytest.mark.starts_early(body=interrupted_by_ctrl_c, seconds=25)
+def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_resumes_ctrl_c(started):
+    check_interrupted_run(started, "Ctrl-C")
+
+
+@pytest.mark.starts_early(body=interrupted_by_sigterm, seconds=8)
+def test_an_interrupted_run_keeps_its_episodes_exits_130_and_the_same_command_resumes_sigterm(started):
+    check_interrupted_run(started, "SIGTERM")
 
 
 @pytest.fixture(scope="module")
