@@ -592,11 +592,15 @@ class _Gripper:
                     self._slip()
                 break
 
-    def _attach(self, body: int) -> None:
-        ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
-        obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
-        inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
-        rel_pos, rel_orn = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+    def _attach(self, body: int, frame=None) -> None:
+        """Fix body to the hand where it is now, or at `frame` (its pose in the hand's frame, as a
+        snapshot saved it)."""
+        if frame is None:
+            ee_pos, ee_orn = self.p.getLinkState(self.robot.id, EE_LINK, computeForwardKinematics=True)[4:6]
+            obj_pos, obj_orn = self.p.getBasePositionAndOrientation(body)
+            inv_pos, inv_orn = self.p.invertTransform(ee_pos, ee_orn)
+            frame = self.p.multiplyTransforms(inv_pos, inv_orn, obj_pos, obj_orn)
+        rel_pos, rel_orn = frame
         cid = self.p.createConstraint(self.robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
                                       rel_pos, (0, 0, 0), rel_orn, (0, 0, 0, 1))
         self.p.changeConstraint(cid, maxForce=500)
@@ -775,9 +779,9 @@ class _Snapshots:
         self._require("snapshot")
         robot = self.robot
         held = None
-        if robot.held is not None:  # the grasp constraint's frames, to make it again exactly
+        if robot.held is not None:  # the object's pose in the hand's frame, to make the grasp again exactly
             info = self.p.getConstraintInfo(robot.held[1])
-            held = (robot.held, info[6], info[7], info[8], info[9], info[10])
+            held = (robot.held, (info[6], info[8]))  # the constraint's pivot and orientation in the parent
         return {"state": self.p.saveState(), "held": held, "gripper_open": robot.gripper_open,
                 "arm_target": list(robot.arm_target), "finger_target": robot.finger_target,
                 "timestep": self.timestep, "grasp_lost": self.grasp_lost,
@@ -793,12 +797,8 @@ class _Snapshots:
             robot.held = None
         self.p.restoreState(snap["state"])
         if saved is not None and robot.held != saved:
-            (body, _), pivot_parent, pivot_child, orn_parent, orn_child, force = snap["held"]
-            cid = self.p.createConstraint(robot.id, EE_LINK, body, -1, self.p.JOINT_FIXED, (0, 0, 0),
-                                          pivot_parent, pivot_child, orn_parent, orn_child)
-            self.p.changeConstraint(cid, maxForce=force)
-            robot.held = (body, cid)
-            snap["held"] = (robot.held, *snap["held"][1:])  # the constraint's new id
+            self._attach(saved[0], frame=snap["held"][1])
+            snap["held"] = (robot.held, snap["held"][1])  # the constraint's new id
         robot.gripper_open = snap["gripper_open"]
         robot.hold_targets(snap["arm_target"])
         robot.set_fingers(snap["finger_target"])
@@ -978,7 +978,8 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
         info['ok'] = False with the reason in info['error'] (a step before reset() or after close()
         is a RuntimeError)."""
         self._require("step")
-        return self._finish(self._execute(action))
+        info = self._execute(action)
+        return self.observe(), info
 
     def _execute(self, action) -> dict:
         """step() without the observation: the move, the hand, the settling; returns the info."""
@@ -1041,9 +1042,6 @@ class _Env(_Scene, _SceneQueries, _Motion, _Gripper, _Observation, _FailureInjec
         elif self.timestep >= self.max_steps:
             error = f"episode over: max_steps={self.max_steps} reached"
         return position, quaternion, gripper_open, avoid, error
-
-    def _finish(self, info: dict) -> tuple:
-        return self.observe(), info
 
     def _conclude(self, info: dict) -> dict:
         # ground truth: during this step the hand believed it held what it had lost (a release at
