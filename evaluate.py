@@ -643,7 +643,7 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
                            f"{args.detector}" + (f"|{checkpoint}" if checkpoint else ""))
                     # the detection table scores every detector on the test steps of runs with an
                     # injected failure, with thresholds from the validation steps; elsewhere d alone
-                    label = bool(getattr(args, "policy_oracle", False)) and phase == "test"
+                    label = args.policy_oracle and phase == "test"
                     key += "|policy-labels" if label else ""
                     every = phase == "val" or any(inj[k] for k in CLEAN) or label
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,

@@ -68,10 +68,11 @@ def run_scripts(commands: list[list[str]], result: Path, timeout: float = 300) -
     return json.loads(result.read_text())
 
 
-def wait_or_stop(proc: subprocess.Popen, stop, timeout: float, until=None) -> int | None:
+def wait_or_stop(proc: subprocess.Popen, stop, timeout: float, until=None, poll: float = 0.5) -> int | None:
     """Wait for proc (started with start_new_session=True) to exit, or for until() to be true,
-    within timeout seconds; on stop.set() or the timeout its whole process group is killed.
-    Returns its exit status, or None when until() came first (proc still running)."""
+    within timeout seconds, looking every `poll` seconds; on stop.set() or the timeout its whole
+    process group is killed. Returns its exit status, or None when until() came first (proc still
+    running)."""
     deadline = time.monotonic() + timeout
     while proc.poll() is None:
         if until is not None and until():
@@ -80,15 +81,16 @@ def wait_or_stop(proc: subprocess.Popen, stop, timeout: float, until=None) -> in
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             break
-        time.sleep(0.5)
+        time.sleep(poll)
     return proc.returncode
 
 
-def run_until_stopped(command: list, stop, timeout: float = 600, cwd=ROOT) -> subprocess.CompletedProcess:
+def run_until_stopped(command: list, stop, timeout: float = 600, cwd=ROOT, env=None) -> subprocess.CompletedProcess:
     """subprocess.run(command, capture_output=True, text=True) for a test's early work: killed when
     `stop` is set (the session ended) or after timeout seconds (returncode then -9)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(command, cwd=cwd, stdout=out, stderr=err, text=True, start_new_session=True)
+        proc = subprocess.Popen(command, cwd=cwd, stdout=out, stderr=err, text=True, start_new_session=True,
+                                env=env)
         code = wait_or_stop(proc, stop, timeout)
         out.seek(0)
         err.seek(0)

@@ -27,7 +27,7 @@ from hypothesis import given, strategies as st
 import evaluate
 import sgf
 import tasks
-from run_scripts import run_scripts, run_until_stopped, tiny_checkpoint_path
+from run_scripts import run_scripts, run_until_stopped, tiny_checkpoint_path, wait_or_stop
 
 ROOT = Path(__file__).resolve().parent.parent
 TASK = "open_drawer"
@@ -351,12 +351,9 @@ def interrupted_run(folder: Path, stop_session, signal_name: str) -> dict:
                            start_new_session=True)
     result = {"log": log, "recorded": False, "waited": math.inf, "returncode": None, "err": ""}
     try:
-        deadline = time.monotonic() + 120
-        while (run.poll() is None and time.monotonic() < deadline and not stop_session.is_set()
-               and not (log.exists() and "\n" in log.read_text())):
-            time.sleep(0.05)
-        result["recorded"] = run.poll() is None and log.exists()
-        if result["recorded"] and not stop_session.is_set():
+        recorded = lambda: log.exists() and "\n" in log.read_text()  # noqa: E731
+        result["recorded"] = wait_or_stop(run, stop_session, timeout=120, until=recorded, poll=0.05) is None
+        if result["recorded"]:
             if signal_name == "Ctrl-C":
                 os.killpg(run.pid, signal.SIGINT)
             else:

@@ -7,7 +7,6 @@ import dataclasses
 import json
 import math
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import torch
 
 import sgf
 import train
-from run_scripts import wait_or_stop
+from run_scripts import run_until_stopped
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "reference"
@@ -60,12 +59,10 @@ def default_run(folder: Path, stop) -> dict:
     clone), started when the suite is collected (conftest.py's starts_early)."""
     out = folder / "default"
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    with open(folder / "log", "w") as log:
-        proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)],
-                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        rc = wait_or_stop(proc, stop, timeout=900)
+    run = run_until_stopped([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)], stop,
+                            timeout=900, env=env)
     metrics = out / "metrics.jsonl"
-    return {"rc": rc, "log": (folder / "log").read_text()[-3000:], "records": records(metrics) if metrics.exists() else []}
+    return {"rc": run.returncode, "log": run.stderr[-3000:], "records": records(metrics) if metrics.exists() else []}
 
 
 @pytest.mark.starts_early(body=default_run, seconds=150)
