@@ -536,11 +536,11 @@ def test_each_loss_term_decreases_under_its_own_gradient(cfg, vocab, batch, term
 @pytest.mark.slow
 def test_overfits_a_few_transitions(demo, cfg, vocab):
     """Phase-2 training (Eq. 11) on two transitions: the action is reproduced exactly and l_cur
-    falls at least 10x. Checked every 10 Adam steps; with this seed it gets there in ~190 steps
-    (~18 s on one core)."""
+    falls at least 10x. Checked every 10 Adam steps; with this seed and lr it gets there in 90
+    steps (~6 s on one core; 140 at lr 3e-3)."""
     batch = synthetic.batch_of(demo, cfg, vocab, ks=(0, 1))
     policy = policy_for(cfg, vocab, seed=0)
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(policy.parameters(), lr=6e-3)
     first_cur = policy.losses(batch, phase=2)["cur"].item()
     history = []
     for step in range(501):

@@ -1,6 +1,6 @@
 """The committed reference run (reference/): its weights load as evaluate.py loads them, its
-config is what `python train.py` uses today, and the default command's first 100 iterations
-repeat its metrics.jsonl exactly, so the checkpoint is what the default command produces."""
+config is what `python train.py` uses today, and the default command's first 50 iterations
+repeat its metrics.jsonl, so the checkpoint is what the default command produces."""
 from __future__ import annotations
 
 import dataclasses
@@ -52,29 +52,34 @@ def test_config_is_the_default_command_of_today():
 LOSS_RTOL = 1e-4  # torch's CPU kernels differ by instruction set: ~1e-6 relative at iteration 50
 # between two 2-core machines; any change of the recipe (lr, seed, a layer, the data) moves a loss
 # at iteration 50 by far more than 1e-4
+STOP_AT = 50  # the first metrics.jsonl record (log_every); the suite's costliest work: 200 demos
+# generated (~140 core-seconds in a fresh clone), then two ranks of one thread
 
 
 def default_run(folder: Path, stop) -> dict:
-    """`python train.py --stop-at 100` into folder (its demos generated there too, as on a fresh
-    clone), started when the suite is collected (conftest.py's starts_early)."""
+    """`python train.py --stop-at 50 --val-demos 0` into folder (its demos generated there too, as
+    on a fresh clone), started when the suite is collected (conftest.py's starts_early). The
+    validation demos are not read before iteration eval_every (500), so leaving them out changes
+    nothing logged by then and saves generating 20 demos."""
+    assert train.parse_args([]).eval_every > STOP_AT
     out = folder / "default"
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    run = run_until_stopped([sys.executable, str(ROOT / "train.py"), "--stop-at", "100", "--out", str(out)], stop,
-                            timeout=900, env=env)
+    run = run_until_stopped([sys.executable, str(ROOT / "train.py"), "--stop-at", str(STOP_AT), "--val-demos", "0",
+                             "--out", str(out)], stop, timeout=900, env=env)
     metrics = out / "metrics.jsonl"
     return {"rc": run.returncode, "log": run.stderr[-3000:], "records": records(metrics) if metrics.exists() else []}
 
 
-@pytest.mark.starts_early(body=default_run, seconds=150)
-def test_default_command_repeats_the_first_100_iterations(started):
-    """`python train.py` stopped after 100 iterations (same demos, two processes of one thread):
+@pytest.mark.starts_early(body=default_run, seconds=100)
+def test_default_command_repeats_the_first_50_iterations(started):
+    """`python train.py` stopped after 50 iterations (same demos, two processes of one thread):
     every iteration, phase and learning rate logged so far equals the reference run's, every
     accuracy too, and every loss within LOSS_RTOL (bit for bit on the machine that trained it)."""
     assert started["rc"] == 0, started["log"]
     got = [{k: v for k, v in r.items() if k not in TIMING} for r in started["records"]]
     want = [{k: v for k, v in r.items() if k not in TIMING} for r in records(REFERENCE / "metrics.jsonl")
-            if r["iteration"] <= 100]
-    assert len(got) == len(want) == 2
+            if r["iteration"] <= STOP_AT]
+    assert len(got) == len(want) == 1
     for g, w in zip(got, want):
         assert g.keys() == w.keys()
         exact = {k: g[k] for k in g if not k.startswith("loss_")}

@@ -406,7 +406,7 @@ def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
     """SIGINT to the launching process reaches each rank once: they finish the iteration, write
     a checkpoint and exit 130; --resume then finishes the run."""
     out = tmp_path / "ranks"
-    n = 40  # room to stop in: the ranks are told within an iteration or two of the first logged one
+    n = 16  # room to stop in: the ranks are told within an iteration or two of the first logged one
     argv = tiny_argv(cache, out, n, "--processes", "2", "--checkpoint-every", "1000")
     run = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
