@@ -1285,6 +1285,7 @@ class StepOutcome:
     action: dict  # a, as executed (position [3], quaternion [4], gripper_open, avoid_collisions)
     d: float  # distance(foresight, observation): Eq. (8)'s Chamfer in m^2 with the paper's detector, a share
     # of points in [0, 1] with visible_outlier_distance (evaluate.py's default)
+    distance: str  # what gave d: "chamfer_distance" (Eq. 8) or the __name__ of the `distance` given
     rolled_back: bool  # d > tau
     rollback_action: dict | None  # a^- + eps when rolled back
     observation: object  # the last observation: after the rollback when there was one
@@ -1358,7 +1359,8 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
         rollback = rollback_target(a_prev, policy.cfg.rollback_noise, policy.cfg.bounds, generator)
         observation = execute(rollback)
     # 17: end if
-    return StepOutcome(action=action, d=d, rolled_back=rollback is not None, rollback_action=rollback,
+    used = "chamfer_distance" if distance is None else getattr(distance, "__name__", type(distance).__name__)
+    return StepOutcome(action=action, d=d, distance=used, rolled_back=rollback is not None, rollback_action=rollback,
                        observation=observation, predicted_points=P_tilde, observed_points=P_plus)
 
 

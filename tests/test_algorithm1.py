@@ -103,7 +103,7 @@ def test_executes_the_decoded_action_and_rolls_back_iff_the_chamfer_distance_exc
     assert first["gripper_open"] == bool(a["gripper_open"][0]) and first["avoid_collisions"] == bool(a["avoid_collisions"][0])
     torch.testing.assert_close(outcome.predicted_points, predicted, rtol=0.0, atol=1e-6)
     assert torch.equal(outcome.observed_points, cloud)
-    assert outcome.d == pytest.approx(expected, rel=1e-5, abs=1e-9)
+    assert outcome.d == pytest.approx(expected, rel=1e-5, abs=1e-9) and outcome.distance == "chamfer_distance"
     assert outcome.rolled_back == above and len(robot.calls) == 1 + above
     if above:
         assert outcome.rollback_action is robot.calls[1] and outcome.observation == "observation 2"
@@ -126,6 +126,25 @@ def test_a_given_actor_replaces_f_action_and_drives_the_foresight():
     with torch.no_grad():
         _, future = policy.foresee(policy.f_sem(o["voxels"]), o, planned)
     torch.testing.assert_close(outcome.predicted_points, future["means"][0])
+
+
+def test_a_given_distance_replaces_eq_8_in_line_14_and_is_named_in_the_outcome():
+    """distance(P_tilde, P_plus, o_plus) stands in for Eq. (8): it sees the foresight, the observed
+    cloud and the observation after a, its value is d, and the outcome names it."""
+    policy, o = setup()
+    _, predicted = foresight()
+    cloud, seen = predicted[::2] + 0.01, []
+
+    def share_far(P_tilde, P_plus, o_plus):
+        seen.append((P_tilde, P_plus, o_plus))
+        return 0.75
+
+    robot = Robot()
+    outcome = sgf.self_correcting_step(policy, o, A_PREV, robot.execute, lambda _: cloud, 0.5, distance=share_far)
+    (P_tilde, P_plus, o_plus), = seen
+    torch.testing.assert_close(P_tilde, predicted, rtol=0.0, atol=1e-6)
+    assert torch.equal(P_plus, cloud) and o_plus == "observation 1"
+    assert outcome.d == 0.75 and outcome.distance == "share_far" and outcome.rolled_back and len(robot.calls) == 2
 
 
 def test_foresight_mask_selects_the_gaussians_that_count_for_d():
