@@ -8,7 +8,7 @@ the plumbing below the last of them):
   convention; tasks.camera_from_pybullet builds them from PyBullet's matrices), depth -> world
   point clouds, the voxel grid;
 - render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
-  the original 3DGS rasteriser (EWA projection, 0.99 alpha cap, 1/255 skip, 1e-4 stop);
+  the original 3DGS rasteriser (EWA projection, 0.99 cap on the weight omega, 1/255 skip, 1e-4 stop);
 - chamfer_distance: Eq. (8), three lines;
 - Config: every size, the paper's value beside the CPU default;
 - Vocabulary: the words of the instruction q (a stand-in for CLIP's tokenizer);
@@ -63,8 +63,8 @@ import torch.nn.functional as F
 # Constants, each with its source
 # ----------------------------------------------------------------------------------------------
 
-MAX_ALPHA = 0.99  # 3DGS forward.cu: alpha = min(0.99, ...)
-MIN_ALPHA = 1.0 / 255.0  # 3DGS: a contribution below 1/255 is skipped
+MAX_OMEGA = 0.99  # 3DGS forward.cu: alpha = min(0.99, ...) (3DGS's alpha is the paper's omega, Eq. 2)
+MIN_OMEGA = 1.0 / 255.0  # 3DGS: a contribution below 1/255 is skipped
 MIN_TRANSMITTANCE = 1e-4  # 3DGS: a pixel stops before transmittance would fall below this
 EWA_LOWPASS = 0.3  # 3DGS: low-pass filter added to the 2D covariance, in px^2 (EWA Eq. 31)
 NEAR_Z = 0.01  # gsplat's near_plane: camera z <= 0.01 is dropped (the 3DGS rasteriser culls z <= 0.2)
@@ -292,19 +292,21 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
 # Renderer: Eq. (2)-(3), alpha blending of projected 3D Gaussians with the rules of 3DGS
 # ----------------------------------------------------------------------------------------------
 #
-# Eq. (2) as printed multiplies (1 - w_j) over all N Gaussians; it must run over the Gaussians in
-# front of i, sorted by depth, as in 3DGS: C = sum_i c_i alpha_i prod_{j<i} (1 - alpha_j).
+# Names as in the paper: alpha_i is Gaussian i's opacity, omega_i = alpha_i exp(-1/2 d^T Sigma'^-1 d)
+# its weight at a pixel (d: the pixel centre minus the projected mean; 3DGS calls omega "alpha").
+# Eq. (2) as printed multiplies (1 - omega_j) over all N Gaussians; it must run over the Gaussians
+# in front of i, sorted by depth, as in 3DGS: C = sum_i c_i omega_i prod_{j<i} (1 - omega_j).
 #
-# Speed: a Gaussian can only reach pixels where its alpha is >= 1/255, i.e. where its Mahalanobis
-# distance is <= sqrt(2 ln(255 o)) <= 3.33. We enumerate exactly those (Gaussian, pixel) pairs
+# Speed: a Gaussian can only reach pixels where its omega is >= 1/255, i.e. where its Mahalanobis
+# distance is <= sqrt(2 ln(255 alpha_i)) <= 3.33. We enumerate exactly those (Gaussian, pixel) pairs
 # from each Gaussian's bounding box and sort them once by (pixel, depth): each pixel's list of
 # pairs, front to back, is then contiguous. Cost follows the number of overlaps, not N x pixels.
 #
 # Eq. (2) on those lists, for pixel p with Gaussians i = 0, 1, ... front to back:
-#   T_i = prod_{j<i} (1 - alpha_j)  each list is one row of a [pixels, longest list + 1] grid that
+#   T_i = prod_{j<i} (1 - omega_j)  each list is one row of a [pixels, longest list + 1] grid that
 #                                   starts with a 1; cumprod along the row gives T_i from p's own
 #                                   pairs alone (no other pixel's pair enters it: nothing drifts);
-#   w_i = alpha_i T_i               per pair, set to 0 from the pair that takes T below 1e-4 on;
+#   w_i = omega_i T_i               per pair, set to 0 from the pair that takes T below 1e-4 on;
 #   C_p = sum_i c_i w_i             a segmented sum: index_add of every pair into its pixel.
 
 def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
@@ -411,12 +413,12 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
     centre = torch.stack([(pix % W).to(dtype) + 0.5, (pix // W).to(dtype) + 0.5], -1)  # [P,2]
     dx, dy = (centre - pair[:, :2]).unbind(1)  # [P] each
     power = -0.5 * (pair[:, 2] * dx * dx + 2 * pair[:, 3] * dx * dy + pair[:, 4] * dy * dy)
-    omega = torch.clamp(pair[:, 5] * torch.exp(power), max=MAX_ALPHA)  # [P] Eq. (2): omega_i = alpha_i exp(...)
+    omega = torch.clamp(pair[:, 5] * torch.exp(power), max=MAX_OMEGA)  # [P] Eq. (2): omega_i = alpha_i exp(...)
 
     # Drop the skipped pairs (omega < 1/255 changes nothing) and group the rest by pixel; a
     # stable sort keeps each pixel's list in depth order, as _overlaps lists the pairs Gaussian
     # by Gaussian (gid is the depth rank).
-    visible = torch.nonzero(omega.detach() >= MIN_ALPHA).squeeze(1)  # [P']
+    visible = torch.nonzero(omega.detach() >= MIN_OMEGA).squeeze(1)  # [P']
     pix, by_pixel = torch.sort(pix[visible], stable=True)
     order = visible[by_pixel]  # [P']
     gid, omega = gid[order], omega[order]
@@ -480,7 +482,7 @@ class Config:
     n_gaussians: int = 2048  # N, also the points of the cloud; paper: 16384
     # f_sem, f_action
     encoder_channels: int = 32  # f_sem's feature channels C (not given in the paper)
-    patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens
+    patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens; PerAct: 5 (100^3 -> 20^3)
     n_latents: int = 64  # paper (PerAct): 2048
     latent_dim: int = 128  # paper (PerAct): 512
     depth: int = 4  # self-attention layers; paper (PerAct): 6
@@ -511,10 +513,10 @@ class Config:
     lambda_flow: float = 1.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
     # losses, Eq. (4), (7), (11)
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
-    lambda_cur: float = 1.0
-    lambda_pre: float = 1.0
-    lambda_sem: float = 0.1
-    lambda_p: float = 100.0  # Chamfer is in m^2: 1 cm^2 -> 0.01
+    lambda_cur: float = 1.0  # Eq. (11); the paper gives no value for the four lambdas
+    lambda_pre: float = 1.0  # Eq. (11)
+    lambda_sem: float = 0.1  # Eq. (4)
+    lambda_p: float = 100.0  # Eq. (7); Chamfer is in m^2: 1 cm^2 -> 0.01
     # action targets (PerAct: one-hot; RVT: a Gaussian-smoothed translation heatmap)
     trans_sigma: float = 1.0  # voxels; the translation target is exp(-d^2 / 2 sigma^2), 0 = one-hot
     rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
@@ -522,8 +524,9 @@ class Config:
     optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
     lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords (1e-2
     # at batch 4 learned faster for 1000 steps, then its gripper and rotation heads collapsed: docs/learning_probes.md)
-    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine
-    weight_decay: float = 1e-6
+    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not given in
+    # the paper; PerAct's config: 3000 warm-up steps)
+    weight_decay: float = 1e-6  # not given in the paper
     grad_clip: float = 1.0  # global gradient norm clip (0: none); without it a loss spike at iteration ~2100
     # of one run (grip 0.01 -> 3.0) left the rotation, gripper and collision heads constant for good
     batch_size: int = 4  # paper: 2; split over train.py's two processes (2 each), 1.5x the samples a second of one
@@ -534,9 +537,9 @@ class Config:
     aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
     # Algorithm 1
     rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
-    tau: float = 0.0004  # Eq. (8)'s threshold, m^2; evaluate.py reads it only for --detector eq8 with
-    # --val-episodes 0 (otherwise tau is the label-free quantile rule on validation episodes)
-    max_rollbacks: int = 3  # per episode; Algorithm 1 itself rolls back at most once per step
+    tau: float = 0.0004  # Eq. (8)'s threshold, m^2 (paper: 0.40, units not given); evaluate.py reads it only
+    # for --detector eq8 without validation episodes to set tau from (--val-episodes 0, or --show)
+    max_rollbacks: int = 3  # per episode (not in the paper); Algorithm 1 itself rolls back at most once per step
 
     def __post_init__(self):
         _check_config(self)  # the rules are with the other input checks, at the end of the file
@@ -1128,7 +1131,7 @@ class ForesightPolicy(nn.Module):
 class StepOutcome:
     action: dict  # a, as executed (position [3], quaternion [4], gripper_open, avoid_collisions)
     d: float  # distance(foresight, observation): Eq. (8)'s Chamfer in m^2 with the paper's detector, a share
-    # of points in [0, 1] with visible_outlier_distance (evaluate.py's default)
+    # of points in [0, 1] with visible_outlier_distance or object_outlier_distance (evaluate.py's default)
     distance: str  # what gave d: "chamfer_distance" (Eq. 8) or the __name__ of the `distance` given
     rolled_back: bool  # d > tau
     rollback_action: dict | None  # a^- + eps when rolled back

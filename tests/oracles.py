@@ -17,9 +17,10 @@ import math
 import numpy as np
 import torch
 
-# The 3DGS rasteriser's constants (forward.cu / auxiliary.h), restated here on purpose.
-MAX_ALPHA = 0.99
-MIN_ALPHA = 1.0 / 255.0
+# The 3DGS rasteriser's constants (forward.cu / auxiliary.h), restated here on purpose. Names as in
+# the paper: alpha_i is a Gaussian's opacity, omega_i its weight at a pixel (3DGS's "alpha").
+MAX_OMEGA = 0.99
+MIN_OMEGA = 1.0 / 255.0
 MIN_TRANSMITTANCE = 1e-4
 EWA_LOWPASS = 0.3  # px^2
 NEAR_Z = 0.01
@@ -87,7 +88,7 @@ def project_gaussians_loop(means, quats, scales, camera):
 def render_loop(means, quats, scales, opacities, colors, camera, features=None):
     """The 3DGS rules, one pixel and one Gaussian at a time, in float64. Returns
     dict(rgb [H,W,C], alpha [H,W], depth [H,W][, features [H,W,F]]) as float64 tensors."""
-    o, col = _np64(opacities), _np64(colors)
+    alpha, col = _np64(opacities), _np64(colors)
     feat = None if features is None else _np64(features)
     H, W = camera.height, camera.width
     splats = project_gaussians_loop(means, quats, scales, camera)
@@ -102,13 +103,13 @@ def render_loop(means, quats, scales, opacities, colors, camera, features=None):
             T = 1.0  # transmittance
             for (z, i, u, v, _), conic in zip(splats, conics):
                 d = np.array([px - u, py - v])
-                alpha = min(MAX_ALPHA, o[i] * math.exp(-0.5 * d @ conic @ d))
-                if alpha < MIN_ALPHA:
+                omega = min(MAX_OMEGA, alpha[i] * math.exp(-0.5 * d @ conic @ d))  # Eq. (2)
+                if omega < MIN_OMEGA:
                     continue
-                T_next = T * (1 - alpha)
+                T_next = T * (1 - omega)
                 if T_next < MIN_TRANSMITTANCE:
                     break  # this Gaussian is not added, and nothing behind it
-                w = alpha * T
+                w = omega * T
                 rgb[r, c] += w * col[i]
                 alpha_img[r, c] += w
                 depth[r, c] += w * z
@@ -171,12 +172,12 @@ def render_dense(means, quats, scales, opacities, colors, camera, features=None)
     py = (rows.reshape(-1) + 0.5)[:, None]
     dx, dy = px - u, py - v  # [P,n]
     power = -0.5 * (ia * dx * dx + 2 * ib * dx * dy + ic * dy * dy)
-    alpha = torch.clamp(opacities[keep] * torch.exp(power), max=MAX_ALPHA)  # [P,n]
-    alpha = torch.where(alpha >= MIN_ALPHA, alpha, torch.zeros_like(alpha))
-    T_after = torch.cumprod(1 - alpha, dim=1)  # transmittance after each Gaussian
+    omega = torch.clamp(opacities[keep] * torch.exp(power), max=MAX_OMEGA)  # [P,n]
+    omega = torch.where(omega >= MIN_OMEGA, omega, torch.zeros_like(omega))
+    T_after = torch.cumprod(1 - omega, dim=1)  # transmittance after each Gaussian
     T_before = torch.cat([torch.ones_like(T_after[:, :1]), T_after[:, :-1]], 1)
     # T_after only falls, so "stop before the first Gaussian that takes T below 1e-4" keeps a prefix
-    w = alpha * T_before * (T_after >= MIN_TRANSMITTANCE).to(dtype)  # [P,n]
+    w = omega * T_before * (T_after >= MIN_TRANSMITTANCE).to(dtype)  # [P,n]
     out = {"rgb": (w @ colors[keep]).reshape(H, W, -1),
            "alpha": w.sum(1).reshape(H, W),
            "depth": (w @ z).reshape(H, W)}

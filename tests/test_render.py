@@ -160,8 +160,8 @@ def test_single_gaussian_on_axis_is_the_closed_form_2d_gaussian(o, z, scale):
     var = (f * scale / z) ** 2 + oracles.EWA_LOWPASS  # px^2
     r, c = np.meshgrid(np.arange(9) - 4.0, np.arange(9) - 4.0, indexing="ij")  # from the middle pixel
     raw = o * np.exp(-(r * r + c * c) / (2 * var))
-    w = np.where(raw >= oracles.MIN_ALPHA, np.minimum(oracles.MAX_ALPHA, raw), 0.0)
-    clear = np.abs(raw - oracles.MIN_ALPHA) > 1e-9  # on the 1/255 edge either reading is right
+    w = np.where(raw >= oracles.MIN_OMEGA, np.minimum(oracles.MAX_OMEGA, raw), 0.0)
+    clear = np.abs(raw - oracles.MIN_OMEGA) > 1e-9  # on the 1/255 edge either reading is right
     np.testing.assert_allclose(out["alpha"].numpy()[clear], w[clear], rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["depth"].numpy()[clear], z * w[clear], rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["rgb"].numpy()[clear], w[clear][:, None] * np.array([0.2, 0.6, 1.0]),
