@@ -176,7 +176,8 @@ def argument_problems(args: Args) -> list[str]:
     if not all(s.isdigit() for s in seeds):
         problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
     if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
-        problems.append(f"--tau must be a finite number >= 0 (m^2), got {args.tau}")
+        problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
+                        f"got {args.tau}")
     if args.tau_rule not in ("quantile", "val-sweep"):
         problems.append(f"--tau-rule must be quantile or val-sweep, got {args.tau_rule!r}")
     if not 0.0 < args.tau_quantile < 1.0:
@@ -414,6 +415,36 @@ class StepDistances:
                 "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
 
 
+class Execution:
+    """Line 6 of Algorithm 1 on the env, for one episode: execute(a) steps the env and keeps each
+    call's info in `infos` (a step's, then its rollback's; the episode clears it before each
+    step). With labels, each info also holds the expert's probe from the state the call left and
+    whether the hand closed on nothing, and `probe` is the one from before the step. oracle and
+    policy_oracle are line 14's d from the simulator's truth and from the expert's verdict."""
+
+    def __init__(self, env, labels: bool):
+        self.env, self.labels, self.infos = env, labels, []
+        self.probe = env.expert_probe() if labels else None
+
+    def execute(self, a: dict) -> dict:
+        env = self.env
+        action, was_open = to_env_action(a), env.robot.gripper_open
+        o, info = env.step(action)
+        if self.labels:  # the expert tried from the state this left; did the hand close on nothing?
+            info = {**info, "probe": env.expert_probe(),
+                    "closed_on_nothing": bool(was_open and not action.gripper_open and env.held() is None)}
+        self.infos.append({**info, "observation": o})
+        return o
+
+    def oracle(self, P_tilde, P_plus, o_plus) -> float:
+        """1 on a step the simulator calls failed, else 0."""
+        return float(is_failure(self.infos[0]))
+
+    def policy_oracle(self, P_tilde, P_plus, o_plus) -> float:
+        """1 on a step the expert's probes call failed (policy_failure), else 0."""
+        return float(policy_failure(self.probe, self.infos[0]))
+
+
 def run_episode(job: dict, on_step=None) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
     on_step, when given, is called after each key-pose step with its log entry plus what a picture
@@ -431,53 +462,46 @@ def run_episode(job: dict, on_step=None) -> dict:
         timestep, executed, rollbacks, log = 0, 0, 0, []
         actor, detector = parts_of(job["condition"])
         plan = env.expert() if actor == "expert" else None
-        labels = job.get("label_policy", False) or detector == "policy-oracle"
-        probe = env.expert_probe() if labels else None  # from the state before the next step
+        run = Execution(env, labels=job.get("label_policy", False) or detector == "policy-oracle")
 
         def act():
             return expert_batch(next(plan))
 
         while executed < budget and not env.success():
-            infos = []
-
-            def execute(a):
-                action, was_open = to_env_action(a), env.robot.gripper_open
-                o, info = env.step(action)
-                if labels:  # the expert tried from the state this left; did the hand close on nothing?
-                    info = {**info, "probe": env.expert_probe(),
-                            "closed_on_nothing": bool(was_open and not action.gripper_open and env.held() is None)}
-                infos.append({**info, "observation": o})
-                return o
-
+            run.infos = []
             o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
             step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            if detector == "oracle":  # the simulator's truth as line 14's d: 1 on a failed step, else 0
-                line14, used = (lambda P_tilde, P_plus, o_plus: float(is_failure(infos[0]))), "oracle"
-            elif detector == "policy-oracle":  # the same with the expert's verdict on this step
-                line14, used = (lambda P_tilde, P_plus, o_plus: float(policy_failure(probe, infos[0]))), "policy-oracle"
+            if detector == "oracle":
+                line14, used = run.oracle, "oracle"
+            elif detector == "policy-oracle":
+                line14, used = run.policy_oracle, "policy-oracle"
             else:
                 line14, used = step_d.line14(job["detector"]), job["detector"]
-            tau = (ORACLE_TAU if detector.endswith("oracle") else job["tau"]) if (detector != "off" and allow) else math.inf
+            if detector == "off" or not allow:
+                tau = math.inf
+            else:
+                tau = ORACLE_TAU if detector in ("oracle", "policy-oracle") else job["tau"]
             try:
-                outcome = sgf.self_correcting_step(model, o, a_prev, execute, step_d.cloud_of, tau, generator,
+                outcome = sgf.self_correcting_step(model, o, a_prev, run.execute, step_d.cloud_of, tau, generator,
                                                    act=act if plan is not None else None, distance=line14)
             except StopIteration:  # the expert's plan is spent
                 break
-            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, infos[0]["observation"]
-            events = list(infos[0].get("events", []))
-            failure = is_failure(infos[0])
+            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
+            events = list(run.infos[0].get("events", []))
+            failure = is_failure(run.infos[0])
             rolled_back = outcome.rolled_back
             obs = outcome.observation
-            executed += len(infos)
+            executed += len(run.infos)
             step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
-                    "grasp_lost": bool(infos[0].get("grasp_lost")), "rolled_back": rolled_back,
-                    "ok": bool(infos[0].get("ok", True))}
-            if labels:
-                step.update({"policy_failure": policy_failure(probe, infos[0]), "expert_could_finish": probe["finishes"],
-                             "expert_can_finish": infos[0]["probe"]["finishes"],
-                             "closed_on_nothing": infos[0]["closed_on_nothing"]})
-                probe = infos[-1]["probe"]  # after the step, or after its rollback
+                    "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
+                    "ok": bool(run.infos[0].get("ok", True))}
+            if run.labels:
+                step.update({"policy_failure": policy_failure(run.probe, run.infos[0]),
+                             "expert_could_finish": run.probe["finishes"],
+                             "expert_can_finish": run.infos[0]["probe"]["finishes"],
+                             "closed_on_nothing": run.infos[0]["closed_on_nothing"]})
+                run.probe = run.infos[-1]["probe"]  # after the step, or after its rollback
             if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
                 step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
