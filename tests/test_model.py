@@ -323,16 +323,24 @@ def test_held_f_predict_reads_each_gaussian_in_the_grippers_frame(seed):
     assert x.shape[1] == sgf.ForesightPredictor(synthetic.tiny_config(foresight="free")).mlp[0].in_features + 6
 
 
-def test_f_predict_shapes(cfg, vocab, batch):
+def test_foresee_moves_only_the_means_and_rotations(cfg, vocab, batch):
+    """Omega+ = f_predict(f_reg(z), a) on a batch, with random weights (the last layer too): Eq. (6)
+    changes each Gaussian's mean and rotation only, so scale, colour, opacity and h are Omega's own,
+    the rotations stay unit quaternions, and `motion` is exactly mu+ - mu."""
     policy = policy_for(cfg, vocab)
+    with torch.no_grad():
+        policy.f_predict.mlp[-1].weight.normal_(0.0, 0.05)
+        policy.f_predict.mlp[-1].bias.normal_(0.0, 0.05)
     z = policy.f_sem(batch["voxels"])
     current, future = policy.foresee(z, batch, expert_action(batch))
-    B, N = 2, cfg.n_gaussians
-    assert future["means"].shape == (B, N, 3) and future["residual"].shape == (B, N, 3)
-    assert future["quats"].shape == (B, N, 4)
-    assert future["gate"].shape == (B, N)
+    B, N = batch["points"].shape[:2]
+    assert future["means"].shape == (B, N, 3) and future["gate"].shape == (B, N)
     for key in ("scales", "colors", "opacities", "features"):
-        assert future[key].shape == current[key].shape
+        assert torch.equal(future[key], current[key]), key
+    assert (future["means"] - current["means"]).abs().max() > 1e-3  # the foresight moved something
+    assert not torch.allclose(future["quats"], current["quats"])
+    torch.testing.assert_close(future["quats"].norm(dim=-1), torch.ones(B, N, dtype=future["quats"].dtype))
+    torch.testing.assert_close(future["motion"], future["means"] - current["means"], rtol=0, atol=1e-7)
 
 
 @pytest.mark.parametrize("form", ["free", "held"])
