@@ -1,25 +1,29 @@
 """sgf: self-correcting robot manipulation via Gaussian-splatted foresight, in one file.
 
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
-The pieces, in the order this file defines them (each section uses only those above it, and
-the plumbing below the last of them):
+The pieces, in the paper's order (its method: "Foresight-driven self-correction", Eq. 1-8, then
+"Foresight-driven self-correcting manipulation", Eq. 9-11), after the geometry they all use; each section uses only those above it, and the plumbing at the
+end (phase 3's loss also the extension's visible_points):
 
 - geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV
   convention; tasks.camera_from_pybullet builds them from PyBullet's matrices), depth -> world
   point clouds, the voxel grid;
+- Config: every size, the paper's value beside the CPU default;
+- GaussianRegressor: f_reg, Eq. (1);
 - render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
   the original 3DGS rasteriser (EWA projection, 0.99 cap on the weight omega, 1/255 skip, 1e-4 stop);
-- chamfer_distance: Eq. (8), three lines;
-- Config: every size, the paper's value beside the CPU default;
+- SegmentationFeatures: psi of Eq. (4) (a stand-in for Stable Diffusion features);
+  current_scene_loss: l_cur, Eq. (4);
+- ForesightPredictor: f_predict, Eq. (5)-(6);
+- chamfer_distance: Eq. (8)'s D, three lines (Eq. 7 uses it too);
+- foresight_loss: l_pre, Eq. (7); scene_foresight_loss: phase 3's loss for f_predict alone (not
+  in the paper: Eq. 7's Chamfer term per semantic class, on the scene points failure detection
+  compares);
 - Vocabulary: the words of the instruction q (a stand-in for CLIP's tokenizer);
 - VoxelEncoder: f_sem, Eq. (9);
 - ActionTransformer: f_action, Eq. (10), PerceiverIO with PerAct's heads; beside it
   LanguageEncoder, q's stand-in for CLIP's text tower (built from the same attention block);
-- GaussianRegressor: f_reg, Eq. (1);  SegmentationFeatures: psi of Eq. (4) (a stand-in for
-  Stable Diffusion features);  ForesightPredictor: f_predict, Eq. (5)-(6);
-- action_loss, current_scene_loss (Eq. 4), foresight_loss (Eq. 7), total_loss (Eq. 11);
-  scene_foresight_loss: phase 3's loss for f_predict alone (not in the paper: Eq. 7's Chamfer
-  term per semantic class, on the scene points failure detection compares);
+- action_loss: l_action; total_loss: Eq. (11);
 - ForesightPolicy: the parts together;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper;
 - an extension, not in the paper: visible_outlier_distance, the share of points off by 1.5 cm
@@ -38,7 +42,8 @@ Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
   Eq. (5)-(6)  Omega+ = f_predict(Omega, a)      class ForesightPredictor
   Eq. (7)      l_pre                             def foresight_loss (phase 3: def scene_foresight_loss)
   Eq. (8)      d = D(mu+, P)                     def chamfer_distance
-  Algorithm 1  detect and roll back              def self_correcting_step (its lines numbered 1-17)
+  Algorithm 1  detect and roll back              def self_correcting_step (lines numbered 1-17; after
+                                                 the policy it runs)
   Eq. (9)      z = f_sem(o)                      class VoxelEncoder (o: def voxelize)
   Eq. (10)     a = f_action(z, q, p)             class ActionTransformer (l_action: def action_loss)
   Eq. (11)     l_total, two phases               def total_loss, ForesightPolicy.losses
@@ -289,6 +294,131 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
 
 
 # ----------------------------------------------------------------------------------------------
+# Configuration: CPU defaults, the paper's values beside them
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Config:
+    # observation and scene
+    image_size: int = 64  # paper: 128 (front RGB-D camera)
+    n_views: int = 4  # supervision views M; paper: 20
+    render_views: int = 1  # of the M views, how many are rendered per example and iteration
+    bounds: tuple = (0.10, -0.32, -0.01, 0.74, 0.32, 0.63)  # workspace (xyz min, xyz max), m = tasks.WORKSPACE_BOUNDS
+    voxel_resolution: int = 32  # paper: 100
+    n_gaussians: int = 2048  # N, also the points of the cloud; paper: 16384
+    # f_sem, f_action
+    encoder_channels: int = 32  # f_sem's feature channels C (not given in the paper)
+    patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens; PerAct: 5 (100^3 -> 20^3)
+    n_latents: int = 64  # paper (PerAct): 2048
+    latent_dim: int = 128  # paper (PerAct): 512
+    depth: int = 4  # self-attention layers; paper (PerAct): 6
+    n_heads: int = 4  # attention heads (not given in the paper)
+    max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
+    proprio_dim: int = 4  # gripper open, two finger positions, timestep
+    condition_patches: bool = True  # add the pooled instruction and proprioception to every patch token, so
+    # each voxel knows the task and the stage (PerAct: context tokens only; +26 points held-out, docs/learning_probes.md)
+    upsample: str = "nearest"  # f_sem's coarse -> fine upsampling: 'nearest' (12 % faster a step) or 'trilinear'
+    timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
+    rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
+    # f_reg, f_predict
+    feature_dim: int = 8  # semantic feature h per Gaussian, the size of psi's embedding (paper: Stable Diffusion features)
+    n_semantic_classes: int = 32  # labels the psi stand-in embeds
+    hidden_dim: int = 64  # f_reg's and f_predict's MLP width (not given in the paper)
+    min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
+    max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
+    max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point (a voxel let the
+    # colour loss spread 89 % of them to the bound, 2 cm off the surface: docs/learning_probes.md)
+    foresight: str = "held"  # f_predict: 'free' (Eq. 5-6 as first built here: a clamped gate, an unbounded residual)
+    # or 'held' (a sigmoid gate that reads where the Gaussian sits in the hand, a residual within residual_bound)
+    residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
+    foresight_iterations: int = 4500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3);
+    # 1500 left moved objects' foresight no closer than doing nothing (median 1.1x), 4500 3.6x (docs/learning_probes.md)
+    foresight_batch: int = 8  # transitions per phase-3 step
+    foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
+    lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
+    lambda_flow: float = 1.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
+    # losses, Eq. (4), (7), (11)
+    background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
+    lambda_cur: float = 1.0  # Eq. (11); the paper gives no value for the four lambdas
+    lambda_pre: float = 1.0  # Eq. (11)
+    lambda_sem: float = 0.1  # Eq. (4)
+    lambda_p: float = 100.0  # Eq. (7); Chamfer is in m^2: 1 cm^2 -> 0.01
+    # action targets (PerAct: one-hot; RVT: a Gaussian-smoothed translation heatmap)
+    trans_sigma: float = 1.0  # voxels; the translation target is exp(-d^2 / 2 sigma^2), 0 = one-hot
+    rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
+    # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
+    optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
+    lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords (1e-2
+    # at batch 4 learned faster for 1000 steps, then its gripper and rotation heads collapsed: docs/learning_probes.md)
+    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not given in
+    # the paper; PerAct's config: 3000 warm-up steps)
+    weight_decay: float = 1e-6  # not given in the paper
+    grad_clip: float = 1.0  # global gradient norm clip (0: none); without it a loss spike at iteration ~2100
+    # of one run (grip 0.01 -> 3.0) left the rotation, gripper and collision heads constant for good
+    batch_size: int = 4  # paper: 2; split over train.py's two processes (2 each), 1.5x the samples a second of one
+    iterations: int = 4000  # paper: 300000; train.py's default run (about 50 minutes on two cores)
+    phase1_fraction: float = 0.8  # paper: 3000 / 300000; here most: the action loss needs the steps, a phase-1 step costs 0.55 of a phase-2 one
+    # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
+    aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y (z would lift the table out); PerAct-scale 0.08 fits nothing in this budget
+    aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
+    # Algorithm 1
+    rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
+    tau: float = 0.0004  # Eq. (8)'s threshold, m^2 (paper: 0.40, units not given); evaluate.py reads it only
+    # for --detector eq8 without validation episodes to set tau from (--val-episodes 0, or --show)
+    max_rollbacks: int = 3  # per episode (not in the paper); Algorithm 1 itself rolls back at most once per step
+
+    def __post_init__(self):
+        _check_config(self)  # the rules are with the other input checks, at the end of the file
+
+
+# ----------------------------------------------------------------------------------------------
+# f_reg, Eq. (1): one Gaussian per point of the front cloud, regressed from the voxel features
+# ----------------------------------------------------------------------------------------------
+
+def normalize_points(points: torch.Tensor, bounds) -> torch.Tensor:
+    """World points [...,3] -> [-1,1] over the workspace."""
+    b = _as_bounds(bounds, points)
+    return 2 * (points - b[0]) / (b[1] - b[0]) - 1
+
+
+def sample_voxel_features(z: torch.Tensor, points: torch.Tensor, bounds) -> torch.Tensor:
+    """Trilinear sample of z [B,C,R,R,R] (axes x, y, z) at world points [B,N,3] -> [B,N,C]."""
+    grid = normalize_points(points, bounds).flip(-1)  # grid_sample wants (W, H, D) = (z, y, x)
+    out = F.grid_sample(z, grid[:, :, None, None, :], align_corners=False)  # [B,C,N,1,1]
+    return out[:, :, :, 0, 0].transpose(1, 2)
+
+
+class GaussianRegressor(nn.Module):
+    """Omega = f_reg(z): offset, scale, rotation, colour, opacity and feature h per point."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.max_offset = cfg.max_offset  # a Gaussian stays within max_offset of its point
+        self.mlp = nn.Sequential(nn.Linear(cfg.encoder_channels + 6, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, 3 + 3 + 4 + 3 + 1 + cfg.feature_dim))
+
+    def forward(self, z: torch.Tensor, points: torch.Tensor, colors: torch.Tensor) -> dict:
+        """z [B,C,R,R,R], points [B,N,3], colors [B,N,3] in [0,1] -> Gaussians, each [B,N,...]."""
+        cfg = self.cfg
+        x = torch.cat([sample_voxel_features(z, points, cfg.bounds),
+                       normalize_points(points, cfg.bounds), colors], -1)  # [B,N,C+6]
+        out = self.mlp(x)
+        offset, scale, rot, color, opacity, h = out.split([3, 3, 4, 3, 1, cfg.feature_dim], -1)
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=out.dtype, device=out.device)
+        c = colors.clamp(COLOR_CLAMP, 1 - COLOR_CLAMP)
+        return {
+            "means": points + self.max_offset * torch.tanh(offset),  # mu_i
+            "scales": cfg.min_scale + (cfg.max_scale - cfg.min_scale) * torch.sigmoid(scale + SCALE_START_LOGIT),
+            "quats": quat_normalize(identity + rot),  # r_i
+            "colors": torch.sigmoid(torch.log(c / (1 - c)) + color),  # c_i, starts at the pixel's
+            "opacities": torch.sigmoid(opacity[..., 0] + OPACITY_START_LOGIT),  # alpha_i
+            "features": h,  # h_i
+        }
+
+
+# ----------------------------------------------------------------------------------------------
 # Renderer: Eq. (2)-(3), alpha blending of projected 3D Gaussians with the rules of 3DGS
 # ----------------------------------------------------------------------------------------------
 #
@@ -449,6 +579,168 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
 
 
 # ----------------------------------------------------------------------------------------------
+# psi for Eq. (4): the semantic target features (stand-in for Stable Diffusion, see README)
+# ----------------------------------------------------------------------------------------------
+
+class SegmentationFeatures(nn.Module):
+    """psi(I_m): a fixed random unit embedding of each pixel's semantic class label.
+
+    The paper uses Stable Diffusion features, which cannot be downloaded here. The simulator's
+    semantic segmentation is genuinely semantic, so a fixed embedding of it plays the same role
+    for the cosine term of Eq. (4). Any module mapping [H,W] labels (or an image) to [H,W,F]
+    features can be passed to ForesightPolicy instead.
+    """
+
+    def __init__(self, n_classes: int, dim: int, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.register_buffer("table", F.normalize(torch.randn(n_classes, dim, generator=g), dim=1))
+
+    def forward(self, seg: torch.Tensor) -> torch.Tensor:
+        return self.table[seg.long().clamp(0, self.table.shape[0] - 1)]  # [...] -> [...,F]
+
+
+# ----------------------------------------------------------------------------------------------
+# l_cur, Eq. (4): the current scene's Gaussians rendered into the supervision views
+# ----------------------------------------------------------------------------------------------
+
+def _gaussians_of(gaussians: dict, b: int) -> dict:
+    return {k: v[b] for k, v in gaussians.items()}
+
+
+def render_in_views(g: dict, Ks: torch.Tensor, Ts: torch.Tensor, size: int, features: bool) -> list:
+    """Render one scene's Gaussians (dict of [N,...]) into V cameras (Ks [V,3,3], Ts [V,4,4])."""
+    return [render_gaussians(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"],
+                             Camera(K=K, world_to_camera=T, width=size, height=size),
+                             features=g["features"] if features else None)
+            for K, T in zip(Ks, Ts)]
+
+
+def over_background(out: dict, background: float) -> torch.Tensor:
+    """The rendered rgb [H,W,C] composited over a uniform background: C + (1 - alpha) bg."""
+    return out["rgb"] + (1 - out["alpha"])[..., None] * background
+
+
+def color_error(out: dict, image: torch.Tensor, background: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """||I~ - I||^2 per pixel, averaged over the pixels of `mask` [H,W] (all when None), against
+    the observed image [H,W,C] in [0,1]."""
+    err = ((over_background(out, background) - image) ** 2).sum(-1)  # [H,W]
+    if mask is None:
+        return err.mean()
+    return err[mask].sum() / mask.sum().clamp(min=1)
+
+
+def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config) -> dict:
+    """Eq. (4): colour loss + lambda_sem x semantic (1 - cos) loss over the supervision views.
+
+    The Frobenius norm is taken as a mean over pixels rather than a sum, so that the lambdas do
+    not depend on the image size, and only over the pixels a Gaussian can explain: those whose
+    depth unprojects inside the workspace (batch["sup_mask"]; the paper sums over every pixel,
+    but the table beyond the bounds has no Gaussian and only teaches the model to bloat its
+    Gaussians). 1 - cos is averaged over the pixels that show an object (label > 0)."""
+    color, sem = 0.0, 0.0
+    B = batch["sup_rgb"].shape[0]
+    for b in range(B):
+        views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
+                                cfg.image_size, features=True)
+        for v, out in enumerate(views):
+            color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background, batch["sup_mask"][b, v])
+            target = psi(batch["sup_seg"][b, v])  # [H,W,F]
+            fg = batch["sup_seg"][b, v] > 0
+            cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
+            sem = sem + (1 - cos).mean() if cos.numel() else sem
+    color, sem = color / B, sem / B
+    return {"cur": color + cfg.lambda_sem * sem, "cur_color": color, "cur_sem": sem}
+
+
+# ----------------------------------------------------------------------------------------------
+# f_predict, Eq. (5)-(6): move each Gaussian as the planned action moves the scene
+# ----------------------------------------------------------------------------------------------
+
+def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
+    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+
+
+class ForesightPredictor(nn.Module):
+    """(Delta r_i, Delta mu_i) = f_predict(g_i, a), Eq. (5).
+
+    An MLP per Gaussian reads the Gaussian (position, colour, opacity, feature h), the gripper's
+    current pose and the action a, both as numbers and as the Gaussian's position relative to
+    them. Objects are rigid (the paper's premise), and what moves during a key-pose step moves
+    with the gripper, so the MLP outputs a gate m_i in [0,1] saying how much the Gaussian follows
+    the gripper's motion, plus a residual offset and rotation:
+        Delta mu_i = m_i (R_a R_0^T (mu_i - p_0) + p_a - mu_i) + delta_i
+        Delta r_i  = nlerp(1, q_a q_0^-1; m_i) * (1 + rho_i)
+    cfg.foresight picks the form of m_i and delta_i:
+      'free': m_i = clamp(MLP, 0, 1) and delta_i = MLP x RESIDUAL_SCALE x the half workspace,
+              unbounded; a zero MLP output is the current scene unchanged.
+      'held': m_i = sigmoid(MLP + GATE_START_LOGIT), which has a gradient everywhere, and
+              delta_i = residual_bound x tanh(MLP); the MLP also reads the Gaussian's position in
+              the gripper's own frame now and at a, in units of HAND_SCALE, so that "between the
+              fingers" is a simple function of its inputs.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        n_in = (3 + 3 + 1 + cfg.feature_dim  # the Gaussian: position, colour, opacity, feature h
+                + 7 + 1 + 7 + 1  # the gripper's pose and open flag now, and the action a's
+                + 3 + 3)  # the Gaussian's position relative to the gripper now and to a
+        if cfg.foresight == "held":
+            n_in += 3 + 3  # ... and in the gripper's frame now and at a (tanh of HAND_SCALE units)
+        self.mlp = nn.Sequential(nn.Linear(n_in, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
+                                 nn.Linear(cfg.hidden_dim, 1 + 3 + 4))
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, gaussians: dict, gripper_pose: torch.Tensor, gripper_open: torch.Tensor,
+                action_position: torch.Tensor, action_quaternion: torch.Tensor,
+                action_gripper_open: torch.Tensor) -> dict:
+        """gaussians: dict of [B,N,...]; gripper_pose [B,7] (position, quaternion) before the
+        action; gripper_open [B]; action position [B,3], quaternion [B,4], gripper_open [B].
+        Returns the moved Gaussians, with the gate m_i ("gate", [B,N]), delta_i ("residual",
+        [B,N,3], m) and Delta mu_i ("motion", [B,N,3], m) beside them."""
+        cfg = self.cfg
+        mu = gaussians["means"]  # [B,N,3]
+        B, N = mu.shape[:2]
+        p0, q0 = gripper_pose[:, :3], quat_normalize(gripper_pose[:, 3:])
+        pa, qa = action_position, quat_normalize(action_quaternion)
+        span = (cfg.bounds[3] - cfg.bounds[0]) / 2
+        per_scene = torch.cat([normalize_points(p0, cfg.bounds), q0, gripper_open[:, None].to(mu),
+                               normalize_points(pa, cfg.bounds), qa, action_gripper_open[:, None].to(mu)], 1)
+        parts = [normalize_points(mu, cfg.bounds), gaussians["colors"], gaussians["opacities"][..., None],
+                 gaussians["features"], per_scene[:, None].expand(B, N, -1),
+                 (mu - p0[:, None]) / span, (mu - pa[:, None]) / span]
+        if cfg.foresight == "held":  # (R^T v) for every row v is v @ R: [B,N,3] @ [B,3,3]
+            parts += [torch.tanh((mu - p0[:, None]) @ quat_to_matrix(q0) / HAND_SCALE),
+                      torch.tanh((mu - pa[:, None]) @ quat_to_matrix(qa) / HAND_SCALE)]
+        m, delta, rho = self.mlp(torch.cat(parts, -1)).split([1, 3, 4], -1)  # from [B,N,n_in]
+        if cfg.foresight == "held":
+            m = torch.sigmoid(m + GATE_START_LOGIT)  # [B,N,1]
+            delta = cfg.residual_bound * torch.tanh(delta)  # [B,N,3], m
+        else:
+            m = m.clamp(0.0, 1.0)
+            delta = delta * span * RESIDUAL_SCALE
+        q_rel = quat_multiply(qa, quat_conjugate(q0))  # [B,4] the gripper's rotation
+        R_rel = quat_to_matrix(q_rel)  # [B,3,3]
+        follow = (mu - p0[:, None]) @ R_rel.transpose(1, 2) + pa[:, None]  # [B,N,3]
+        delta_mu = m * (follow - mu) + delta
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device)
+        q_follow = torch.where((q_rel[:, :1] < 0), -q_rel, q_rel)[:, None]  # shortest arc, [B,1,4]
+        delta_r = quat_multiply(quat_normalize((1 - m) * identity + m * q_follow), quat_normalize(identity + rho))
+        moved = dict(gaussians)
+        moved["means"] = mu + delta_mu  # Eq. (6): mu+ = mu + Delta mu
+        # Eq. (6) writes r+ = r + Delta r; rotations compose by the quaternion product, so here
+        # r+ = Delta r * r, which rotates Sigma by Delta r (colour, opacity, h unchanged)
+        moved["quats"] = quat_multiply(delta_r, gaussians["quats"])
+        moved["gate"] = m[..., 0]
+        moved["residual"] = delta
+        moved["motion"] = delta_mu
+        return moved
+
+
+# ----------------------------------------------------------------------------------------------
 # Chamfer distance: Eq. (8)
 # ----------------------------------------------------------------------------------------------
 
@@ -468,81 +760,68 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------------------------
-# Configuration: CPU defaults, the paper's values beside them
+# l_pre, Eq. (7): the foresight rendered into the post-action views, and Eq. (8)'s D to the next cloud
 # ----------------------------------------------------------------------------------------------
 
-@dataclass
-class Config:
-    # observation and scene
-    image_size: int = 64  # paper: 128 (front RGB-D camera)
-    n_views: int = 4  # supervision views M; paper: 20
-    render_views: int = 1  # of the M views, how many are rendered per example and iteration
-    bounds: tuple = (0.10, -0.32, -0.01, 0.74, 0.32, 0.63)  # workspace (xyz min, xyz max), m = tasks.WORKSPACE_BOUNDS
-    voxel_resolution: int = 32  # paper: 100
-    n_gaussians: int = 2048  # N, also the points of the cloud; paper: 16384
-    # f_sem, f_action
-    encoder_channels: int = 32  # f_sem's feature channels C (not given in the paper)
-    patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens; PerAct: 5 (100^3 -> 20^3)
-    n_latents: int = 64  # paper (PerAct): 2048
-    latent_dim: int = 128  # paper (PerAct): 512
-    depth: int = 4  # self-attention layers; paper (PerAct): 6
-    n_heads: int = 4  # attention heads (not given in the paper)
-    max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
-    proprio_dim: int = 4  # gripper open, two finger positions, timestep
-    condition_patches: bool = True  # add the pooled instruction and proprioception to every patch token, so
-    # each voxel knows the task and the stage (PerAct: context tokens only; +26 points held-out, docs/learning_probes.md)
-    upsample: str = "nearest"  # f_sem's coarse -> fine upsampling: 'nearest' (12 % faster a step) or 'trilinear'
-    timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
-    rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
-    # f_reg, f_predict
-    feature_dim: int = 8  # semantic feature h per Gaussian, the size of psi's embedding (paper: Stable Diffusion features)
-    n_semantic_classes: int = 32  # labels the psi stand-in embeds
-    hidden_dim: int = 64  # f_reg's and f_predict's MLP width (not given in the paper)
-    min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
-    max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
-    max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point (a voxel let the
-    # colour loss spread 89 % of them to the bound, 2 cm off the surface: docs/learning_probes.md)
-    foresight: str = "held"  # f_predict: 'free' (Eq. 5-6 as first built here: a clamped gate, an unbounded residual)
-    # or 'held' (a sigmoid gate that reads where the Gaussian sits in the hand, a residual within residual_bound)
-    residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
-    foresight_iterations: int = 4500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3);
-    # 1500 left moved objects' foresight no closer than doing nothing (median 1.1x), 4500 3.6x (docs/learning_probes.md)
-    foresight_batch: int = 8  # transitions per phase-3 step
-    foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
-    lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
-    lambda_flow: float = 1.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
-    # losses, Eq. (4), (7), (11)
-    background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
-    lambda_cur: float = 1.0  # Eq. (11); the paper gives no value for the four lambdas
-    lambda_pre: float = 1.0  # Eq. (11)
-    lambda_sem: float = 0.1  # Eq. (4)
-    lambda_p: float = 100.0  # Eq. (7); Chamfer is in m^2: 1 cm^2 -> 0.01
-    # action targets (PerAct: one-hot; RVT: a Gaussian-smoothed translation heatmap)
-    trans_sigma: float = 1.0  # voxels; the translation target is exp(-d^2 / 2 sigma^2), 0 = one-hot
-    rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
-    # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
-    optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
-    lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords (1e-2
-    # at batch 4 learned faster for 1000 steps, then its gripper and rotation heads collapsed: docs/learning_probes.md)
-    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not given in
-    # the paper; PerAct's config: 3000 warm-up steps)
-    weight_decay: float = 1e-6  # not given in the paper
-    grad_clip: float = 1.0  # global gradient norm clip (0: none); without it a loss spike at iteration ~2100
-    # of one run (grip 0.01 -> 3.0) left the rotation, gripper and collision heads constant for good
-    batch_size: int = 4  # paper: 2; split over train.py's two processes (2 each), 1.5x the samples a second of one
-    iterations: int = 4000  # paper: 300000; train.py's default run (about 50 minutes on two cores)
-    phase1_fraction: float = 0.8  # paper: 3000 / 300000; here most: the action loss needs the steps, a phase-1 step costs 0.55 of a phase-2 one
-    # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
-    aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y (z would lift the table out); PerAct-scale 0.08 fits nothing in this budget
-    aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
-    # Algorithm 1
-    rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
-    tau: float = 0.0004  # Eq. (8)'s threshold, m^2 (paper: 0.40, units not given); evaluate.py reads it only
-    # for --detector eq8 without validation episodes to set tau from (--val-episodes 0, or --show)
-    max_rollbacks: int = 3  # per episode (not in the paper); Algorithm 1 itself rolls back at most once per step
+def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
+    """Eq. (7): colour loss of the foresight in the post-action views (over the pixels inside the
+    workspace, as in Eq. 4) + lambda_p x Chamfer between the predicted means and the ground-truth
+    next cloud."""
+    color, chamfer = 0.0, 0.0
+    B = batch["next_sup_rgb"].shape[0]
+    for b in range(B):
+        views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
+                                cfg.image_size, features=False)
+        for v, out in enumerate(views):
+            color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background, batch["next_sup_mask"][b, v])
+        chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
+    color, chamfer = color / B, chamfer / B
+    return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
 
-    def __post_init__(self):
-        _check_config(self)  # the rules are with the other input checks, at the end of the file
+
+def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
+    """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
+    compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
+    lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
+    motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
+    link poses, training only, as the labels are), averaged over what moves more than
+    OUTLIER_RADIUS and what does not in each class, so that one carried block among several
+    weighs as much as the blocks that stay.
+
+    Detection compares the foresight of the scene with the observed scene where the front camera
+    sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
+    Gaussians and points are left out, and so is whatever lies on the arm's pixels (dilated)
+    before or after the action. Each class (the label of a Gaussian's pixel, the label of an
+    observed point's) is compared with itself and the classes are averaged, so that a moved
+    block weighs as much as the table: in one Chamfer over the whole cloud, a few dozen block
+    Gaussians 5 cm off barely register. A class seen on one side only is skipped."""
+    chamfer, still, flow = (predicted["means"].new_zeros(()) for _ in range(3))
+    if cfg.lambda_flow > 0 and "point_flow" not in batch:
+        raise ValueError("lambda_flow > 0 needs batch['point_flow']: demos recorded with front_flow "
+                         "(tasks.run_expert_episode writes it; delete older cached demos)")
+    B, (H, W) = predicted["means"].shape[0], batch["robot_pixels"].shape[-2:]
+    for b in range(B):
+        camera = Camera(K=batch["front_K"][b], world_to_camera=batch["front_T"][b], width=W, height=H)
+        hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
+        mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
+        obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
+        keep = (labels != ROBOT_LABEL) & visible_points(mu.detach(), camera, hidden)  # [N]
+        obs_keep = (obs_labels != ROBOT_LABEL) & visible_points(obs, camera, hidden)  # [M]
+        terms = [chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
+                 for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
+        if terms:
+            chamfer = chamfer + torch.stack(terms).mean()
+        scene = labels != ROBOT_LABEL
+        if bool(scene.any()):
+            still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
+        if cfg.lambda_flow > 0 and bool(scene.any()):
+            error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
+            moving = batch["point_flow"][b].norm(dim=-1) > OUTLIER_RADIUS  # [N]
+            group = labels * 2 + moving.long()  # each class split into what moves and what stays
+            flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
+    chamfer, still, flow = chamfer / B, still / B, flow / B
+    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still + cfg.lambda_flow * flow),
+            "fit_chamfer": chamfer, "fit_still": still, "fit_flow": flow}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -721,163 +1000,7 @@ class ActionTransformer(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------
-# f_reg, Eq. (1): one Gaussian per point of the front cloud, regressed from the voxel features
-# ----------------------------------------------------------------------------------------------
-
-def normalize_points(points: torch.Tensor, bounds) -> torch.Tensor:
-    """World points [...,3] -> [-1,1] over the workspace."""
-    b = _as_bounds(bounds, points)
-    return 2 * (points - b[0]) / (b[1] - b[0]) - 1
-
-
-def sample_voxel_features(z: torch.Tensor, points: torch.Tensor, bounds) -> torch.Tensor:
-    """Trilinear sample of z [B,C,R,R,R] (axes x, y, z) at world points [B,N,3] -> [B,N,C]."""
-    grid = normalize_points(points, bounds).flip(-1)  # grid_sample wants (W, H, D) = (z, y, x)
-    out = F.grid_sample(z, grid[:, :, None, None, :], align_corners=False)  # [B,C,N,1,1]
-    return out[:, :, :, 0, 0].transpose(1, 2)
-
-
-class GaussianRegressor(nn.Module):
-    """Omega = f_reg(z): offset, scale, rotation, colour, opacity and feature h per point."""
-
-    def __init__(self, cfg: Config):
-        super().__init__()
-        self.cfg = cfg
-        self.max_offset = cfg.max_offset  # a Gaussian stays within max_offset of its point
-        self.mlp = nn.Sequential(nn.Linear(cfg.encoder_channels + 6, cfg.hidden_dim), nn.GELU(),
-                                 nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
-                                 nn.Linear(cfg.hidden_dim, 3 + 3 + 4 + 3 + 1 + cfg.feature_dim))
-
-    def forward(self, z: torch.Tensor, points: torch.Tensor, colors: torch.Tensor) -> dict:
-        """z [B,C,R,R,R], points [B,N,3], colors [B,N,3] in [0,1] -> Gaussians, each [B,N,...]."""
-        cfg = self.cfg
-        x = torch.cat([sample_voxel_features(z, points, cfg.bounds),
-                       normalize_points(points, cfg.bounds), colors], -1)  # [B,N,C+6]
-        out = self.mlp(x)
-        offset, scale, rot, color, opacity, h = out.split([3, 3, 4, 3, 1, cfg.feature_dim], -1)
-        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=out.dtype, device=out.device)
-        c = colors.clamp(COLOR_CLAMP, 1 - COLOR_CLAMP)
-        return {
-            "means": points + self.max_offset * torch.tanh(offset),  # mu_i
-            "scales": cfg.min_scale + (cfg.max_scale - cfg.min_scale) * torch.sigmoid(scale + SCALE_START_LOGIT),
-            "quats": quat_normalize(identity + rot),  # r_i
-            "colors": torch.sigmoid(torch.log(c / (1 - c)) + color),  # c_i, starts at the pixel's
-            "opacities": torch.sigmoid(opacity[..., 0] + OPACITY_START_LOGIT),  # alpha_i
-            "features": h,  # h_i
-        }
-
-
-# ----------------------------------------------------------------------------------------------
-# psi for Eq. (4): the semantic target features (stand-in for Stable Diffusion, see README)
-# ----------------------------------------------------------------------------------------------
-
-class SegmentationFeatures(nn.Module):
-    """psi(I_m): a fixed random unit embedding of each pixel's semantic class label.
-
-    The paper uses Stable Diffusion features, which cannot be downloaded here. The simulator's
-    semantic segmentation is genuinely semantic, so a fixed embedding of it plays the same role
-    for the cosine term of Eq. (4). Any module mapping [H,W] labels (or an image) to [H,W,F]
-    features can be passed to ForesightPolicy instead.
-    """
-
-    def __init__(self, n_classes: int, dim: int, seed: int = 0):
-        super().__init__()
-        g = torch.Generator().manual_seed(seed)
-        self.register_buffer("table", F.normalize(torch.randn(n_classes, dim, generator=g), dim=1))
-
-    def forward(self, seg: torch.Tensor) -> torch.Tensor:
-        return self.table[seg.long().clamp(0, self.table.shape[0] - 1)]  # [...] -> [...,F]
-
-
-# ----------------------------------------------------------------------------------------------
-# f_predict, Eq. (5)-(6): move each Gaussian as the planned action moves the scene
-# ----------------------------------------------------------------------------------------------
-
-def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
-    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
-
-
-class ForesightPredictor(nn.Module):
-    """(Delta r_i, Delta mu_i) = f_predict(g_i, a), Eq. (5).
-
-    An MLP per Gaussian reads the Gaussian (position, colour, opacity, feature h), the gripper's
-    current pose and the action a, both as numbers and as the Gaussian's position relative to
-    them. Objects are rigid (the paper's premise), and what moves during a key-pose step moves
-    with the gripper, so the MLP outputs a gate m_i in [0,1] saying how much the Gaussian follows
-    the gripper's motion, plus a residual offset and rotation:
-        Delta mu_i = m_i (R_a R_0^T (mu_i - p_0) + p_a - mu_i) + delta_i
-        Delta r_i  = nlerp(1, q_a q_0^-1; m_i) * (1 + rho_i)
-    cfg.foresight picks the form of m_i and delta_i:
-      'free': m_i = clamp(MLP, 0, 1) and delta_i = MLP x RESIDUAL_SCALE x the half workspace,
-              unbounded; a zero MLP output is the current scene unchanged.
-      'held': m_i = sigmoid(MLP + GATE_START_LOGIT), which has a gradient everywhere, and
-              delta_i = residual_bound x tanh(MLP); the MLP also reads the Gaussian's position in
-              the gripper's own frame now and at a, in units of HAND_SCALE, so that "between the
-              fingers" is a simple function of its inputs.
-    """
-
-    def __init__(self, cfg: Config):
-        super().__init__()
-        self.cfg = cfg
-        n_in = (3 + 3 + 1 + cfg.feature_dim  # the Gaussian: position, colour, opacity, feature h
-                + 7 + 1 + 7 + 1  # the gripper's pose and open flag now, and the action a's
-                + 3 + 3)  # the Gaussian's position relative to the gripper now and to a
-        if cfg.foresight == "held":
-            n_in += 3 + 3  # ... and in the gripper's frame now and at a (tanh of HAND_SCALE units)
-        self.mlp = nn.Sequential(nn.Linear(n_in, cfg.hidden_dim), nn.GELU(),
-                                 nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
-                                 nn.Linear(cfg.hidden_dim, 1 + 3 + 4))
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.zeros_(self.mlp[-1].bias)
-
-    def forward(self, gaussians: dict, gripper_pose: torch.Tensor, gripper_open: torch.Tensor,
-                action_position: torch.Tensor, action_quaternion: torch.Tensor,
-                action_gripper_open: torch.Tensor) -> dict:
-        """gaussians: dict of [B,N,...]; gripper_pose [B,7] (position, quaternion) before the
-        action; gripper_open [B]; action position [B,3], quaternion [B,4], gripper_open [B].
-        Returns the moved Gaussians, with the gate m_i ("gate", [B,N]), delta_i ("residual",
-        [B,N,3], m) and Delta mu_i ("motion", [B,N,3], m) beside them."""
-        cfg = self.cfg
-        mu = gaussians["means"]  # [B,N,3]
-        B, N = mu.shape[:2]
-        p0, q0 = gripper_pose[:, :3], quat_normalize(gripper_pose[:, 3:])
-        pa, qa = action_position, quat_normalize(action_quaternion)
-        span = (cfg.bounds[3] - cfg.bounds[0]) / 2
-        per_scene = torch.cat([normalize_points(p0, cfg.bounds), q0, gripper_open[:, None].to(mu),
-                               normalize_points(pa, cfg.bounds), qa, action_gripper_open[:, None].to(mu)], 1)
-        parts = [normalize_points(mu, cfg.bounds), gaussians["colors"], gaussians["opacities"][..., None],
-                 gaussians["features"], per_scene[:, None].expand(B, N, -1),
-                 (mu - p0[:, None]) / span, (mu - pa[:, None]) / span]
-        if cfg.foresight == "held":  # (R^T v) for every row v is v @ R: [B,N,3] @ [B,3,3]
-            parts += [torch.tanh((mu - p0[:, None]) @ quat_to_matrix(q0) / HAND_SCALE),
-                      torch.tanh((mu - pa[:, None]) @ quat_to_matrix(qa) / HAND_SCALE)]
-        m, delta, rho = self.mlp(torch.cat(parts, -1)).split([1, 3, 4], -1)  # from [B,N,n_in]
-        if cfg.foresight == "held":
-            m = torch.sigmoid(m + GATE_START_LOGIT)  # [B,N,1]
-            delta = cfg.residual_bound * torch.tanh(delta)  # [B,N,3], m
-        else:
-            m = m.clamp(0.0, 1.0)
-            delta = delta * span * RESIDUAL_SCALE
-        q_rel = quat_multiply(qa, quat_conjugate(q0))  # [B,4] the gripper's rotation
-        R_rel = quat_to_matrix(q_rel)  # [B,3,3]
-        follow = (mu - p0[:, None]) @ R_rel.transpose(1, 2) + pa[:, None]  # [B,N,3]
-        delta_mu = m * (follow - mu) + delta
-        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device)
-        q_follow = torch.where((q_rel[:, :1] < 0), -q_rel, q_rel)[:, None]  # shortest arc, [B,1,4]
-        delta_r = quat_multiply(quat_normalize((1 - m) * identity + m * q_follow), quat_normalize(identity + rho))
-        moved = dict(gaussians)
-        moved["means"] = mu + delta_mu  # Eq. (6): mu+ = mu + Delta mu
-        # Eq. (6) writes r+ = r + Delta r; rotations compose by the quaternion product, so here
-        # r+ = Delta r * r, which rotates Sigma by Delta r (colour, opacity, h unchanged)
-        moved["quats"] = quat_multiply(delta_r, gaussians["quats"])
-        moved["gate"] = m[..., 0]
-        moved["residual"] = delta
-        moved["motion"] = delta_mu
-        return moved
-
-
-# ----------------------------------------------------------------------------------------------
-# Losses: l_action, Eq. (4) l_cur, Eq. (7) l_pre, Eq. (11) l_total
+# l_action: PerAct's four cross-entropies on f_action's heads (Eq. 10)
 # ----------------------------------------------------------------------------------------------
 
 def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -927,115 +1050,9 @@ def action_loss(logits: dict, batch: dict, cfg: Config) -> dict:
     return terms
 
 
-def _gaussians_of(gaussians: dict, b: int) -> dict:
-    return {k: v[b] for k, v in gaussians.items()}
-
-
-def render_in_views(g: dict, Ks: torch.Tensor, Ts: torch.Tensor, size: int, features: bool) -> list:
-    """Render one scene's Gaussians (dict of [N,...]) into V cameras (Ks [V,3,3], Ts [V,4,4])."""
-    return [render_gaussians(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"],
-                             Camera(K=K, world_to_camera=T, width=size, height=size),
-                             features=g["features"] if features else None)
-            for K, T in zip(Ks, Ts)]
-
-
-def over_background(out: dict, background: float) -> torch.Tensor:
-    """The rendered rgb [H,W,C] composited over a uniform background: C + (1 - alpha) bg."""
-    return out["rgb"] + (1 - out["alpha"])[..., None] * background
-
-
-def color_error(out: dict, image: torch.Tensor, background: float, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """||I~ - I||^2 per pixel, averaged over the pixels of `mask` [H,W] (all when None), against
-    the observed image [H,W,C] in [0,1]."""
-    err = ((over_background(out, background) - image) ** 2).sum(-1)  # [H,W]
-    if mask is None:
-        return err.mean()
-    return err[mask].sum() / mask.sum().clamp(min=1)
-
-
-def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config) -> dict:
-    """Eq. (4): colour loss + lambda_sem x semantic (1 - cos) loss over the supervision views.
-
-    The Frobenius norm is taken as a mean over pixels rather than a sum, so that the lambdas do
-    not depend on the image size, and only over the pixels a Gaussian can explain: those whose
-    depth unprojects inside the workspace (batch["sup_mask"]; the paper sums over every pixel,
-    but the table beyond the bounds has no Gaussian and only teaches the model to bloat its
-    Gaussians). 1 - cos is averaged over the pixels that show an object (label > 0)."""
-    color, sem = 0.0, 0.0
-    B = batch["sup_rgb"].shape[0]
-    for b in range(B):
-        views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
-                                cfg.image_size, features=True)
-        for v, out in enumerate(views):
-            color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background, batch["sup_mask"][b, v])
-            target = psi(batch["sup_seg"][b, v])  # [H,W,F]
-            fg = batch["sup_seg"][b, v] > 0
-            cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
-            sem = sem + (1 - cos).mean() if cos.numel() else sem
-    color, sem = color / B, sem / B
-    return {"cur": color + cfg.lambda_sem * sem, "cur_color": color, "cur_sem": sem}
-
-
-def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
-    """Eq. (7): colour loss of the foresight in the post-action views (over the pixels inside the
-    workspace, as in Eq. 4) + lambda_p x Chamfer between the predicted means and the ground-truth
-    next cloud."""
-    color, chamfer = 0.0, 0.0
-    B = batch["next_sup_rgb"].shape[0]
-    for b in range(B):
-        views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
-                                cfg.image_size, features=False)
-        for v, out in enumerate(views):
-            color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background, batch["next_sup_mask"][b, v])
-        chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
-    color, chamfer = color / B, chamfer / B
-    return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
-
-
-def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
-    """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
-    compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
-    lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
-    motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
-    link poses, training only, as the labels are), averaged over what moves more than
-    OUTLIER_RADIUS and what does not in each class, so that one carried block among several
-    weighs as much as the blocks that stay.
-
-    Detection compares the foresight of the scene with the observed scene where the front camera
-    sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
-    Gaussians and points are left out, and so is whatever lies on the arm's pixels (dilated)
-    before or after the action. Each class (the label of a Gaussian's pixel, the label of an
-    observed point's) is compared with itself and the classes are averaged, so that a moved
-    block weighs as much as the table: in one Chamfer over the whole cloud, a few dozen block
-    Gaussians 5 cm off barely register. A class seen on one side only is skipped."""
-    chamfer, still, flow = (predicted["means"].new_zeros(()) for _ in range(3))
-    if cfg.lambda_flow > 0 and "point_flow" not in batch:
-        raise ValueError("lambda_flow > 0 needs batch['point_flow']: demos recorded with front_flow "
-                         "(tasks.run_expert_episode writes it; delete older cached demos)")
-    B, (H, W) = predicted["means"].shape[0], batch["robot_pixels"].shape[-2:]
-    for b in range(B):
-        camera = Camera(K=batch["front_K"][b], world_to_camera=batch["front_T"][b], width=W, height=H)
-        hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
-        mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
-        obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
-        keep = (labels != ROBOT_LABEL) & visible_points(mu.detach(), camera, hidden)  # [N]
-        obs_keep = (obs_labels != ROBOT_LABEL) & visible_points(obs, camera, hidden)  # [M]
-        terms = [chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
-                 for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
-        if terms:
-            chamfer = chamfer + torch.stack(terms).mean()
-        scene = labels != ROBOT_LABEL
-        if bool(scene.any()):
-            still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
-        if cfg.lambda_flow > 0 and bool(scene.any()):
-            error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
-            moving = batch["point_flow"][b].norm(dim=-1) > OUTLIER_RADIUS  # [N]
-            group = labels * 2 + moving.long()  # each class split into what moves and what stays
-            flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
-    chamfer, still, flow = chamfer / B, still / B, flow / B
-    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still + cfg.lambda_flow * flow),
-            "fit_chamfer": chamfer, "fit_still": still, "fit_flow": flow}
-
+# ----------------------------------------------------------------------------------------------
+# l_total, Eq. (11)
+# ----------------------------------------------------------------------------------------------
 
 def total_loss(l_action: torch.Tensor, l_cur: torch.Tensor, l_pre: torch.Tensor, cfg: Config) -> torch.Tensor:
     return l_action + cfg.lambda_cur * l_cur + cfg.lambda_pre * l_pre  # Eq. (11)
