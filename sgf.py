@@ -877,6 +877,8 @@ class VoxelEncoder(nn.Module):
             conv = self.fuse[0]
             from_fine = F.conv3d(fine, conv.weight[:, : fine.shape[1]], conv.bias)  # [B,C,R,R,R]
             from_coarse = F.conv3d(coarse, conv.weight[:, fine.shape[1]:])  # [B,C,R/2,R/2,R/2]
+            # [B,C,R,R,R] -> [B,C,h,2,h,2,h,2]: fine voxel (2a+u, 2b+v, 2c+w) sits at [a,u,b,v,c,w],
+            # so coarse voxel (a, b, c) [B,C,h,1,h,1,h,1] broadcasts over its 2^3 fine voxels
             out = from_fine.view(B, C, h, 2, h, 2, h, 2) + from_coarse[:, :, :, None, :, None, :, None]
             return self.fuse[1](out.view(B, C, 2 * h, 2 * h, 2 * h))  # [B,C,R,R,R]
         up = F.interpolate(coarse, size=fine.shape[2:], mode="trilinear", align_corners=False)
@@ -982,7 +984,8 @@ class ActionTransformer(nn.Module):
         # [B,a,b,c,u,v,w] -> [B,a,u,b,v,c,w] -> [B,R,R,R]: voxel (i,j,k) = (a p + u, b p + v, c p + w)
         local_logits = local_logits.permute(0, 1, 4, 2, 5, 3, 6).reshape(B, R, R, R)
         token = self.voxel_from_token(decoded).transpose(1, 2).reshape(B, C, g, 1, g, 1, g, 1)  # [B,C,g,1,g,1,g,1]
-        per_voxel = self.voxel_from_z(z).view(B, C, g, p, g, p, g, p) + token  # each patch's token to its p^3 voxels
+        # [B,C,R,R,R] -> [B,C,g,p,g,p,g,p] (voxel (a p + u, ...) at [a,u,...]): each patch's token to its p^3 voxels
+        per_voxel = self.voxel_from_z(z).view(B, C, g, p, g, p, g, p) + token
         voxel = self.voxel_logit(per_voxel.view(B, C, R, R, R))[:, 0]  # [B,R,R,R]
         heatmap = (local_logits + voxel).flatten(1)  # [B,R^3]
         if trans_index is None:
