@@ -58,10 +58,11 @@ def tiny_checkpoint():
 
 # Slow subprocess work started early. The tests run one at a time on one thread, so one of the
 # machine's two cores idles; a test marked starts_early(body=FUNCTION, seconds=ESTIMATE) has its
-# body(folder, stop) -- a training, the README's command in a fresh clone, evaluate.py runs: work
-# that only waits on subprocesses -- started in a thread as soon as the suite is collected. The test itself runs last and checks what
-# body returned (the `started` fixture). `stop` is set when the session ends, so an unfinished body
-# stops its subprocess rather than outlive the run.
+# body(folder, stop) -- a training, train.py's two ranks stopped by Ctrl-C, the README's command in
+# a fresh clone, evaluate.py runs: work that only waits on subprocesses -- started in a thread as
+# soon as the suite is collected. The test itself runs last and checks what body returned (the
+# `started` fixture). `stop` is set when the session ends, so an unfinished body stops its
+# subprocess rather than outlive the run.
 _EARLY = {}  # test node id -> (future of body's result, its folder)
 _STOP = threading.Event()
 _POOL = None

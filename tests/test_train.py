@@ -19,7 +19,7 @@ import torch.multiprocessing as mp
 
 import tasks
 import train
-from run_scripts import TINY  # a model small enough for a few steps a second on two cores
+from run_scripts import TINY, run_until_stopped, wait_or_stop  # TINY: a model small enough for a few steps a second on two cores
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -372,27 +372,20 @@ def ddp_worker(rank: int, world_size: int, port: int, argv: list[str], result_di
     torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
 
 
-def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
-    out = tmp_path / "ddp"
-    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, out, 3, *NO_PHASE3), str(tmp_path)), nprocs=2)
-    rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
-    rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
-    saved = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
-    for name in rank0:
-        assert torch.equal(rank0[name], rank1[name]), name
-        assert torch.equal(rank0[name], saved[name]), name
-    assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
-
-
 def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, launched_run, tmp_path):
-    """--processes 2 starts the two ranks itself: the same parameters as two ranks started
-    with torchrun's environment (mp.spawn above), and main() returns the trained model. Phase 3
-    runs once, in rank 0 under torchrun and in the launching process here (on both cores, so its
-    f_predict may differ from rank 0's in the last bits)."""
+    """Two ranks started with torchrun's environment (mp.spawn) end phases 1-2 with identical
+    parameters, rank 0's (after its phase 3) being the checkpoint's. --processes 2 starts the two
+    ranks itself: the same parameters, and main() returns the trained model. Phase 3 runs once, in
+    rank 0 under torchrun and in the launching process here (on both cores, so its f_predict may
+    differ from rank 0's in the last bits)."""
     spawned = tmp_path / "spawned"
     mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 4), str(tmp_path)), nprocs=2)
-    launched, model = launched_run
     want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
+    rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    assert same_weights(rank0, rank1, f_predict=False)
+    assert all(torch.equal(rank0[name], want[name]) for name in want)
+    launched, model = launched_run
     got = torch.load(launched / "checkpoint.pt", weights_only=True)["model"]
     assert same_weights(want, got, f_predict=False)
     assert all(torch.equal(model[name], got[name]) for name in got)
@@ -402,24 +395,38 @@ def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, launched_run, tmp
         assert [r["phase"] for r in losses(run)][-PHASE3:] == [3] * PHASE3
 
 
-def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(cache, tmp_path):
+def ranks_stopped_by_ctrl_c(folder: Path, stop) -> dict:
+    """Early work (conftest.py): a 16-iteration run of two ranks started by --processes 2 in a
+    subprocess (making its own two demos), SIGINT to the launching process once it has logged an
+    iteration, then the same command with --resume."""
+    out, n = folder / "ranks", 16
+    argv = [sys.executable, str(ROOT / "train.py"),
+            *tiny_argv(folder / "demos", out, n, "--processes", "2", "--checkpoint-every", "1000")]
+    log = folder / "output.txt"
+    with log.open("w") as sink:
+        run = subprocess.Popen(argv, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT, text=True,
+                               start_new_session=True)
+        logged = wait_or_stop(run, stop, 300, until=lambda: "\nit " in "\n" + log.read_text(), poll=0.05)
+        if logged is None:  # still running: the first iteration is logged
+            run.send_signal(signal.SIGINT)
+            wait_or_stop(run, stop, 120)
+    result = {"n": n, "returncode": run.returncode, "output": log.read_text(),
+              "stopped": torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
+              if (out / "checkpoint.pt").exists() else None}
+    result["resumed"] = run_until_stopped(argv + ["--resume"], stop, timeout=300)
+    result["finished"] = torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
+    return result
+
+
+@pytest.mark.starts_early(body=ranks_stopped_by_ctrl_c, seconds=17)
+def test_ctrl_c_stops_both_ranks_with_a_resumable_checkpoint(started):
     """SIGINT to the launching process reaches each rank once: they finish the iteration, write
     a checkpoint and exit 130; --resume then finishes the run."""
-    out = tmp_path / "ranks"
-    n = 16  # room to stop in: the ranks are told within an iteration or two of the first logged one
-    argv = tiny_argv(cache, out, n, "--processes", "2", "--checkpoint-every", "1000")
-    run = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    for line in run.stdout:  # wait for the first logged iteration
-        if line.startswith("it "):
-            break
-    run.send_signal(signal.SIGINT)
-    output = run.stdout.read()
-    assert run.wait(timeout=120) == train.EXIT_INTERRUPTED, output
-    stopped = torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
-    assert 1 <= stopped < n and "stopped at iteration" in output
-    train.main(tiny_argv(cache, out, n, "--processes", "2", "--checkpoint-every", "1000", "--resume"))
-    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == n + PHASE3
+    n, output = started["n"], started["output"]
+    assert started["returncode"] == train.EXIT_INTERRUPTED, output
+    assert 1 <= started["stopped"] < n and "stopped at iteration" in output
+    assert started["resumed"].returncode == 0, started["resumed"].stderr[-2000:]
+    assert started["finished"] == n + PHASE3
 
 
 def test_a_batch_that_does_not_split_over_the_processes_is_refused(cache, tmp_path, capsys):
