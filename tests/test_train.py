@@ -372,20 +372,27 @@ def ddp_worker(rank: int, world_size: int, port: int, argv: list[str], result_di
     torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
 
 
-def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, launched_run, tmp_path):
-    """Two ranks started with torchrun's environment (mp.spawn) end phases 1-2 with identical
-    parameters, rank 0's (after its phase 3) being the checkpoint's. --processes 2 starts the two
-    ranks itself: the same parameters, and main() returns the trained model. Phase 3 runs once, in
-    rank 0 under torchrun and in the launching process here (on both cores, so its f_predict may
-    differ from rank 0's in the last bits)."""
-    spawned = tmp_path / "spawned"
-    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 4), str(tmp_path)), nprocs=2)
-    want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
+def test_two_process_gloo_run_keeps_ranks_identical(cache, tmp_path):
+    out = tmp_path / "ddp"
+    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, out, 3, *NO_PHASE3), str(tmp_path)), nprocs=2)
     rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
-    assert same_weights(rank0, rank1, f_predict=False)
-    assert all(torch.equal(rank0[name], want[name]) for name in want)
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
+    for name in rank0:
+        assert torch.equal(rank0[name], rank1[name]), name
+        assert torch.equal(rank0[name], saved[name]), name
+    assert [r["iteration"] for r in losses(out)] == [1, 2, 3]
+
+
+def test_processes_flag_runs_the_same_ranks_as_torchrun(cache, launched_run, tmp_path):
+    """--processes 2 starts the two ranks itself: the same parameters as two ranks started
+    with torchrun's environment (mp.spawn above), and main() returns the trained model. Phase 3
+    runs once, in rank 0 under torchrun and in the launching process here (on both cores, so its
+    f_predict may differ from rank 0's in the last bits)."""
+    spawned = tmp_path / "spawned"
+    mp.spawn(ddp_worker, args=(2, train.free_port(), tiny_argv(cache, spawned, 4), str(tmp_path)), nprocs=2)
     launched, model = launched_run
+    want = torch.load(spawned / "checkpoint.pt", weights_only=True)["model"]
     got = torch.load(launched / "checkpoint.pt", weights_only=True)["model"]
     assert same_weights(want, got, f_predict=False)
     assert all(torch.equal(model[name], got[name]) for name in got)
