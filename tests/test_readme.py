@@ -69,11 +69,7 @@ def main_command_in_a_fresh_clone(folder: Path, stop) -> dict:
         rc = None
         if before is None:
             os.killpg(proc.pid, signal.SIGINT)
-            try:
-                rc = proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            rc = wait_or_stop(proc, stop, timeout=30)  # -9 if it had to be killed
     return {"exit_before_ctrl_c": before, "rc": rc, "stderr": (folder / "stderr").read_text()[-3000:],
             "kept": episodes.read_text().splitlines() if episodes.exists() else []}
 

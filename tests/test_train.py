@@ -417,11 +417,13 @@ def ranks_stopped_by_ctrl_c(folder: Path, stop) -> dict:
         if logged is None:  # still running: the first iteration is logged
             run.send_signal(signal.SIGINT)
             wait_or_stop(run, stop, 120)
-    result = {"n": n, "returncode": run.returncode, "output": log.read_text(),
-              "stopped": torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
-              if (out / "checkpoint.pt").exists() else None}
+    def iteration() -> int | None:
+        checkpoint = out / "checkpoint.pt"
+        return torch.load(checkpoint, weights_only=True)["iteration"] if checkpoint.exists() else None
+
+    result = {"n": n, "returncode": run.returncode, "output": log.read_text(), "stopped": iteration()}
     result["resumed"] = run_until_stopped(argv + ["--resume"], stop, timeout=300)
-    result["finished"] = torch.load(out / "checkpoint.pt", weights_only=True)["iteration"]
+    result["finished"] = iteration()
     return result
 
 
