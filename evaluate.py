@@ -21,6 +21,7 @@ import base64
 import csv
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -89,6 +90,8 @@ class Args:
                          "Table 1's ten (tasks.TASK_NAMES)")
     episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
     seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
+    split: str = arg("test", "the episodes of the tables: 'test', or 'val' to compare recipes without the test split "
+                             "(with --seeds 1,2: seed 0's first --val-episodes choose tau)")
     tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
                                   "None: chosen on the validation episodes")
     self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
@@ -97,8 +100,10 @@ class Args:
     disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
     perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
     perturbation_episodes: int = arg(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
-    val_episodes: int = arg(4, "clean validation episodes per task of the scripted expert, whose d sets tau")
-    tau_quantile: float = arg(0.95, "tau = this quantile of d over those (correct) steps: no failure label is used")
+    val_episodes: int = arg(4, "clean validation episodes per task, without correction, of the actor Algorithm 1 "
+                               "will judge (the learned policy; the scripted expert with --policy-actor off), whose "
+                               "d sets tau")
+    tau_quantile: float = arg(0.95, "tau = this quantile of d over those steps: no failure label is used")
     tau_rule: str = arg("quantile", "how tau is chosen when --tau is not given: 'quantile' (--tau-quantile of d over "
                                     "the clean validation steps) or 'val-sweep' (Table 5's rule: the best success of "
                                     "the corrected conditions on validation episodes, with this run's failure "
@@ -121,8 +126,13 @@ class Args:
                               "that rolled back in pictures")
     show: str = arg("", "TASK:SEED: only run test episode SEED (0, 1, ...; seed s's episode i is 1000 s + i) of TASK "
                         "with Algorithm 1 and write it as OUT/episode_TASK_SEED.svg, one column per key pose")
-    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv")
+    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
+                                          "another --checkpoint's default is the eval folder beside it")
     train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
+    injected_episodes: int = arg(3, "an extra experiment beside the paper's protocol, run after a clean one: test "
+                                    "episodes per task and seed of the learned policy under tasks.INJECTED_FAILURES "
+                                    "(slips and knocks) without correction, with Algorithm 1 and with the "
+                                    "simulator's truth as d, into OUT/results_injected.md (0: none)")
     quick: bool = arg(False, "the same tables in about 10 minutes: the QUICK episode counts, into OUT_quick")
     device: str = arg("cpu", "'cpu' or 'cuda'")
 
@@ -152,12 +162,14 @@ def parse_args(argv=None) -> Args:
         else:
             p.add_argument(flag, type=type(f.default), default=f.default, help=help)
     args = Args(**vars(p.parse_args(argv)))
-    if args.quick:  # the counts the command line left at their defaults, and the default folder
+    if args.out == Args.out:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
+        if os.path.abspath(args.checkpoint) != os.path.abspath(Args.checkpoint):
+            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", "eval")
+        args.out += "_quick" if args.quick else ""
+    if args.quick:  # the counts the command line left at their defaults
         for name, value in QUICK.items():
             if getattr(args, name) == getattr(Args, name):
                 setattr(args, name, value)
-        if args.out == Args.out:
-            args.out = Args.out + "_quick"
     for problem in argument_problems(args):
         p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
     return args
@@ -178,6 +190,8 @@ def argument_problems(args: Args) -> list[str]:
     if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
         problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
                         f"got {args.tau}")
+    if args.split not in ("test", "val"):
+        problems.append(f"--split must be test or val, got {args.split!r}")
     if args.tau_rule not in ("quantile", "val-sweep"):
         problems.append(f"--tau-rule must be quantile or val-sweep, got {args.tau_rule!r}")
     if not 0.0 < args.tau_quantile < 1.0:
@@ -185,7 +199,7 @@ def argument_problems(args: Args) -> list[str]:
     for name in ("episodes", "workers"):
         if getattr(args, name) < 1:
             problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
-    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes"):
+    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes", "injected_episodes"):
         if getattr(args, name) < 0:
             problems.append(f"--{name.replace('_', '-')} must be at least 0, got {getattr(args, name)}")
     for name in ("slip_prob", "disturbance_prob"):
@@ -273,10 +287,7 @@ def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timeste
                  ignore_robot: bool) -> dict:
     """A live observation -> a batch of one for the policy; with ignore_robot, the Gaussians that
     come from the robot's own pixels do not count for d (foresight_mask)."""
-    cam = env.cameras[0]
-    batch = sgf.collate([sgf.observation_tensors(
-        obs["rgb"][0], obs["depth"][0], cam.K, cam.world_to_camera, obs["proprio"], obs["gripper_pose"],
-        timestep, obs["instruction"], cfg, vocab, seg=obs["seg"][0])])
+    batch = train.policy_batch(obs, env.cameras[0], cfg, vocab, timestep)
     if ignore_robot:
         batch["foresight_mask"] = batch["point_labels"] != ROBOT
     return batch
@@ -305,24 +316,12 @@ def to_env_action(a: dict) -> tasks.Action:
                         gripper_open=bool(a["gripper_open"]), avoid_collisions=bool(a["avoid_collisions"]))
 
 
-POSE_NOISE_FAILURE = 0.01  # m: pose noise larger than this counts as an execution failure
-
-
 FAILURE_EVENTS = ("slip", "disturbance", "pose_noise", "grasp_lost")  # the kinds of failure the detection table splits
 
 
 def event_of(step: dict, event: str) -> bool:
     """Did this logged step have `event` (an injected event type, or 'grasp_lost': the hand ran without its object)?"""
     return bool(step.get("grasp_lost")) if event == "grasp_lost" else event in step.get("events", [])
-
-
-def is_failure(info: dict) -> bool:
-    """Ground truth for detection, read from the simulator: this step had an injected slip or
-    disturbance or large pose noise, or it ran with a hand that had lost its object."""
-    events = info.get("events", [])
-    return bool(info.get("grasp_lost")) or any(e.get("type") in ("slip", "disturbance") for e in events) or any(
-        e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > POSE_NOISE_FAILURE
-        for e in events)
 
 
 @functools.lru_cache(maxsize=None)
@@ -438,7 +437,7 @@ class Execution:
 
     def oracle(self, P_tilde, P_plus, o_plus) -> float:
         """1 on a step the simulator calls failed, else 0."""
-        return float(is_failure(self.infos[0]))
+        return float(tasks.step_failed(self.infos[0]))
 
     def policy_oracle(self, P_tilde, P_plus, o_plus) -> float:
         """1 on a step the expert's probes call failed (policy_failure), else 0."""
@@ -489,7 +488,7 @@ def run_episode(job: dict, on_step=None) -> dict:
                 break
             P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
             events = list(run.infos[0].get("events", []))
-            failure = is_failure(run.infos[0])
+            failure = tasks.step_failed(run.infos[0])
             rolled_back = outcome.rolled_back
             obs = outcome.observation
             executed += len(run.infos)
@@ -649,12 +648,28 @@ def ignore_interrupts() -> None:
 CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
 
 
-def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test", perturbation=None,
+@functools.lru_cache(maxsize=None)
+def content_id(path: str, stamp: tuple) -> str:
+    """The first 12 hex digits of the SHA-256 of the file at `path` (stamp: its size and mtime,
+    so that a rewritten file is hashed again): what names an evaluated checkpoint in the resume
+    log, so that no episode of one model is ever reported for another."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()[:12]
+
+
+def checkpoint_id(path: str) -> str:
+    status = os.stat(path)
+    return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
+
+
+def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
               injection: dict | None = None, checkpoint: str | None = None) -> list:
     """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
     disturbance_prob) replaces the command line's failure injection, e.g. CLEAN; `checkpoint`
-    replaces --checkpoint (a baseline's row)."""
+    replaces --checkpoint (a baseline's row); `split` replaces --split. A job's key names everything
+    its result depends on, the checkpoint by its content."""
     inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
+    split = split or args.split
     jobs = []
     for condition in conditions:
         for task in names:
@@ -664,7 +679,7 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split="test"
                     used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
                     key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
                            f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}|"
-                           f"{args.detector}" + (f"|{checkpoint}" if checkpoint else ""))
+                           f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
                     # the detection table scores every detector on the test steps of runs with an
                     # injected failure, with thresholds from the validation steps; elsewhere d alone
                     label = args.policy_oracle and phase == "test"
@@ -711,9 +726,9 @@ def best_tau(taus: list, success: list) -> float:
 
 
 def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
-    """The label-free threshold: the `quantile` of d over key-pose steps of clean episodes of the
-    scripted expert (which succeeds >= 95 % of the time), so that about 1 - quantile of correct
-    steps raise a false alarm. Nothing here reads a failure label."""
+    """The label-free threshold: the `quantile` of d over the key-pose steps of clean episodes of
+    the actor that d will judge, so that about 1 - quantile of its steps without an injected
+    failure raise a false alarm. Nothing here reads a failure label."""
     d = np.array([s[key] for s in steps], dtype=float)
     return float(np.quantile(d, quantile)) if len(d) else math.inf
 
@@ -1090,7 +1105,8 @@ def interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def run_evaluation(args: Args) -> dict:
+def run_evaluation(args: Args, name: str = "results") -> dict:
+    """Every table and figure of `args`, written to OUT/NAME.md and OUT/NAME.csv; returns the summary."""
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
@@ -1122,15 +1138,17 @@ def run_evaluation(args: Args) -> dict:
                   + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
     tau, val_steps = args.tau, []
     tau_source = "given by --tau"
+    judged = "off" if args.policy_actor else "expert-off"  # the actor whose steps d will judge
     if args.val_episodes > 0:
-        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, ["expert-off"], None, args, split="val",
+        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val",
                                  injection=CLEAN), args, results_path, done)
         val_steps = [s for r in val for s in r["steps"]]
     corrected_rows = [c for c in conditions if c.endswith("on")]
     if tau is None and val_steps and (args.tau_rule == "quantile" or not corrected_rows):
         tau = choose_tau(val_steps, args.tau_quantile)
         tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
-                      f"{args.val_episodes * len(names)} clean validation episodes of the scripted expert")
+                      f"{args.val_episodes * len(names)} clean validation episodes of "
+                      f"{'the learned policy' if judged == 'off' else 'the scripted expert'} without correction")
     if tau is None and val_steps:
         # Table 5's rule: the success rate, never a failure label, picks tau among the quantiles
         taus = sorted({choose_tau(val_steps, q) for q in SWEEP_QUANTILES})
@@ -1173,7 +1191,7 @@ def run_evaluation(args: Args) -> dict:
                                       args, results_path, done)))
     wall = time.perf_counter() - t0
 
-    report = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall)
+    report = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, name)
     if args.figures:
         figs = []  # (path, caption)
         for task in names:
@@ -1202,7 +1220,22 @@ def run_evaluation(args: Args) -> dict:
         with open(os.path.join(args.out, "results.md"), "a") as f:
             f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
         print("figures: " + ", ".join(p for p, _ in figs))
+    if args.injected_episodes and args.policy_actor and not any(getattr(args, k) for k in CLEAN):
+        report["injected"] = run_evaluation(injected_experiment(args), "results_injected")
+        with open(os.path.join(args.out, "results_injected.md")) as f:
+            extra = f.read().replace("\n#", "\n##").removeprefix("# ")
+        with open(os.path.join(args.out, "results.md"), "a") as f:
+            f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
     return report
+
+
+def injected_experiment(args: Args) -> Args:
+    """The extra experiment of a clean run: where execution fails, the learned policy with and
+    without Algorithm 1 and with the simulator's truth as d, on the same test seeds, with tau from
+    the same clean validation episodes (the same keys, so they are not run again)."""
+    return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
+                               oracle=True, policy_oracle=False, expert_actor=False, baselines="", perturbations="none",
+                               sweep="none", figures=False, injected_episodes=0)
 
 
 def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
@@ -1228,10 +1261,12 @@ def show(args: Args) -> str:
     return path
 
 
-def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall) -> dict:
+def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
+                  name: str = "results") -> dict:
     md, rows_csv = [], []
     md.append(f"# Evaluation of {args.checkpoint}\n")
-    md.append(f"Test episodes: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
+    episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
+    md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
               f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
               f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
               f"({tau_source}).\n")
@@ -1379,10 +1414,10 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
             f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
 
     text = "\n".join(md)
-    with open(os.path.join(args.out, "results.md"), "w") as f:
+    with open(os.path.join(args.out, f"{name}.md"), "w") as f:
         f.write(text)
     fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
-    with open(os.path.join(args.out, "results.csv"), "w", newline="") as f:
+    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         for row in rows_csv:

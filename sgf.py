@@ -333,6 +333,8 @@ class Config:
     residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
     foresight_iterations: int = 4500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3);
     # 1500 left moved objects' foresight no closer than doing nothing (median 1.1x), 4500 3.6x (docs/learning_probes.md)
+    foresight_rollouts: int = 10  # phase 3 also fits the policy's own episodes: this many per task, clean and again
+    # with injected failures, on training scenes (0: the demos only)
     foresight_batch: int = 8  # transitions per phase-3 step
     foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
     lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer

@@ -2355,21 +2355,31 @@ def scene_flow(points: np.ndarray, link_ids: np.ndarray, frames: dict, next_fram
 
 
 def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> dict | None:
-    """One expert episode as stacked arrays (observation k before action k), or None if the
-    expert failed. front_flow[k] [H,W,3] is the true motion of each front pixel's point from
-    observation k to k+1 (privileged: for training the foresight, never a policy input)."""
-    obs = [env.reset(seed, variation)]
+    """One expert episode as stacked arrays (record_episode), or None if the expert failed."""
+    obs = env.reset(seed, variation)
+    plan = env.expert()
+    episode = record_episode(env, obs, lambda obs, k: next(plan, None))
+    return episode if env.success() and len(episode["action_position"]) else None
+
+
+def record_episode(env: _Env, obs: dict, choose) -> dict:
+    """Run an episode from `obs` (just reset), choose(obs, k) -> the Action of key pose k, or None
+    to stop, for at most env.max_steps key poses; the key poses as stacked arrays
+    (observation k before action k). front_flow[k] [H,W,3] is the true motion of each front
+    pixel's point from observation k to k+1, and step_failed[k] says whether step k had an
+    injected failure (step_failed): both privileged, for training the foresight, never a policy
+    input."""
+    obs = [obs]
     links = [(env.front_link_ids, env.link_frames())]
-    actions = []
-    for action in env.expert():
+    actions, failed = [], []
+    while (action := choose(obs[-1], len(actions))) is not None:
         o, info = env.step(action)
         actions.append(action)
+        failed.append(step_failed(info))
         obs.append(o)
         links.append((env.front_link_ids, env.link_frames()))
         if info["timestep"] >= env.max_steps:
             break
-    if not env.success() or not actions:
-        return None
     stack = lambda key, dtype: np.stack([o[key] for o in obs]).astype(dtype)  # noqa: E731
     H, W = obs[0]["depth"].shape[1:]
     flows = []
@@ -2380,21 +2390,36 @@ def run_expert_episode(env: _Env, seed: int, variation: int | None = None) -> di
         "rgb": stack("rgb", np.uint8), "depth": stack("depth", np.float32), "seg": stack("seg", np.int16),
         "proprio": stack("proprio", np.float32), "gripper_pose": stack("gripper_pose", np.float32),
         "timestep": np.array([o["timestep"] for o in obs], np.int32),
-        "action_position": np.array([a.position for a in actions], np.float32),
-        "action_quaternion": np.array([a.quaternion for a in actions], np.float32),
+        "action_position": np.array([a.position for a in actions], np.float32).reshape(-1, 3),
+        "action_quaternion": np.array([a.quaternion for a in actions], np.float32).reshape(-1, 4),
         "action_gripper_open": np.array([a.gripper_open for a in actions], np.uint8),
         "action_avoid_collisions": np.array([a.avoid_collisions for a in actions], np.uint8),
-        "front_flow": np.stack(flows).astype(np.float32),
+        "front_flow": np.stack(flows).astype(np.float32) if flows else np.zeros((0, H, W, 3), np.float32),
+        "step_failed": np.array(failed, np.uint8),
         "intrinsics": np.stack([c.K.numpy() for c in env.cameras]).astype(np.float32),
         "world_to_camera": np.stack([c.world_to_camera.numpy() for c in env.cameras]).astype(np.float32),
         "instruction": np.array(env.instruction), "task": np.array(env.name),
-        "variation": np.array(env.variation), "seed": np.array(seed),
+        "variation": np.array(env.variation), "seed": np.array(env.seed),
     }
 
 
+POSE_NOISE_FAILURE = 0.01  # m: pose noise larger than this counts as an execution failure
+INJECTED_FAILURES = {"slip_prob": 0.3, "disturbance_prob": 0.1}  # the injected protocol of evaluate.py and phase 3
+
+
+def step_failed(info: dict) -> bool:
+    """The simulator's truth about one step (env.step's info): it had an injected slip or
+    disturbance or pose noise above POSE_NOISE_FAILURE, or it ran with a hand that had lost its
+    object."""
+    events = info.get("events", [])
+    return bool(info.get("grasp_lost")) or any(e.get("type") in ("slip", "disturbance") for e in events) or any(
+        e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > POSE_NOISE_FAILURE
+        for e in events)
+
+
 DEMO_KEYS = ("rgb", "depth", "seg", "proprio", "gripper_pose", "timestep", "action_position", "action_quaternion",
-             "action_gripper_open", "action_avoid_collisions", "front_flow", "intrinsics", "world_to_camera", "instruction",
-             "task", "variation", "seed")  # what run_expert_episode stores
+             "action_gripper_open", "action_avoid_collisions", "front_flow", "step_failed", "intrinsics", "world_to_camera",
+             "instruction", "task", "variation", "seed")  # what record_episode stores
 
 
 def demo_path(cache_dir: str, task: str, split: str, seed: int) -> str:

@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
 import random
 import signal
@@ -149,7 +150,8 @@ def parse_override_value(text: str, current):
 
 
 def make_config(args: Args) -> sgf.Config:
-    """sgf.Config defaults, then each --set KEY=VALUE, then --iterations."""
+    """sgf.Config defaults, then each --set KEY=VALUE, then --iterations (which scales phase 3's
+    steps and rollouts too, unless --set gives them)."""
     cfg = sgf.Config()
     changes = {}
     for item in args.overrides:
@@ -165,6 +167,9 @@ def make_config(args: Args) -> sgf.Config:
     if args.iterations < 1:
         fail(f"--iterations must be at least 1, got {args.iterations}")
     changes["iterations"] = args.iterations
+    for key in ("foresight_iterations", "foresight_rollouts"):  # phase 3 keeps the default run's proportions
+        if key not in changes and getattr(cfg, key):
+            changes[key] = max(1, round(getattr(cfg, key) * args.iterations / DEFAULT_ITERATIONS))
     try:
         return dataclasses.replace(cfg, **changes)
     except ValueError as e:
@@ -515,12 +520,83 @@ FORESIGHT_KEYS = ("point_labels", "gripper_pose", "action_position", "action_qua
                   "next_point_labels", "front_K", "front_T", "robot_pixels", "next_robot_pixels")
 
 
+ROLLOUT_SEED_OFFSET = 50_000  # the policy's rollouts use training-split seeds from here on: scenes no demo shows
+ROLLOUT_BUDGET = 3  # key poses per rollout = this x the expert's (evaluate.py's --budget-factor)
+_ROLLOUT_MODELS = {}  # per worker process: checkpoint path -> (model, cfg, vocab)
+
+
+def policy_batch(obs: dict, camera: sgf.Camera, cfg: sgf.Config, vocab, timestep: int) -> dict:
+    """A live observation -> the policy's input, a batch of one."""
+    return sgf.collate([sgf.observation_tensors(
+        obs["rgb"][0], obs["depth"][0], camera.K, camera.world_to_camera, obs["proprio"], obs["gripper_pose"],
+        timestep, obs["instruction"], cfg, vocab, seg=obs["seg"][0])])
+
+
+def policy_rollout(job: tuple) -> dict:
+    """(checkpoint, task, seed, injection) -> one episode of the checkpoint's policy without
+    correction, recorded as a demo (tasks.record_episode: with the true motion and which steps
+    had an injected failure)."""
+    checkpoint, task, seed, injection = job
+    torch.set_num_threads(1)  # each worker is one core
+    if checkpoint not in _ROLLOUT_MODELS:
+        model, cfg, vocab, _ = load_checkpoint(checkpoint)
+        _ROLLOUT_MODELS[checkpoint] = (model.eval(), cfg, vocab)
+    model, cfg, vocab = _ROLLOUT_MODELS[checkpoint]
+    env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views, **injection)
+    try:
+        env.reset(seed)
+        env.max_steps = ROLLOUT_BUDGET * sum(1 for _ in env.expert())  # the plan from the start, not executed
+        obs = env.reset(seed)
+
+        def choose(o: dict, k: int) -> tasks.Action | None:
+            if env.success():
+                return None
+            a, _ = model.act(policy_batch(o, env.cameras[0], cfg, vocab, k))
+            return tasks.Action(position=a["position"][0].double().numpy(), quaternion=a["quaternion"][0].double().numpy(),
+                                gripper_open=bool(a["gripper_open"][0] > 0.5),
+                                avoid_collisions=bool(a["avoid_collisions"][0]))
+        return tasks.record_episode(env, obs, choose)
+    finally:
+        env.close()
+
+
+def policy_rollouts(checkpoint: Path, cfg: sgf.Config, task_names: list[str], workers: int, stop) -> list[dict]:
+    """cfg.foresight_rollouts episodes per task of the checkpoint's policy, clean and again with
+    tasks.INJECTED_FAILURES, on training scenes: the states the foresight will judge (data for f_predict
+    only, never for the policy). Returns what ran before `stop` (a StopRequest) was requested."""
+    jobs = [(str(checkpoint), task, tasks.SPLIT_SEEDS["train"] + ROLLOUT_SEED_OFFSET + i, injection)
+            for injection in ({}, tasks.INJECTED_FAILURES) for task in task_names for i in range(cfg.foresight_rollouts)]
+    start, episodes = time.time(), []
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=signal.signal,  # Ctrl-C is the main's
+                                                      initargs=(signal.SIGINT, signal.SIG_IGN)) if workers > 1 else None
+    try:
+        for n, episode in enumerate(pool.imap(policy_rollout, jobs) if pool else map(policy_rollout, jobs), 1):
+            if stop.requested:
+                break
+            episodes.append(episode)
+            rate = n / (time.time() - start)
+            print(f"\rphase 3: the policy's rollouts {n}/{len(jobs)}, eta {(len(jobs) - n) / rate / 60:.1f} min   ",
+                  end="", flush=True)
+    finally:
+        if pool:
+            pool.terminate()
+            pool.join()
+    print(flush=True)
+    return episodes
+
+
+def foresight_transitions(demos: list[dict]) -> list[tuple[int, int]]:
+    """The (demo, keyframe) pairs phase 3 fits: every one but the steps with an injected failure,
+    whose outcome no foresight of the action can know (a rollout's step_failed)."""
+    return [(i, k) for i, k in transition_index(demos) if not demos[i]["step_failed"][k]]
+
+
 @torch.no_grad()
 def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, chunk: int = 16) -> list[dict]:
-    """Every transition of `demos` (un-augmented) -> Omega = f_reg(f_sem(o)) and what phase 3's
+    """Every foresight transition of `demos` (un-augmented) -> Omega = f_reg(f_sem(o)) and what phase 3's
     loss needs, as a batch of one each (on CPU): f_sem and f_reg are frozen in phase 3, so they
     run once per transition instead of once per step."""
-    pairs, cached = transition_index(demos), []
+    pairs, cached = foresight_transitions(demos), []
     for j in range(0, len(pairs), chunk):
         batch = to_device(sgf.collate([sgf.make_example(demos[i], k, cfg, vocab) for i, k in pairs[j:j + chunk]]), device)
         current = model.f_reg(model.f_sem(batch["voxels"]), batch["points"], batch["point_colors"])
@@ -589,7 +665,7 @@ def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Conf
     return result
 
 
-PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_batch", "foresight_lr",
+PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_rollouts", "foresight_batch", "foresight_lr",
                  "lambda_still", "lambda_flow")  # what --foresight-from may change: phase 3 alone reads them
 
 
@@ -608,6 +684,8 @@ def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_p
         fail(f"{ckpt_path} does not fit this model: missing {missing}, unexpected {unexpected}")
     with StopRequest() as stop:  # from here on, Ctrl-C stops phase 3 cleanly, even while it loads
         demos = load_demos(ensure_demos(args, cfg, task_names, Dist()), cfg)
+        if cfg.foresight_rollouts and not stop.requested:
+            demos += policy_rollouts(ckpt_path, cfg, task_names, args.workers, stop)
         val_demos = load_demos(ensure_demos(args, cfg, task_names, Dist(), split="val", count=args.val_demos),
                                cfg) if args.val_demos else []
         metrics = open_metrics(ckpt_path.parent, cfg.iterations)  # drops the records of an interrupted phase 3

@@ -5,7 +5,7 @@ expert's steps d barely separates failures from successes (AUROC ~0.55). This be
 expert's plan (env.expert(), made at reset and followed blindly, never rolled back: evaluate.py's
 'expert-off' condition) for each task and seed twice: with failure injection (slip, disturbance,
 pose noise) and without (clean, the same seed). At every key pose it takes the pre-observation,
-the executed action and the post-observation, the ground truth evaluate.is_failure(info), and the
+the executed action and the post-observation, the ground truth tasks.step_failed(info), and the
 foresight of sgf.self_correcting_step lines 3-12 with each Gaussian's semantic label. It prints
 
   1. on the clean steps, a breakdown of d's error (mean and median, cm^2): the sampling floor,
@@ -114,7 +114,7 @@ def per_object_outliers(x: torch.Tensor, x_labels: torch.Tensor, post: "Labelled
 
 
 def failure_categories(info: dict) -> list:
-    """The event types behind evaluate.is_failure(info), in EVENT_CATEGORIES' order. A failed step
+    """The event types behind tasks.step_failed(info), in EVENT_CATEGORIES' order. A failed step
     with no event of its own ran with a hand that had lost its object in an earlier step."""
     cats = set()
     for e in info.get("events", []):
@@ -122,9 +122,9 @@ def failure_categories(info: dict) -> list:
             cats.add("slip at grasp" if e.get("phase") == "grasp" else "slip during a move")
         elif e.get("type") == "disturbance":
             cats.add("disturbance")
-        elif e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > evaluate.POSE_NOISE_FAILURE:
+        elif e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > tasks.POSE_NOISE_FAILURE:
             cats.add("pose noise")
-    if evaluate.is_failure(info) and not cats:
+    if tasks.step_failed(info) and not cats:
         cats.add("carried lost grasp")
     return [c for c in EVENT_CATEGORIES if c in cats]
 
@@ -297,7 +297,7 @@ def run_expert(env, model, recorder: ForesightRecorder, cfg, vocab, seed: int,
         if not torch.equal(post.points, outcome.observed_points):
             raise RuntimeError("the labelled post cloud differs from evaluate.scene_cloud")
         info = infos[0]
-        failure = evaluate.is_failure(info)
+        failure = tasks.step_failed(info)
         first_failure = k if (failure and first_failure is None) else first_failure
         clean_post = clean_posts[k] if clean_posts is not None and k < len(clean_posts) else None
         records.append({"step": k, "failure": failure, "categories": failure_categories(info),
@@ -345,7 +345,7 @@ def breakdown_table(clean: list) -> str:
 
 
 def ablation_table(injected: list) -> str:
-    """AUROC of each d' against evaluate.is_failure on the injected runs: all steps, the steps up
+    """AUROC of each d' against tasks.step_failed on the injected runs: all steps, the steps up
     to each episode's first failure (what Algorithm 1 must catch), and per event type (that
     type's failed steps against every step without failure)."""
     y = np.array([r["failure"] for r in injected], dtype=bool)
@@ -439,7 +439,7 @@ def main(argv=None) -> dict:
     print(f"Clouds: post {np.mean([r['n_post'] for r in clean]):.0f} points on average, foresight "
           f"{np.mean([r['n_foresight'] for r in clean]):.0f} Gaussians; the disjoint subsamples have "
           f"min({SAMPLING_POINTS}, half the post cloud) points each.\n")
-    print(f"## AUROC of candidate detectors against evaluate.is_failure, injected runs "
+    print(f"## AUROC of candidate detectors against tasks.step_failed, injected runs "
           f"({sum(r['failure'] for r in injected)} failures in {len(injected)} steps)\n")
     print(ablation_table(injected) + "\n")
     print("Per event type: that type's failed steps against every step without failure. The ceiling "

@@ -133,6 +133,7 @@ def make_demo(size: int = 16, bounds=sgf.Config.bounds) -> dict:
         "action_quaternion": action_quaternion,
         "action_gripper_open": gripper_open.astype(np.float32),
         "action_avoid_collisions": np.array([1, 0, 0], dtype=np.float32),
+        "step_failed": np.zeros(3, np.uint8),
         "intrinsics": np.stack([c.K.numpy() for c in cams]).astype(np.float32),
         "world_to_camera": np.stack([c.world_to_camera.numpy() for c in cams]).astype(np.float32),
         "instruction": np.array(INSTRUCTION),

@@ -110,7 +110,7 @@ def test_on_visible_pixels():
 ])
 def test_failure_categories(info, expected):
     assert db.failure_categories(info) == expected
-    assert bool(expected) == db.evaluate.is_failure(info)
+    assert bool(expected) == db.tasks.step_failed(info)
 
 
 def test_per_object_outliers_is_the_worst_objects_share_and_skips_small_and_static_classes():

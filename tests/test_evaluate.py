@@ -85,11 +85,11 @@ def test_choose_tau_reads_no_failure_label(ds, rng):
 
 
 def test_failure_ground_truth():
-    assert evaluate.is_failure({"events": [{"type": "slip"}]})
-    assert evaluate.is_failure({"events": [], "grasp_lost": True})
-    assert evaluate.is_failure({"events": [{"type": "pose_noise", "offset": [0.02, 0, 0]}]})
-    assert not evaluate.is_failure({"events": [{"type": "pose_noise", "offset": [0.002, 0, 0]}]})
-    assert not evaluate.is_failure({"events": [], "grasp_lost": False})
+    assert tasks.step_failed({"events": [{"type": "slip"}]})
+    assert tasks.step_failed({"events": [], "grasp_lost": True})
+    assert tasks.step_failed({"events": [{"type": "pose_noise", "offset": [0.02, 0, 0]}]})
+    assert not tasks.step_failed({"events": [{"type": "pose_noise", "offset": [0.002, 0, 0]}]})
+    assert not tasks.step_failed({"events": [], "grasp_lost": False})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,11 +283,11 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(started):
     assert f"`fig5_{TASK}.svg`: Fig. 5, {TASK}:" in figures and "`table5_curve.svg`: Table 5 as a curve" in figures
 
     episodes = started["episodes"]  # as the first run left them
-    # validation (the scripted expert, clean, no correction), test (six conditions x two seeds), the
-    # sweep (six taus x two corrected conditions) and the perturbation (two corrected conditions)
+    # validation (the learned policy, the actor d judges, clean, no correction), test (six conditions
+    # x two seeds), the sweep (six taus x two corrected conditions) and the perturbation (two corrected conditions)
     assert len(episodes) == 1 + 6 * 2 + 6 * 2 + 2
     val = [json.loads(line) for line in episodes if json.loads(line)["phase"] == "val"]
-    assert [r["condition"] for r in val] == ["expert-off"] and "|0.0|0.0|0.0|" in val[0]["key"]  # no injection
+    assert [r["condition"] for r in val] == ["off"] and "|0.0|0.0|0.0|" in val[0]["key"]  # no injection
     second = started["second"]
     assert second.returncode == 0, second.stderr[-2000:]
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again

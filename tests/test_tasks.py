@@ -386,8 +386,15 @@ def cut(data: bytes) -> bytes:
 
 
 def flip_a_byte(data: bytes) -> bytes:
+    """The middle byte of the first array's compressed data flipped (not a byte of a zip header)."""
+    import io
+    import struct
+    import zipfile
+    first = zipfile.ZipFile(io.BytesIO(data)).infolist()[0]
+    name_length, extra_length = struct.unpack("<HH", data[first.header_offset + 26:first.header_offset + 30])
+    start = first.header_offset + 30 + name_length + extra_length  # after the local file header
     broken = bytearray(data)
-    broken[len(data) // 3] ^= 0xFF
+    broken[start + first.compress_size // 2] ^= 0xFF
     return bytes(broken)
 
 
