@@ -129,7 +129,8 @@ class Args:
     out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
                                           "another --checkpoint's default is the eval folder beside it")
     train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
-    injected_episodes: int = arg(3, "an extra experiment beside the paper's protocol, run after a clean one: test "
+    injected_episodes: int = arg(3, "an extra experiment beside the paper's protocol, run after a clean one with "
+                                    "--self-correction both: test "
                                     "episodes per task and seed of the learned policy under tasks.INJECTED_FAILURES "
                                     "(slips and knocks) without correction, with Algorithm 1 and with the "
                                     "simulator's truth as d, into OUT/results_injected.md (0: none)")
@@ -1105,8 +1106,8 @@ def interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def run_evaluation(args: Args, name: str = "results") -> dict:
-    """Every table and figure of `args`, written to OUT/NAME.md and OUT/NAME.csv; returns the summary."""
+def run_evaluation(args: Args, report: str = "results") -> dict:
+    """Every table and figure of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary."""
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
@@ -1191,7 +1192,7 @@ def run_evaluation(args: Args, name: str = "results") -> dict:
                                       args, results_path, done)))
     wall = time.perf_counter() - t0
 
-    report = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, name)
+    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
     if args.figures:
         figs = []  # (path, caption)
         for task in names:
@@ -1217,16 +1218,17 @@ def run_evaluation(args: Args, name: str = "results") -> dict:
             figs.append((path, CAPTIONS["episode"].format(
                 task=test[n]["task"], seed=test[n]["env_seed"] - tasks.SPLIT_SEEDS["test"],
                 why="the first with a rollback" if uncaught else "a rollback that caught a failed step")))
-        with open(os.path.join(args.out, "results.md"), "a") as f:
+        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
             f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
         print("figures: " + ", ".join(p for p, _ in figs))
-    if args.injected_episodes and args.policy_actor and not any(getattr(args, k) for k in CLEAN):
-        report["injected"] = run_evaluation(injected_experiment(args), "results_injected")
+    if args.injected_episodes and args.policy_actor and args.self_correction == "both" and not any(
+            getattr(args, k) for k in CLEAN):
+        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
         with open(os.path.join(args.out, "results_injected.md")) as f:
             extra = f.read().replace("\n#", "\n##").removeprefix("# ")
         with open(os.path.join(args.out, "results.md"), "a") as f:
             f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
-    return report
+    return summary
 
 
 def injected_experiment(args: Args) -> Args:

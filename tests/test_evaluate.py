@@ -513,7 +513,8 @@ def baselines_run(folder: Path, stop) -> dict:
     first = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}",
                                    "--tasks", f"{TASK},{tasks.TABLE2_TASK_NAMES[1]}", "--episodes", "1", "--seeds", "0",
                                    "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations",
-                                   "light_color", "--perturbation-episodes", "1", "--workers", "1", "--figures", "off",
+                                   "light_color", "--perturbation-episodes", "1", "--injected-episodes", "0",
+                                   "--workers", "1", "--figures", "off",
                                    "--out", str(out))
     return {"out": out, "checkpoint": checkpoint, "first": first}
 
@@ -553,7 +554,8 @@ def baselines_alone_then_every_row(folder: Path, stop) -> dict:
     checkpoint, out = tiny_checkpoint_path(), folder / "eval"
     common = ["--baselines", f"peract={checkpoint}", "--tasks", TASK, "--episodes", "1", "--seeds", "0",
               "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations", "light_color",
-              "--perturbation-episodes", "1", "--workers", "1", "--figures", "off", "--out", str(out)]
+              "--perturbation-episodes", "1", "--injected-episodes", "0", "--workers", "1", "--figures", "off",
+              "--out", str(out)]
     alone = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--policy-actor", "off", *common)
     if alone.returncode != 0:
         return {"alone": alone}
