@@ -6,12 +6,15 @@ and category), Table 3 (without / with self-correction), Table 4 (visual perturb
 with --policy-oracle, against the actor's own failures), and writes the Fig. 4 / Fig. 5 style
 figures, Table 5's curve and one episode in pictures as SVG.
 
-    python evaluate.py                                   # the committed reference run, the paper's protocol
+    python evaluate.py                                   # the committed reference, the paper's protocol, then
+                                                         # the learned policy under injected failures (an extra)
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
     python evaluate.py --policy-oracle --episodes 10 --out runs/oracle  # + the policy-failure oracle's row
     python evaluate.py --show open_drawer:2 --out runs/show  # one test episode of Algorithm 1 as a strip
+    python evaluate.py --split val --seeds 1,2 --out runs/probe  # the tables on validation scenes, to compare recipes
 
-Every finished episode is appended to OUT/episodes.jsonl; a rerun with the same OUT skips them.
+Every finished episode is appended to OUT/episodes.jsonl under a key that names the checkpoint by
+its content; a rerun with the same OUT skips them, and another checkpoint runs its own.
 Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
 """
 from __future__ import annotations
@@ -54,8 +57,8 @@ DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorit
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
                  "object-outliers": "object_outliers"}
 TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points", "object-outliers": "share of an object's points"}
-FALLBACK_TAU = {"visible-outliers": 0.0312, "object-outliers": 0.611}  # without validation episodes: the quantile
-# rule's value for reference/ on the 166 clean validation steps of 40 expert episodes
+FALLBACK_TAU = {"visible-outliers": 0.0346, "object-outliers": 0.867}  # without validation episodes: the quantile
+# rule's value for reference/ on the 437 clean validation steps of 40 episodes of its policy
 ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),

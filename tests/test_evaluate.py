@@ -670,3 +670,19 @@ def test_an_off_episode_is_its_on_twin_when_the_twin_never_rolled_back(checkpoin
         assert {k: v for k, v in results["off"].items() if k not in drop} == {k: v for k, v in real.items() if k != "wall_s"}
     lines = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["key"] for r in lines) == sorted(done)  # the copy is kept for a resumed run too
+
+
+def test_the_average_column_is_the_mean_over_tasks_and_seeds_the_std_over_seeds_and_the_best_seed():
+    """Two tasks x three seeds by hand: task a succeeds in 50, 100 and 50 % of its episodes per
+    seed, task b in 20, 40 and 20 %, so the per-seed averages are 35, 70 and 35 and the column
+    reads their mean 46.7, their (population) std 16.5 and the best seed 70."""
+    outcomes = {("a", 0): [1, 0], ("a", 1): [1], ("a", 2): [0, 1],
+                ("b", 0): [0, 0, 0, 0, 1], ("b", 1): [1, 1, 0, 0, 0], ("b", 2): [0, 1, 0, 0, 0]}
+    episodes = [{"condition": "on", "task": task, "seed": seed, "success": bool(x)}
+                for (task, seed), xs in outcomes.items() for x in xs]
+    episodes.append({"condition": "off", "task": "a", "seed": 0, "success": True})  # another row's episode
+    table = evaluate.success_by(episodes, "on", ["a", "b"], [0, 1, 2])
+    assert table == {"a": [50.0, 100.0, 50.0], "b": [20.0, 40.0, 20.0]}
+    mean, std, best = evaluate.average_row(table)
+    assert mean == pytest.approx(140.0 / 3) and best == 70.0
+    assert std == pytest.approx(math.sqrt(((35 - 140 / 3) ** 2 * 2 + (70 - 140 / 3) ** 2) / 3))
