@@ -552,7 +552,8 @@ def policy_rollout(job: tuple) -> dict:
             if env.success():
                 return None
             a, _ = model.act(policy_batch(o, env.cameras[0], cfg, vocab, k))
-            return tasks.Action(position=a["position"][0].double().numpy(), quaternion=a["quaternion"][0].double().numpy(),
+            return tasks.Action(position=a["position"][0].double().numpy(),
+                                quaternion=a["quaternion"][0].double().numpy(),
                                 gripper_open=bool(a["gripper_open"][0] > 0.5),
                                 avoid_collisions=bool(a["avoid_collisions"][0]))
         return tasks.record_episode(env, obs, choose)
@@ -562,8 +563,9 @@ def policy_rollout(job: tuple) -> dict:
 
 def policy_rollouts(checkpoint: Path, cfg: sgf.Config, task_names: list[str], workers: int, stop) -> list[dict]:
     """cfg.foresight_rollouts episodes per task of the checkpoint's policy, clean and again with
-    tasks.INJECTED_FAILURES, on training scenes: the states the foresight will judge (data for f_predict
-    only, never for the policy). Returns what ran before `stop` (a StopRequest) was requested."""
+    tasks.INJECTED_FAILURES, on training scenes: the states the foresight will judge (data for
+    f_predict only, never for the policy). Returns what ran before `stop` (a StopRequest) was
+    requested."""
     jobs = [(str(checkpoint), task, tasks.SPLIT_SEEDS["train"] + ROLLOUT_SEED_OFFSET + i, injection)
             for injection in ({}, tasks.INJECTED_FAILURES) for task in task_names for i in range(cfg.foresight_rollouts)]
     start, episodes = time.time(), []
@@ -593,8 +595,8 @@ def foresight_transitions(demos: list[dict]) -> list[tuple[int, int]]:
 
 @torch.no_grad()
 def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, chunk: int = 16) -> list[dict]:
-    """Every foresight transition of `demos` (un-augmented) -> Omega = f_reg(f_sem(o)) and what phase 3's
-    loss needs, as a batch of one each (on CPU): f_sem and f_reg are frozen in phase 3, so they
+    """Every foresight transition of `demos` (un-augmented) -> Omega = f_reg(f_sem(o)) and what
+    phase 3's loss needs, as a batch of one each (on CPU): f_sem and f_reg are frozen in phase 3, so they
     run once per transition instead of once per step."""
     pairs, cached = foresight_transitions(demos), []
     for j in range(0, len(pairs), chunk):
@@ -665,8 +667,8 @@ def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Conf
     return result
 
 
-PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_rollouts", "foresight_batch", "foresight_lr",
-                 "lambda_still", "lambda_flow")  # what --foresight-from may change: phase 3 alone reads them
+PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_rollouts", "foresight_batch",
+                 "foresight_lr", "lambda_still", "lambda_flow")  # what --foresight-from may change: phase 3 alone reads them
 
 
 def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path, device) -> nn.Module:
