@@ -1229,7 +1229,7 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
         summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
         with open(os.path.join(args.out, "results_injected.md")) as f:
             extra = f.read().replace("\n#", "\n##").removeprefix("# ")
-        with open(os.path.join(args.out, "results.md"), "a") as f:
+        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
             f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
     return summary
 
