@@ -53,6 +53,7 @@ SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never c
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "iteration", "config", "vocab", "args")  # plus "optimizer" in a resumable one
 WEIGHTS_NAME = "weights.pt"  # the same without the optimiser state: what evaluate.py needs, a third of the size
+PHASE1_NAME = "phase1.pt"  # the resumable state at phase 1's end: what --branch-from starts a baseline from
 EXIT_INTERRUPTED = 130  # the shell's code for "stopped by SIGINT"
 LAUNCHED_ENV = "SGF_LAUNCHED_RANK"  # set in the ranks launch_ranks starts
 
@@ -504,6 +505,8 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
             stopping = interrupted or done == args.stop_at
             if d.is_main and (done % args.checkpoint_every == 0 or done == cfg.iterations or stopping):
                 save_checkpoint(ckpt_path, model, optimizer, done, cfg, vocab, args)
+            if d.is_main and done == round(cfg.phase1_fraction * cfg.iterations):
+                save_checkpoint(ckpt_path.parent / PHASE1_NAME, model, optimizer, done, cfg, vocab, args)
             if stopping:
                 if d.is_main:
                     print(f"stopped at iteration {done}; checkpoint written to {ckpt_path} "

@@ -320,6 +320,19 @@ def test_branching_from_phase_1_equals_the_run_from_scratch(cache, tmp_path):
         assert torch.equal(a, b), name
 
 
+def test_a_full_run_leaves_its_phase_1_state_to_branch_from(cache, tmp_path):
+    """Without --stop-at, the run writes phase1.pt at phase 1's end, and the baseline branched
+    from it is the one trained from scratch."""
+    n = 6  # TINY: phase 1 is iterations 1-3
+    train.main(tiny_argv(cache, tmp_path / "full", n))
+    assert torch.load(tmp_path / "full" / train.PHASE1_NAME, weights_only=True)["iteration"] == 3
+    straight = train.main(tiny_argv(cache, tmp_path / "straight", n, *BASELINE))
+    branched = train.main(tiny_argv(cache, tmp_path / "branch", n, *BASELINE,
+                                    "--branch-from", str(tmp_path / "full" / train.PHASE1_NAME)))
+    for (name, a), b in zip(straight.state_dict().items(), branched.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
 @pytest.mark.parametrize("extra, phrase", [
     (["--set", "n_gaussians=64"], "n_gaussians"),  # not only phase 2's loss weights
     (["--seed", "4"], "--seed"),
