@@ -112,7 +112,7 @@ class Args:
                                     "the corrected conditions on validation episodes, with this run's failure "
                                     "injection, over the taus at SWEEP_QUANTILES of those d)")
     sweep: str = arg("auto", "Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'")
-    sweep_episodes: int = arg(4, "episodes per task for each swept tau (seed 0 only)")
+    sweep_episodes: int = arg(8, "episodes per task for each swept tau (seed 0 only)")
     oracle: bool = arg(False, "also run the ground-truth detector (the ceiling; it sees only injected failures)")
     policy_oracle: bool = arg(False, "label every test step with the policy-failure oracle (the scripted expert "
                                      "tried from before and after it, tasks.expert_probe: ~0.2 s a step), score "
@@ -597,11 +597,35 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
             copies.append({**twin, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": twin["key"]})
         else:
             rest.append(j)
+    record(copies, results_path, done)
+    return out + copies + _run(args, results_path, done, rest)
+
+
+def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
+    """The results of the 'on' jobs at tau that `runs` already holds: the same episode run 'on' at
+    the same tau, or its 'off' twin when that kept d <= tau at every step (no step rolls back, so
+    every step is the same). They are recorded as the jobs' own, marked `repeats`, and not run."""
+    def episode(key):  # condition, task, seed, episode and everything after tau
+        fields = key.split("|")
+        return (TWINS.get(fields[1], fields[1]), *fields[2:5], *fields[6:])
+    runs_of = {}
+    for r in runs:
+        runs_of.setdefault(episode(r["key"]), []).append(r)
+    copies = []
+    for j in jobs:
+        same = [r for r in runs_of.get(episode(j["key"]), []) if (r["condition"] == j["condition"] and r["tau"] == j["tau"]) or (
+            r["condition"] in TWINS and all(s["d"] <= j["tau"] for s in r["steps"]))]
+        if j["key"] not in done and same:
+            copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
+    record(copies, results_path, done)
+    return copies
+
+
+def record(results: list, results_path: str, done: dict) -> None:
     with open(results_path, "a") as f:
-        for r in copies:
+        for r in results:
             f.write(json.dumps(r) + "\n")
             done[r["key"]] = r
-    return out + copies + _run(args, results_path, done, rest)
 
 
 def _run(args: Args, results_path: str, done: dict, todo: list) -> list:
@@ -760,6 +784,26 @@ def average_row(table: dict) -> tuple[float, float, float]:
     """Average over tasks: (mean over tasks and seeds, std over seeds, best seed)."""
     per_seed = np.nanmean(np.array(list(table.values())), axis=0)  # [seeds]
     return float(per_seed.mean()), float(per_seed.std()), float(per_seed.max())
+
+
+def mean_and_error(successes: list) -> tuple[float, float]:
+    """Success (%) of these episodes and its standard error (%): the sample std over sqrt(n)."""
+    x = 100.0 * np.asarray(successes, dtype=float)
+    if len(x) == 0:
+        return math.nan, math.nan
+    return float(x.mean()), float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def sweep_summary(sweep: list, test: list, rows: list, episodes: int) -> tuple[list, list, list]:
+    """Table 5: the swept rows (in `rows` order), each one's (success, standard error) per tau, and
+    each one's row without correction on the same episodes (test seed 0, the first `episodes`)
+    as (name, success)."""
+    swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=rows.index)
+    series = [[mean_and_error([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep] for c in swept]
+    uncorrected = [next(off for off, on in TWINS.items() if on == c) for c in swept]
+    references = [(off, mean_and_error([r["success"] for r in test if r["condition"] == off and r["seed"] == 0
+                                        and r["episode"] < episodes])[0]) for off in uncorrected]
+    return swept, series, references
 
 
 def fmt(x: float) -> str:
@@ -923,40 +967,64 @@ def hex_colour(rgb: tuple) -> str:
 CAPTIONS = {
     "fig4": "Fig. 4, {task}: the first key pose of test episode 0 seen by supervision camera 1: does the "
             "foresight (third panel) look like the view observed after the action (fourth)?",
-    "fig5": "Fig. 5, {task}: the same step from the front camera, without the robot's points: where the "
-            "foresight's means (red) miss the observed next cloud (blue) is what d measures.",
-    "table5": "Table 5 as a curve: success (%) of each self-correcting condition against tau; a flat curve "
-              "means the threshold rarely changes an outcome.",
+    "fig5": "Fig. 5, {task}: test episode 0's key pose that moved the objects most, from the front camera: "
+            "the foresight's means of the objects (red) against the objects' observed points (blue) before and "
+            "after the action; where red misses blue after the action is what d measures.",
+    "table5": "Table 5 as a curve: success (%) of each self-correcting condition against tau, +- one standard "
+              "error, beside its row without correction on the same episodes (dashed); a flat curve means the "
+              "threshold rarely changes an outcome.",
     "episode": "Algorithm 1 in pictures, {task} test episode {seed} (re-run; {why}): per key pose, the front "
                "view before, the foresight over the view after, the view after, d against tau and the decision.",
 }
 
 
-def curve_svg(taus: list, series: list, names: list, unit: str, episodes: int) -> str:
-    """Table 5 as a line chart: success (%, y) of each corrected condition against tau (x, linear)."""
-    left, top, right, bottom = 70, 44, 520, 314
+def nice_ticks(top: float, most: int = 6) -> list[float]:
+    """Tick values 0, step, 2 step, ... <= top, the step 1, 2, 2.5 or 5 x 10^k that gives at most `most`."""
+    for k in range(math.floor(math.log10(top)) - 1, math.floor(math.log10(top)) + 2):
+        for m in (1, 2, 2.5, 5):
+            step = m * 10.0 ** k
+            if top / step < most:
+                return [n * step for n in range(int(top / step + 1e-9) + 1)]
+    return [0.0, top]
+
+
+def curve_svg(taus: list, series: list, names: list, unit: str, episodes: int, references: list) -> str:
+    """Table 5 as a line chart: success (%, y) of each corrected condition against tau (x, linear),
+    +- one standard error; series[c] = [(mean, standard error), ...] over taus, `episodes` the
+    episodes behind each point; references[c] = (name, success) of the row without correction on
+    the same episodes, drawn dashed in the same colour."""
+    left, top, right, bottom = 70, 58, 520, 328
     x_max = 1.1 * max(taus)
+    if unit.startswith("share"):
+        x_max = min(x_max, 1.0)  # d is a share: no tau above 1 means anything
 
     def px(t, p):
         return left + (right - left) * t / x_max, bottom - (bottom - top) * p / 100.0
 
-    parts = svg_axes((left, top, right, bottom), [(px(x_max * k / 4, 0)[0], f"{x_max * k / 4:.3g}") for k in range(5)],
+    parts = svg_axes((left, top, right, bottom), [(px(t, 0)[0], f"{t:.3g}") for t in nice_ticks(x_max)],
                      [(px(0, p)[1], f"{p}") for p in range(0, 101, 25)], f"tau, the threshold on d ({unit})",
                      "success (%)")
-    for ys, color in zip(series, SERIES_COLOURS):
-        points = [px(t, y) for t, y in zip(taus, ys)]
+    entries = []
+    for ys, name, (reference, level), color in zip(series, names, references, SERIES_COLOURS):
+        points = [px(t, y) for t, (y, _) in zip(taus, ys)]
         parts += [svg_polyline(points, color)] + [svg_circle(x, y, 3.5, color) for x, y in points]
-    labels = [f"{n}: {ROW_MEANINGS.get(n, n)}" for n in names]
-    parts += svg_legend(left, bottom + 64, [(label, c, "line", "") for label, c in zip(labels, SERIES_COLOURS)])
-    title = f"Table 5 as a curve: success against tau ({episodes} episodes per task, seed 0)"
-    width = max([right + 24, text_width(title, 15) + 24] + [left + 46 + text_width(label) for label in labels])
-    return svg_document(width, bottom + 64 + 18 * len(names), title, parts)
+        parts += [svg_line(x, px(0, y - se)[1], x, px(0, y + se)[1], color, 1.5) for (x, _), (y, se) in zip(points, ys)]
+        entries.append((f"{name}: {ROW_MEANINGS.get(name, name)}", color, "line", ""))
+        if not math.isnan(level):  # the row without correction ran (--self-correction both)
+            parts.append(svg_line(left, px(0, level)[1], right, px(0, level)[1], color, 1.5, "6,4"))
+            entries.append((f"{reference}: {ROW_MEANINGS.get(reference, reference)} ({level:.1f} %)", color, "line",
+                            "6,4"))
+    parts += svg_legend(left, bottom + 64, entries)
+    title = "Table 5 as a curve: success against tau, seed 0"
+    subtitle = f"{episodes} episodes a point; bars: +- one standard error; dashed: the same episodes without correction"
+    width = max([right + 24, text_width(title, 15) + 24, text_width(subtitle) + 24]
+                + [left + 46 + text_width(label) for label, *_ in entries])
+    return svg_document(width, bottom + 64 + 18 * len(entries), title, parts, subtitle)
 
 
-def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -> list:
-    """Run one clean episode of `task` and draw, at its first key pose: the observed supervision
-    view before and after, the current Gaussians and the foresight rendered into it (Fig. 4), and
-    the foresight's means against the observed next cloud (Fig. 5)."""
+def write_fig4(args: Args, task: str, out_dir: str) -> str:
+    """Fig. 4 at the first key pose of test episode 0 of `task`: the observed supervision view
+    before and after, the current Gaussians and the foresight rendered into it."""
     model, cfg, vocab = _load_model(args.checkpoint, args.device)
     env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
     try:
@@ -979,28 +1047,55 @@ def write_figures(args: Args, task: str, out_dir: str, kinds=("fig4", "fig5")) -
                               [[obs["rgb"][view], to_uint8(r0), to_uint8(r1), after["rgb"][view]]],
                               [f"observed view (camera {view})", "current Gaussians rendered", "foresight rendered",
                                "observed after the action"])
-        size = 4 * cfg.image_size
-        front = env.cameras[0]
-        predicted = g1["means"][batch["foresight_mask"][0]] if "foresight_mask" in batch else g1["means"]
-        observed = scene_cloud(after, front, args.ignore_robot)
-        fig5 = svg_image_grid(f"Fig. 5 at this scale, {task}: the foresight against the next observed cloud, "
-                              f"front camera, robot left out",
-                              [[scatter_image([predicted], [RED], front, size),
-                                scatter_image([observed], [BLUE], front, size),
-                                scatter_image([observed, predicted], [BLUE, RED], front, size)]],
-                              ["foresight means", "observed next cloud", "both"], legend=[
-                                  ("foresight: the means of the predicted Gaussians (P~)", hex_colour(RED), "dot", ""),
-                                  ("observed: the front camera's cloud after the action (P+)", hex_colour(BLUE), "dot",
-                                   "")])
-        paths = []
-        for kind, text in (("fig4", fig4), ("fig5", fig5)):
-            if kind in kinds:
-                paths.append(os.path.join(out_dir, f"{kind}_{task}.svg"))
-                with open(paths[-1], "w") as f:
-                    f.write(text)
-        return paths
+        path = os.path.join(out_dir, f"fig4_{task}.svg")
+        with open(path, "w") as f:
+            f.write(fig4)
+        return path
     finally:
         env.close()
+
+
+def objects_seen(obs: dict, camera: sgf.Camera) -> torch.Tensor:
+    """[M,3] the front camera's points of the task's objects: its cloud without the robot, the
+    table and the background."""
+    points, labels = scene_cloud(obs, camera, True, labels=True)
+    return points[~torch.isin(labels, torch.tensor(STATIC))]
+
+
+def fig5_svg(task: str, frames: list) -> str:
+    """Fig. 5 from one episode's frames (run_episode's on_step): at the key pose that moved the
+    objects most, the foresight of the objects against the objects seen before and after the
+    action, over the front views."""
+    def moved(f):
+        before, after = objects_seen(f["before"], f["camera"]), objects_seen(f["after"], f["camera"])
+        return float(sgf.chamfer_distance(before, after)) if len(before) and len(after) else 0.0
+    n = max(range(len(frames)), key=lambda k: moved(frames[k]))
+    f = frames[n]
+    cam, predicted = f["camera"], foresight_of_objects(f)
+    size = 4 * cam.width
+    cells = [[scatter_image([objects_seen(f[when], cam), predicted], [BLUE, RED], cam, size, f[when]["rgb"][0] // 2 + 128)
+              for when in ("before", "after")]]
+    decision = "rolled back" if f["rolled_back"] else "kept"
+    notes = [[("where the objects are now", "black")],
+             [(f"d = {f['d']:.3f}, tau {f['tau']:.3f}: {decision}" if not math.isinf(f["tau"])
+               else f"d = {f['d']:.3f}", "black")]]
+    return svg_image_grid(f"Fig. 5 at this scale, {task}: the foresight against the objects seen, key pose {n + 1}",
+                          cells, ["before the action", "after the action"], notes=notes,
+                          subtitle=f'"{f["before"]["instruction"]}", front camera; robot, table and background left out',
+                          legend=[("foresight: the predicted Gaussians' means of the objects (P~)", hex_colour(RED),
+                                   "dot", ""),
+                                  ("observed: the front camera's points of the objects (P)", hex_colour(BLUE), "dot",
+                                   "")])
+
+
+def write_fig5(args: Args, task: str, tau: float, out_dir: str) -> str:
+    """Run test episode 0 of `task` clean, with Algorithm 1 at tau, and draw Fig. 5 from it."""
+    frames = []
+    run_episode(make_jobs("figure", [task], [0], 1, ["on"], tau, args, injection=CLEAN)[0], on_step=frames.append)
+    path = os.path.join(out_dir, f"fig5_{task}.svg")
+    with open(path, "w") as f:
+        f.write(fig5_svg(task, frames))
+    return path
 
 
 STATIC = [tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table")]  # left out of the strip's foresight
@@ -1180,8 +1275,9 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
         taus = ([tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)] if args.sweep == "auto"
                 else [float(t) for t in args.sweep.split(",")])
         for t in taus:
-            sweep.append((t, run_jobs(make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args),
-                                      args, results_path, done)))
+            jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
+            copy_unfired(jobs, test, results_path, done)
+            sweep.append((t, run_jobs(jobs, args, results_path, done)))
 
     perturbed = []
     perts = [] if args.perturbations == "none" else (
@@ -1202,15 +1298,15 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
             kinds = [k for k, chosen in (("fig4", FIG4_TASKS), ("fig5", FIG5_TASKS)) if task in chosen]
             if not kinds and task == names[0] and not set(names) & set(FIG4_TASKS + FIG5_TASKS):
                 kinds = ["fig4", "fig5"]  # none of the paper's figure tasks: draw the first task's
-            paths = write_figures(args, task, args.out, kinds) if kinds else []
+            paths = [write_fig4(args, task, args.out) if k == "fig4" else write_fig5(args, task, tau, args.out)
+                     for k in kinds]
             figs += [(p, CAPTIONS[k].format(task=task)) for k, p in zip(kinds, paths)]
         if sweep:
-            swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=rows.index)
-            series = [[100.0 * np.mean([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep]
-                      for c in swept]
+            swept, series, references = sweep_summary(sweep, test, rows, args.sweep_episodes)
             path = os.path.join(args.out, "table5_curve.svg")
             with open(path, "w") as f:
-                f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector], args.sweep_episodes))
+                f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector],
+                                  args.sweep_episodes * len(names), references))
             figs.append((path, CAPTIONS["table5"]))
         # one test episode of Algorithm 1 that rolled back, a caught failure first, run again with its pictures
         fired = [(not any(s["rolled_back"] and s["failure"] for s in r["steps"]), n) for n, r in enumerate(test)
@@ -1374,17 +1470,16 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
 
     # Table 5: the threshold sweep
     if sweep:
-        swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=conditions.index)
+        swept, series, references = sweep_summary(sweep, test, conditions, args.sweep_episodes)
         rows = []
-        for t, rs in sweep:
-            row = [f"{t:.3g}"]
-            for c in swept:
-                rate = 100.0 * np.mean([r["success"] for r in rs if r["condition"] == c])
-                row.append(fmt(rate))
-                rows_csv.append({"table": "5", "condition": c, "task": "all", "seed": 0, "success": rate, "tau": t})
-            rows.append(row)
-        md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0)\n\n"
-                  + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
+        for n, (t, _) in enumerate(sweep):
+            rows.append([f"{t:.3g}"] + [f"{fmt(ys[n][0])} +- {fmt(ys[n][1])}" for ys in series])
+            rows_csv += [{"table": "5", "condition": c, "task": "all", "seed": 0, "success": ys[n][0], "tau": t}
+                         for c, ys in zip(swept, series)]
+        rows.append(["without correction (" + ", ".join(name for name, _ in references) + ")"]
+                    + [fmt(level) for _, level in references])
+        md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0; +- one "
+                  f"standard error)\n\n" + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
 
     # Table 4: visual perturbations
     if perturbed:

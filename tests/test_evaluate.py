@@ -267,12 +267,12 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(started):
     assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
 
     fig5 = svg_texts((out / f"fig5_{TASK}.svg").read_text())  # open_drawer is one of Fig. 5's tasks, not Fig. 4's
-    assert fig5[0].startswith(f"Fig. 5 at this scale, {TASK}") and {"foresight means", "observed next cloud",
-                                                                     "both"} <= set(fig5)
+    assert fig5[0].startswith(f"Fig. 5 at this scale, {TASK}") and {"before the action", "after the action"} <= set(fig5)
     curve = svg_texts((out / "table5_curve.svg").read_text())
     assert {"success (%)", f"tau, the threshold on d ({evaluate.TAU_UNITS[evaluate.parse_args([]).detector]})"} <= set(curve)
-    assert [t for t in curve if t.startswith(("on: ", "expert-on: "))] == [
-        f"{c}: {evaluate.ROW_MEANINGS[c]}" for c in ("on", "expert-on")]  # the legend, one line per swept row
+    assert [t.split(" (")[0] for t in curve if t.startswith(("on: ", "off: ", "expert-on: ", "expert-off: "))] == [
+        f"{c}: {evaluate.ROW_MEANINGS[c]}".split(" (")[0]
+        for c in ("on", "off", "expert-on", "expert-off")]  # the legend: each swept row and its row without correction
     assert not (out / f"fig4_{TASK}.svg").exists() and not list(out.glob("*.png"))
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     for c in ("on", "oracle", "expert-on", "expert-oracle"):  # how often each corrected row fired
@@ -670,6 +670,83 @@ def test_an_off_episode_is_its_on_twin_when_the_twin_never_rolled_back(checkpoin
         assert {k: v for k, v in results["off"].items() if k not in drop} == {k: v for k, v in real.items() if k != "wall_s"}
     lines = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["key"] for r in lines) == sorted(done)  # the copy is kept for a resumed run too
+
+
+@pytest.mark.parametrize("tau, copied", [(1e9, True), (-1.0, False)])
+def test_a_swept_episode_whose_off_twin_never_saw_d_above_tau_is_that_episode(checkpoint, tmp_path, tau, copied):
+    """Table 5's sweep does not run an 'on' episode at tau whose 'off' twin (the same test
+    episode) kept d <= tau at every step: the copy equals what running it gives, but for its
+    wall time. A twin that saw d above tau leaves the episode to run."""
+    args = evaluate.parse_args(["--checkpoint", str(checkpoint), "--workers", "1", "--out", str(tmp_path / "e")])
+    path, done = str(tmp_path / "episodes.jsonl"), {}
+    runs = evaluate.run_jobs(evaluate.make_jobs("test", [TASK], [0], 1, ["off"], tau, args), args, path, done)
+    swept = evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], tau, args)
+    copies = evaluate.copy_unfired(swept, runs, path, done)
+    assert len(copies) == int(copied) and (swept[0]["key"] in done) == copied
+    if copied:
+        real = evaluate.run_episode(swept[0])
+        assert copies[0]["repeats"] == runs[0]["key"]
+        assert ({k: v for k, v in copies[0].items() if k not in ("repeats", "wall_s")}
+                == {k: v for k, v in real.items() if k != "wall_s"})
+
+
+
+def test_a_swept_episode_at_the_tests_tau_is_the_test_episode(checkpoint, tmp_path):
+    """The sweep's point at the chosen tau reuses the test's 'on' episode; at another tau, with an
+    'off' twin that saw d above it, the episode runs."""
+    args = evaluate.parse_args(["--checkpoint", str(checkpoint), "--workers", "1", "--out", str(tmp_path / "e")])
+    path, done = str(tmp_path / "episodes.jsonl"), {}
+    runs = evaluate.run_jobs(evaluate.make_jobs("test", [TASK], [0], 1, ["off", "on"], -1.0, args), args, path, done)
+    on = next(r for r in runs if r["condition"] == "on")
+    copies = evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], -1.0, args), runs, path, done)
+    assert [c["repeats"] for c in copies] == [on["key"]] and copies[0]["rollbacks"] == on["rollbacks"] > 0
+    assert evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], -0.5, args), runs, path, done) == []
+
+
+def test_fig_5_draws_the_objects_and_leaves_out_the_table_the_background_and_the_robot():
+    env = tasks.make(TASK, image_size=32, n_views=2)
+    try:
+        obs = env.reset(tasks.SPLIT_SEEDS["test"])
+        cam = env.cameras[0]
+        points, labels = evaluate.scene_cloud(obs, cam, False, labels=True)
+        seen = evaluate.objects_seen(obs, cam)
+    finally:
+        env.close()
+    objects = ~torch.isin(labels, torch.tensor(evaluate.STATIC + [evaluate.ROBOT]))
+    assert 0 < len(seen) == int(objects.sum()) < len(points)
+    assert torch.equal(seen, points[objects])
+
+
+def test_mean_and_error_by_hand():
+    assert evaluate.mean_and_error([True, False, True, True]) == pytest.approx((75.0, 50.0 / 2))  # std 0.5, n 4
+    assert evaluate.mean_and_error([True]) == (100.0, 0.0)
+
+
+@given(st.floats(1e-4, 1e4))
+def test_ticks_start_at_zero_stay_inside_the_axis_and_step_by_a_round_number(top):
+    ticks = evaluate.nice_ticks(top)
+    step = ticks[1] - ticks[0]
+    assert ticks[0] == 0.0 and 2 <= len(ticks) <= 6
+    assert ticks[-1] <= top * (1 + 1e-9) < ticks[-1] + step  # the last tick inside, the next one past the axis
+    assert np.allclose(np.diff(ticks), step)
+    mantissa = step / 10.0 ** math.floor(math.log10(step) + 1e-12)
+    assert min(abs(mantissa - m) for m in (1, 2, 2.5, 5)) < 1e-6
+
+
+def test_table_5s_curve_keeps_a_share_inside_0_1_and_draws_each_row_without_correction():
+    taus = [0.3, 0.6, 0.9, 1.35]  # a tau above 1 is possible in the sweep, a share is not
+    text = evaluate.curve_svg(taus, [[(50.0, 5.0)] * 4], ["on"], "share of points", 40, [("off", 40.0)])
+    root = ET.fromstring(text)
+    ticks = [float(t.text) for t in root.iter(SVG + "text") if t.text.replace(".", "").isdigit()
+             and float(t.attrib["y"]) > 328]  # below the plot: the x axis
+    assert ticks and max(ticks) <= 1.0
+    legend = [t.text for t in root.iter(SVG + "text")]
+    assert f"off: {evaluate.ROW_MEANINGS['off']} (40.0 %)" in legend and "40 episodes a point; bars: +- one standard " \
+        "error; dashed: the same episodes without correction" in legend
+    dashed = [l for l in root.iter(SVG + "line") if l.attrib["stroke-dasharray"] == "6,4"]
+    bars = [l for l in root.iter(SVG + "line") if l.attrib["x1"] == l.attrib["x2"]
+            and abs(float(l.attrib["y1"]) - float(l.attrib["y2"])) == pytest.approx(2 * 5.0 * (328 - 58) / 100, abs=0.2)]
+    assert len(bars) == 4 and any(l.attrib["y1"] == l.attrib["y2"] for l in dashed)
 
 
 def test_the_average_column_is_the_mean_over_tasks_and_seeds_the_std_over_seeds_and_the_best_seed():
