@@ -1059,7 +1059,7 @@ def objects_seen(obs: dict, camera: sgf.Camera) -> torch.Tensor:
     """[M,3] the front camera's points of the task's objects: its cloud without the robot, the
     table and the background."""
     points, labels = scene_cloud(obs, camera, True, labels=True)
-    return points[~torch.isin(labels, torch.tensor(STATIC))]
+    return points[~torch.isin(labels, torch.tensor(sgf.NOT_OBJECTS))]
 
 
 def fig5_svg(task: str, frames: list) -> str:
@@ -1098,7 +1098,6 @@ def write_fig5(args: Args, task: str, tau: float, out_dir: str) -> str:
     return path
 
 
-STATIC = [tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table")]  # left out of the strip's foresight
 
 
 def foresight_of_objects(frame: dict) -> torch.Tensor:
@@ -1107,7 +1106,7 @@ def foresight_of_objects(frame: dict) -> torch.Tensor:
     labels = frame["batch"]["point_labels"][0]  # [N], one per Gaussian
     if "foresight_mask" in frame["batch"]:
         labels = labels[frame["batch"]["foresight_mask"][0]]  # [N'], as P~
-    return frame["predicted"][~torch.isin(labels, torch.tensor(STATIC))]
+    return frame["predicted"][~torch.isin(labels, torch.tensor(sgf.NOT_OBJECTS))]
 
 
 def episode_strip(record: dict, frames: list, job: dict) -> str:

@@ -16,9 +16,8 @@ end (phase 3's loss also the extension's visible_points):
   current_scene_loss: l_cur, Eq. (4);
 - ForesightPredictor: f_predict, Eq. (5)-(6);
 - chamfer_distance: Eq. (8)'s D, three lines (Eq. 7 uses it too);
-- foresight_loss: l_pre, Eq. (7); scene_foresight_loss: phase 3's loss for f_predict alone (not
-  in the paper: Eq. 7's Chamfer term per semantic class, on the scene points failure detection
-  compares);
+- future_scene_loss: l_pre, Eq. (7) (phase 3's loss for f_predict alone, not in the paper, is
+  train.foresight_fit_loss);
 - Vocabulary: the words of the instruction q (a stand-in for CLIP's tokenizer);
 - VoxelEncoder: f_sem, Eq. (9);
 - ActionTransformer: f_action, Eq. (10), PerceiverIO with PerAct's heads; beside it
@@ -40,7 +39,7 @@ Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
   Eq. (2)-(3)  alpha-blended colour and feature  def render_gaussians
   Eq. (4)      l_cur                             def current_scene_loss (psi: SegmentationFeatures)
   Eq. (5)-(6)  Omega+ = f_predict(Omega, a)      class ForesightPredictor
-  Eq. (7)      l_pre                             def foresight_loss (phase 3: def scene_foresight_loss)
+  Eq. (7)      l_pre                             def future_scene_loss
   Eq. (8)      d = D(mu+, P)                     def chamfer_distance
   Algorithm 1  detect and roll back              def self_correcting_step (lines numbered 1-17; after
                                                  the policy it runs)
@@ -765,7 +764,7 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 # l_pre, Eq. (7): the foresight rendered into the post-action views, and Eq. (8)'s D to the next cloud
 # ----------------------------------------------------------------------------------------------
 
-def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
+def future_scene_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
     """Eq. (7): colour loss of the foresight in the post-action views (over the pixels inside the
     workspace, as in Eq. 4) + lambda_p x Chamfer between the predicted means and the ground-truth
     next cloud."""
@@ -779,51 +778,6 @@ def foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
         chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
     color, chamfer = color / B, chamfer / B
     return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
-
-
-def scene_foresight_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
-    """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
-    compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
-    lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
-    motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
-    link poses, training only, as the labels are), averaged over what moves more than
-    OUTLIER_RADIUS and what does not in each class, so that one carried block among several
-    weighs as much as the blocks that stay.
-
-    Detection compares the foresight of the scene with the observed scene where the front camera
-    sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
-    Gaussians and points are left out, and so is whatever lies on the arm's pixels (dilated)
-    before or after the action. Each class (the label of a Gaussian's pixel, the label of an
-    observed point's) is compared with itself and the classes are averaged, so that a moved
-    block weighs as much as the table: in one Chamfer over the whole cloud, a few dozen block
-    Gaussians 5 cm off barely register. A class seen on one side only is skipped."""
-    chamfer, still, flow = (predicted["means"].new_zeros(()) for _ in range(3))
-    if cfg.lambda_flow > 0 and "point_flow" not in batch:
-        raise ValueError("lambda_flow > 0 needs batch['point_flow']: demos recorded with front_flow "
-                         "(tasks.run_expert_episode writes it; delete older cached demos)")
-    B, (H, W) = predicted["means"].shape[0], batch["robot_pixels"].shape[-2:]
-    for b in range(B):
-        camera = Camera(K=batch["front_K"][b], world_to_camera=batch["front_T"][b], width=W, height=H)
-        hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
-        mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
-        obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
-        keep = (labels != ROBOT_LABEL) & visible_points(mu.detach(), camera, hidden)  # [N]
-        obs_keep = (obs_labels != ROBOT_LABEL) & visible_points(obs, camera, hidden)  # [M]
-        terms = [chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
-                 for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
-        if terms:
-            chamfer = chamfer + torch.stack(terms).mean()
-        scene = labels != ROBOT_LABEL
-        if bool(scene.any()):
-            still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
-        if cfg.lambda_flow > 0 and bool(scene.any()):
-            error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
-            moving = batch["point_flow"][b].norm(dim=-1) > OUTLIER_RADIUS  # [N]
-            group = labels * 2 + moving.long()  # each class split into what moves and what stays
-            flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
-    chamfer, still, flow = chamfer / B, still / B, flow / B
-    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still + cfg.lambda_flow * flow),
-            "fit_chamfer": chamfer, "fit_still": still, "fit_flow": flow}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1067,6 +1021,11 @@ def total_loss(l_action: torch.Tensor, l_cur: torch.Tensor, l_pre: torch.Tensor,
 # The policy: f_sem -> f_action acts; f_reg -> f_predict foresees
 # ----------------------------------------------------------------------------------------------
 
+def gripper_was_open(batch: dict) -> torch.Tensor:
+    """[B] 1 where the gripper was open before the action, 0 where closed: proprio's first entry."""
+    return batch["proprio"][:, 0]
+
+
 class ForesightPolicy(nn.Module):
     def __init__(self, cfg: Config, vocab: Vocabulary, psi: nn.Module | None = None):
         super().__init__()
@@ -1093,7 +1052,7 @@ class ForesightPolicy(nn.Module):
     def foresee(self, z: torch.Tensor, batch: dict, action: dict) -> tuple[dict, dict]:
         """Omega = f_reg(z) (Eq. 1) and Omega+ = f_predict(Omega, a) (Eq. 5-6)."""
         current = self.f_reg(z, batch["points"], batch["point_colors"])
-        future = self.f_predict(current, batch["gripper_pose"], batch["proprio"][:, 0],
+        future = self.f_predict(current, batch["gripper_pose"], gripper_was_open(batch),
                                 action["position"], action["quaternion"], action["gripper_open"])
         return current, future
 
@@ -1110,7 +1069,7 @@ class ForesightPolicy(nn.Module):
                   "gripper_open": batch["grip"].to(z.dtype)}
         current, future = self.foresee(z, batch, expert)
         terms.update(current_scene_loss(current, batch, self.psi, self.cfg))
-        terms.update(foresight_loss(future, batch, self.cfg))
+        terms.update(future_scene_loss(future, batch, self.cfg))
         terms["total"] = total_loss(terms["action"], terms["cur"], terms["pre"], self.cfg)
         return terms
 
@@ -1209,7 +1168,7 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     # 10: Estimate current Gaussians Omega <- f_cur(o, a)   (f_reg, Eq. 1)
     Omega = policy.f_reg(z, o["points"], o["point_colors"])
     # 11: Predict future Gaussians Omega+ <- f_pre(Omega, a)   (f_predict, Eq. 5-6)
-    Omega_plus = policy.f_predict(Omega, o["gripper_pose"], o["proprio"][:, 0],
+    Omega_plus = policy.f_predict(Omega, o["gripper_pose"], gripper_was_open(o),
                                   a["position"], a["quaternion"], a["gripper_open"])
     # 12: Predict point cloud from Gaussians: P~ <- Omega+
     P_tilde = Omega_plus["means"][0]
@@ -1303,7 +1262,7 @@ def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera
     return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
 
 
-STATIC_LABELS = (0, 1, ROBOT_LABEL)  # background, table, robot: tasks.SEMANTIC_CLASSES[:3], not task objects
+NOT_OBJECTS = (0, 1, ROBOT_LABEL)  # the labels of the background, the table and the robot (tasks.SEMANTIC_CLASSES[:3])
 OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
 
 
@@ -1312,13 +1271,13 @@ def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P
                             robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
     """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
     objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
-    points, plus_labels [M]) other than STATIC_LABELS; one with fewer than min_points on both
+    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
     sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
     the scene's points but most of its own, so a share per object sees it where the scene's does not."""
     _check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
     _check("plus_labels", plus_labels, (P_plus.shape[0],))
     worst = P_tilde.new_zeros(())
-    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(STATIC_LABELS)):
+    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
         a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
         if max(a.shape[0], b.shape[0]) >= min_points:
             worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))

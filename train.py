@@ -607,24 +607,69 @@ def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, ch
         current = model.f_reg(model.f_sem(batch["voxels"]), batch["points"], batch["point_colors"])
         for b in range(batch["voxels"].shape[0]):
             example = {key: batch[key][b].cpu() for key in FORESIGHT_KEYS + ("point_flow",) if key in batch}
-            example["gripper_open"] = batch["proprio"][b, 0].cpu()
+            example["gripper_open"] = sgf.gripper_was_open(batch)[b].cpu()
             example.update({f"g_{key}": value[b].cpu() for key, value in current.items()})
             cached.append(example)
     return cached
 
 
-def foresight_losses(model, batch: dict) -> dict:
+def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
+    """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
+    compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
+    lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
+    motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
+    link poses, training only, as the labels are), averaged over what moves more than
+    sgf.OUTLIER_RADIUS and what does not in each class, so that one carried block among several
+    weighs as much as the blocks that stay.
+
+    Detection compares the foresight of the scene with the observed scene where the front camera
+    sees it in both frames (visible_outlier_distance), so the loss does too: the robot's own
+    Gaussians and points are left out, and so is whatever lies on the arm's pixels (dilated)
+    before or after the action. Each class (the label of a Gaussian's pixel, the label of an
+    observed point's) is compared with itself and the classes are averaged, so that a moved
+    block weighs as much as the table: in one Chamfer over the whole cloud, a few dozen block
+    Gaussians 5 cm off barely register. A class seen on one side only is skipped."""
+    chamfer, still, flow = (predicted["means"].new_zeros(()) for _ in range(3))
+    if cfg.lambda_flow > 0 and "point_flow" not in batch:
+        raise ValueError("lambda_flow > 0 needs batch['point_flow']: demos recorded with front_flow "
+                         "(tasks.run_expert_episode writes it; delete older cached demos)")
+    B, (H, W) = predicted["means"].shape[0], batch["robot_pixels"].shape[-2:]
+    for b in range(B):
+        camera = sgf.Camera(K=batch["front_K"][b], world_to_camera=batch["front_T"][b], width=W, height=H)
+        hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
+        mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
+        obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
+        keep = (labels != sgf.ROBOT_LABEL) & sgf.visible_points(mu.detach(), camera, hidden)  # [N]
+        obs_keep = (obs_labels != sgf.ROBOT_LABEL) & sgf.visible_points(obs, camera, hidden)  # [M]
+        terms = [sgf.chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
+                 for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
+        if terms:
+            chamfer = chamfer + torch.stack(terms).mean()
+        scene = labels != sgf.ROBOT_LABEL
+        if bool(scene.any()):
+            still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
+        if cfg.lambda_flow > 0 and bool(scene.any()):
+            error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
+            moving = batch["point_flow"][b].norm(dim=-1) > sgf.OUTLIER_RADIUS  # [N]
+            group = labels * 2 + moving.long()  # each class split into what moves and what stays
+            flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
+    chamfer, still, flow = chamfer / B, still / B, flow / B
+    return {"fit": cfg.lambda_p * (chamfer + cfg.lambda_still * still + cfg.lambda_flow * flow),
+            "fit_chamfer": chamfer, "fit_still": still, "fit_flow": flow}
+
+
+def phase3_losses(model, batch: dict) -> dict:
     """Phase 3's loss on a collated batch of cache_gaussians examples, the expert's action driving f_predict."""
     current = {key[2:]: value for key, value in batch.items() if key.startswith("g_")}
     future = model.f_predict(current, batch["gripper_pose"], batch["gripper_open"], batch["action_position"],
                              batch["action_quaternion"], batch["grip"].to(batch["gripper_open"].dtype))
-    return sgf.scene_foresight_loss(future, batch, model.cfg)
+    return foresight_fit_loss(future, batch, model.cfg)
 
 
 def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Config, vocab, args: Args, device,
                   metrics, stop=None) -> dict | None:
     """Phase 3: f_predict starts again from its initial state ('nothing moves') and is fit alone
-    by Adam on sgf.scene_foresight_loss over cfg.foresight_iterations steps; f_sem, f_reg and
+    by Adam on foresight_fit_loss over cfg.foresight_iterations steps; f_sem, f_reg and
     f_action are frozen. Returns the final validation losses (when val_demos are given), or None
     when `stop` (a StopRequest) was requested before the last step."""
     start = time.time()
@@ -645,7 +690,7 @@ def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Conf
         for group in optimizer.param_groups:
             group["lr"] = lr
         picks = torch.randint(len(train_set), (cfg.foresight_batch,), generator=generator).tolist()
-        losses = foresight_losses(model, to_device(sgf.collate([train_set[p] for p in picks]), device))
+        losses = phase3_losses(model, to_device(sgf.collate([train_set[p] for p in picks]), device))
         optimizer.zero_grad(set_to_none=True)
         losses["fit"].backward()
         optimizer.step()
@@ -664,7 +709,7 @@ def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Conf
     result = {}
     if val_set:
         with torch.no_grad():
-            totals = [foresight_losses(model, to_device(sgf.collate([e]), device)) for e in val_set]
+            totals = [phase3_losses(model, to_device(sgf.collate([e]), device)) for e in val_set]
         result = {f"val_{k}": float(np.mean([float(t[k]) for t in totals])) for k in totals[0]}
         print("phase 3 validation: " + ", ".join(f"{k} {v:.3g}" for k, v in result.items()), flush=True)
     return result

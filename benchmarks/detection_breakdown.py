@@ -53,10 +53,8 @@ OUTLIER_M = 0.015  # the robust statistic: a point is an outlier when its neares
 ROBOT_DILATION_PX = 2  # the robot mask grows by this many pixels (~2.4 cm at the workspace centre)
 SAMPLING_POINTS = 2048  # the sampling floor compares two disjoint subsamples of this size (Config.n_gaussians)
 MISSING_M2 = 0.04  # d' when exactly one of two clouds is empty: (20 cm)^2; measured objects-only d' <= 0.026
-STATIC_CLASSES = ("background", "table", "robot")  # everything else is a task object
 ROBOT = tasks.SEMANTIC_CLASSES.index("robot")
 TABLE = tasks.SEMANTIC_CLASSES.index("table")
-STATIC = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in STATIC_CLASSES)
 EVENT_CATEGORIES = ("slip at grasp", "slip during a move", "disturbance", "pose noise", "carried lost grasp")
 CM2 = 1e4  # m^2 -> cm^2
 PER_OBJECT_MIN_POINTS = sgf.OBJECT_MIN_POINTS  # an object smaller than this on both sides is left out
@@ -144,7 +142,7 @@ class LabelledCloud:
 
     @property
     def objects(self) -> torch.Tensor:
-        return ~torch.isin(self.labels, torch.tensor(STATIC))  # [P] bool
+        return ~torch.isin(self.labels, torch.tensor(sgf.NOT_OBJECTS))  # [P] bool
 
 
 def labelled_cloud(obs: dict, camera: sgf.Camera) -> LabelledCloud:
@@ -213,7 +211,7 @@ def measure_step(pre: LabelledCloud, post: LabelledCloud, current: torch.Tensor,
     non_robot = labels != ROBOT
     P_tilde, P_labels = future[non_robot], labels[non_robot]  # Algorithm 1 line 12, foresight_mask
     P_plus = post.points
-    t_objects = ~torch.isin(P_labels, torch.tensor(STATIC))
+    t_objects = ~torch.isin(P_labels, torch.tensor(sgf.NOT_OBJECTS))
     pre_obj, post_obj = pre.objects, post.objects
 
     # the breakdown of d's error

@@ -36,7 +36,6 @@ import train  # noqa: E402
 
 OBJECT_MOVED_M = 0.01  # an object class "moved" when its points' Chamfer distance exceeds (1 cm)^2
 NEAR_HAND_M = 0.08  # "near the hand": within 8 cm of the gripper's position
-STATIC_CLASSES = ("background", "table", "robot")
 
 
 def moved_classes(e: dict, seen_now: torch.Tensor, seen_next: torch.Tensor, objects: torch.Tensor) -> list[int]:
@@ -63,7 +62,7 @@ def main(argv=None):
     model.eval()
     tasks.generate_demos(list(tasks.TASK_NAMES), args.val_demos, args.cache, split="val", workers=2,
                          image_size=cfg.image_size, n_views=cfg.n_views)
-    static = torch.tensor([tasks.SEMANTIC_CLASSES.index(c) for c in STATIC_CLASSES])
+    static = torch.tensor(sgf.NOT_OBJECTS)
     hand_share, near_share, ratios, gates, d_ok = [], [], {}, [], []
     for task in tasks.TASK_NAMES:
         for path in sorted(tasks.list_demos(args.cache, [task], "val"))[: args.val_demos]:

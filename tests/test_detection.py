@@ -154,7 +154,7 @@ def test_the_per_object_detector_is_the_worst_objects_own_share():
                                        min_points=26).item() == 0.0  # 25 box points on each side
     with pytest.raises(ValueError, match="plus_labels"):
         sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels[:-1], cam, nothing, nothing)
-    assert sgf.STATIC_LABELS == tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
+    assert sgf.NOT_OBJECTS == tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
 
 
 def setup_policy():

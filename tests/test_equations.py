@@ -106,7 +106,7 @@ def test_eq4_against_a_hand_computation(cfg):
 def test_eq7_against_a_hand_computation(cfg):
     batch = scene_batch(cfg, seed=3)
     g = gaussians(2, 6, cfg.feature_dim, seed=4)
-    terms = sgf.foresight_loss(g, batch, cfg)
+    terms = sgf.future_scene_loss(g, batch, cfg)
     color, chamfer = 0.0, 0.0
     for b in range(2):
         for v in range(2):
@@ -147,7 +147,7 @@ def test_a_perfect_render_and_perfect_features_give_zero_eq4(cfg):
     assert terms["cur_color"].item() == pytest.approx(0.0, abs=1e-20)
     assert terms["cur_sem"].item() == pytest.approx(0.0, abs=1e-12)
     batch["next_points"] = g["means"].clone()
-    assert sgf.foresight_loss(g, batch, cfg)["pre"].item() == pytest.approx(0.0, abs=1e-20)
+    assert sgf.future_scene_loss(g, batch, cfg)["pre"].item() == pytest.approx(0.0, abs=1e-20)
 
 
 def test_phase_two_gaussian_terms_reach_f_sem():

@@ -10,6 +10,7 @@ from hypothesis import given, strategies as st
 import sgf
 import synthetic
 import tasks
+import train
 from test_foresight_fit import scene
 
 ROBOT = sgf.ROBOT_LABEL
@@ -128,7 +129,7 @@ def expected_flow(predicted, batch) -> float:
 def test_the_flow_term_averages_each_class_moving_and_still_parts_squared_motion_error(seed, shift):
     predicted, batch = with_flow(seed)
     cfg = dataclasses.replace(synthetic.tiny_config(), lambda_flow=2.0)
-    exact = sgf.scene_foresight_loss(predicted, batch, cfg)
+    exact = train.foresight_fit_loss(predicted, batch, cfg)
     assert exact["fit_flow"].item() == 0.0
     labels = batch["point_labels"][0]
     classes = sorted(set(labels.tolist()) - {ROBOT})
@@ -138,7 +139,7 @@ def test_the_flow_term_averages_each_class_moving_and_still_parts_squared_motion
     off["motion"][0, labels == classes[0], 0] += shift  # one class moves `shift` too far
     off["motion"][0, still & (labels == classes[-1]), 1] -= 2 * shift  # another class's still points drift
     off["motion"][0, labels == ROBOT] += 1.0  # the robot's Gaussians are not judged
-    out = sgf.scene_foresight_loss(off, batch, cfg)
+    out = train.foresight_fit_loss(off, batch, cfg)
     assert out["fit_flow"].item() == pytest.approx(expected_flow(off, batch), rel=1e-9)
     assert out["fit_flow"].item() > 0
     assert out["fit"].item() == pytest.approx(cfg.lambda_p * (out["fit_chamfer"].item() + cfg.lambda_still *
@@ -151,9 +152,9 @@ def test_a_flow_weight_without_flow_in_the_batch_is_refused_by_name():
     del batch["point_flow"]
     cfg = dataclasses.replace(synthetic.tiny_config(), lambda_flow=1.0)
     with pytest.raises(ValueError, match="point_flow"):
-        sgf.scene_foresight_loss(predicted, batch, cfg)
+        train.foresight_fit_loss(predicted, batch, cfg)
     without = dataclasses.replace(synthetic.tiny_config(), lambda_flow=0.0)
-    assert sgf.scene_foresight_loss(predicted, batch, without)["fit_flow"].item() == 0.0
+    assert train.foresight_fit_loss(predicted, batch, without)["fit_flow"].item() == 0.0
     with pytest.raises(ValueError, match="lambda_flow"):
         sgf.Config(lambda_flow=-1.0)
 

@@ -1,4 +1,4 @@
-"""Phase 3 (not in the paper): sgf.scene_foresight_loss, Eq. (7)'s Chamfer term on what failure
+"""Phase 3 (not in the paper): train.foresight_fit_loss, Eq. (7)'s Chamfer term on what failure
 detection compares (the scene without the robot, where the front camera sees it before and after),
 per semantic class, checked against a brute-force numpy Chamfer."""
 import dataclasses
@@ -12,6 +12,7 @@ import oracles
 import sgf
 import synthetic
 import tasks
+import train
 
 H = W = 16
 ROBOT = sgf.ROBOT_LABEL
@@ -51,7 +52,7 @@ def expected_chamfer(predicted, batch) -> float:
 def test_loss_is_the_mean_over_classes_of_each_class_chamfer_without_the_robot(seed):
     predicted, batch, _ = scene(seed)
     cfg = chamfer_config()
-    out = sgf.scene_foresight_loss(predicted, batch, cfg)
+    out = train.foresight_fit_loss(predicted, batch, cfg)
     assert out["fit_chamfer"].item() == pytest.approx(expected_chamfer(predicted, batch), rel=1e-9)
     scene_mask = batch["point_labels"][0] != ROBOT
     still = (predicted["residual"][0][scene_mask] ** 2).sum(-1).mean().item()
@@ -63,21 +64,21 @@ def test_loss_is_the_mean_over_classes_of_each_class_chamfer_without_the_robot(s
 def test_the_robots_gaussians_and_a_class_seen_on_one_side_only_do_not_count():
     predicted, batch, _ = scene(1)
     cfg = chamfer_config()
-    before = sgf.scene_foresight_loss(predicted, batch, cfg)
+    before = train.foresight_fit_loss(predicted, batch, cfg)
     moved = {k: v.clone() for k, v in predicted.items()}
     robot = batch["point_labels"][0] == ROBOT
     assert robot.any()
     moved["means"][0, robot] += 0.3  # the arm's own Gaussians anywhere
     moved["residual"][0, robot] += 1.0
-    after = sgf.scene_foresight_loss(moved, batch, cfg)
+    after = train.foresight_fit_loss(moved, batch, cfg)
     for k in before:
         assert after[k].item() == before[k].item(), k
     only_here = dict(batch, point_labels=batch["point_labels"].clone())
     only_here["point_labels"][0, :5] = 7  # a class the observation does not have: skipped
-    assert sgf.scene_foresight_loss(predicted, only_here, cfg)["fit_chamfer"].item() == pytest.approx(
+    assert train.foresight_fit_loss(predicted, only_here, cfg)["fit_chamfer"].item() == pytest.approx(
         expected_chamfer(predicted, only_here), rel=1e-9)
     wrong = dict(batch, next_point_labels=batch["next_point_labels"].flip(1))  # classes matched to other points
-    assert sgf.scene_foresight_loss(predicted, wrong, cfg)["fit_chamfer"].item() == pytest.approx(
+    assert train.foresight_fit_loss(predicted, wrong, cfg)["fit_chamfer"].item() == pytest.approx(
         expected_chamfer(predicted, wrong), rel=1e-9)
 
 
@@ -101,7 +102,7 @@ def test_what_lies_on_the_arms_pixels_before_or_after_does_not_count():
         dropped = {"means": far[:, keep], "residual": predicted["residual"]}
         reduced = dict(batch, point_labels=batch["point_labels"][:, keep], next_points=batch["next_points"][:, obs_keep],
                        next_point_labels=batch["next_point_labels"][:, obs_keep])
-        got = sgf.scene_foresight_loss({"means": far, "residual": predicted["residual"]}, hidden, cfg)["fit_chamfer"]
+        got = train.foresight_fit_loss({"means": far, "residual": predicted["residual"]}, hidden, cfg)["fit_chamfer"]
         assert got.item() == pytest.approx(expected_chamfer(dropped, reduced), rel=1e-9), key
 
 
@@ -110,7 +111,7 @@ def test_the_loss_pulls_a_left_behind_object_onto_where_it_went():
     points, not towards the nearest points of another class."""
     predicted, batch, _ = scene(3, classes=(3, 5))
     means = predicted["means"].clone().requires_grad_(True)
-    sgf.scene_foresight_loss({"means": means, "residual": predicted["residual"]}, batch,
+    train.foresight_fit_loss({"means": means, "residual": predicted["residual"]}, batch,
                              chamfer_config())["fit"].backward()
     stepped = means.detach() - 1e-3 * means.grad
     before = expected_chamfer(predicted, batch)

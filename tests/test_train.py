@@ -282,7 +282,7 @@ def test_foresight_from_an_unfinished_run_is_refused(cache, tmp_path, capsys):
 
 def test_ctrl_c_in_phase_3_keeps_phases_1_and_2_and_resume_finishes_the_run(cache, finished_run, tmp_path, monkeypatch):
     out = tmp_path / "stopped"
-    real, calls = train.foresight_losses, {"n": 0}
+    real, calls = train.phase3_losses, {"n": 0}
 
     def losses_then_sigint(*args, **kwargs):
         calls["n"] += 1
@@ -291,7 +291,7 @@ def test_ctrl_c_in_phase_3_keeps_phases_1_and_2_and_resume_finishes_the_run(cach
         return real(*args, **kwargs)
 
     with monkeypatch.context() as m:
-        m.setattr(train, "foresight_losses", losses_then_sigint)
+        m.setattr(train, "phase3_losses", losses_then_sigint)
         with pytest.raises(SystemExit) as stop:
             train.main(tiny_argv(cache, out, 4))
         assert stop.value.code == train.EXIT_INTERRUPTED
