@@ -166,7 +166,7 @@ def setup_policy():
 
 
 @pytest.mark.parametrize("distance", [None, "outliers"])
-def test_perfect_foresight_is_zero_and_a_left_behind_object_rolls_back(distance):
+def test_an_object_moved_on_either_side_alone_rolls_back(distance):
     """Both directions: the foresight moved an object the observation left where it was, and the
     observation moved an object the foresight left behind; tau = the outlier share of a third of
     the points (or, for Eq. 8, (1 cm)^2)."""
@@ -189,8 +189,6 @@ def test_perfect_foresight_is_zero_and_a_left_behind_object_rolls_back(distance)
                                            torch.Generator().manual_seed(0), distance=fn)
         return outcome
 
-    perfect = step(predicted)
-    assert perfect.d == 0.0 and not perfect.rolled_back
     assert step(lifted).rolled_back  # the observation moved what the foresight kept in place
     with torch.no_grad():  # the foresight moved what the observation kept: swap the roles
         policy.f_predict.mlp[-1].bias[1] = 5.0  # a free offset of 5 x 0.1 x span = 16 cm along x

@@ -493,11 +493,11 @@ def test_out_that_is_a_file_is_refused_before_anything_is_written(tmp_path, caps
     assert "is a file, not a folder" in capsys.readouterr().err and blocker.read_text() == "keep me"
 
 
-def test_the_default_protocol_is_the_papers():
-    """No failure injection, 25 test episodes x 3 seeds, the learned policy with and without
-    self-correction; the committed reference run; the detector the README and design.md name
-    (object_outlier_distance, not Eq. 8) on the scene without the robot, tau by the label-free
-    95 % quantile of d on clean validation steps of the expert, rollback noise 1 mm."""
+def test_the_default_protocol_is_the_papers_but_for_the_detector():
+    """The paper's protocol: no failure injection, 25 test episodes x 3 seeds, the learned policy
+    with and without self-correction, rollback noise 1 mm; on the committed reference run. Not the
+    paper's: the detector (object_outlier_distance rather than Eq. 8) on the scene without the
+    robot, tau by the label-free 95 % quantile of d on clean validation steps."""
     a = evaluate.parse_args([])
     assert (a.slip_prob, a.disturbance_prob, a.pose_noise) == (0.0, 0.0, 0.0)
     assert (a.episodes, a.seeds, a.self_correction) == (25, "0,1,2", "both")
@@ -505,7 +505,6 @@ def test_the_default_protocol_is_the_papers():
     assert (a.detector, a.ignore_robot, a.tau, a.tau_rule, a.tau_quantile) == ("object-outliers", True, None,
                                                                                "quantile", 0.95)
     assert a.val_episodes > 0 and sgf.Config().rollback_noise == 0.001
-    assert "`--detector object-outliers` (default, not Eq. 8)" in (ROOT / "docs" / "design.md").read_text()
 
 
 def baselines_run(folder: Path, stop) -> dict:

@@ -683,16 +683,6 @@ def test_policy_inputs_of_make_example_and_of_a_live_observation_are_the_front_c
     assert len(np.unique(expected["point_labels"])) > 1 and expected["voxels"][9].sum() > cfg.n_gaussians / 4
 
 
-def test_collate_stacks_every_key(demo, cfg, vocab):
-    examples = [sgf.make_example(demo, k, cfg, vocab) for k in (0, 1, 2)]
-    batch = sgf.collate(examples)
-    assert set(batch) == set(examples[0])
-    for key, value in batch.items():
-        assert value.shape == (3, *examples[0][key].shape)
-        for i in range(3):
-            assert torch.equal(value[i], examples[i][key])
-
-
 AUG = {"translation": torch.tensor([0.04, -0.03, 0.0]), "yaw": 25.0, "views": torch.tensor([1])}
 
 

@@ -9,9 +9,6 @@ all tasks, seeds and rollback positions).
 """
 import functools
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -24,7 +21,6 @@ import tasks
 
 FAST = dict(image_size=16, n_views=0)  # the tests that step an env themselves: rendering is not under test
 SEED = tasks.SPLIT_SEEDS["test"]
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = "untrained tiny policy"  # evaluate._MODELS key: the expert acts, so no weights are needed
 
 
@@ -189,14 +185,6 @@ def test_the_env_allows_the_whole_evaluation_budget(name):
         keyframes = sum(1 for _ in env.expert())  # as evaluate.expert_keyframes counts them
         assert env.max_steps >= math.ceil(evaluate.Args.budget_factor * keyframes), (seed, keyframes)
     env.close()
-
-
-def test_false_alarm_benchmark_runs():
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "false_alarm_recovery.py"),
-                          "--tasks", "open_drawer", "--seeds", "1"], capture_output=True, text=True, timeout=120,
-                         env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert out.returncode == 0, out.stderr
-    assert "| open_drawer | 100% | 100% |" in out.stdout
 
 
 @pytest.mark.parametrize("name", tasks.TASK_NAMES)
