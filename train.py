@@ -59,275 +59,6 @@ LAUNCHED_ENV = "SGF_LAUNCHED_RANK"  # set in the ranks launch_ranks starts
 
 
 # ----------------------------------------------------------------------------------------------
-# Arguments
-# ----------------------------------------------------------------------------------------------
-
-def arg(default, help: str, **argparse_options):
-    """A dataclass field that carries its command-line help."""
-    if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata=dict(help=help, **argparse_options))
-    return field(default=default, metadata=dict(help=help, **argparse_options))
-
-
-@dataclass
-class Args:
-    tasks: str = arg("all", "comma-separated task names, 'all' (Table 1's ten, tasks.TASK_NAMES), 'table2' "
-                            "(Table 2's six) or 'all16'")
-    demos_per_task: int = arg(20, "expert demos per task (paper: 20)")
-    iterations: int = arg(DEFAULT_ITERATIONS, "optimiser steps in all, both phases (paper: 300000)")
-    seed: int = arg(0, "seeds model initialisation and every iteration's data and augmentation")
-    out: str = arg("runs/default", "folder for checkpoint.pt, config.json and metrics.jsonl")
-    resume: bool = arg(False, "continue from OUT/checkpoint.pt; the flags must match the original run")
-    branch_from: str = arg("", "start this run from CHECKPOINT's phase-1 state (weights, optimiser, iteration) "
-                               "instead of iteration 0; only phase 2's loss weights may differ, so the result "
-                               "is the run from scratch, bit for bit (e.g. the PerAct-style baseline "
-                               "--set lambda_cur=0 --set lambda_pre=0 from the reference's iteration 4000)",
-                           metavar="CHECKPOINT")
-    foresight_from: str = arg("", "run phase 3 only, on CHECKPOINT's finished phases 1-2: f_sem, f_action and f_reg "
-                                  "are kept and f_predict is fit again from zero with this run's foresight settings "
-                                  "(sgf.Config's foresight, residual_bound, foresight_*, lambda_still, lambda_flow), in minutes "
-                                  "instead of the policy's hour", metavar="CHECKPOINT")
-    device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
-    cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
-    workers: int = arg(2, "processes for demo generation")
-    processes: int = arg(2, "data-parallel processes on this machine, one torch thread each (what torchrun "
-                            "--nproc_per_node does; each takes batch_size / processes of every batch); 1 runs here")
-    threads: int = arg(1, "torch threads; 1 is as fast as 2 for phase 1 on two cores and does not collapse when "
-                          "anything else runs (2 threads under load: 3.2 -> 0.24 it/s)")
-    log_every: int = arg(50, "iterations between progress lines and metrics.jsonl records")
-    checkpoint_every: int = arg(250, "iterations between checkpoints (one is always written at the end)")
-    stop_at: int = arg(0, "stop after this many iterations with a resumable checkpoint, as Ctrl-C does "
-                          "(0: run to --iterations); the schedule stays that of --iterations")
-    val_demos: int = arg(2, "held-out validation demos per task whose action accuracy is logged (0: none)")
-    eval_every: int = arg(500, "iterations between accuracy measurements on training and validation transitions")
-    overrides: list = arg([], "override a sgf.Config field, e.g. --set n_gaussians=512 (repeatable)",
-                          flag="--set", action="append", metavar="KEY=VALUE")
-
-
-def parse_args(argv: list[str] | None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Args):
-        options = dict(f.metadata)
-        flag = options.pop("flag", "--" + f.name.replace("_", "-"))
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if isinstance(default, bool):
-            parser.add_argument(flag, dest=f.name, action="store_true", **options)
-        elif isinstance(default, list):
-            parser.add_argument(flag, dest=f.name, default=default, **options)
-        else:
-            parser.add_argument(flag, dest=f.name, type=type(default), default=default, **options)
-    return Args(**vars(parser.parse_args(argv)))
-
-
-def fail(message: str) -> None:
-    """Stop with a clear message and a non-zero exit status (2, as argparse does)."""
-    print(f"train.py: error: {message}", file=sys.stderr, flush=True)
-    raise SystemExit(2)
-
-
-def parse_tasks(spec: str) -> list[str]:
-    try:
-        return tasks.resolve_tasks(spec)
-    except ValueError as e:
-        fail(str(e))
-
-
-def parse_override_value(text: str, current):
-    """A --set value as JSON (3, 0.5, true, [0, 1]) or else a bare string, checked against the
-    type of the field's default."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError:
-        value = text
-    kind = type(current)
-    if kind is float and type(value) is int:
-        return float(value)
-    if kind is tuple and type(value) is list:
-        return tuple(value)
-    if type(value) is not kind:
-        raise ValueError(f"expected {kind.__name__}, got {text!r}")
-    return value
-
-
-def make_config(args: Args) -> sgf.Config:
-    """sgf.Config defaults, then each --set KEY=VALUE, then --iterations (which scales phase 3's
-    steps and rollouts too, unless --set gives them)."""
-    cfg = sgf.Config()
-    changes = {}
-    for item in args.overrides:
-        key, sep, text = item.partition("=")
-        if not sep or not hasattr(cfg, key):
-            fail(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(dataclasses.asdict(cfg)))}")
-        try:
-            changes[key] = parse_override_value(text, getattr(cfg, key))
-        except ValueError as e:
-            fail(f"--set {item!r}: {e}")
-    if "iterations" in changes:
-        fail("set the number of iterations with --iterations, not --set")
-    if args.iterations < 1:
-        fail(f"--iterations must be at least 1, got {args.iterations}")
-    changes["iterations"] = args.iterations
-    for key in ("foresight_iterations", "foresight_rollouts"):  # phase 3 keeps the default run's proportions
-        if key not in changes and getattr(cfg, key):
-            changes[key] = max(1, round(getattr(cfg, key) * args.iterations / DEFAULT_ITERATIONS))
-    try:
-        return dataclasses.replace(cfg, **changes)
-    except ValueError as e:
-        fail(f"--set: {e}")
-
-
-def check_args(args: Args, cfg: sgf.Config) -> None:
-    if args.demos_per_task < 1:
-        fail(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
-    if args.stop_at < 0:
-        fail(f"--stop-at must be at least 0, got {args.stop_at}")
-    if args.log_every < 1 or args.checkpoint_every < 1:
-        fail("--log-every and --checkpoint-every must be at least 1")
-    if args.threads < 1:
-        fail(f"--threads must be at least 1, got {args.threads}")
-    if args.device not in ("cpu", "cuda"):
-        fail(f"--device must be 'cpu' or 'cuda', got {args.device!r}")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        fail("--device cuda was asked for but torch.cuda.is_available() is False")
-    if args.processes < 1:
-        fail(f"--processes must be at least 1, got {args.processes}")
-    if cfg.batch_size % args.processes:
-        fail(f"batch_size {cfg.batch_size} does not split over {args.processes} processes; "
-             f"use --set batch_size=<a multiple of {args.processes}>")
-
-
-# ----------------------------------------------------------------------------------------------
-# Seeding: the only places that seed anything
-# ----------------------------------------------------------------------------------------------
-
-def seed_everything(seed: int) -> None:
-    """Seeds model initialisation (and numpy/random for any library that uses them)."""
-    random.seed(seed)
-    np.random.seed(seed % 2 ** 32)
-    torch.manual_seed(seed)
-
-
-def iteration_seed(seed: int, iteration: int) -> int:
-    """The one seed behind iteration `iteration`: its batch, its augmentation, its dropout."""
-    return seed * SEED_STRIDE + iteration
-
-
-def seed_iteration(seed: int, iteration: int, rank: int) -> torch.Generator:
-    """A generator for the data of iteration i (the same on every rank), and the global torch
-    RNG reseeded per rank for anything random inside the model. Both depend on (seed, i) only,
-    which is what makes --resume exact."""
-    torch.manual_seed(iteration_seed(seed, iteration) * SEED_STRIDE + rank)
-    return torch.Generator().manual_seed(iteration_seed(seed, iteration))
-
-
-# ----------------------------------------------------------------------------------------------
-# Demos: generate what is missing, then hold every demo in memory
-# ----------------------------------------------------------------------------------------------
-
-def demo_paths(args: Args, task_names: list[str], split: str = "train", count: int | None = None) -> dict[str, list[str]]:
-    count = args.demos_per_task if count is None else count
-    return {t: sorted(tasks.list_demos(args.cache, [t], split))[:count] for t in task_names}
-
-
-def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, split: str = "train",
-                 count: int | None = None) -> dict[str, list[str]]:
-    """Rank 0 generates the demos the cache lacks or cannot read; every rank then lists the same files."""
-    count = args.demos_per_task if count is None else count
-    if d.is_main:
-        short = [t for t, paths in demo_paths(args, task_names, split, count).items()
-                 if len(paths) < count or any(tasks.demo_problem(p) for p in paths)]  # generate_demos names each broken file
-        if short:
-            print(f"generating {split} demos for {', '.join(short)} into {args.cache} ...", flush=True)
-            start, threads = time.time(), torch.get_num_threads()
-            counts = tasks.generate_demos(short, count, args.cache, split=split,
-                                          workers=args.workers, image_size=cfg.image_size,
-                                          n_views=cfg.n_views)
-            torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
-            print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
-                  f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
-    barrier(d)
-    paths = demo_paths(args, task_names, split, count)
-    empty = [t for t, p in paths.items() if not p]
-    if empty:
-        fail(f"no {split} demos for {', '.join(empty)} in {args.cache} after generation "
-             f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
-    for t, p in paths.items():
-        if len(p) < count and d.is_main:
-            print(f"warning: {t} has {len(p)} {split} demos, fewer than the {count} asked for", flush=True)
-    return paths
-
-
-def load_demos(paths: dict[str, list[str]], cfg: sgf.Config) -> list[dict]:
-    demos = []
-    for path in (p for task in sorted(paths) for p in paths[task]):
-        try:
-            demos.append(tasks.load_demo(path))
-        except tasks.BrokenDemo as e:  # one generate_demos could not write again (its name is not a seed's)
-            fail(str(e))
-        check_demo_fits(demos[-1], cfg, path)
-    return demos
-
-
-def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
-    """A cache made at another image size or with fewer views cannot feed this config."""
-    frames, views, height, width = demo["rgb"].shape[:4]  # [K+1, 1 + M, H, W, 3]
-    if (height, width) != (cfg.image_size, cfg.image_size) or views < 1 + cfg.n_views:
-        fail(f"{path} holds {height}x{width} images from {views} cameras, but this config needs "
-             f"{cfg.image_size}x{cfg.image_size} and 1 + {cfg.n_views}; pass a --cache for these sizes")
-
-
-def transition_index(demos: list[dict]) -> list[tuple[int, int]]:
-    """Every (demo, keyframe) pair that make_example can turn into a training example."""
-    return [(i, k) for i, demo in enumerate(demos) for k in range(len(demo["action_position"]))]
-
-
-def sample_batch(pairs, demos, cfg: sgf.Config, vocab, generator: torch.Generator, d: Dist) -> dict:
-    """Iteration i's global batch of cfg.batch_size examples is drawn from the iteration's
-    generator alone; each rank keeps its own disjoint slice of it."""
-    picks = torch.randint(len(pairs), (cfg.batch_size,), generator=generator).tolist()
-    augments = [sgf.sample_augmentation(generator, cfg) for _ in picks]
-    share = cfg.batch_size // d.world_size
-    mine = range(d.rank * share, (d.rank + 1) * share)
-    return sgf.collate([sgf.make_example(demos[pairs[picks[j]][0]], pairs[picks[j]][1], cfg, vocab,
-                                         augment=augments[j]) for j in mine])
-
-
-ACCURACY_TRANSITIONS = 120  # training transitions (spread over the demos) whose accuracy is logged
-
-
-def accuracy_batches(demos: list[dict], cfg: sgf.Config, vocab, limit: int | None = None, size: int = 16) -> list:
-    """Un-augmented examples of every transition of `demos` (or `limit` of them, spread evenly),
-    collated into batches for action_accuracy."""
-    pairs = transition_index(demos)
-    if limit is not None and len(pairs) > limit:
-        pairs = [pairs[int(j)] for j in np.linspace(0, len(pairs) - 1, limit).round()]
-    examples = [sgf.make_example(demos[i], k, cfg, vocab) for i, k in pairs]
-    return [sgf.collate(examples[j:j + size]) for j in range(0, len(examples), size)]
-
-
-def measure_accuracy(model: nn.Module, batches: list, device) -> dict[str, float]:
-    """Action accuracy (sgf.ForesightPolicy.action_accuracy) over all examples of `batches`."""
-    totals, n = {}, 0
-    for batch in batches:
-        b = batch["voxels"].shape[0]
-        for k, v in model.action_accuracy(to_device(batch, device)).items():
-            totals[k] = totals.get(k, 0.0) + v * b
-        n += b
-    return {k: v / n for k, v in totals.items()}
-
-
-def to_device(batch, device: torch.device):
-    if isinstance(batch, torch.Tensor):
-        return batch.to(device)
-    if isinstance(batch, dict):
-        return {k: to_device(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(to_device(v, device) for v in batch)
-    return batch
-
-
-# ----------------------------------------------------------------------------------------------
 # LAMB (You et al. 2019, Algorithm 2) and the cosine schedule
 # ----------------------------------------------------------------------------------------------
 
@@ -780,6 +511,140 @@ def foresight_from_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str
     return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
 
 
+# ----------------------------------------------------------------------------------------------
+# Seeding: the only places that seed anything
+# ----------------------------------------------------------------------------------------------
+
+def seed_everything(seed: int) -> None:
+    """Seeds model initialisation (and numpy/random for any library that uses them)."""
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    """The one seed behind iteration `iteration`: its batch, its augmentation, its dropout."""
+    return seed * SEED_STRIDE + iteration
+
+
+def seed_iteration(seed: int, iteration: int, rank: int) -> torch.Generator:
+    """A generator for the data of iteration i (the same on every rank), and the global torch
+    RNG reseeded per rank for anything random inside the model. Both depend on (seed, i) only,
+    which is what makes --resume exact."""
+    torch.manual_seed(iteration_seed(seed, iteration) * SEED_STRIDE + rank)
+    return torch.Generator().manual_seed(iteration_seed(seed, iteration))
+
+
+# ----------------------------------------------------------------------------------------------
+# Demos: generate what is missing, then hold every demo in memory
+# ----------------------------------------------------------------------------------------------
+
+def demo_paths(args: Args, task_names: list[str], split: str = "train", count: int | None = None) -> dict[str, list[str]]:
+    count = args.demos_per_task if count is None else count
+    return {t: sorted(tasks.list_demos(args.cache, [t], split))[:count] for t in task_names}
+
+
+def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, split: str = "train",
+                 count: int | None = None) -> dict[str, list[str]]:
+    """Rank 0 generates the demos the cache lacks or cannot read; every rank then lists the same files."""
+    count = args.demos_per_task if count is None else count
+    if d.is_main:
+        short = [t for t, paths in demo_paths(args, task_names, split, count).items()
+                 if len(paths) < count or any(tasks.demo_problem(p) for p in paths)]  # generate_demos names each broken file
+        if short:
+            print(f"generating {split} demos for {', '.join(short)} into {args.cache} ...", flush=True)
+            start, threads = time.time(), torch.get_num_threads()
+            counts = tasks.generate_demos(short, count, args.cache, split=split,
+                                          workers=args.workers, image_size=cfg.image_size,
+                                          n_views=cfg.n_views)
+            torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
+            print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
+                  f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
+    barrier(d)
+    paths = demo_paths(args, task_names, split, count)
+    empty = [t for t, p in paths.items() if not p]
+    if empty:
+        fail(f"no {split} demos for {', '.join(empty)} in {args.cache} after generation "
+             f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
+    for t, p in paths.items():
+        if len(p) < count and d.is_main:
+            print(f"warning: {t} has {len(p)} {split} demos, fewer than the {count} asked for", flush=True)
+    return paths
+
+
+def load_demos(paths: dict[str, list[str]], cfg: sgf.Config) -> list[dict]:
+    demos = []
+    for path in (p for task in sorted(paths) for p in paths[task]):
+        try:
+            demos.append(tasks.load_demo(path))
+        except tasks.BrokenDemo as e:  # one generate_demos could not write again (its name is not a seed's)
+            fail(str(e))
+        check_demo_fits(demos[-1], cfg, path)
+    return demos
+
+
+def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
+    """A cache made at another image size or with fewer views cannot feed this config."""
+    frames, views, height, width = demo["rgb"].shape[:4]  # [K+1, 1 + M, H, W, 3]
+    if (height, width) != (cfg.image_size, cfg.image_size) or views < 1 + cfg.n_views:
+        fail(f"{path} holds {height}x{width} images from {views} cameras, but this config needs "
+             f"{cfg.image_size}x{cfg.image_size} and 1 + {cfg.n_views}; pass a --cache for these sizes")
+
+
+def transition_index(demos: list[dict]) -> list[tuple[int, int]]:
+    """Every (demo, keyframe) pair that make_example can turn into a training example."""
+    return [(i, k) for i, demo in enumerate(demos) for k in range(len(demo["action_position"]))]
+
+
+def sample_batch(pairs, demos, cfg: sgf.Config, vocab, generator: torch.Generator, d: Dist) -> dict:
+    """Iteration i's global batch of cfg.batch_size examples is drawn from the iteration's
+    generator alone; each rank keeps its own disjoint slice of it."""
+    picks = torch.randint(len(pairs), (cfg.batch_size,), generator=generator).tolist()
+    augments = [sgf.sample_augmentation(generator, cfg) for _ in picks]
+    share = cfg.batch_size // d.world_size
+    mine = range(d.rank * share, (d.rank + 1) * share)
+    return sgf.collate([sgf.make_example(demos[pairs[picks[j]][0]], pairs[picks[j]][1], cfg, vocab,
+                                         augment=augments[j]) for j in mine])
+
+
+ACCURACY_TRANSITIONS = 120  # training transitions (spread over the demos) whose accuracy is logged
+
+
+def accuracy_batches(demos: list[dict], cfg: sgf.Config, vocab, limit: int | None = None, size: int = 16) -> list:
+    """Un-augmented examples of every transition of `demos` (or `limit` of them, spread evenly),
+    collated into batches for action_accuracy."""
+    pairs = transition_index(demos)
+    if limit is not None and len(pairs) > limit:
+        pairs = [pairs[int(j)] for j in np.linspace(0, len(pairs) - 1, limit).round()]
+    examples = [sgf.make_example(demos[i], k, cfg, vocab) for i, k in pairs]
+    return [sgf.collate(examples[j:j + size]) for j in range(0, len(examples), size)]
+
+
+def measure_accuracy(model: nn.Module, batches: list, device) -> dict[str, float]:
+    """Action accuracy (sgf.ForesightPolicy.action_accuracy) over all examples of `batches`."""
+    totals, n = {}, 0
+    for batch in batches:
+        b = batch["voxels"].shape[0]
+        for k, v in model.action_accuracy(to_device(batch, device)).items():
+            totals[k] = totals.get(k, 0.0) + v * b
+        n += b
+    return {k: v / n for k, v in totals.items()}
+
+
+def to_device(batch, device: torch.device):
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(to_device(v, device) for v in batch)
+    return batch
+
+
+# ----------------------------------------------------------------------------------------------
+# The command line: main, then its arguments
+# ----------------------------------------------------------------------------------------------
+
 def main(argv: list[str] | None = None) -> nn.Module:
     """Runs train.py with `argv` (sys.argv by default) and returns the trained policy."""
     # -- arguments and configuration; every check that can fail runs before anything is written
@@ -877,6 +742,145 @@ def main(argv: list[str] | None = None) -> nn.Module:
         if not cfg.foresight_iterations:
             export_and_report(ckpt_path)
     return model
+
+
+# ----------------------------------------------------------------------------------------------
+# Arguments
+# ----------------------------------------------------------------------------------------------
+
+def arg(default, help: str, **argparse_options):
+    """A dataclass field that carries its command-line help."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=dict(help=help, **argparse_options))
+    return field(default=default, metadata=dict(help=help, **argparse_options))
+
+
+@dataclass
+class Args:
+    tasks: str = arg("all", "comma-separated task names, 'all' (Table 1's ten, tasks.TASK_NAMES), 'table2' "
+                            "(Table 2's six) or 'all16'")
+    demos_per_task: int = arg(20, "expert demos per task (paper: 20)")
+    iterations: int = arg(DEFAULT_ITERATIONS, "optimiser steps in all, both phases (paper: 300000)")
+    seed: int = arg(0, "seeds model initialisation and every iteration's data and augmentation")
+    out: str = arg("runs/default", "folder for checkpoint.pt, config.json and metrics.jsonl")
+    resume: bool = arg(False, "continue from OUT/checkpoint.pt; the flags must match the original run")
+    branch_from: str = arg("", "start this run from CHECKPOINT's phase-1 state (weights, optimiser, iteration) "
+                               "instead of iteration 0; only phase 2's loss weights may differ, so the result "
+                               "is the run from scratch, bit for bit (e.g. the PerAct-style baseline "
+                               "--set lambda_cur=0 --set lambda_pre=0 from the reference's iteration 4000)",
+                           metavar="CHECKPOINT")
+    foresight_from: str = arg("", "run phase 3 only, on CHECKPOINT's finished phases 1-2: f_sem, f_action and f_reg "
+                                  "are kept and f_predict is fit again from zero with this run's foresight settings "
+                                  "(sgf.Config's foresight, residual_bound, foresight_*, lambda_still, lambda_flow), in minutes "
+                                  "instead of the policy's hour", metavar="CHECKPOINT")
+    device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
+    cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")
+    workers: int = arg(2, "processes for demo generation")
+    processes: int = arg(2, "data-parallel processes on this machine, one torch thread each (what torchrun "
+                            "--nproc_per_node does; each takes batch_size / processes of every batch); 1 runs here")
+    threads: int = arg(1, "torch threads; 1 is as fast as 2 for phase 1 on two cores and does not collapse when "
+                          "anything else runs (2 threads under load: 3.2 -> 0.24 it/s)")
+    log_every: int = arg(50, "iterations between progress lines and metrics.jsonl records")
+    checkpoint_every: int = arg(250, "iterations between checkpoints (one is always written at the end)")
+    stop_at: int = arg(0, "stop after this many iterations with a resumable checkpoint, as Ctrl-C does "
+                          "(0: run to --iterations); the schedule stays that of --iterations")
+    val_demos: int = arg(2, "held-out validation demos per task whose action accuracy is logged (0: none)")
+    eval_every: int = arg(500, "iterations between accuracy measurements on training and validation transitions")
+    overrides: list = arg([], "override a sgf.Config field, e.g. --set n_gaussians=512 (repeatable)",
+                          flag="--set", action="append", metavar="KEY=VALUE")
+
+
+def parse_args(argv: list[str] | None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Args):
+        options = dict(f.metadata)
+        flag = options.pop("flag", "--" + f.name.replace("_", "-"))
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if isinstance(default, bool):
+            parser.add_argument(flag, dest=f.name, action="store_true", **options)
+        elif isinstance(default, list):
+            parser.add_argument(flag, dest=f.name, default=default, **options)
+        else:
+            parser.add_argument(flag, dest=f.name, type=type(default), default=default, **options)
+    return Args(**vars(parser.parse_args(argv)))
+
+
+def fail(message: str) -> None:
+    """Stop with a clear message and a non-zero exit status (2, as argparse does)."""
+    print(f"train.py: error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
+def parse_tasks(spec: str) -> list[str]:
+    try:
+        return tasks.resolve_tasks(spec)
+    except ValueError as e:
+        fail(str(e))
+
+
+def parse_override_value(text: str, current):
+    """A --set value as JSON (3, 0.5, true, [0, 1]) or else a bare string, checked against the
+    type of the field's default."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    kind = type(current)
+    if kind is float and type(value) is int:
+        return float(value)
+    if kind is tuple and type(value) is list:
+        return tuple(value)
+    if type(value) is not kind:
+        raise ValueError(f"expected {kind.__name__}, got {text!r}")
+    return value
+
+
+def make_config(args: Args) -> sgf.Config:
+    """sgf.Config defaults, then each --set KEY=VALUE, then --iterations (which scales phase 3's
+    steps and rollouts too, unless --set gives them)."""
+    cfg = sgf.Config()
+    changes = {}
+    for item in args.overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not hasattr(cfg, key):
+            fail(f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(dataclasses.asdict(cfg)))}")
+        try:
+            changes[key] = parse_override_value(text, getattr(cfg, key))
+        except ValueError as e:
+            fail(f"--set {item!r}: {e}")
+    if "iterations" in changes:
+        fail("set the number of iterations with --iterations, not --set")
+    if args.iterations < 1:
+        fail(f"--iterations must be at least 1, got {args.iterations}")
+    changes["iterations"] = args.iterations
+    for key in ("foresight_iterations", "foresight_rollouts"):  # phase 3 keeps the default run's proportions
+        if key not in changes and getattr(cfg, key):
+            changes[key] = max(1, round(getattr(cfg, key) * args.iterations / DEFAULT_ITERATIONS))
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ValueError as e:
+        fail(f"--set: {e}")
+
+
+def check_args(args: Args, cfg: sgf.Config) -> None:
+    if args.demos_per_task < 1:
+        fail(f"--demos-per-task must be at least 1, got {args.demos_per_task}")
+    if args.stop_at < 0:
+        fail(f"--stop-at must be at least 0, got {args.stop_at}")
+    if args.log_every < 1 or args.checkpoint_every < 1:
+        fail("--log-every and --checkpoint-every must be at least 1")
+    if args.threads < 1:
+        fail(f"--threads must be at least 1, got {args.threads}")
+    if args.device not in ("cpu", "cuda"):
+        fail(f"--device must be 'cpu' or 'cuda', got {args.device!r}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        fail("--device cuda was asked for but torch.cuda.is_available() is False")
+    if args.processes < 1:
+        fail(f"--processes must be at least 1, got {args.processes}")
+    if cfg.batch_size % args.processes:
+        fail(f"batch_size {cfg.batch_size} does not split over {args.processes} processes; "
+             f"use --set batch_size=<a multiple of {args.processes}>")
 
 
 # ==============================================================================================
