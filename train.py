@@ -647,7 +647,7 @@ def to_device(batch, device: torch.device):
 
 def main(argv: list[str] | None = None) -> nn.Module:
     """Runs train.py with `argv` (sys.argv by default) and returns the trained policy."""
-    # -- arguments and configuration; every check that can fail runs before anything is written
+    # every check that can fail runs before anything is written
     args = parse_args(argv)
     task_names = parse_tasks(args.tasks)
     cfg = make_config(args)
@@ -662,63 +662,22 @@ def main(argv: list[str] | None = None) -> nn.Module:
         torch.set_num_threads(args.processes * args.threads)
         return foresight_from_main(args, cfg, vocab, task_names, ckpt_path)
     if args.processes > 1 and "WORLD_SIZE" not in os.environ:  # this process only starts the ranks
-        code = launch_ranks(sys.argv[1:] if argv is None else list(argv), args.processes)
-        if code != 0:
-            raise SystemExit(code)
-        if cfg.foresight_iterations:  # phase 3 here, on both cores, once the ranks are done
-            torch.set_num_threads(args.processes * args.threads)
-            return run_phase3(args, cfg, vocab, task_names, ckpt_path, torch.device(args.device))
-        return load_checkpoint(ckpt_path)[0]
+        return launcher_main(args, cfg, vocab, task_names, ckpt_path, argv)
     d = setup_distributed(args.device)
     if cfg.batch_size % d.world_size:
         fail(f"batch_size {cfg.batch_size} does not split over {d.world_size} processes; "
              f"use --set batch_size=<a multiple of {d.world_size}>")
     device = pick_device(args, d)
-
-    # -- seeding, model, optimiser (or the checkpoint's, on --resume)
     seed_everything(args.seed)
-    if args.resume:
-        try:
-            model, _, _, payload = load_checkpoint(ckpt_path, device)
-        except (FileNotFoundError, ValueError) as e:
-            fail(f"--resume: {e}")
-        check_resume_matches(payload, cfg, vocab, args, ckpt_path)
-        if "optimizer" not in payload:
-            fail(f"--resume: {ckpt_path} holds weights only (no optimiser state); it cannot be resumed")
-        optimizer = make_optimizer(model, cfg)
-        optimizer.load_state_dict(payload["optimizer"])
-        start = int(payload["iteration"])
-    elif args.branch_from:
-        try:
-            model, _, _, payload = load_checkpoint(args.branch_from, device)
-        except (FileNotFoundError, ValueError) as e:
-            fail(f"--branch-from: {e}")
-        check_branch_point(payload, cfg, vocab, args, args.branch_from)
-        model = sgf.ForesightPolicy(cfg, vocab).to(device)  # this run's Config (its loss weights)
-        model.load_state_dict(payload["model"])
-        optimizer = make_optimizer(model, cfg)
-        optimizer.load_state_dict(payload["optimizer"])
-        start = int(payload["iteration"])
-    else:
-        model, start = sgf.ForesightPolicy(cfg, vocab).to(device), 0
-        optimizer = make_optimizer(model, cfg)
-
-    # -- data
-    demos = load_demos(ensure_demos(args, cfg, task_names, d), cfg)
-    val_paths = ensure_demos(args, cfg, task_names, d, split="val", count=args.val_demos) if args.val_demos else {}
-    accuracy_sets = {}
-    if d.is_main:  # accuracy on un-augmented transitions, logged every --eval-every iterations
-        accuracy_sets["train"] = accuracy_batches(demos, cfg, vocab, limit=ACCURACY_TRANSITIONS)
-        if val_paths:
-            accuracy_sets["val"] = accuracy_batches(load_demos(val_paths, cfg), cfg, vocab)
+    model, optimizer, start = starting_point(args, cfg, vocab, ckpt_path, device)
+    demos, accuracy_sets = training_data(args, cfg, vocab, task_names, d)
     if d.is_main:
         print(f"{len(demos)} demos, {len(transition_index(demos))} transitions, tasks: {', '.join(task_names)}; "
               f"{sum(p.numel() for p in model.parameters()):,} parameters; device {device}, "
               f"{d.world_size} process(es); iterations {start}..{cfg.iterations}, phase 2 (Eq. 11) from "
               f"{round(cfg.phase1_fraction * cfg.iterations)}", flush=True)
 
-    # -- outputs (rank 0 only) and the loop
-    metrics = None
+    metrics = None  # the outputs: rank 0 only
     if d.is_main:
         ckpt_path.parent.mkdir(parents=True, exist_ok=True)
         write_config(ckpt_path.parent, cfg, vocab, args, d)
@@ -742,6 +701,56 @@ def main(argv: list[str] | None = None) -> nn.Module:
         if not cfg.foresight_iterations:
             export_and_report(ckpt_path)
     return model
+
+
+def launcher_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path, argv) -> nn.Module:
+    """--processes N without torchrun: start the N ranks of phases 1-2, then run phase 3 here, on
+    every core, once they are done."""
+    code = launch_ranks(sys.argv[1:] if argv is None else list(argv), args.processes)
+    if code != 0:
+        raise SystemExit(code)
+    if cfg.foresight_iterations:
+        torch.set_num_threads(args.processes * args.threads)
+        return run_phase3(args, cfg, vocab, task_names, ckpt_path, torch.device(args.device))
+    return load_checkpoint(ckpt_path)[0]
+
+
+def starting_point(args: Args, cfg: sgf.Config, vocab, ckpt_path: Path, device) -> tuple:
+    """(model, optimizer, first iteration): new, or the checkpoint's on --resume, or another
+    run's phase-1 state on --branch-from."""
+    if not (args.resume or args.branch_from):
+        model = sgf.ForesightPolicy(cfg, vocab).to(device)
+        return model, make_optimizer(model, cfg), 0
+    flag, path = ("--resume", ckpt_path) if args.resume else ("--branch-from", args.branch_from)
+    try:
+        saved, _, _, payload = load_checkpoint(path, device)
+    except (FileNotFoundError, ValueError) as e:
+        fail(f"{flag}: {e}")
+    if args.resume:
+        check_resume_matches(payload, cfg, vocab, args, ckpt_path)
+        if "optimizer" not in payload:
+            fail(f"--resume: {ckpt_path} holds weights only (no optimiser state); it cannot be resumed")
+        model = saved
+    else:
+        check_branch_point(payload, cfg, vocab, args, args.branch_from)
+        model = sgf.ForesightPolicy(cfg, vocab).to(device)  # this run's Config (its loss weights)
+        model.load_state_dict(payload["model"])
+    optimizer = make_optimizer(model, cfg)
+    optimizer.load_state_dict(payload["optimizer"])
+    return model, optimizer, int(payload["iteration"])
+
+
+def training_data(args: Args, cfg: sgf.Config, vocab, task_names: list[str], d: Dist) -> tuple[list, dict]:
+    """The training demos in memory, and (rank 0) the un-augmented transitions whose accuracy is
+    logged every --eval-every iterations: 'train' and, with --val-demos, 'val'."""
+    demos = load_demos(ensure_demos(args, cfg, task_names, d), cfg)
+    val_paths = ensure_demos(args, cfg, task_names, d, split="val", count=args.val_demos) if args.val_demos else {}
+    accuracy_sets = {}
+    if d.is_main:
+        accuracy_sets["train"] = accuracy_batches(demos, cfg, vocab, limit=ACCURACY_TRANSITIONS)
+        if val_paths:
+            accuracy_sets["val"] = accuracy_batches(load_demos(val_paths, cfg), cfg, vocab)
+    return demos, accuracy_sets
 
 
 # ----------------------------------------------------------------------------------------------
