@@ -25,11 +25,12 @@ end (phase 3's loss also the extension's visible_points):
 - action_loss: l_action; total_loss: Eq. (11);
 - ForesightPolicy: the parts together;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper;
-- an extension, not in the paper: visible_outlier_distance, the share of points off by 1.5 cm
-  where the camera sees both frames, and object_outlier_distance, the same share per task
-  object, the largest (evaluate.py's default d beside Eq. (8));
 - make_example: a demo transition -> the policy's tensors, with SE(3) augmentation (what
   train.py feeds the losses; Algorithm 1 takes the same tensors of a live observation);
+- an extension, not in the paper, after the method: visible_outlier_distance, the share of
+  points off by 1.5 cm where the camera sees both frames, and object_outlier_distance, the same
+  share per task object, the largest (evaluate.py's default d beside Eq. (8)); it stays in this
+  file because two users share it: evaluate.py's detector and train.py's phase-3 loss;
 - plumbing: the input checks (every public function names the argument that is wrong, Config
   its field), and the exact, memory-bounded nearest-neighbour search chamfer_distance uses (a
   uniform grid picks the pairs to compare).
@@ -298,6 +299,8 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
 
 @dataclass
 class Config:
+    """Every size and weight; the paper's value beside the CPU default (why each differs:
+    docs/design.md, "Config: why each default")."""
     # observation and scene
     image_size: int = 64  # paper: 128 (front RGB-D camera)
     n_views: int = 4  # supervision views M; paper: 20
@@ -310,37 +313,34 @@ class Config:
     patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens; PerAct: 5 (100^3 -> 20^3)
     n_latents: int = 64  # paper (PerAct): 2048
     latent_dim: int = 128  # paper (PerAct): 512
-    depth: int = 4  # self-attention layers; paper (PerAct): 6
+    depth: int = 4  # self-attention layers of f_action; paper (PerAct): 6
     n_heads: int = 4  # attention heads (not given in the paper)
     max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
-    condition_patches: bool = True  # add the pooled instruction and proprioception to every patch token, so
-    # each voxel knows the task and the stage (PerAct: context tokens only; +26 points held-out, docs/learning_probes.md)
-    upsample: str = "nearest"  # f_sem's coarse -> fine upsampling: 'nearest' (12 % faster a step) or 'trilinear'
+    condition_patches: bool = True  # the pooled instruction and proprioception added to every patch token (PerAct: no)
+    upsample: str = "nearest"  # f_sem's coarse -> fine upsampling: 'nearest' or 'trilinear'
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
-    rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees
+    rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees (paper)
     # f_reg, f_predict
-    feature_dim: int = 8  # semantic feature h per Gaussian, the size of psi's embedding (paper: Stable Diffusion features)
+    feature_dim: int = 8  # semantic feature h per Gaussian, psi's embedding (paper: Stable Diffusion features)
     n_semantic_classes: int = 32  # labels the psi stand-in embeds
     hidden_dim: int = 64  # f_reg's and f_predict's MLP width (not given in the paper)
     min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
-    max_scale: float = 0.012  # about a pixel at 0.8 m; larger blobs cover gaps and slow the renderer 10x
-    max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point (a voxel let the
-    # colour loss spread 89 % of them to the bound, 2 cm off the surface: docs/learning_probes.md)
-    foresight: str = "held"  # f_predict: 'free' (Eq. 5-6 as first built here: a clamped gate, an unbounded residual)
-    # or 'held' (a sigmoid gate that reads where the Gaussian sits in the hand, a residual within residual_bound)
+    max_scale: float = 0.012  # m, about a pixel at 0.8 m
+    max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point
+    foresight: str = "held"  # f_predict: 'held' (a sigmoid gate that reads where the Gaussian sits in the hand,
+    # a residual within residual_bound) or 'free' (a clamped gate, an unbounded residual)
     residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
-    foresight_iterations: int = 4500  # phase 3: f_predict alone, on the frozen final features (0: no phase 3);
-    # 1500 left moved objects' foresight no closer than doing nothing (median 1.1x), 4500 3.6x (docs/learning_probes.md)
-    foresight_rollouts: int = 10  # phase 3 also fits the policy's own episodes: this many per task, clean and again
-    # with injected failures, on training scenes (0: the demos only)
+    # phase 3 (not in the paper): f_predict alone, on the frozen final features
+    foresight_iterations: int = 4500  # Adam steps (0: no phase 3)
+    foresight_rollouts: int = 10  # the policy's own episodes per task, clean and again with injected failures
     foresight_batch: int = 8  # transitions per phase-3 step
-    foresight_lr: float = 1e-3  # Adam, cosine, for phase 3
-    lambda_still: float = 1.0  # phase 3: weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
-    lambda_flow: float = 1.0  # phase 3: weight of |Delta mu_i - the true motion of its point|^2 (m^2), per class and motion
-    # losses, Eq. (4), (7), (11)
+    foresight_lr: float = 1e-3  # Adam, cosine
+    lambda_still: float = 1.0  # weight of mean |delta_i|^2 (m^2) beside the per-class Chamfer
+    lambda_flow: float = 1.0  # weight of |Delta mu_i - the true motion of its point|^2 (m^2)
+    # losses, Eq. (4), (7), (11); the paper gives no value for the four lambdas
     background: float = 1.0  # the simulator's clear colour (white); renders are composited over it
-    lambda_cur: float = 1.0  # Eq. (11); the paper gives no value for the four lambdas
+    lambda_cur: float = 1.0  # Eq. (11)
     lambda_pre: float = 1.0  # Eq. (11)
     lambda_sem: float = 0.1  # Eq. (4)
     lambda_p: float = 100.0  # Eq. (7); Chamfer is in m^2: 1 cm^2 -> 0.01
@@ -349,23 +349,20 @@ class Config:
     rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
     # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
     optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
-    lr: float = 5e-3  # paper: 5e-4 for 300k iterations; 5e-4 fits nothing in the few thousand a CPU affords (1e-2
-    # at batch 4 learned faster for 1000 steps, then its gripper and rotation heads collapsed: docs/learning_probes.md)
-    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not given in
-    # the paper; PerAct's config: 3000 warm-up steps)
+    lr: float = 5e-3  # paper: 5e-4
+    warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not in the paper)
     weight_decay: float = 1e-6  # not given in the paper
-    grad_clip: float = 1.0  # global gradient norm clip (0: none); without it a loss spike at iteration ~2100
-    # of one run (grip 0.01 -> 3.0) left the rotation, gripper and collision heads constant for good
-    batch_size: int = 4  # paper: 2; split over train.py's two processes (2 each), 1.5x the samples a second of one
-    iterations: int = 4000  # paper: 300000; train.py's default run (about 50 minutes on two cores)
-    phase1_fraction: float = 0.8  # paper: 3000 / 300000; here most: the action loss needs the steps, a phase-1 step costs 0.55 of a phase-2 one
+    grad_clip: float = 1.0  # global gradient norm clip (0: none; not in the paper)
+    batch_size: int = 4  # paper: 2; split over train.py's two processes
+    iterations: int = 4000  # paper: 300000
+    phase1_fraction: float = 0.8  # paper: 3000 / 300000
     # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
-    aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y (z would lift the table out); PerAct-scale 0.08 fits nothing in this budget
-    aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre; PerAct: 45
+    aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y
+    aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre
     # Algorithm 1
     rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
-    tau: float = 0.0004  # Eq. (8)'s threshold, m^2 (paper: 0.40, units not given); evaluate.py reads it only
-    # for --detector eq8 without validation episodes to set tau from (--val-episodes 0, or --show)
+    tau: float = 0.0004  # Eq. (8)'s threshold, m^2 (paper: 0.40, units not given), for --detector eq8 without
+    # validation episodes (evaluate.py sets tau from them otherwise)
     max_rollbacks: int = 3  # per episode (not in the paper); Algorithm 1 itself rolls back at most once per step
 
     def __post_init__(self):
@@ -1193,98 +1190,6 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
 
 
 # ----------------------------------------------------------------------------------------------
-# An extension, not in the paper: a visibility-aware, robust detector beside Eq. (8) (evaluate.py's default d)
-# ----------------------------------------------------------------------------------------------
-
-ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
-
-
-def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
-    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
-    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
-    _check_camera(camera)
-    _check("points", points, (None, 3), floating=True)
-    cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
-    z = cam[:, 2]
-    K = camera.K.to(points)
-    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
-    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
-    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
-    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
-
-
-def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
-    _check(name, mask, (camera.height, camera.width))
-    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
-        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
-
-
-def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
-                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
-    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
-    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
-    _check_camera(camera)
-    _check_mask("hidden", hidden, camera)
-    if dilation > 0:
-        hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
-    pixels = pixel_of(points, camera)
-    keep = pixels >= 0
-    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
-    return keep
-
-
-def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
-    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
-    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
-    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
-    empty, 1 when exactly one is."""
-    _check("x", x, (None, 3), floating=True)
-    _check("y", y, (None, 3), like=("x", x))
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
-    x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
-    y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
-
-
-def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
-                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
-    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
-    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
-    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by the outlier share instead of Chamfer's mean of
-    squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
-    loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
-    table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
-    _check_camera(camera)
-    _check_mask("robot_before", robot_before, camera)
-    _check_mask("robot_after", robot_after, camera)
-    hidden = robot_before | robot_after  # [H,W]
-    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
-
-
-NOT_OBJECTS = (0, 1, ROBOT_LABEL)  # the labels of the background, the table and the robot (tasks.SEMANTIC_CLASSES[:3])
-OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
-
-
-def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
-                            plus_labels: torch.Tensor, camera: Camera, robot_before: torch.Tensor,
-                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
-    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
-    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
-    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
-    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
-    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
-    _check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
-    _check("plus_labels", plus_labels, (P_plus.shape[0],))
-    worst = P_tilde.new_zeros(())
-    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
-        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
-        if max(a.shape[0], b.shape[0]) >= min_points:
-            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
-    return worst
-
-
-# ----------------------------------------------------------------------------------------------
 # Data: a keyframe transition of a demo -> the policy's tensors (with PerAct's SE(3) augmentation)
 # ----------------------------------------------------------------------------------------------
 
@@ -1440,6 +1345,98 @@ def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: di
 def collate(examples: list) -> dict:
     """Stack a list of make_example dicts along a new batch dimension."""
     return {key: torch.stack([e[key] for e in examples]) for key in examples[0]}
+
+
+# ----------------------------------------------------------------------------------------------
+# An extension, not in the paper: a visibility-aware, robust detector beside Eq. (8) (evaluate.py's default d)
+# ----------------------------------------------------------------------------------------------
+
+ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
+
+
+def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
+    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
+    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
+    _check_camera(camera)
+    _check("points", points, (None, 3), floating=True)
+    cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
+    z = cam[:, 2]
+    K = camera.K.to(points)
+    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
+    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
+
+
+def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
+    _check(name, mask, (camera.height, camera.width))
+    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
+        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
+
+
+def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
+                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
+    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
+    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
+    _check_camera(camera)
+    _check_mask("hidden", hidden, camera)
+    if dilation > 0:
+        hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
+    pixels = pixel_of(points, camera)
+    keep = pixels >= 0
+    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
+    return keep
+
+
+def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
+    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
+    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
+    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
+    empty, 1 when exactly one is."""
+    _check("x", x, (None, 3), floating=True)
+    _check("y", y, (None, 3), like=("x", x))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
+    x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
+    y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
+    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
+
+
+def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
+                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
+    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
+    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
+    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by the outlier share instead of Chamfer's mean of
+    squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
+    loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
+    table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
+    _check_camera(camera)
+    _check_mask("robot_before", robot_before, camera)
+    _check_mask("robot_after", robot_after, camera)
+    hidden = robot_before | robot_after  # [H,W]
+    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
+
+
+NOT_OBJECTS = (0, 1, ROBOT_LABEL)  # the labels of the background, the table and the robot (tasks.SEMANTIC_CLASSES[:3])
+OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
+
+
+def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
+                            plus_labels: torch.Tensor, camera: Camera, robot_before: torch.Tensor,
+                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
+    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
+    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
+    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
+    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
+    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
+    _check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
+    _check("plus_labels", plus_labels, (P_plus.shape[0],))
+    worst = P_tilde.new_zeros(())
+    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
+        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
+        if max(a.shape[0], b.shape[0]) >= min_points:
+            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
+    return worst
 
 
 # ==============================================================================================
