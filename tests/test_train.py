@@ -471,7 +471,8 @@ def test_subprocess_smoke_run_writes_checkpoint_config_and_metrics(cache, tmp_pa
     run = subprocess.run([sys.executable, str(ROOT / "train.py"), *tiny_argv(cache, out, 4)],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
     assert run.returncode == 0, run.stderr
-    assert {p.name for p in out.iterdir()} == {"checkpoint.pt", "config.json", "metrics.jsonl", "weights.pt"}
+    assert {p.name for p in out.iterdir()} == {train.CHECKPOINT_NAME, train.PHASE1_NAME, train.WEIGHTS_NAME,
+                                               "config.json", "metrics.jsonl"}
     weights = torch.load(out / "weights.pt", weights_only=True)
     assert "optimizer" not in weights and weights["iteration"] == 4 + PHASE3
     model, _, _, _ = train.load_checkpoint(out / "weights.pt")  # what evaluate.py loads
