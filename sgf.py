@@ -1501,56 +1501,43 @@ def _as_bounds(bounds, like: torch.Tensor) -> torch.Tensor:
     return b
 
 
+_POSITIVE_INTS = ("image_size", "n_views", "render_views", "voxel_resolution", "n_gaussians", "encoder_channels",
+                  "patch_size", "n_latents", "latent_dim", "n_heads", "max_tokens", "rotation_bins", "feature_dim",
+                  "n_semantic_classes", "hidden_dim", "batch_size", "iterations", "foresight_batch")
+_COUNTS = ("depth", "max_rollbacks", "foresight_iterations", "foresight_rollouts")  # integers >= 0
+_POSITIVE = ("lr", "min_scale", "max_scale", "max_offset", "residual_bound", "foresight_lr")
+_NOT_NEGATIVE = ("grad_clip", "lambda_still", "lambda_flow")
+_FRACTIONS = ("phase1_fraction", "warmup_fraction")
+_CHOICES = {"foresight": ("free", "held"), "upsample": ("trilinear", "nearest"), "optimizer": ("lamb", "adamw")}
+
+
 def _check_config(cfg) -> None:
     """Refuse Config values no run can use, naming the field (a bad --set stops before anything runs)."""
-    positive = ("image_size", "n_views", "render_views", "voxel_resolution", "n_gaussians", "encoder_channels",
-                "patch_size", "n_latents", "latent_dim", "n_heads", "max_tokens", "rotation_bins",
-                "feature_dim", "n_semantic_classes", "hidden_dim", "batch_size", "iterations")
-    for name in positive:
-        value = getattr(cfg, name)
-        if type(value) is not int or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    for f in cfg.__dataclass_fields__.values():
-        value = getattr(cfg, f.name)
-        if type(value) is float and not math.isfinite(value):
-            raise ValueError(f"{f.name} must be a finite number, got {value!r}")
-    for name in ("lr", "min_scale", "max_scale", "max_offset"):
-        if getattr(cfg, name) <= 0:
-            raise ValueError(f"{name} must be positive, got {getattr(cfg, name)!r}")
-    if cfg.grad_clip < 0:
-        raise ValueError(f"grad_clip must be >= 0 (0: no clipping), got {cfg.grad_clip!r}")
-    for name in ("phase1_fraction", "warmup_fraction"):
-        if not 0.0 <= getattr(cfg, name) <= 1.0:
-            raise ValueError(f"{name} must lie in [0, 1], got {getattr(cfg, name)!r}")
-    for name in ("depth", "max_rollbacks"):
-        if type(getattr(cfg, name)) is not int or getattr(cfg, name) < 0:
-            raise ValueError(f"{name} must be a non-negative integer, got {getattr(cfg, name)!r}")
-    if cfg.min_scale > cfg.max_scale:
-        raise ValueError(f"min_scale {cfg.min_scale} exceeds max_scale {cfg.max_scale}")
-    if cfg.render_views > cfg.n_views:
-        raise ValueError(f"render_views {cfg.render_views} exceeds n_views {cfg.n_views}")
-    if cfg.latent_dim % cfg.n_heads:
-        raise ValueError(f"latent_dim {cfg.latent_dim} is not a multiple of n_heads {cfg.n_heads}")
-    if cfg.foresight not in ("free", "held"):
-        raise ValueError(f"foresight must be 'free' or 'held', got {cfg.foresight!r}")
-    for name in ("residual_bound", "foresight_lr"):
-        if getattr(cfg, name) <= 0:
-            raise ValueError(f"{name} must be positive, got {getattr(cfg, name)!r}")
-    if type(cfg.foresight_iterations) is not int or cfg.foresight_iterations < 0:
-        raise ValueError(f"foresight_iterations must be a non-negative integer, got {cfg.foresight_iterations!r}")
-    if type(cfg.foresight_batch) is not int or cfg.foresight_batch < 1:
-        raise ValueError(f"foresight_batch must be a positive integer, got {cfg.foresight_batch!r}")
-    for name in ("lambda_still", "lambda_flow"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)!r}")
-    if cfg.upsample not in ("trilinear", "nearest"):
-        raise ValueError(f"upsample must be 'trilinear' or 'nearest', got {cfg.upsample!r}")
-    if cfg.upsample == "nearest" and cfg.voxel_resolution % 2:
-        raise ValueError(f"upsample 'nearest' needs an even voxel_resolution, got {cfg.voxel_resolution}")
-    if cfg.optimizer not in ("lamb", "adamw"):
-        raise ValueError(f"optimizer must be 'lamb' or 'adamw', got {cfg.optimizer!r}")
-    if len(cfg.bounds) != 6 or not all(lo < hi for lo, hi in zip(cfg.bounds[:3], cfg.bounds[3:])):
-        raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {cfg.bounds!r}")
+    for name in cfg.__dataclass_fields__:
+        v = getattr(cfg, name)
+        if type(v) is float and not math.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+    rules = ((_POSITIVE_INTS, lambda v: type(v) is int and v >= 1, "be a positive integer"),
+             (_COUNTS, lambda v: type(v) is int and v >= 0, "be a non-negative integer"),
+             (_POSITIVE, lambda v: v > 0, "be positive"), (_NOT_NEGATIVE, lambda v: v >= 0, "be >= 0"),
+             (_FRACTIONS, lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"))
+    for names, ok, want in rules:
+        for name in names:
+            if not ok(getattr(cfg, name)):
+                raise ValueError(f"{name} must {want}, got {getattr(cfg, name)!r}")
+    for name, allowed in _CHOICES.items():
+        if getattr(cfg, name) not in allowed:
+            raise ValueError(f"{name} must be " + " or ".join(map(repr, allowed)) + f", got {getattr(cfg, name)!r}")
+    for problem, message in ((cfg.min_scale > cfg.max_scale, f"min_scale {cfg.min_scale} exceeds max_scale {cfg.max_scale}"),
+                             (cfg.render_views > cfg.n_views, f"render_views {cfg.render_views} exceeds n_views {cfg.n_views}"),
+                             (cfg.latent_dim % cfg.n_heads, f"latent_dim {cfg.latent_dim} is not a multiple of n_heads "
+                                                            f"{cfg.n_heads}"),
+                             (cfg.upsample == "nearest" and cfg.voxel_resolution % 2,
+                              f"upsample 'nearest' needs an even voxel_resolution, got {cfg.voxel_resolution}"),
+                             (len(cfg.bounds) != 6 or not all(lo < hi for lo, hi in zip(cfg.bounds[:3], cfg.bounds[3:])),
+                              f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {cfg.bounds!r}")):
+        if problem:
+            raise ValueError(message)
 
 
 # ----------------------------------------------------------------------------------------------
