@@ -486,7 +486,7 @@ def _check_gaussians(means, quats, scales, opacities, colors, features):
 
 def _overlaps(uv: torch.Tensor, Sigma2d: torch.Tensor, opacities: torch.Tensor, width: int, height: int):
     """(gaussian, pixel) index pairs for every pixel centre inside each Gaussian's exact
-    alpha >= 1/255 bounding box. Integer work only: nothing here needs a gradient."""
+    omega >= 1/255 bounding box. Integer work only: nothing here needs a gradient."""
     with torch.no_grad():
         r2 = 2 * torch.log((255.0 * opacities).clamp(min=1.0))  # squared Mahalanobis radius
         ext = torch.sqrt(r2[:, None] * torch.diagonal(Sigma2d, dim1=1, dim2=2))  # [N,2] half box
@@ -512,8 +512,8 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
 
     means [N,3] world, quats [N,4] (w,x,y,z; normalised here), scales [N,3] standard deviations,
     opacities [N] in [0,1], colors [N,C], features [N,F] or None.
-    Returns rgb [H,W,C], alpha [H,W] (sum of blend weights), depth [H,W] (sum of z_i w_i, not
-    divided by alpha) and, with features, features [H,W,F]. Differentiable in every tensor input.
+    Returns rgb [H,W,C], coverage [H,W] (the sum of the blend weights), depth [H,W] (sum of z_i w_i,
+    not divided by coverage) and, with features, features [H,W,F]. Differentiable in every tensor input.
     Names as in the paper: alpha_i is a Gaussian's opacity, omega_i its weight at a pixel. The
     same computation one pixel and one Gaussian at a time, to read first: tests/oracles.render_loop.
     """
@@ -568,9 +568,9 @@ def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Ten
 
     out = torch.zeros(H * W, values.shape[1], dtype=dtype, device=device)
     out = out.index_add(0, pix, weight[:, None] * values[gid])  # [H*W, C+1+F], Eq. (2)-(3)
-    alpha_sum = torch.zeros(H * W, dtype=dtype, device=device).index_add(0, pix, weight)  # [H*W]
+    coverage = torch.zeros(H * W, dtype=dtype, device=device).index_add(0, pix, weight)  # [H*W] sum of weights
     out = out.reshape(H, W, -1)  # [H*W,C+1+F] -> [H,W,C+1+F]
-    result = {"rgb": out[..., :C], "depth": out[..., C], "alpha": alpha_sum.reshape(H, W)}  # alpha: coverage
+    result = {"rgb": out[..., :C], "depth": out[..., C], "coverage": coverage.reshape(H, W)}
     if features is not None:
         result["features"] = out[..., C + 1:]
     return result
@@ -615,8 +615,8 @@ def render_in_views(g: dict, Ks: torch.Tensor, Ts: torch.Tensor, size: int, feat
 
 
 def over_background(out: dict, background: float) -> torch.Tensor:
-    """The rendered rgb [H,W,C] composited over a uniform background: C + (1 - alpha) bg."""
-    return out["rgb"] + (1 - out["alpha"])[..., None] * background
+    """The rendered rgb [H,W,C] composited over a uniform background: C + (1 - coverage) bg."""
+    return out["rgb"] + (1 - out["coverage"])[..., None] * background
 
 
 def color_error(out: dict, image: torch.Tensor, background: float, mask: torch.Tensor | None = None) -> torch.Tensor:

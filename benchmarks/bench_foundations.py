@@ -103,7 +103,7 @@ def run_case(kind: str, impl: str, size: int, threads: int) -> dict:
 
         def forward():
             out = fn(*leaves, camera)
-            return out["rgb"].sum() + out["alpha"].sum() + out["depth"].sum()
+            return out["rgb"].sum() + out["coverage"].sum() + out["depth"].sum()
     else:
         g = torch.Generator().manual_seed(0)
         x = torch.randn(size, 3, generator=g).requires_grad_(True)

@@ -110,7 +110,7 @@ def main(argv=None):
             g_in = {k: v[b].clone().requires_grad_(True) for k, v in current.items()}
             for _ in range(2):  # Eq. (4) with features, Eq. (7) without
                 for out in sgf.render_in_views(g_in, b0["sup_K"][b], b0["sup_T"][b], cfg.image_size, features=True):
-                    outs += [out["rgb"], out["alpha"]]
+                    outs += [out["rgb"], out["coverage"]]
         backward(*outs)
 
     def chamfer():

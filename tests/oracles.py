@@ -87,7 +87,7 @@ def project_gaussians_loop(means, quats, scales, camera):
 
 def render_loop(means, quats, scales, opacities, colors, camera, features=None):
     """The 3DGS rules, one pixel and one Gaussian at a time, in float64. Returns
-    dict(rgb [H,W,C], alpha [H,W], depth [H,W][, features [H,W,F]]) as float64 tensors."""
+    dict(rgb [H,W,C], coverage [H,W], depth [H,W][, features [H,W,F]]) as float64 tensors."""
     alpha, col = _np64(opacities), _np64(colors)
     feat = None if features is None else _np64(features)
     H, W = camera.height, camera.width
@@ -116,7 +116,7 @@ def render_loop(means, quats, scales, opacities, colors, camera, features=None):
                 if feat is not None:
                     feat_img[r, c] += w * feat[i]
                 T = T_next
-    out = {"rgb": torch.from_numpy(rgb), "alpha": torch.from_numpy(alpha_img),
+    out = {"rgb": torch.from_numpy(rgb), "coverage": torch.from_numpy(alpha_img),
            "depth": torch.from_numpy(depth)}
     if feat is not None:
         out["features"] = torch.from_numpy(feat_img)
@@ -179,7 +179,7 @@ def render_dense(means, quats, scales, opacities, colors, camera, features=None)
     # T_after only falls, so "stop before the first Gaussian that takes T below 1e-4" keeps a prefix
     w = omega * T_before * (T_after >= MIN_TRANSMITTANCE).to(dtype)  # [P,n]
     out = {"rgb": (w @ colors[keep]).reshape(H, W, -1),
-           "alpha": w.sum(1).reshape(H, W),
+           "coverage": w.sum(1).reshape(H, W),
            "depth": (w @ z).reshape(H, W)}
     if features is not None:
         out["features"] = (w @ features[keep]).reshape(H, W, -1)

@@ -67,7 +67,7 @@ def hand_color(out: dict, image, mask, background: float) -> float:
         for c in range(H):
             if not mask[r, c]:
                 continue
-            a = float(out["alpha"][r, c])
+            a = float(out["coverage"][r, c])
             total += sum((float(out["rgb"][r, c, k]) + (1 - a) * background - float(image[r, c, k])) ** 2
                          for k in range(3))
             count += 1
@@ -139,9 +139,9 @@ def test_a_perfect_render_and_perfect_features_give_zero_eq4(cfg):
             camera = sgf.Camera(K=batch["sup_K"][b, v], world_to_camera=batch["sup_T"][b, v], width=H, height=H)
             loop = oracles.render_loop(g["means"][b], g["quats"][b], g["scales"][b], g["opacities"][b],
                                        g["colors"][b], camera)
-            image = loop["rgb"] + (1 - loop["alpha"])[..., None] * cfg.background
+            image = loop["rgb"] + (1 - loop["coverage"])[..., None] * cfg.background
             batch["sup_rgb"][b, v] = batch["next_sup_rgb"][b, v] = image
-            batch["sup_seg"][b, v] = torch.where(loop["alpha"] > 1e-3, 2, 0)
+            batch["sup_seg"][b, v] = torch.where(loop["coverage"] > 1e-3, 2, 0)
     assert int((batch["sup_seg"] > 0).sum()) > 0
     terms = sgf.current_scene_loss(g, batch, psi, cfg)
     assert terms["cur_color"].item() == pytest.approx(0.0, abs=1e-20)

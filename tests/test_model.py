@@ -475,7 +475,7 @@ def test_canonical_grasp_keeps_labels_on_one_side_of_the_half_turn(yaw_deg, aug_
 
 
 def test_color_error_with_a_mask_averages_over_the_masked_pixels():
-    out = {"rgb": torch.zeros(2, 2, 3), "alpha": torch.zeros(2, 2)}  # renders the background only
+    out = {"rgb": torch.zeros(2, 2, 3), "coverage": torch.zeros(2, 2)}  # renders the background only
     image = torch.tensor([[[1.0, 1, 1], [0.0, 0, 0]], [[0.5, 1, 1], [1.0, 0, 1]]])
     mask = torch.tensor([[False, True], [True, False]])
     # pixel (0,1): error 3 (white against black); pixel (1,0): 0.25
@@ -735,8 +735,8 @@ def test_augmentation_moves_scene_action_and_cameras_together(demo, cfg, vocab):
     size = cfg.image_size
     before = sgf.render_in_views(g, base["sup_K"], base["sup_T"], size, features=True)[0]
     after = sgf.render_in_views(g_moved, aug["sup_K"], aug["sup_T"], size, features=True)[0]
-    assert before["alpha"].max() > 0.5
-    for key in ("rgb", "alpha", "depth", "features"):
+    assert before["coverage"].max() > 0.5
+    for key in ("rgb", "coverage", "depth", "features"):
         torch.testing.assert_close(after[key], before[key], atol=2e-4, rtol=1e-3)
 
 

@@ -11,7 +11,7 @@ import sgf
 import synthetic
 import tasks
 
-OUTPUTS = ("rgb", "alpha", "depth", "features")
+OUTPUTS = ("rgb", "coverage", "depth", "features")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -103,7 +103,7 @@ scenes = dict(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 25), H=st.integ
 def test_matches_loop_oracle(seed, n, H, W, C, F):
     scene = random_scene(seed, n, H, W, C, F)
     out = render(scene)
-    assert out["rgb"].shape == (H, W, C) and out["alpha"].shape == (H, W)
+    assert out["rgb"].shape == (H, W, C) and out["coverage"].shape == (H, W)
     assert out["depth"].shape == (H, W) and out["rgb"].dtype == torch.float64
     assert ("features" in out) == (F > 0)
     assert_close(out, oracles.render_loop(**scene), 1e-6)
@@ -123,7 +123,7 @@ def test_frustum_clamp_off_image():
                  opacities=torch.tensor([0.9], dtype=torch.float64),
                  colors=torch.tensor([[1.0, 0.5, 0.25]], dtype=torch.float64), camera=cam)
     ref = oracles.render_loop(**scene)
-    assert ref["alpha"].max() > 0.05  # it does reach the image
+    assert ref["coverage"].max() > 0.05  # it does reach the image
     assert_close(render(scene), ref, 1e-6)
 
 
@@ -162,7 +162,7 @@ def test_single_gaussian_on_axis_is_the_closed_form_2d_gaussian(o, z, scale):
     raw = o * np.exp(-(r * r + c * c) / (2 * var))
     w = np.where(raw >= oracles.MIN_OMEGA, np.minimum(oracles.MAX_OMEGA, raw), 0.0)
     clear = np.abs(raw - oracles.MIN_OMEGA) > 1e-9  # on the 1/255 edge either reading is right
-    np.testing.assert_allclose(out["alpha"].numpy()[clear], w[clear], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out["coverage"].numpy()[clear], w[clear], rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["depth"].numpy()[clear], z * w[clear], rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["rgb"].numpy()[clear], w[clear][:, None] * np.array([0.2, 0.6, 1.0]),
                                rtol=0, atol=1e-9)
@@ -175,21 +175,21 @@ def test_stop_rule_drops_the_gaussian_that_would_go_below_1e4():
                     [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]])
     out = render(scene)
     m = 4
-    assert out["alpha"][m, m].item() == pytest.approx(0.98 + 0.02 * 0.98, abs=1e-12)
+    assert out["coverage"][m, m].item() == pytest.approx(0.98 + 0.02 * 0.98, abs=1e-12)
     assert out["depth"][m, m].item() == pytest.approx(1.0 * 0.98 + 2.0 * 0.02 * 0.98, abs=1e-12)
     assert torch.allclose(out["rgb"][m, m], torch.tensor([0.98, 0.0196, 0.0], dtype=torch.float64),
                           atol=1e-12)
 
 
-def test_alpha_below_1_255_is_skipped_and_does_not_attenuate():
+def test_omega_below_1_255_is_skipped_and_does_not_attenuate():
     scene = on_axis([1.0, 2.0], [0.003, 0.5], [[1, 0, 0], [0, 1, 0]])
     out = render(scene)
     m = 4
-    assert out["alpha"][m, m].item() == pytest.approx(0.5, abs=1e-12)
+    assert out["coverage"][m, m].item() == pytest.approx(0.5, abs=1e-12)
     assert out["rgb"][m, m].tolist() == pytest.approx([0.0, 0.5, 0.0], abs=1e-12)
 
 
-def test_alpha_capped_at_099():
+def test_omega_capped_at_099():
     out = render(on_axis([1.0, 2.0], [1.0, 1.0], [[1, 0, 0], [0, 0, 1]]))
     m = 4
     # the second 0.99 would leave T = 0.01 * 0.01 = 1e-4 (+ rounding): only assert the first
@@ -220,11 +220,11 @@ def test_invariant_to_gaussian_order(seed, n, H, W, C, F, perm_seed):
 
 @settings(deadline=None)
 @given(**scenes)
-def test_alpha_in_unit_interval_and_colours_bounded(seed, n, H, W, C, F):
+def test_coverage_in_unit_interval_and_colours_bounded(seed, n, H, W, C, F):
     out = render(random_scene(seed, n, H, W, C, F))
-    assert out["alpha"].min() >= 0 and out["alpha"].max() <= 1
-    # colours lie in [0, 1]: a blend with total weight alpha stays in [0, alpha]
-    assert (out["rgb"] >= -1e-12).all() and (out["rgb"] <= out["alpha"][..., None] + 1e-12).all()
+    assert out["coverage"].min() >= 0 and out["coverage"].max() <= 1
+    # colours lie in [0, 1]: a blend with total weight (coverage) c stays in [0, c]
+    assert (out["rgb"] >= -1e-12).all() and (out["rgb"] <= out["coverage"][..., None] + 1e-12).all()
 
 
 def camera_z(scene):
@@ -243,14 +243,14 @@ def subset(scene, idx):
 @given(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(1, 12), H=st.integers(8, 12),
        W=st.integers(8, 12))
 def test_transmittance_never_increases(seed, n, H, W):
-    """Adding Gaussians front to back (each behind all before it) never lowers alpha = 1 - T."""
+    """Adding Gaussians front to back (each behind all before it) never lowers the coverage 1 - T."""
     scene = random_scene(seed, n, H, W, behind=False)
     order = torch.argsort(camera_z(scene))
     previous = torch.zeros(H, W, dtype=torch.float64)
     for k in range(1, n + 1):
-        alpha = render(subset(scene, order[:k]))["alpha"]
-        assert (alpha >= previous - 1e-12).all()
-        previous = alpha
+        coverage = render(subset(scene, order[:k]))["coverage"]
+        assert (coverage >= previous - 1e-12).all()
+        previous = coverage
 
 
 @settings(deadline=None)
@@ -360,11 +360,11 @@ def test_far_gaussians_do_not_change_a_pixel(seed, n):
     faint = pixel_scene(np.stack([rng.integers(0, 6, n), rng.integers(0, 32, n)], 1),
                         rng.uniform(0.01, 0.3, n), rng.uniform(0.3, 0.8, n), rng.uniform(0.5, 3.0, n))
     alone, together = render(pair), render(join(pair, faint))
-    for k in ("rgb", "alpha", "depth"):
+    for k in ("rgb", "coverage", "depth"):
         assert torch.equal(alone[k][20, 20], together[k][20, 20]), k
     # both Gaussians are blended, as in the per-pixel loop
     assert alone["rgb"][20, 20, 1].item() == pytest.approx(0.01 * 0.99, abs=1e-12)
-    assert alone["alpha"][20, 20].item() == oracles.render_loop(**pair)["alpha"][20, 20].item()
+    assert alone["coverage"][20, 20].item() == oracles.render_loop(**pair)["coverage"][20, 20].item()
 
 
 @settings(deadline=None, max_examples=15)
@@ -385,11 +385,11 @@ def test_float32_pixels_see_only_their_own_gaussians(seed, n_top, n_bottom):
 
     top, bottom = gaussians((0, 6), n_top), gaussians((26, 32), n_bottom)
     together, alone_top, alone_bottom = render(join(top, bottom)), render(top), render(bottom)
-    for k in ("rgb", "alpha", "depth"):
+    for k in ("rgb", "coverage", "depth"):
         assert together[k].dtype == torch.float32
         assert torch.equal(together[k][:16], alone_top[k][:16]), k
         assert torch.equal(together[k][16:], alone_bottom[k][16:]), k
-    assert (alone_top["alpha"][:10] > 0).any() and (alone_bottom["alpha"][22:] > 0).any()
+    assert (alone_top["coverage"][:10] > 0).any() and (alone_bottom["coverage"][22:] > 0).any()
 
 
 def test_gaussian_exactly_at_near_plane_is_dropped():
@@ -470,7 +470,7 @@ def test_float32_agrees_with_float64(seed):
     assert_close(out32, out64, 1e-4)
     # and float32 gradients exist
     means = scene32["means"].clone().requires_grad_(True)
-    render(dict(scene32, means=means))["alpha"].sum().backward()
+    render(dict(scene32, means=means))["coverage"].sum().backward()
     assert means.grad is not None and means.grad.dtype == torch.float32
 
 
@@ -517,10 +517,10 @@ def test_float32_agrees_with_float64_on_a_tabletop(seed):
     with torch.no_grad():
         out64, out32 = render(scene), render(scene32)
         reordered = torch.nonzero(depth_rank(scene) != depth_rank(scene32)).squeeze(1)
-        left_out = render(subset(scene, reordered))["alpha"] > 0
-    assert out64["alpha"].max() > 0.99  # the table covers the image
+        left_out = render(subset(scene, reordered))["coverage"] > 0
+    assert out64["coverage"].max() > 0.99  # the table covers the image
     assert left_out.sum() <= 64
-    for k in ("rgb", "alpha"):
+    for k in ("rgb", "coverage"):
         err = (out32[k].double() - out64[k]).abs()
         err = err.amax(-1) if k == "rgb" else err
         assert err[~left_out].max() <= 1e-5, f"{k}: {err[~left_out].max():.3g}"
@@ -603,8 +603,8 @@ def test_pybullet_scene_renders_back():
     out = sgf.render_gaussians(points, torch.tensor([[1.0, 0, 0, 0]] * n, dtype=torch.float64),
                                (0.5 * z / fx)[:, None].repeat(1, 3),  # half a pixel
                                torch.full((n,), 0.98, dtype=torch.float64), colors, cam)
-    assert out["alpha"].min() > 0.99  # no holes: a half-pixel error in K leaves ~0.91 at the border
-    depth_err = (out["depth"] / out["alpha"] - depth).abs()
+    assert out["coverage"].min() > 0.99  # no holes: a half-pixel error in K leaves ~0.91 at the border
+    depth_err = (out["depth"] / out["coverage"] - depth).abs()
     assert depth_err.median() < 0.005
     mse = ((out["rgb"] - colors.reshape(64, 64, 3)) ** 2).mean().item()
     psnr = 10 * math.log10(1.0 / mse)
