@@ -601,6 +601,15 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
     return out + copies + _run(args, results_path, done, rest)
 
 
+def sweep_taus(args: Args, tau: float) -> list[float]:
+    """Table 5's taus: --sweep's, or with 'auto' 0.5-3 x the chosen tau, those of a share capped at 1
+    (d <= 1, so every tau from 1 on gives the row without correction)."""
+    if args.sweep != "auto":
+        return [float(t) for t in args.sweep.split(",")]
+    taus = [tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)]
+    return sorted({min(t, 1.0) for t in taus}) if TAU_UNITS[args.detector].startswith("share") else taus
+
+
 def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
     """The results of the 'on' jobs at tau that `runs` already holds: the same episode run 'on' at
     the same tau, or its 'off' twin when that kept d <= tau at every step (no step rolls back, so
@@ -996,7 +1005,7 @@ def curve_svg(taus: list, series: list, names: list, unit: str, episodes: int, r
     left, top, right, bottom = 70, 58, 520, 328
     x_max = 1.1 * max(taus)
     if unit.startswith("share"):
-        x_max = min(x_max, 1.0)  # d is a share: no tau above 1 means anything
+        x_max = min(x_max, max(1.0, max(taus)))  # d is a share: a tau of 1 never fires
 
     def px(t, p):
         return left + (right - left) * t / x_max, bottom - (bottom - top) * p / 100.0
@@ -1271,9 +1280,7 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
 
     sweep = []
     if args.sweep != "none" and corrected_rows:
-        taus = ([tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)] if args.sweep == "auto"
-                else [float(t) for t in args.sweep.split(",")])
-        for t in taus:
+        for t in sweep_taus(args, tau):
             jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
             copy_unfired(jobs, test, results_path, done)
             sweep.append((t, run_jobs(jobs, args, results_path, done)))

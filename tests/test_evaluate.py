@@ -716,6 +716,15 @@ def test_fig_5_draws_the_objects_and_leaves_out_the_table_the_background_and_the
     assert torch.equal(seen, points[objects])
 
 
+def test_table_5s_automatic_taus_of_a_share_stop_at_1_and_eq_8s_do_not():
+    share = evaluate.parse_args(["--detector", "object-outliers"])
+    assert evaluate.sweep_taus(share, 0.8) == pytest.approx([0.4, 0.6, 0.8, 1.0])
+    assert evaluate.sweep_taus(share, 0.1) == pytest.approx([0.05, 0.075, 0.1, 0.15, 0.2, 0.3])
+    assert evaluate.sweep_taus(evaluate.parse_args(["--detector", "eq8"]), 0.8) == pytest.approx(
+        [0.4, 0.6, 0.8, 1.2, 1.6, 2.4])
+    assert evaluate.sweep_taus(evaluate.parse_args(["--sweep", "0.5,2"]), 0.8) == [0.5, 2.0]
+
+
 def test_mean_and_error_by_hand():
     assert evaluate.mean_and_error([True, False, True, True]) == pytest.approx((75.0, 50.0 / 2))  # std 0.5, n 4
     assert evaluate.mean_and_error([True]) == (100.0, 0.0)
@@ -733,7 +742,7 @@ def test_ticks_start_at_zero_stay_inside_the_axis_and_step_by_a_round_number(top
 
 
 def test_table_5s_curve_keeps_a_share_inside_0_1_and_draws_each_row_without_correction():
-    taus = [0.3, 0.6, 0.9, 1.35]  # a tau above 1 is possible in the sweep, a share is not
+    taus = [0.3, 0.6, 0.9, 0.95]  # 10 % of room past the last tau would pass 1, which a share cannot
     text = evaluate.curve_svg(taus, [[(50.0, 5.0)] * 4], ["on"], "share of points", 40, [("off", 40.0)])
     root = ET.fromstring(text)
     ticks = [float(t.text) for t in root.iter(SVG + "text") if t.text.replace(".", "").isdigit()
