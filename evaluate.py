@@ -137,11 +137,12 @@ class Args:
                                     "episodes per task and seed of the learned policy under tasks.INJECTED_FAILURES "
                                     "(slips and knocks) without correction, with Algorithm 1 and with the "
                                     "simulator's truth as d, into OUT/results_injected.md (0: none)")
-    quick: bool = arg(False, "the same tables in about 10 minutes: the QUICK episode counts, into OUT_quick")
+    quick: bool = arg(False, "a first look in about 3 minutes: Table 1 from 3 test episodes per task and seed, "
+                             "the figures and the strip, into OUT_quick (its numbers are mostly noise)")
     device: str = arg("cpu", "'cpu' or 'cuda'")
 
 
-QUICK = {"episodes": 3, "val_episodes": 2, "sweep_episodes": 1, "perturbation_episodes": 2}  # --quick
+QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
 
 
 def on_off(text: str) -> bool:
@@ -1373,6 +1374,10 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     md, rows_csv = [], []
     md.append(f"# Evaluation of {args.checkpoint}\n")
     episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
+    if args.quick:
+        n = args.episodes * len(seeds) * len(names)
+        md.append(f"--quick: a first look, not a result: {n} episodes a row, so a row's average has a standard "
+                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {Args.episodes * len(Args.seeds.split(",")) * len(names)}).\n")
     md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
               f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
               f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import dataclasses
 import itertools
 import json
 import math
@@ -579,13 +580,15 @@ def test_baselines_alone_run_only_their_rows(started):
     assert again[:len(records)] == records and not [r for r in again[len(records):] if r["condition"] == "peract-off"]
 
 
-def test_quick_protocol_keeps_the_tables_with_fewer_episodes():
-    a = evaluate.parse_args(["--quick"])
-    assert (a.episodes, a.val_episodes, a.sweep_episodes, a.perturbation_episodes) == (3, 2, 1, 2)
-    assert a.seeds == "0,1,2" and a.perturbations == "all" and a.sweep == "auto" and a.self_correction == "both"
-    assert a.out == "runs/reference/eval_quick"  # the full protocol's report is not overwritten
-    b = evaluate.parse_args(["--quick", "--episodes", "5", "--out", "x"])
-    assert b.episodes == 5 and b.out == "x"
+def test_quick_runs_table_1s_protocol_with_fewer_episodes_and_keeps_what_the_command_line_says():
+    full, quick = evaluate.parse_args([]), evaluate.parse_args(["--quick"])
+    assert quick.episodes < full.episodes and quick.val_episodes < full.val_episodes
+    assert (quick.sweep, quick.perturbations, quick.injected_episodes) == ("none", "none", 0)
+    same = {k for k in dataclasses.asdict(full) if k not in evaluate.QUICK and k not in ("quick", "out")}
+    assert {k: getattr(quick, k) for k in same} == {k: getattr(full, k) for k in same}  # the paper's clean protocol
+    assert quick.out == full.out + "_quick"  # the full protocol's report is not overwritten
+    given = evaluate.parse_args(["--quick", "--episodes", "5", "--perturbations", "light_color", "--out", "x"])
+    assert (given.episodes, given.perturbations, given.out) == (5, "light_color", "x")
 
 
 def test_best_tau_takes_the_best_success_and_of_ties_the_largest_tau():
