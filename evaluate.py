@@ -1375,9 +1375,9 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     md.append(f"# Evaluation of {args.checkpoint}\n")
     episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
     if args.quick:
-        n = args.episodes * len(seeds) * len(names)
+        n, full = args.episodes * len(seeds) * len(names), Args.episodes * len(Args.seeds.split(",")) * len(names)
         md.append(f"--quick: a first look, not a result: {n} episodes a row, so a row's average has a standard "
-                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {Args.episodes * len(Args.seeds.split(",")) * len(names)}).\n")
+                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {full}).\n")
     md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
               f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
               f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
