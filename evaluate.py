@@ -452,7 +452,8 @@ class Execution:
 def run_episode(job: dict, on_step=None) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
     on_step, when given, is called after each key-pose step with its log entry plus what a picture
-    of it needs: tau, the observations before and after, the policy's input, the foresight cloud."""
+    of it needs: tau, the observations before and after, the policy's input, the foresight cloud,
+    the env's info of the step."""
     model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
     budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
         job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
@@ -511,7 +512,7 @@ def run_episode(job: dict, on_step=None) -> dict:
             log.append(step)
             if on_step is not None:
                 on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
-                         "camera": env.cameras[0]})
+                         "camera": env.cameras[0], "info": run.infos[0]})
             if rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
                 if plan is not None:
