@@ -709,7 +709,7 @@ def launcher_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckp
     code = launch_ranks(sys.argv[1:] if argv is None else list(argv), args.processes)
     if code != 0:
         raise SystemExit(code)
-    if cfg.foresight_iterations:
+    if cfg.foresight_iterations and not 0 < args.stop_at <= cfg.iterations:  # --stop-at stopped the ranks
         torch.set_num_threads(args.processes * args.threads)
         return run_phase3(args, cfg, vocab, task_names, ckpt_path, torch.device(args.device))
     return load_checkpoint(ckpt_path)[0]

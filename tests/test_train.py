@@ -509,6 +509,16 @@ def test_stop_at_ends_early_with_a_resumable_checkpoint_and_the_full_schedule(ca
     assert losses(split) == losses(whole)
 
 
+@pytest.mark.parametrize("processes", ["1", "2"])
+def test_stop_at_the_end_of_phase_2_runs_no_phase_3(cache, tmp_path, processes):
+    """--stop-at N of N iterations stops after phase 2 (what a baseline without a foresight needs),
+    in one process or from the launcher of two: no phase-3 record, no weights.pt."""
+    out = tmp_path / "out"
+    train.main(tiny_argv(cache, out, 4, "--stop-at", "4", "--processes", processes))
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["iteration"] == 4
+    assert [r["phase"] for r in losses(out)] == [1, 1, 2, 2] and not (out / "weights.pt").exists()
+
+
 def test_resume_without_a_checkpoint_is_refused(cache, tmp_path, capsys):
     expect_refusal(tiny_argv(cache, tmp_path / "out", 4, "--resume"), capsys, "no checkpoint")
     assert not (tmp_path / "out").exists()
