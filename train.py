@@ -1011,12 +1011,6 @@ def export_and_report(checkpoint: Path) -> None:
           flush=True)
 
 
-# Config fields added after checkpoints were written: a checkpoint that lacks one was trained with
-# the value given here (the behaviour before the field existed), whatever today's default is.
-LEGACY_CONFIG = {"condition_patches": False, "upsample": "trilinear", "foresight": "free", "foresight_iterations": 0,
-                 "lambda_flow": 0.0}
-
-
 def load_checkpoint(path, device="cpu"):
     """(model, cfg, vocab, payload) from a train.py checkpoint; FileNotFoundError if it is missing,
     ValueError if it is unreadable, incomplete or does not fit this sgf.ForesightPolicy."""
@@ -1031,7 +1025,7 @@ def load_checkpoint(path, device="cpu"):
     if missing:
         raise ValueError(f"{path} is not a train.py checkpoint: missing {missing}")
     try:
-        cfg = sgf.Config(**{**LEGACY_CONFIG, **payload["config"]})
+        cfg = sgf.Config(**payload["config"])
         vocab = sgf.Vocabulary(list(payload["vocab"]))
         model = sgf.ForesightPolicy(cfg, vocab).to(device)
         model.load_state_dict(payload["model"])
@@ -1067,7 +1061,7 @@ def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: 
 def settings_diffs(payload: dict, cfg: sgf.Config, vocab, args: Args, ignore=()) -> list[str]:
     """How a checkpoint's run differs from this one: Config fields (but `ignore`), the
     run-defining arguments and the vocabulary, one line each."""
-    saved_cfg, want_cfg = comparable({**LEGACY_CONFIG, **payload["config"]}), comparable(dataclasses.asdict(cfg))
+    saved_cfg, want_cfg = comparable(payload["config"]), comparable(dataclasses.asdict(cfg))
     diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r}, now {want_cfg.get(k)!r}"
              for k in sorted(set(saved_cfg) | set(want_cfg)) if saved_cfg.get(k) != want_cfg.get(k) and k not in ignore]
     diffs += [f"--{k.replace('_', '-')}: checkpoint {payload['args'].get(k)!r}, now {getattr(args, k)!r}"

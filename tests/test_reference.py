@@ -1,6 +1,6 @@
-"""The committed reference run (reference/): its weights load as evaluate.py loads them, its
-config is what `python train.py` uses today, and the default command's first 50 iterations
-repeat its metrics.jsonl, so the checkpoint is what the default command produces."""
+"""The committed reference run (reference/): its weights load as evaluate.py loads them, it is
+one full run of `python train.py` with today's defaults, and the default command's first 50
+iterations repeat its metrics.jsonl, so the checkpoint is what the default command produces."""
 from __future__ import annotations
 
 import dataclasses
@@ -37,16 +37,29 @@ def test_weights_are_weights_only_small_and_load_for_evaluation():
     assert isinstance(model, sgf.ForesightPolicy) and cfg.iterations == train.DEFAULT_ITERATIONS
 
 
-def test_config_is_the_default_command_of_today():
-    """config.json records sgf.Config() and train.py's default arguments (the paths aside)."""
+def test_the_reference_is_one_full_run_of_the_default_command():
+    """reference/ is `python train.py` of this commit run once, all phases: config.json holds
+    today's Config and every default argument (no --resume, no --branch-from, no phase 3 from
+    another run); metrics.jsonl logs phases 1-2 every log_every iterations from one start (its
+    clock never goes back) and then phase 3 to its end; weights.pt carries the same config and
+    arguments."""
     saved = json.loads((REFERENCE / "config.json").read_text())
-    want = json.loads(json.dumps(dataclasses.asdict(train.make_config(train.parse_args([])))))
-    assert saved["config"] == want
-    defaults = dataclasses.asdict(train.parse_args([]))
-    for key in train.RUN_DEFINING_ARGS + ("threads", "val_demos", "eval_every", "log_every"):
-        assert saved["args"][key] == defaults[key], key
-    last = records(REFERENCE / "metrics.jsonl")[-1]
-    assert last["iteration"] == train.DEFAULT_ITERATIONS + sgf.Config.foresight_iterations and last["phase"] == 3
+    defaults = train.parse_args([])
+    assert saved["config"] == json.loads(json.dumps(dataclasses.asdict(train.make_config(defaults))))
+    assert saved["args"] == json.loads(json.dumps(dataclasses.asdict(defaults)))
+    assert saved["world_size"] == defaults.processes
+    logged = records(REFERENCE / "metrics.jsonl")
+    policy = [r for r in logged if r["phase"] in (1, 2)]
+    switch = round(sgf.Config.phase1_fraction * sgf.Config.iterations)
+    assert [r["iteration"] for r in policy] == list(range(defaults.log_every, sgf.Config.iterations + 1,
+                                                          defaults.log_every))
+    assert [r["phase"] for r in policy] == [1 if r["iteration"] <= switch else 2 for r in policy]
+    assert all(a["elapsed_s"] < b["elapsed_s"] for a, b in zip(policy, policy[1:]))
+    assert logged[:len(policy)] == policy and {r["phase"] for r in logged[len(policy):]} == {3}
+    assert logged[-1]["iteration"] == sgf.Config.iterations + sgf.Config.foresight_iterations
+    payload = torch.load(REFERENCE / train.WEIGHTS_NAME, map_location="cpu", weights_only=True)
+    assert json.loads(json.dumps(payload["args"])) == saved["args"]
+    assert json.loads(json.dumps(payload["config"])) == saved["config"]
 
 
 LOSS_RTOL = 1e-4  # torch's CPU kernels differ by instruction set: ~1e-6 relative at iteration 50

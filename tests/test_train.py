@@ -351,20 +351,6 @@ def test_branching_from_past_phase_1_is_refused(cache, finished_run, tmp_path, c
     assert stop.value.code == 2 and "past phase 1" in capsys.readouterr().err
 
 
-def test_a_checkpoint_from_before_a_config_field_loads_with_the_old_behaviour(finished_run, tmp_path):
-    """A checkpoint whose config lacks a later field (LEGACY_CONFIG) was trained without it: it
-    loads with the old value, whatever today's default."""
-    payload = torch.load(finished_run / "checkpoint.pt", weights_only=True)
-    policy = train.sgf.ForesightPolicy(train.sgf.Config(**{**payload["config"], **train.LEGACY_CONFIG}),
-                                       train.sgf.Vocabulary(list(payload["vocab"])))
-    old = dict(payload, model=policy.state_dict(),
-               config={k: v for k, v in payload["config"].items() if k not in train.LEGACY_CONFIG})
-    torch.save(old, tmp_path / "old.pt")
-    model, cfg, _, _ = train.load_checkpoint(tmp_path / "old.pt")
-    assert {k: getattr(cfg, k) for k in train.LEGACY_CONFIG} == train.LEGACY_CONFIG
-    assert not hasattr(model.f_action, "condition")
-
-
 def test_load_checkpoint_restores_the_trained_model(finished_run):
     model, cfg, vocab, payload = train.load_checkpoint(finished_run / "checkpoint.pt")
     assert payload["iteration"] == cfg.iterations + cfg.foresight_iterations == 4 + PHASE3
