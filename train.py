@@ -186,15 +186,17 @@ PHASE3_COST = 0.37  # a phase-3 step (two threads), caching included, per phase-
 # for 1500 steps after 1.77 phase-1 iterations a second); for the ETA only
 
 
-def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict) -> float:
-    """Time left after iteration i, phase 3 included, from this run's mean seconds per iteration
-    of each phase (a phase not seen yet is estimated from the other with PHASE2_COST, phase 3
-    with PHASE3_COST)."""
+def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict, stop_at: int = 0) -> float:
+    """Time left after iteration i, phase 3 included unless --stop-at ends the run before it,
+    from this run's mean seconds per iteration of each phase (a phase not seen yet is estimated
+    from the other with PHASE2_COST, phase 3 with PHASE3_COST)."""
     switch = round(cfg.phase1_fraction * cfg.iterations)
+    stopped = 0 < stop_at <= cfg.iterations
+    end = stop_at if stopped else cfg.iterations
     s1 = seconds_per_iteration.get(1, seconds_per_iteration.get(2, 0.0) / PHASE2_COST)
     s2 = seconds_per_iteration.get(2, s1 * PHASE2_COST)
-    return (max(switch - i, 0) * s1 + (cfg.iterations - max(i, switch)) * s2
-            + cfg.foresight_iterations * s1 * PHASE3_COST)
+    return (max(min(switch, end) - i, 0) * s1 + max(end - max(i, switch), 0) * s2
+            + (0 if stopped else cfg.foresight_iterations * s1 * PHASE3_COST))
 
 
 def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, device, start: int,
@@ -224,7 +226,7 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
                     record = dict(iteration=done, iterations=cfg.iterations, phase=phase, lr=lr,
                                   **{f"loss_{k}": v for k, v in losses.items()},
                                   **{f"acc_{k}": v for k, v in model.action_accuracy(batch).items()},
-                                  it_per_s=1.0 / rates[phase], eta_s=eta_seconds(done, cfg, rates),
+                                  it_per_s=1.0 / rates[phase], eta_s=eta_seconds(done, cfg, rates, args.stop_at),
                                   elapsed_s=time.time() - run_start)
                     if accuracy_sets and (done % args.eval_every == 0 or done == cfg.iterations):
                         for name, batches in accuracy_sets.items():

@@ -626,3 +626,6 @@ def test_the_eta_counts_what_is_left_of_every_phase():
     assert train.eta_seconds(0, cfg, rates) == pytest.approx(80 * 1.0 + 20 * 3.0 + 50 * train.PHASE3_COST)
     assert train.eta_seconds(90, cfg, rates) == pytest.approx(10 * 3.0 + 50 * train.PHASE3_COST)
     assert train.eta_seconds(100, cfg, {1: 2.0}) == pytest.approx(50 * 2.0 * train.PHASE3_COST)
+    assert train.eta_seconds(0, cfg, rates, stop_at=50) == pytest.approx(50 * 1.0)  # --stop-at: no phase 3
+    assert train.eta_seconds(80, cfg, rates, stop_at=100) == pytest.approx(20 * 3.0)
+    assert train.eta_seconds(0, cfg, rates, stop_at=500) == train.eta_seconds(0, cfg, rates)  # never reached
