@@ -106,7 +106,8 @@ class Args:
     val_episodes: int = arg(4, "clean validation episodes per task, without correction, of the actor Algorithm 1 "
                                "will judge (the learned policy; the scripted expert with --policy-actor off), whose "
                                "d sets tau")
-    tau_quantile: float = arg(0.95, "tau = this quantile of d over those steps: no failure label is used")
+    tau_quantile: float = arg(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this (their "
+                                    "quantile, but for ties): no failure label is used")
     tau_rule: str = arg("quantile", "how tau is chosen when --tau is not given: 'quantile' (--tau-quantile of d over "
                                     "the clean validation steps) or 'val-sweep' (Table 5's rule: the best success of "
                                     "the corrected conditions on validation episodes, with this run's failure "
@@ -765,11 +766,19 @@ def best_tau(taus: list, success: list) -> float:
 
 
 def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
-    """The label-free threshold: the `quantile` of d over the key-pose steps of clean episodes of
-    the actor that d will judge, so that about 1 - quantile of its steps without an injected
-    failure raise a false alarm. Nothing here reads a failure label."""
-    d = np.array([s[key] for s in steps], dtype=float)
-    return float(np.quantile(d, quantile)) if len(d) else math.inf
+    """The label-free threshold: over the key-pose steps of clean episodes of the actor that d will
+    judge, the observed d whose false-alarm rate (the share of those steps with d above it) is
+    closest to 1 - quantile, the larger of two as close. That is d's `quantile` but where many
+    steps share one value: a share of points saturates at 1, and when more than 1 - quantile of
+    the steps sit there, the quantile is 1, a threshold no step can pass. Nothing here reads a
+    failure label."""
+    d = np.sort(np.array([s[key] for s in steps], dtype=float))
+    if not len(d):
+        return math.inf
+    values = np.unique(d)
+    above = len(d) - np.searchsorted(d, values, side="right")  # steps with d > each value
+    gap = np.abs(above - (1.0 - quantile) * len(d))
+    return float(values[len(values) - 1 - np.argmin(gap[::-1])])  # argmin of the reversed: the larger on a tie
 
 
 def success_by(results: list, condition: str, names, seeds) -> dict:
@@ -1255,9 +1264,11 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
     corrected_rows = [c for c in conditions if c.endswith("on")]
     if tau is None and val_steps and (args.tau_rule == "quantile" or not corrected_rows):
         tau = choose_tau(val_steps, args.tau_quantile)
-        tau_source = (f"the {args.tau_quantile:.0%} quantile of d over {len(val_steps)} key-pose steps of "
-                      f"{args.val_episodes * len(names)} clean validation episodes of "
-                      f"{'the learned policy' if judged == 'off' else 'the scripted expert'} without correction")
+        alarms = sum(s["d"] > tau for s in val_steps) / len(val_steps)
+        tau_source = (f"the d whose false-alarm rate is closest to {1 - args.tau_quantile:.0%} (it is {alarms:.1%}) "
+                      f"over {len(val_steps)} key-pose steps of {args.val_episodes * len(names)} clean validation "
+                      f"episodes of {'the learned policy' if judged == 'off' else 'the scripted expert'} without "
+                      f"correction: their {args.tau_quantile:.0%} quantile, but for ties")
     if tau is None and val_steps:
         # Table 5's rule: the success rate, never a failure label, picks tau among the quantiles
         taus = sorted({choose_tau(val_steps, q) for q in SWEEP_QUANTILES})

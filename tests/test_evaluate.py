@@ -498,7 +498,7 @@ def test_the_default_protocol_is_the_papers_but_for_the_detector():
     """The paper's protocol: no failure injection, 25 test episodes x 3 seeds, the learned policy
     with and without self-correction, rollback noise 1 mm; on the committed reference run. Not the
     paper's: the detector (object_outlier_distance rather than Eq. 8) on the scene without the
-    robot, tau by the label-free 95 % quantile of d on clean validation steps."""
+    robot, tau by the label-free rule on clean validation steps (their 95 % quantile, but for ties)."""
     a = evaluate.parse_args([])
     assert (a.slip_prob, a.disturbance_prob, a.pose_noise) == (0.0, 0.0, 0.0)
     assert (a.episodes, a.seeds, a.self_correction) == (25, "0,1,2", "both")

@@ -2,6 +2,7 @@
 (tasks.record_episode, train.policy_rollout), tau comes from the clean steps of the actor that d
 judges, and the main command reports the learned policy under injected failures as its own table."""
 import json
+import math
 
 import numpy as np
 import pytest
@@ -89,11 +90,27 @@ def test_iterations_scale_phase_3_unless_set():
 @given(st.lists(st.tuples(st.floats(0, 1), st.booleans(), st.booleans()), min_size=1, max_size=30),
        st.floats(0.5, 0.99))
 def test_the_tau_rule_reads_no_failure_label(steps, quantile):
-    """choose_tau is the quantile of d alone: flipping every failure label leaves it unchanged."""
+    """choose_tau reads d alone: flipping every failure label leaves it unchanged, and it is the
+    observed d whose false-alarm rate is closest to 1 - quantile (the larger on a tie), by brute force."""
     logged = [{"d": d, "failure": f, "policy_failure": p} for d, f, p in steps]
     flipped = [{**s, "failure": not s["failure"], "policy_failure": not s["policy_failure"]} for s in logged]
     tau = evaluate.choose_tau(logged, quantile)
-    assert tau == evaluate.choose_tau(flipped, quantile) == float(np.quantile([d for d, _, _ in steps], quantile))
+    ds = [d for d, _, _ in steps]
+    best, gap = None, math.inf
+    for v in sorted(set(ds), reverse=True):  # the larger first: a later value must be strictly closer
+        above = sum(d > v for d in ds)
+        if abs(above - (1.0 - quantile) * len(ds)) < gap:
+            best, gap = v, abs(above - (1.0 - quantile) * len(ds))
+    assert tau == evaluate.choose_tau(flipped, quantile) == best
+
+
+def test_a_saturated_tail_still_gives_a_threshold_that_can_fire():
+    """6 % of the clean steps at the share's maximum 1: the 95 % quantile is 1, which no step can
+    pass; the rule takes the largest d below it, whose false-alarm rate (6 %) is the closest to 5 %."""
+    steps = [{"d": d} for d in [0.01 * k for k in range(94)] + [1.0] * 6]
+    assert float(np.quantile([s["d"] for s in steps], 0.95)) == 1.0
+    tau = evaluate.choose_tau(steps, 0.95)
+    assert tau == pytest.approx(0.93) and sum(s["d"] > tau for s in steps) == 6
 
 
 def test_the_main_command_reports_the_learned_policy_under_injected_failures(tiny_checkpoint, tmp_path, capsys):
