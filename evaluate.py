@@ -57,8 +57,8 @@ DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorit
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
                  "object-outliers": "object_outliers"}
 TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points", "object-outliers": "share of an object's points"}
-FALLBACK_TAU = {"visible-outliers": 0.0346, "object-outliers": 0.867}  # without validation episodes: the quantile
-# rule's value for reference/ on the 437 clean validation steps of 40 episodes of its policy
+FALLBACK_TAU = {"visible-outliers": 0.0446, "object-outliers": 0.974}  # without validation episodes: the tau
+# rule's value for reference/ on the 399 clean validation steps of 40 episodes of its policy
 ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
