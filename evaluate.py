@@ -617,15 +617,12 @@ def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
     """The results of the 'on' jobs at tau that `runs` already holds: the same episode run 'on' at
     the same tau, or its 'off' twin when that kept d <= tau at every step (no step rolls back, so
     every step is the same). They are recorded as the jobs' own, marked `repeats`, and not run."""
-    def episode(key):  # condition, task, seed, episode and everything after tau
-        fields = key.split("|")
-        return (TWINS.get(fields[1], fields[1]), *fields[2:5], *fields[6:])
-    runs_of = {}
+    runs_of = {}  # by pair_of without the phase: the same episode, whichever table ran it
     for r in runs:
-        runs_of.setdefault(episode(r["key"]), []).append(r)
+        runs_of.setdefault(pair_of(r)[1:], []).append(r)
     copies = []
     for j in jobs:
-        same = [r for r in runs_of.get(episode(j["key"]), []) if (r["condition"] == j["condition"] and r["tau"] == j["tau"]) or (
+        same = [r for r in runs_of.get(pair_of(j)[1:], []) if (r["condition"] == j["condition"] and r["tau"] == j["tau"]) or (
             r["condition"] in TWINS and all(s["d"] <= j["tau"] for s in r["steps"]))]
         if j["key"] not in done and same:
             copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
