@@ -78,11 +78,9 @@ ROTATION_BINS = 72  # PerAct: 72 bins of 5 degrees per Euler axis
 ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
 SCALE_START_LOGIT = -2.0  # f_reg: sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
 OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly opaque
-RESIDUAL_SCALE = 0.1  # f_predict 'free': one unit of its residual offset is a tenth of the half workspace (3.2 cm;
-# the offset itself is unbounded)
-HAND_SCALE = 0.05  # m, f_predict 'held': a Gaussian's position in the gripper's frame is read in units of this
+HAND_SCALE = 0.05  # m, f_predict: a Gaussian's position in the gripper's frame is read in units of this
 # (about the fingers' reach), squashed by tanh, so that the MLP resolves "between the fingers"
-GATE_START_LOGIT = -5.0  # f_predict 'held': sigmoid(-5) = 0.007, at first nothing follows the gripper
+GATE_START_LOGIT = -5.0  # f_predict: sigmoid(-5) = 0.007, at first nothing follows the gripper
 ROBOT_LABEL = 2  # tasks.SEMANTIC_CLASSES.index("robot") (a test keeps the two equal)
 INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
 MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
@@ -313,12 +311,10 @@ class Config:
     patch_size: int = 4  # 32^3 voxels -> 8^3 = 512 tokens; PerAct: 5 (100^3 -> 20^3)
     n_latents: int = 64  # paper (PerAct): 2048
     latent_dim: int = 128  # paper (PerAct): 512
-    depth: int = 4  # self-attention layers of f_action; paper (PerAct): 6
+    n_layers: int = 4  # self-attention layers of f_action; paper (PerAct): 6
     n_heads: int = 4  # attention heads (not given in the paper)
     max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
-    condition_patches: bool = True  # the pooled instruction and proprioception added to every patch token (PerAct: no)
-    upsample: str = "nearest"  # f_sem's coarse -> fine upsampling: 'nearest' or 'trilinear'
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
     rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees (paper)
     # f_reg, f_predict
@@ -328,9 +324,7 @@ class Config:
     min_scale: float = 0.002  # m; Gaussian standard deviations stay in [min, max]
     max_scale: float = 0.012  # m, about a pixel at 0.8 m
     max_offset: float = 0.005  # m; a Gaussian's mean stays this close to its point
-    foresight: str = "held"  # f_predict: 'held' (a sigmoid gate that reads where the Gaussian sits in the hand,
-    # a residual within residual_bound) or 'free' (a clamped gate, an unbounded residual)
-    residual_bound: float = 0.01  # m, 'held': the residual offset delta_i stays this small (pushes, settling)
+    residual_bound: float = 0.01  # m: f_predict's residual offset delta_i stays this small (pushes, settling)
     # phase 3 (not in the paper): f_predict alone, on the frozen final features
     foresight_iterations: int = 4500  # Adam steps (0: no phase 3)
     foresight_rollouts: int = 10  # the policy's own episodes per task, clean and again with injected failures
@@ -348,7 +342,6 @@ class Config:
     trans_sigma: float = 1.0  # voxels; the translation target is exp(-d^2 / 2 sigma^2), 0 = one-hot
     rot_sigma: float = 1.0  # bins; the same for each Euler angle's 72 bins (circular), 0 = one-hot
     # optimisation (paper: LAMB, lr 5e-4, cosine, batch 2, 300k iterations, 3000 in phase 1)
-    optimizer: str = "lamb"  # 'lamb' (trust ratio on conv/linear weights only) or 'adamw'
     lr: float = 5e-3  # paper: 5e-4
     warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not in the paper)
     weight_decay: float = 1e-6  # not given in the paper
@@ -669,13 +662,10 @@ class ForesightPredictor(nn.Module):
     the gripper's motion, plus a residual offset and rotation:
         Delta mu_i = m_i (R_a R_0^T (mu_i - p_0) + p_a - mu_i) + delta_i
         Delta r_i  = nlerp(1, q_a q_0^-1; m_i) * (1 + rho_i)
-    cfg.foresight picks the form of m_i and delta_i:
-      'free': m_i = clamp(MLP, 0, 1) and delta_i = MLP x RESIDUAL_SCALE x the half workspace,
-              unbounded; a zero MLP output is the current scene unchanged.
-      'held': m_i = sigmoid(MLP + GATE_START_LOGIT), which has a gradient everywhere, and
-              delta_i = residual_bound x tanh(MLP); the MLP also reads the Gaussian's position in
-              the gripper's own frame now and at a, in units of HAND_SCALE, so that "between the
-              fingers" is a simple function of its inputs.
+    with m_i = sigmoid(MLP + GATE_START_LOGIT), which has a gradient everywhere, and
+    delta_i = residual_bound x tanh(MLP). The MLP also reads the Gaussian's position in the
+    gripper's own frame now and at a, in units of HAND_SCALE, so that "between the fingers" is a
+    simple function of its inputs.
     """
 
     def __init__(self, cfg: Config):
@@ -683,9 +673,8 @@ class ForesightPredictor(nn.Module):
         self.cfg = cfg
         n_in = (3 + 3 + 1 + cfg.feature_dim  # the Gaussian: position, colour, opacity, feature h
                 + 7 + 1 + 7 + 1  # the gripper's pose and open flag now, and the action a's
-                + 3 + 3)  # the Gaussian's position relative to the gripper now and to a
-        if cfg.foresight == "held":
-            n_in += 3 + 3  # ... and in the gripper's frame now and at a (tanh of HAND_SCALE units)
+                + 3 + 3  # the Gaussian's position relative to the gripper now and to a
+                + 3 + 3)  # ... and in the gripper's frame now and at a (tanh of HAND_SCALE units)
         self.mlp = nn.Sequential(nn.Linear(n_in, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.GELU(),
                                  nn.Linear(cfg.hidden_dim, 1 + 3 + 4))
@@ -709,17 +698,13 @@ class ForesightPredictor(nn.Module):
                                normalize_points(pa, cfg.bounds), qa, action_gripper_open[:, None].to(mu)], 1)
         parts = [normalize_points(mu, cfg.bounds), gaussians["colors"], gaussians["opacities"][..., None],
                  gaussians["features"], per_scene[:, None].expand(B, N, -1),
-                 (mu - p0[:, None]) / span, (mu - pa[:, None]) / span]
-        if cfg.foresight == "held":  # (R^T v) for every row v is v @ R: [B,N,3] @ [B,3,3]
-            parts += [torch.tanh((mu - p0[:, None]) @ quat_to_matrix(q0) / HAND_SCALE),
-                      torch.tanh((mu - pa[:, None]) @ quat_to_matrix(qa) / HAND_SCALE)]
+                 (mu - p0[:, None]) / span, (mu - pa[:, None]) / span,
+                 # (R^T v) for every row v is v @ R: [B,N,3] @ [B,3,3]
+                 torch.tanh((mu - p0[:, None]) @ quat_to_matrix(q0) / HAND_SCALE),
+                 torch.tanh((mu - pa[:, None]) @ quat_to_matrix(qa) / HAND_SCALE)]
         m, delta, rho = self.mlp(torch.cat(parts, -1)).split([1, 3, 4], -1)  # from [B,N,n_in]
-        if cfg.foresight == "held":
-            m = torch.sigmoid(m + GATE_START_LOGIT)  # [B,N,1]
-            delta = cfg.residual_bound * torch.tanh(delta)  # [B,N,3], m
-        else:
-            m = m.clamp(0.0, 1.0)
-            delta = delta * span * RESIDUAL_SCALE
+        m = torch.sigmoid(m + GATE_START_LOGIT)  # [B,N,1]
+        delta = cfg.residual_bound * torch.tanh(delta)  # [B,N,3], m
         q_rel = quat_multiply(qa, quat_conjugate(q0))  # [B,4] the gripper's rotation
         R_rel = quat_to_matrix(q_rel)  # [B,3,3]
         follow = (mu - p0[:, None]) @ R_rel.transpose(1, 2) + pa[:, None]  # [B,N,3]
@@ -812,7 +797,6 @@ class VoxelEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         C = cfg.encoder_channels
-        self.upsample = cfg.upsample
         # the full-resolution layers set the cost on a CPU, so the fine scale is kept narrow
         self.stem = nn.Sequential(nn.Conv3d(VOXEL_CHANNELS, C // 2, 3, padding=1), nn.GELU())
         self.down = nn.Sequential(nn.Conv3d(C // 2, C, 3, stride=2, padding=1), nn.GELU(),
@@ -822,20 +806,17 @@ class VoxelEncoder(nn.Module):
     def forward(self, voxels: torch.Tensor) -> torch.Tensor:
         fine = self.stem(voxels)  # [B,10,R,R,R] -> [B,C/2,R,R,R]
         coarse = self.down(fine)  # -> [B,C,R/2,R/2,R/2]
-        if self.upsample == "nearest":
-            # fuse(cat(fine, up(coarse))) with the 1x1 conv split in its two halves: a 1x1 conv
-            # commutes with nearest upsampling, so the coarse half runs at R/2 and each coarse
-            # voxel's result is added to its 2^3 fine voxels by broadcasting
-            B, C, h = coarse.shape[0], coarse.shape[1], coarse.shape[2]
-            conv = self.fuse[0]
-            from_fine = F.conv3d(fine, conv.weight[:, : fine.shape[1]], conv.bias)  # [B,C,R,R,R]
-            from_coarse = F.conv3d(coarse, conv.weight[:, fine.shape[1]:])  # [B,C,R/2,R/2,R/2]
-            # [B,C,R,R,R] -> [B,C,h,2,h,2,h,2]: fine voxel (2a+u, 2b+v, 2c+w) sits at [a,u,b,v,c,w],
-            # so coarse voxel (a, b, c) [B,C,h,1,h,1,h,1] broadcasts over its 2^3 fine voxels
-            out = from_fine.view(B, C, h, 2, h, 2, h, 2) + from_coarse[:, :, :, None, :, None, :, None]
-            return self.fuse[1](out.view(B, C, 2 * h, 2 * h, 2 * h))  # [B,C,R,R,R]
-        up = F.interpolate(coarse, size=fine.shape[2:], mode="trilinear", align_corners=False)
-        return self.fuse(torch.cat([fine, up], 1))  # [B,3C/2,R,R,R] -> [B,C,R,R,R]
+        # fuse(cat(fine, nearest_up(coarse))) with the 1x1 conv split in its two halves: a 1x1
+        # conv commutes with nearest upsampling, so the coarse half runs at R/2 and each coarse
+        # voxel's result is added to its 2^3 fine voxels by broadcasting
+        B, C, h = coarse.shape[0], coarse.shape[1], coarse.shape[2]
+        conv = self.fuse[0]
+        from_fine = F.conv3d(fine, conv.weight[:, : fine.shape[1]], conv.bias)  # [B,C,R,R,R]
+        from_coarse = F.conv3d(coarse, conv.weight[:, fine.shape[1]:])  # [B,C,R/2,R/2,R/2]
+        # [B,C,R,R,R] -> [B,C,h,2,h,2,h,2]: fine voxel (2a+u, 2b+v, 2c+w) sits at [a,u,b,v,c,w],
+        # so coarse voxel (a, b, c) [B,C,h,1,h,1,h,1] broadcasts over its 2^3 fine voxels
+        out = from_fine.view(B, C, h, 2, h, 2, h, 2) + from_coarse[:, :, :, None, :, None, :, None]
+        return self.fuse[1](out.view(B, C, 2 * h, 2 * h, 2 * h))  # [B,C,R,R,R]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -877,9 +858,9 @@ class LanguageEncoder(nn.Module):
 
 class ActionTransformer(nn.Module):
     """PerceiverIO: voxel patches, words and proprioception are cross-attended into a small set of
-    latents, which self-attend and are decoded back onto the voxel patches. With
-    cfg.condition_patches the pooled words and the proprioception (which holds the key-pose
-    counter) are also added to every patch token, so each voxel knows the task and the stage.
+    latents, which self-attend and are decoded back onto the voxel patches. The pooled words and
+    the proprioception (which holds the key-pose counter) are also added to every patch token, so
+    each voxel knows the task and the stage (PerAct: context tokens only).
     PerAct's heads: the translation heatmap over every voxel (each decoded patch token unfolds
     into its p^3 voxels, plus a per-voxel term from f_sem), and rotation / gripper / collision
     from the features at the chosen voxel and a global max-pool."""
@@ -895,11 +876,11 @@ class ActionTransformer(nn.Module):
         self.patch_position = nn.Parameter(torch.randn(n_patches, D) * INIT_STD)
         self.language = LanguageEncoder(vocab_size, cfg)
         self.proprio = nn.Linear(cfg.proprio_dim, D)
-        if cfg.condition_patches:  # [pooled words, proprio] -> a vector added to every patch token
-            self.condition = nn.Sequential(nn.Linear(2 * D, D), nn.GELU(), nn.Linear(D, D))
+        # [pooled words, proprio] -> a vector added to every patch token
+        self.condition = nn.Sequential(nn.Linear(2 * D, D), nn.GELU(), nn.Linear(D, D))
         self.latents = nn.Parameter(torch.randn(cfg.n_latents, D) * INIT_STD)
         self.encode = AttentionBlock(D, cfg.n_heads)
-        self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.depth))
+        self.process = nn.ModuleList(AttentionBlock(D, cfg.n_heads) for _ in range(cfg.n_layers))
         self.decode = AttentionBlock(D, cfg.n_heads)
         self.unpatchify = nn.Linear(D, p ** 3)  # a patch token -> logits of its p^3 voxels
         # PerAct's decoder: each voxel reads its f_sem feature together with its patch's decoded
@@ -922,10 +903,9 @@ class ActionTransformer(nn.Module):
         patches = self.patchify(z).flatten(2).transpose(1, 2) + self.patch_position  # [B,g^3,D]
         words, pad = self.language(tokens)  # [B,L,D], [B,L]
         prop = self.proprio(proprio)[:, None]  # [B,1,D]
-        if self.cfg.condition_patches:
-            keep = (~pad).to(words.dtype)[..., None]  # [B,L,1]
-            pooled = (words * keep).sum(1) / keep.sum(1).clamp(min=1.0)  # [B,D]
-            patches = patches + self.condition(torch.cat([pooled, prop[:, 0]], 1))[:, None]  # [B,g^3,D]
+        keep = (~pad).to(words.dtype)[..., None]  # [B,L,1]
+        pooled = (words * keep).sum(1) / keep.sum(1).clamp(min=1.0)  # [B,D]
+        patches = patches + self.condition(torch.cat([pooled, prop[:, 0]], 1))[:, None]  # [B,g^3,D]
         inputs = torch.cat([patches, words, prop], 1)  # [B,g^3+L+1,D]
         mask = torch.cat([torch.zeros(B, patches.shape[1], dtype=torch.bool, device=z.device), pad,
                           torch.zeros(B, 1, dtype=torch.bool, device=z.device)], 1)
@@ -1504,11 +1484,10 @@ def _as_bounds(bounds, like: torch.Tensor) -> torch.Tensor:
 _POSITIVE_INTS = ("image_size", "n_views", "render_views", "voxel_resolution", "n_gaussians", "encoder_channels",
                   "patch_size", "n_latents", "latent_dim", "n_heads", "max_tokens", "rotation_bins", "feature_dim",
                   "n_semantic_classes", "hidden_dim", "batch_size", "iterations", "foresight_batch")
-_COUNTS = ("depth", "max_rollbacks", "foresight_iterations", "foresight_rollouts")  # integers >= 0
+_COUNTS = ("n_layers", "max_rollbacks", "foresight_iterations", "foresight_rollouts")  # integers >= 0
 _POSITIVE = ("lr", "min_scale", "max_scale", "max_offset", "residual_bound", "foresight_lr")
 _NOT_NEGATIVE = ("grad_clip", "lambda_still", "lambda_flow")
 _FRACTIONS = ("phase1_fraction", "warmup_fraction")
-_CHOICES = {"foresight": ("free", "held"), "upsample": ("trilinear", "nearest"), "optimizer": ("lamb", "adamw")}
 
 
 def _check_config(cfg) -> None:
@@ -1525,15 +1504,12 @@ def _check_config(cfg) -> None:
         for name in names:
             if not ok(getattr(cfg, name)):
                 raise ValueError(f"{name} must {want}, got {getattr(cfg, name)!r}")
-    for name, allowed in _CHOICES.items():
-        if getattr(cfg, name) not in allowed:
-            raise ValueError(f"{name} must be " + " or ".join(map(repr, allowed)) + f", got {getattr(cfg, name)!r}")
     for problem, message in ((cfg.min_scale > cfg.max_scale, f"min_scale {cfg.min_scale} exceeds max_scale {cfg.max_scale}"),
                              (cfg.render_views > cfg.n_views, f"render_views {cfg.render_views} exceeds n_views {cfg.n_views}"),
                              (cfg.latent_dim % cfg.n_heads, f"latent_dim {cfg.latent_dim} is not a multiple of n_heads "
                                                             f"{cfg.n_heads}"),
-                             (cfg.upsample == "nearest" and cfg.voxel_resolution % 2,
-                              f"upsample 'nearest' needs an even voxel_resolution, got {cfg.voxel_resolution}"),
+                             (cfg.voxel_resolution % 2,
+                              f"voxel_resolution must be even (f_sem halves it), got {cfg.voxel_resolution}"),
                              (len(cfg.bounds) != 6 or not all(lo < hi for lo, hi in zip(cfg.bounds[:3], cfg.bounds[3:])),
                               f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {cfg.bounds!r}")):
         if problem:

@@ -147,10 +147,7 @@ def trust_ratio_split(model: nn.Module) -> tuple[list, list]:
 
 def make_optimizer(model: nn.Module, cfg: sgf.Config) -> torch.optim.Optimizer:
     adapted, plain = trust_ratio_split(model)
-    groups = [dict(params=adapted, weight_decay=cfg.weight_decay), dict(params=plain, weight_decay=0.0)]
-    if cfg.optimizer == "adamw":
-        return torch.optim.AdamW(groups, lr=cfg.lr, eps=1e-6)
-    groups[1]["trust"] = False
+    groups = [dict(params=adapted, weight_decay=cfg.weight_decay), dict(params=plain, weight_decay=0.0, trust=False)]
     return Lamb(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
@@ -448,7 +445,7 @@ def fit_foresight(model, demos: list[dict], val_demos: list[dict], cfg: sgf.Conf
     return result
 
 
-PHASE3_FIELDS = ("foresight", "residual_bound", "foresight_iterations", "foresight_rollouts", "foresight_batch",
+PHASE3_FIELDS = ("residual_bound", "foresight_iterations", "foresight_rollouts", "foresight_batch",
                  "foresight_lr", "lambda_still", "lambda_flow")  # what --foresight-from may change: phase 3 alone reads them
 
 
@@ -782,7 +779,7 @@ class Args:
                            metavar="CHECKPOINT")
     foresight_from: str = arg("", "run phase 3 only, on CHECKPOINT's finished phases 1-2: f_sem, f_action and f_reg "
                                   "are kept and f_predict is fit again from zero with this run's foresight settings "
-                                  "(sgf.Config's foresight, residual_bound, foresight_*, lambda_still, lambda_flow), in minutes "
+                                  "(sgf.Config's residual_bound, foresight_*, lambda_still, lambda_flow), in minutes "
                                   "instead of the policy's hour", metavar="CHECKPOINT")
     device: str = arg("cpu", "'cpu' or 'cuda' (under torchrun each rank takes cuda:LOCAL_RANK)")
     cache: str = arg("cache/demos", "demo cache; missing demos are generated into it")

@@ -99,7 +99,7 @@ def run_until_stopped(command: list, stop, timeout: float = 600, cwd=ROOT, env=N
 
 # A model small enough for a few steps a second on two cores.
 TINY = ["image_size=16", "n_views=1", "voxel_resolution=16", "n_gaussians=128", "encoder_channels=8",
-        "n_latents=8", "latent_dim=32", "depth=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
+        "n_latents=8", "latent_dim=32", "n_layers=1", "n_heads=2", "hidden_dim=16", "phase1_fraction=0.5",
         "foresight_iterations=2", "foresight_batch=2"]
 SCRATCH = []  # folders made here, removed when the session ends (conftest.py)
 _TINY = {}

@@ -28,7 +28,7 @@ def tiny_config(**overrides) -> sgf.Config:
     4x coarser (16 px instead of 64 px over the same workspace), so that a Gaussian still spans
     about a pixel as it does at the default size."""
     values = dict(image_size=16, render_views=1, n_views=2, voxel_resolution=16, patch_size=4,
-                  n_gaussians=96, encoder_channels=8, latent_dim=32, n_latents=8, depth=1,
+                  n_gaussians=96, encoder_channels=8, latent_dim=32, n_latents=8, n_layers=1,
                   hidden_dim=32, feature_dim=4, n_heads=2, min_scale=0.008, max_scale=0.12)
     values.update(overrides)
     return sgf.Config(**values)

@@ -158,7 +158,7 @@ def test_the_per_object_detector_is_the_worst_objects_own_share():
 
 
 def setup_policy():
-    cfg = synthetic.tiny_config(foresight="free")  # its residual can move a point by 16 cm (below)
+    cfg = synthetic.tiny_config()
     torch.manual_seed(0)
     policy = sgf.ForesightPolicy(cfg, synthetic.vocabulary())
     o = sgf.collate([sgf.make_example(synthetic.make_demo(), 0, cfg, synthetic.vocabulary())])
@@ -191,7 +191,7 @@ def test_an_object_moved_on_either_side_alone_rolls_back(distance):
 
     assert step(lifted).rolled_back  # the observation moved what the foresight kept in place
     with torch.no_grad():  # the foresight moved what the observation kept: swap the roles
-        policy.f_predict.mlp[-1].bias[1] = 5.0  # a free offset of 5 x 0.1 x span = 16 cm along x
+        policy.f_predict.mlp[-1].bias[0] = 60.0  # gate 1: every Gaussian follows the gripper to a
         _, far = policy.foresee(z, o, a)
     assert (far["means"][0] - predicted).norm(dim=1).min() > 0.05
     assert step(predicted).rolled_back

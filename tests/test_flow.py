@@ -160,7 +160,7 @@ def test_a_flow_weight_without_flow_in_the_batch_is_refused_by_name():
 
 
 def test_f_predicts_motion_is_the_change_of_the_means():
-    cfg = dataclasses.replace(synthetic.tiny_config(), foresight="held")
+    cfg = synthetic.tiny_config()
     torch.manual_seed(0)
     f = sgf.ForesightPredictor(cfg)
     for p in f.mlp[-1].parameters():

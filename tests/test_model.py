@@ -128,27 +128,28 @@ def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
 
 
 def test_nearest_upsampling_path_equals_the_concatenation_it_replaces(vocab):
-    """f_sem with upsample='nearest' splits its 1x1 fuse conv and broadcasts the coarse half;
-    it must equal fuse(cat(fine, each coarse voxel copied to its 2^3 fine voxels))."""
+    """f_sem splits its 1x1 fuse conv and broadcasts the coarse half; it must equal
+    fuse(cat(fine, each coarse voxel copied to its 2^3 fine voxels))."""
     torch.manual_seed(0)
-    enc = sgf.VoxelEncoder(synthetic.tiny_config(upsample="nearest")).double()
+    enc = sgf.VoxelEncoder(synthetic.tiny_config()).double()
     voxels = torch.randn(2, sgf.VOXEL_CHANNELS, 16, 16, 16, dtype=torch.float64)
     fine = enc.stem(voxels)
     coarse = enc.down(fine)
     copied = coarse.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
     want = enc.fuse(torch.cat([fine, copied], 1))
     torch.testing.assert_close(enc(voxels), want, rtol=1e-12, atol=1e-12)
-    trilinear = sgf.VoxelEncoder(synthetic.tiny_config(upsample="trilinear"))
-    trilinear.load_state_dict({k: v.float() for k, v in enc.state_dict().items()})
-    assert not torch.allclose(trilinear(voxels.float()), want.float(), atol=1e-4)  # the two modes differ
 
 
 def test_conditioned_patches_tell_every_voxel_the_instruction_and_the_stage(cfg, vocab, batch):
-    """With condition_patches, the instruction and proprioception reach each patch token
-    directly: with the latents' cross-attention cut (its output zeroed), the heatmap still
-    changes with the words and with the timestep; without conditioning it does not."""
+    """The instruction and proprioception reach each patch token directly: with the latents'
+    cross-attention cut (its output zeroed), the heatmap still changes with the words and with
+    the timestep; with the conditioning MLP's output zeroed too, it does not."""
     def heatmaps(conditioned: bool, tokens, proprio):
-        policy = policy_for(synthetic.tiny_config(condition_patches=conditioned), vocab)
+        policy = policy_for(cfg, vocab)
+        if not conditioned:
+            with torch.no_grad():
+                policy.f_action.condition[-1].weight.zero_()
+                policy.f_action.condition[-1].bias.zero_()
         for block in [policy.f_action.encode, *policy.f_action.process]:
             block.forward = lambda q, context=None, padding_mask=None: torch.zeros_like(q)
         z = policy.f_sem(batch["voxels"])
@@ -269,27 +270,21 @@ def nlerp_from_identity_np(q: np.ndarray, m: np.ndarray) -> np.ndarray:
     return blend / np.linalg.norm(blend, axis=1, keepdims=True)
 
 
-@pytest.mark.parametrize("form", ["free", "held"])
 @given(seed=st.integers(0, 2 ** 31 - 1))
-def test_f_predict_is_eq_5_6_for_any_gate_and_residual(form, seed):
+def test_f_predict_is_eq_5_6_for_any_gate_and_residual(seed):
     """Random weights, the last layer too: from the MLP's raw output (gate logit, delta, rho) the
     moved means and rotations are Eq. (5)-(6) computed in numpy, with 0 < m < 1 and a residual
-    that is not zero; the gate and the residual have the form cfg.foresight says."""
-    cfg = synthetic.tiny_config(foresight=form)
+    that is not zero: m = sigmoid(raw + GATE_START_LOGIT), delta = residual_bound tanh(raw)."""
+    cfg = synthetic.tiny_config()
     g = torch.Generator().manual_seed(seed)
     predictor = predictor_with_weights(cfg, g)
     with torch.no_grad():  # a gate about half-open, with a spread over the Gaussians
         predictor.mlp[-1].weight.mul_(0.1)
-        predictor.mlp[-1].bias[0] = 0.5 if form == "free" else -sgf.GATE_START_LOGIT
+        predictor.mlp[-1].bias[0] = -sgf.GATE_START_LOGIT
     gaussians, p0, q0, pa, qa = random_scene(g, cfg, 16)
     out, _, raw = run_predictor(predictor, gaussians, p0, q0, pa, qa)
-    span = (cfg.bounds[3] - cfg.bounds[0]) / 2
-    if form == "held":
-        m = 1 / (1 + np.exp(-(raw[:, 0] + sgf.GATE_START_LOGIT)))
-        delta = cfg.residual_bound * np.tanh(raw[:, 1:4])
-    else:
-        m = np.clip(raw[:, 0], 0.0, 1.0)
-        delta = raw[:, 1:4] * span * sgf.RESIDUAL_SCALE
+    m = 1 / (1 + np.exp(-(raw[:, 0] + sgf.GATE_START_LOGIT)))
+    delta = cfg.residual_bound * np.tanh(raw[:, 1:4])
     assume(((m > 0.001) & (m < 0.999)).any() and np.abs(delta).max() > 1e-4)  # a draw of the general case
     mu = gaussians["means"][0].numpy()
     R0, Ra = oracles.quat_to_matrix_np(q0[0].numpy()), oracles.quat_to_matrix_np(qa[0].numpy())
@@ -304,15 +299,14 @@ def test_f_predict_is_eq_5_6_for_any_gate_and_residual(form, seed):
         dr = oracles.hamilton_np(nlerp_from_identity_np(q_rel, m)[i], rho[i][None])[0]
         expected = oracles.quat_to_matrix_np(dr) @ oracles.quat_to_matrix_np(gaussians["quats"][0, i].numpy())
         np.testing.assert_allclose(oracles.quat_to_matrix_np(out["quats"][0, i].numpy()), expected, atol=1e-10)
-    if form == "held" and cfg.residual_bound > 0:
-        assert np.abs(out["residual"][0].numpy()).max() <= cfg.residual_bound
+    assert np.abs(out["residual"][0].numpy()).max() <= cfg.residual_bound
 
 
 @given(seed=st.integers(0, 2 ** 31 - 1))
-def test_held_f_predict_reads_each_gaussian_in_the_grippers_frame(seed):
-    """The 'held' predictor's last six inputs are tanh(R0^T (mu - p0) / HAND_SCALE) and the same at
+def test_f_predict_reads_each_gaussian_in_the_grippers_frame(seed):
+    """f_predict's last six inputs are tanh(R0^T (mu - p0) / HAND_SCALE) and the same at
     the action (pa, qa): the Gaussian's place in the hand, now and after."""
-    cfg = synthetic.tiny_config(foresight="held")
+    cfg = synthetic.tiny_config()
     g = torch.Generator().manual_seed(seed)
     gaussians, p0, q0, pa, qa = random_scene(g, cfg, 8)
     _, x, _ = run_predictor(predictor_with_weights(cfg, g), gaussians, p0, q0, pa, qa)
@@ -320,7 +314,6 @@ def test_held_f_predict_reads_each_gaussian_in_the_grippers_frame(seed):
     R0, Ra = oracles.quat_to_matrix_np(q0[0].numpy()), oracles.quat_to_matrix_np(qa[0].numpy())
     np.testing.assert_allclose(x[:, -6:-3], np.tanh((mu - p0.numpy()) @ R0 / sgf.HAND_SCALE), atol=1e-12)
     np.testing.assert_allclose(x[:, -3:], np.tanh((mu - pa.numpy()) @ Ra / sgf.HAND_SCALE), atol=1e-12)
-    assert x.shape[1] == sgf.ForesightPredictor(synthetic.tiny_config(foresight="free")).mlp[0].in_features + 6
 
 
 def test_foresee_moves_only_the_means_and_rotations(cfg, vocab, batch):
@@ -343,43 +336,36 @@ def test_foresee_moves_only_the_means_and_rotations(cfg, vocab, batch):
     torch.testing.assert_close(future["motion"], future["means"] - current["means"], rtol=0, atol=1e-7)
 
 
-@pytest.mark.parametrize("form", ["free", "held"])
-def test_f_predict_with_zero_output_moves_nothing_or_barely_follows(form, vocab, batch):
-    """With a zero last layer (its initial state) 'free' leaves the scene exactly as it is; 'held'
-    has no residual and a gate of sigmoid(GATE_START_LOGIT) = 0.007 on every Gaussian, which
-    stays a gate with a gradient."""
-    cfg = synthetic.tiny_config(foresight=form)
+def test_f_predict_with_zero_output_barely_follows(vocab, batch):
+    """With a zero last layer (its initial state) f_predict has no residual and a gate of
+    sigmoid(GATE_START_LOGIT) = 0.007 on every Gaussian, which stays a gate with a gradient."""
+    cfg = synthetic.tiny_config()
     policy = policy_for(cfg, vocab, seed=5)
     z = policy.f_sem(batch["voxels"])
     action = expert_action(batch)
     current, future = policy.foresee(z, batch, action)  # zero-initialised last layer
-    m0 = 0.0 if form == "free" else 1 / (1 + math.exp(-sgf.GATE_START_LOGIT))
+    m0 = 1 / (1 + math.exp(-sgf.GATE_START_LOGIT))
     torch.testing.assert_close(future["gate"], torch.full_like(future["gate"], m0), rtol=0.0, atol=1e-7)
     assert torch.equal(future["residual"], torch.zeros_like(future["residual"]))
     for key in ("scales", "colors", "opacities", "features"):
         assert torch.equal(future[key], current[key]), key
-    if form == "free":
-        for key in ("means", "quats"):
-            torch.testing.assert_close(future[key], current[key], rtol=0.0, atol=1e-7)
-    else:
-        moved = (future["means"] - current["means"]).norm(dim=-1)
-        assert 0 < moved.max() < 0.01 * (cfg.bounds[3] - cfg.bounds[0])
-        future["gate"].sum().backward()
-        assert policy.f_predict.mlp[-1].bias.grad[0] > 0  # sigmoid: never a dead gate
+    moved = (future["means"] - current["means"]).norm(dim=-1)
+    assert 0 < moved.max() < 0.01 * (cfg.bounds[3] - cfg.bounds[0])
+    future["gate"].sum().backward()
+    assert policy.f_predict.mlp[-1].bias.grad[0] > 0  # sigmoid: never a dead gate
 
 
-@pytest.mark.parametrize("form,gate_bias", [("free", 1.0), ("held", 60.0)])
 @given(seed=st.integers(0, 2 ** 31 - 1))
-def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(form, gate_bias, seed):
+def test_f_predict_with_gate_one_moves_gaussians_rigidly_with_the_gripper(seed):
     """Gate m = 1, no residual: every Gaussian moves by the gripper's rigid motion from its pose
     (p0, q0) to the action's (pa, qa): mu+ = Ra R0^T (mu - p0) + pa, R(r+) = Ra R0^T R(r)."""
-    cfg = synthetic.tiny_config(foresight=form)
+    cfg = synthetic.tiny_config()
     g = torch.Generator().manual_seed(seed)
     predictor = predictor_with_weights(cfg, g)
     with torch.no_grad():
         predictor.mlp[-1].weight.zero_()
         predictor.mlp[-1].bias.zero_()
-        predictor.mlp[-1].bias[0] = gate_bias  # output 0 is the gate
+        predictor.mlp[-1].bias[0] = 60.0  # output 0 is the gate: sigmoid(60 - 5) = 1
     N = 12
     gaussians, p0, q0, pa, qa = random_scene(g, cfg, N)
     means = gaussians["means"][0]

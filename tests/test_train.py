@@ -589,7 +589,7 @@ def test_cache_at_other_sizes_is_refused(cache, tmp_path, capsys):
                                           ("n_gaussians=-5", "n_gaussians must be a positive integer"),
                                           ("lr=NaN", "lr must be a finite number"),
                                           ("phase1_fraction=1.5", "phase1_fraction must lie in [0, 1]"),
-                                          ("optimizer=sgd", "optimizer must be 'lamb' or 'adamw'")])
+                                          ("voxel_resolution=15", "voxel_resolution must be even")])
 def test_bad_config_override_is_refused(cache, tmp_path, capsys, item, phrase):
     expect_refusal(tiny_argv(cache, tmp_path / "out") + ["--set", item], capsys, phrase)
     assert not (tmp_path / "out").exists()
