@@ -25,8 +25,6 @@ end (phase 3's loss also the extension's visible_points):
 - action_loss: l_action; total_loss: Eq. (11);
 - ForesightPolicy: the parts together;
 - self_correcting_step: Algorithm 1, its lines numbered as in the paper;
-- make_example: a demo transition -> the policy's tensors, with SE(3) augmentation (what
-  train.py feeds the losses; Algorithm 1 takes the same tensors of a live observation);
 - an extension, not in the paper, after the method: visible_outlier_distance, the share of
   points off by 1.5 cm where the camera sees both frames, and object_outlier_distance, the same
   share per task object, the largest (evaluate.py's default d beside Eq. (8)); it stays in this
@@ -1114,8 +1112,8 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
                          distance=None) -> StepOutcome:
     """One key-pose step of Algorithm 1.
 
-    policy: a ForesightPolicy; o: the pre-execution observation as a batch of one (collate of one
-    make_example-like dict: voxels, points, tokens q, proprio p, gripper pose; optionally a
+    policy: a ForesightPolicy; o: the pre-execution observation as a batch of one
+    (train.policy_batch: voxels, points, tokens q, proprio p, gripper pose; optionally a
     foresight_mask [1,N] of the Gaussians that count for d, which must match what observe_cloud
     keeps, e.g. both without the robot's own body); a_prev: the
     previous action a^- (the pose the arm was at before this step) as a dict with position [3],
@@ -1167,164 +1165,6 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
     used = "chamfer_distance" if distance is None else getattr(distance, "__name__", type(distance).__name__)
     return StepOutcome(action=action, d=d, distance=used, rolled_back=rollback is not None, rollback_action=rollback,
                        observation=observation, predicted_points=P_tilde, observed_points=P_plus)
-
-
-# ----------------------------------------------------------------------------------------------
-# Data: a keyframe transition of a demo -> the policy's tensors (with PerAct's SE(3) augmentation)
-# ----------------------------------------------------------------------------------------------
-
-def yaw_transform(translation: torch.Tensor, yaw_deg: float, bounds) -> torch.Tensor:
-    """[4,4]: rotate by yaw about the workspace centre's vertical axis, then translate."""
-    b = _as_bounds(bounds, translation)
-    centre = (b[0] + b[1]) / 2
-    Rz = quat_to_matrix(euler_to_quat(torch.tensor([0.0, 0.0, yaw_deg], dtype=translation.dtype)))
-    T = torch.eye(4, dtype=translation.dtype)
-    T[:3, :3] = Rz
-    T[:3, 3] = centre + translation - Rz @ centre
-    return T
-
-
-def sample_augmentation(generator: torch.Generator, cfg: Config) -> dict:
-    """One SE(3) augmentation (translation, yaw) and a choice of supervision views."""
-    t = (torch.rand(3, generator=generator) * 2 - 1) * cfg.aug_translation
-    t[2] = 0.0  # the table sits at the bottom of the workspace; moving it up or down crops it
-    yaw = float((torch.rand(1, generator=generator) * 2 - 1) * cfg.aug_yaw)
-    views = torch.randperm(cfg.n_views, generator=generator)[: cfg.render_views]
-    return {"translation": t, "yaw": yaw, "views": views}
-
-
-HALF_TURN_Z = (0.0, 0.0, 0.0, 1.0)  # a half turn about the gripper's own approach (z) axis
-
-
-def canonical_grasp(q: torch.Tensor) -> torch.Tensor:
-    """The parallel gripper is the same under a half turn about its approach axis: of q [4] and
-    q * HALF_TURN_Z, keep the one whose Euler yaw lies in [-90, 90) degrees, as the expert does
-    (tasks._half_turn). An augmentation yaw must not push a label to the other, equivalent side."""
-    flipped = quat_multiply(q, torch.tensor(HALF_TURN_Z, dtype=q.dtype))
-    yaw = quat_to_euler(q)[..., 2]
-    return q if -90.0 <= float(yaw) < 90.0 else flipped
-
-
-def subsample(n: int, count: int) -> torch.Tensor:
-    """`count` indices spread evenly over range(n) (repeating when n < count)."""
-    if n == 0:
-        raise ValueError("the observation has no points inside the workspace bounds")
-    return torch.linspace(0, n - 1, count).round().long()
-
-
-def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
-    """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds, and
-    the [H*W] mask of the pixels they came from. Every input may be an array of any dtype: the
-    work is float32, as the model's."""
-    cam = Camera(K=torch.as_tensor(K, dtype=torch.float32), world_to_camera=torch.as_tensor(T, dtype=torch.float32),
-                 width=depth.shape[1], height=depth.shape[0])
-    points = transform_points(torch.as_tensor(aug, dtype=torch.float32),
-                              depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
-    colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
-    keep = in_bounds(points, bounds)
-    return points[keep], colors[keep], keep
-
-
-def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> torch.Tensor:
-    """Depth [V,H,W] of V cameras (K [V,3,3], world_to_camera [V,4,4]) -> [V,H,W] bool: the pixels
-    whose point, moved by `aug` [4,4], lies inside the workspace (what the Gaussians can explain).
-    Computed in float32, whatever the inputs' dtype."""
-    aug = torch.as_tensor(aug, dtype=torch.float32)
-    masks = []
-    for d, k, t in zip(depth, K, world_to_camera):
-        cam = Camera(K=torch.as_tensor(k, dtype=torch.float32), world_to_camera=torch.as_tensor(t, dtype=torch.float32),
-                     width=d.shape[1], height=d.shape[0])
-        points = transform_points(aug, depth_to_points(torch.as_tensor(d, dtype=torch.float32), cam))
-        masks.append(in_bounds(points, bounds).reshape(d.shape))
-    return torch.stack(masks)
-
-
-def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,
-                        instruction: str, cfg: Config, vocab: Vocabulary,
-                        aug: torch.Tensor | None = None, seg=None, flow=None) -> dict:
-    """One observation -> the policy's inputs: front rgb [H,W,3] uint8, depth [H,W], its camera
-    (K [3,3], world_to_camera [4,4]), proprio [3], gripper pose [7], the keyframe counter and the
-    instruction. `aug` [4,4] moves the whole scene rigidly (SE(3) augmentation). With the front
-    segmentation `seg` [H,W], each point (and so each Gaussian) keeps its pixel's label; with the
-    front flow `flow` [H,W,3] (privileged, tasks.scene_flow), its true motion to the next frame."""
-    aug = torch.eye(4) if aug is None else torch.as_tensor(aug, dtype=torch.float32)  # float32, as front_cloud
-    points, colors, keep = front_cloud(depth, rgb, K, world_to_camera, cfg.bounds, aug)
-    pick = subsample(points.shape[0], cfg.n_gaussians)
-    labels = torch.zeros(points.shape[0], dtype=torch.long) if seg is None else \
-        torch.as_tensor(seg.astype("int64") if hasattr(seg, "astype") else seg).reshape(-1)[keep]
-    q_aug = matrix_to_quat(aug[:3, :3])
-    pose = torch.as_tensor(gripper_pose, dtype=torch.float32)
-    extra = {} if flow is None else {  # a motion turns with the scene: R_aug v for every row v
-        "point_flow": (torch.as_tensor(flow, dtype=torch.float32).reshape(-1, 3)[keep] @ aug[:3, :3].T)[pick]}  # [N,3]
-    return {**extra,
-        "voxels": voxelize(points, colors, cfg.bounds, cfg.voxel_resolution),  # [10,R,R,R]
-        "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
-        "point_labels": labels[pick],  # [N] semantic label of each point's pixel (0 if unknown)
-        "tokens": vocab.encode(instruction, cfg.max_tokens),  # [L]
-        "proprio": torch.cat([torch.as_tensor(proprio, dtype=torch.float32),
-                              torch.tensor([timestep * cfg.timestep_scale])]),  # [4]
-        "gripper_pose": torch.cat([transform_points(aug, pose[None, :3])[0],
-                                   quat_multiply(q_aug, pose[3:])]),  # [7]
-    }
-
-
-def make_example(demo: dict, k: int, cfg: Config, vocab: Vocabulary, augment: dict | None = None) -> dict:
-    """Transition k of a demo (observation k, action k, observation k+1) -> model tensors.
-
-    With `augment`, the clouds, supervision cameras, gripper pose and action are moved together
-    by one rigid transform (skipped when it would push the action or gripper out of bounds).
-    """
-    bounds = cfg.bounds
-    aug = torch.eye(4)
-    pos = torch.as_tensor(demo["action_position"][k], dtype=torch.float32)
-    grip_pos = torch.as_tensor(demo["gripper_pose"][k][:3], dtype=torch.float32)
-    if augment is not None:
-        T = yaw_transform(augment["translation"].float(), augment["yaw"], bounds)
-        if bool(in_bounds(transform_points(T, torch.stack([pos, grip_pos])), bounds).all()):
-            aug = T
-    views = (augment or {}).get("views")
-    sup = 1 + (torch.arange(cfg.render_views) if views is None else views)  # front camera is 0
-    sup = sup.numpy()
-
-    K, W2C = demo["intrinsics"], demo["world_to_camera"]
-    instruction = demo["instruction"]
-    instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
-    example = observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], K[0], W2C[0], demo["proprio"][k],
-                                  demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug,
-                                  seg=demo["seg"][k, 0], flow=demo["front_flow"][k] if "front_flow" in demo else None)
-    next_points, _, next_keep = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
-    next_pick = subsample(next_points.shape[0], cfg.n_gaussians)
-    next_seg = torch.as_tensor(demo["seg"][k + 1, 0].astype("int64"))  # [H,W]
-    action_pos = transform_points(aug, pos[None])[0]
-    action_quat = canonical_grasp(quat_multiply(matrix_to_quat(aug[:3, :3]),
-                                                torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32)))
-    example.update({
-        "next_points": next_points[next_pick],  # [N,3]
-        "next_point_labels": next_seg.reshape(-1)[next_keep][next_pick],  # [N] (privileged: training only)
-        "front_K": torch.as_tensor(K[0], dtype=torch.float32),  # [3,3]
-        "front_T": torch.as_tensor(W2C[0], dtype=torch.float32) @ torch.linalg.inv(aug),  # [4,4] of the moved scene
-        "robot_pixels": torch.as_tensor(demo["seg"][k, 0] == ROBOT_LABEL),  # [H,W] bool, the arm before
-        "next_robot_pixels": next_seg == ROBOT_LABEL,  # [H,W] bool, the arm after
-        "trans_index": point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
-        "rot_bins": discretize_rotation(action_quat),  # [3]
-        "grip": torch.tensor(int(bool(demo["action_gripper_open"][k]))),
-        "coll": torch.tensor(int(bool(demo["action_avoid_collisions"][k]))),
-        "action_position": action_pos, "action_quaternion": action_quat,  # [3], [4]
-        "sup_K": torch.as_tensor(K[sup], dtype=torch.float32),  # [r,3,3]
-        "sup_T": torch.as_tensor(W2C[sup], dtype=torch.float32) @ torch.linalg.inv(aug),  # [r,4,4]
-        "sup_rgb": torch.as_tensor(demo["rgb"][k, sup]).float() / 255.0,  # [r,H,W,3]
-        "sup_seg": torch.as_tensor(demo["seg"][k, sup].astype("int64")),  # [r,H,W]
-        "next_sup_rgb": torch.as_tensor(demo["rgb"][k + 1, sup]).float() / 255.0,
-        "next_sup_seg": torch.as_tensor(demo["seg"][k + 1, sup].astype("int64")),
-        "sup_mask": workspace_pixels(demo["depth"][k, sup], K[sup], W2C[sup], bounds, aug),  # [r,H,W]
-        "next_sup_mask": workspace_pixels(demo["depth"][k + 1, sup], K[sup], W2C[sup], bounds, aug),
-    })
-    return example
-
-
-def collate(examples: list) -> dict:
-    """Stack a list of make_example dicts along a new batch dimension."""
-    return {key: torch.stack([e[key] for e in examples]) for key in examples[0]}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ sys.path.insert(0, ROOT)
 
 import sgf  # noqa: E402
 import tasks  # noqa: E402
+import train  # noqa: E402
 
 TARGET_PHASE2_S = 0.3
 
@@ -63,8 +64,8 @@ def main(argv=None):
         for j in range(cfg.batch_size):
             demo = demos[(2 * i + j) % len(demos)]
             k = int(torch.randint(len(demo["action_position"]), (1,), generator=g))
-            examples.append(sgf.make_example(demo, k, cfg, vocab, sgf.sample_augmentation(g, cfg)))
-        batches.append(sgf.collate(examples))
+            examples.append(train.make_example(demo, k, cfg, vocab, train.sample_augmentation(g, cfg)))
+        batches.append(train.collate(examples))
     model = sgf.ForesightPolicy(cfg, vocab)
     it = iter(range(10 ** 9))
 
@@ -77,7 +78,7 @@ def main(argv=None):
 
     def data():
         demo = demos[next(it) % len(demos)]
-        sgf.make_example(demo, 0, cfg, vocab, sgf.sample_augmentation(g, cfg))
+        train.make_example(demo, 0, cfg, vocab, train.sample_augmentation(g, cfg))
 
     b0 = batches[0]
     z0 = model.f_sem(b0["voxels"]).detach()

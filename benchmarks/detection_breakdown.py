@@ -140,7 +140,7 @@ def measure_step(frame: dict, current: torch.Tensor, generator: torch.Generator,
     free_objects = chamfer_or_missing(pre.points[pre_obj], P_plus[post_obj])
     r = {"n_pre": len(pre.points), "n_post": len(P_plus), "n_foresight": len(P_tilde),
          "sampling_floor": chamfer_or_missing(P_plus[perm[:k]], P_plus[perm[k:2 * k]]),
-         "perfect_foresight": chamfer_or_missing(P_plus[sgf.subsample(len(P_plus), len(P_tilde))], P_plus),
+         "perfect_foresight": chamfer_or_missing(P_plus[train.subsample(len(P_plus), len(P_tilde))], P_plus),
          "reconstruction": chamfer_or_missing(current, pre.points),
          "table": chamfer_or_missing(P_tilde[P_labels == TABLE], P_plus[post.labels == TABLE]),
          "objects": chamfer_or_missing(P_tilde[t_objects], P_plus[post_obj]),

@@ -68,7 +68,7 @@ def main(argv=None):
         for path in sorted(tasks.list_demos(args.cache, [task], "val"))[: args.val_demos]:
             demo = tasks.load_demo(path)
             for k in range(len(demo["action_position"])):
-                e = sgf.collate([sgf.make_example(demo, k, cfg, vocab)])
+                e = train.collate([train.make_example(demo, k, cfg, vocab)])
                 expert = {"position": e["action_position"], "quaternion": e["action_quaternion"],
                           "gripper_open": e["grip"].float()}
                 current, future = model.foresee(model.f_sem(e["voxels"]), e, expert)

@@ -41,8 +41,8 @@ def measure(model, demos: list[dict], cfg, vocab) -> dict:
 
 def measure_at(model, demos: list[dict], k: int, cfg, vocab) -> dict:
     """measure() over key pose k of every demo that has one."""
-    examples = [sgf.make_example(d, k, cfg, vocab) for d in demos if len(d["action_position"]) > k]
-    batches = [sgf.collate(examples[j:j + 16]) for j in range(0, len(examples), 16)]
+    examples = [train.make_example(d, k, cfg, vocab) for d in demos if len(d["action_position"]) > k]
+    batches = [train.collate(examples[j:j + 16]) for j in range(0, len(examples), 16)]
     return dict(train.measure_accuracy(model, batches, torch.device("cpu")), n=len(examples))
 
 

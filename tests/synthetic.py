@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 import sgf
+import train
 
 FAR_DEPTH = 5.0  # m, a miss: unprojects outside the workspace
 TABLE, GRIPPER, BOX = 1, 2, 3  # semantic labels as tasks.SEMANTIC_CLASSES has them (table, robot, block); 0 = nothing hit
@@ -147,7 +148,7 @@ def vocabulary() -> sgf.Vocabulary:
 
 def batch_of(demo: dict, cfg: sgf.Config, vocab: sgf.Vocabulary, ks=(0, 1), augment=None) -> dict:
     """collate of make_example over transitions `ks`."""
-    return sgf.collate([sgf.make_example(demo, k, cfg, vocab, augment) for k in ks])
+    return train.collate([train.make_example(demo, k, cfg, vocab, augment) for k in ks])
 
 
 def camera_points(depth: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:

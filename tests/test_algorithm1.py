@@ -11,6 +11,7 @@ from hypothesis import example, given, strategies as st
 import oracles
 import sgf
 import synthetic
+import train
 
 
 @functools.lru_cache(maxsize=None)
@@ -25,7 +26,7 @@ def setup():
         policy.f_predict.mlp[-1].bias.normal_(0.0, 0.05)
         policy.f_predict.mlp[-1].bias[0] = 0.5  # the gate: half-follow the gripper
     demo = synthetic.make_demo()
-    o = sgf.collate([sgf.make_example(demo, 0, cfg, vocab)])
+    o = train.collate([train.make_example(demo, 0, cfg, vocab)])
     return policy, o
 
 

@@ -12,6 +12,7 @@ from hypothesis import given, settings, strategies as st
 import sgf
 import synthetic
 import tasks
+import train
 
 SIZE = 16
 
@@ -161,7 +162,7 @@ def setup_policy():
     cfg = synthetic.tiny_config()
     torch.manual_seed(0)
     policy = sgf.ForesightPolicy(cfg, synthetic.vocabulary())
-    o = sgf.collate([sgf.make_example(synthetic.make_demo(), 0, cfg, synthetic.vocabulary())])
+    o = train.collate([train.make_example(synthetic.make_demo(), 0, cfg, synthetic.vocabulary())])
     return policy, o
 
 

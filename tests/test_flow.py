@@ -95,8 +95,8 @@ def test_make_example_turns_the_flow_with_the_augmentation(stack_demo):
     vocab = sgf.Vocabulary(["stack", "blocks"])
     k = int(np.argmax([np.abs(f).max() for f in demo["front_flow"]]))
     aug = {"translation": torch.tensor([0.02, -0.03, 0.01]), "yaw": 30.0}
-    example = sgf.make_example(demo, k, cfg, vocab, augment=aug)
-    T = sgf.yaw_transform(aug["translation"], aug["yaw"], cfg.bounds)
+    example = train.make_example(demo, k, cfg, vocab, augment=aug)
+    T = train.yaw_transform(aug["translation"], aug["yaw"], cfg.bounds)
     back = sgf.transform_points(torch.linalg.inv(T), example["points"]).numpy()  # the demo's own points
     turned_back = example["point_flow"].numpy() @ T[:3, :3].numpy()  # R^T v for every row v
     pixels = sgf.depth_to_points(torch.from_numpy(demo["depth"][k, 0]), cam).numpy()

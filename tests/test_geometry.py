@@ -10,6 +10,7 @@ import oracles
 import sgf
 import synthetic
 import tasks
+import train
 
 D = torch.float64
 quaternions = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
@@ -419,8 +420,8 @@ def test_front_cloud_works_in_float32_whatever_the_inputs_dtype():
     depth = np.full((8, 8), 0.9)  # float64, as is the aug below
     rgb = np.zeros((8, 8, 3), np.uint8)
     args = (depth, rgb, CAM8.K.double().numpy(), CAM8.world_to_camera.double().numpy(), ((-5,) * 3, (5,) * 3))
-    p64, c64, keep64 = sgf.front_cloud(*args, torch.eye(4, dtype=D))
-    p32, c32, keep32 = sgf.front_cloud(*args, torch.eye(4))
+    p64, c64, keep64 = train.front_cloud(*args, torch.eye(4, dtype=D))
+    p32, c32, keep32 = train.front_cloud(*args, torch.eye(4))
     assert p64.dtype == torch.float32 and torch.equal(p64, p32) and torch.equal(keep64, keep32)
 
 

@@ -10,6 +10,7 @@ from hypothesis import assume, given, strategies as st
 import oracles
 import sgf
 import synthetic
+import train
 
 
 @pytest.fixture(scope="module")
@@ -452,7 +453,7 @@ def test_canonical_grasp_keeps_labels_on_one_side_of_the_half_turn(yaw_deg, aug_
     and is the same gripper pose up to the half turn about its approach axis."""
     q = sgf.euler_to_quat(torch.tensor([180.0, 0.0, yaw_deg], dtype=torch.float64))
     turned = sgf.quat_multiply(sgf.euler_to_quat(torch.tensor([0.0, 0.0, aug_deg], dtype=torch.float64)), q)
-    c = sgf.canonical_grasp(turned)
+    c = train.canonical_grasp(turned)
     yaw = float(sgf.quat_to_euler(c)[2])
     assert -90.0 - 1e-6 <= yaw < 90.0 + 1e-6
     R, R0 = sgf.quat_to_matrix(c), sgf.quat_to_matrix(turned)
@@ -472,7 +473,7 @@ def test_color_error_with_a_mask_averages_over_the_masked_pixels():
 def test_supervision_masks_are_the_pixels_inside_the_workspace(demo, cfg, vocab):
     """sup_mask marks the supervision pixels whose depth unprojects inside the bounds (after the
     augmentation), the same test front_cloud applies to the front camera's points."""
-    ex = sgf.make_example(demo, 0, cfg, vocab)
+    ex = train.make_example(demo, 0, cfg, vocab)
     cam = sgf.Camera(K=torch.as_tensor(demo["intrinsics"][1], dtype=torch.float32),
                      world_to_camera=torch.as_tensor(demo["world_to_camera"][1], dtype=torch.float32),
                      width=cfg.image_size, height=cfg.image_size)
@@ -581,7 +582,7 @@ def in_workspace(points: np.ndarray, bounds) -> np.ndarray:
 
 @pytest.mark.parametrize("k", [0, 2])
 def test_each_point_keeps_its_pixels_segmentation_label(demo, cfg, vocab, k):
-    ex = sgf.make_example(demo, k, cfg, vocab)
+    ex = train.make_example(demo, k, cfg, vocab)
     cloud = synthetic.camera_points(demo["depth"][k, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
     kept = np.flatnonzero(in_workspace(cloud, cfg.bounds))  # pixel indices, row-major
     pick = np.linspace(0, len(kept) - 1, cfg.n_gaussians).round().astype(int)
@@ -593,7 +594,7 @@ def test_each_point_keeps_its_pixels_segmentation_label(demo, cfg, vocab, k):
 
 @pytest.mark.parametrize("k", [0, 2])
 def test_make_example_keys_shapes_and_values(demo, cfg, vocab, k):
-    ex = sgf.make_example(demo, k, cfg, vocab)
+    ex = train.make_example(demo, k, cfg, vocab)
     assert {key: tuple(v.shape) for key, v in ex.items()} == EXAMPLE_SHAPES
     bounds = cfg.bounds
     cloud = synthetic.camera_points(demo["depth"][k, 0], demo["intrinsics"][0], demo["world_to_camera"][0])
@@ -658,8 +659,8 @@ def test_policy_inputs_of_make_example_and_of_a_live_observation_are_the_front_c
         "proprio": np.append(demo["proprio"][k], k * cfg.timestep_scale),
         "gripper_pose": demo["gripper_pose"][k],
     }
-    example = sgf.make_example(demo, k, cfg, vocab)
-    live = sgf.observation_tensors(rgb, depth, demo["intrinsics"][0], demo["world_to_camera"][0], demo["proprio"][k],
+    example = train.make_example(demo, k, cfg, vocab)
+    live = train.observation_tensors(rgb, depth, demo["intrinsics"][0], demo["world_to_camera"][0], demo["proprio"][k],
                                    demo["gripper_pose"][k], k, synthetic.INSTRUCTION, cfg, vocab, seg=seg)
     assert set(live) == set(POLICY_INPUTS)
     for inputs in (example, live):
@@ -674,8 +675,8 @@ AUG = {"translation": torch.tensor([0.04, -0.03, 0.0]), "yaw": 25.0, "views": to
 
 def test_augmentation_moves_scene_action_and_cameras_together(demo, cfg, vocab):
     k = 1
-    base = sgf.make_example(demo, k, cfg, vocab, {"translation": torch.zeros(3), "yaw": 0.0, "views": AUG["views"]})
-    aug = sgf.make_example(demo, k, cfg, vocab, AUG)
+    base = train.make_example(demo, k, cfg, vocab, {"translation": torch.zeros(3), "yaw": 0.0, "views": AUG["views"]})
+    aug = train.make_example(demo, k, cfg, vocab, AUG)
     bounds = cfg.bounds
     lo, hi = np.array(bounds[:3]), np.array(bounds[3:])
     Rz = synthetic.rotation_z(AUG["yaw"])
@@ -714,7 +715,7 @@ def test_augmentation_moves_scene_action_and_cameras_together(demo, cfg, vocab):
     g = sgf.GaussianRegressor(cfg)(torch.randn(1, cfg.encoder_channels, *(3 * [cfg.voxel_resolution])),
                                    base["points"][None], base["point_colors"][None])
     g = {key: v[0].detach() for key, v in g.items()}
-    T = sgf.yaw_transform(AUG["translation"], AUG["yaw"], bounds)
+    T = train.yaw_transform(AUG["translation"], AUG["yaw"], bounds)
     q_yaw = sgf.euler_to_quat(torch.tensor([0.0, 0.0, AUG["yaw"]]))
     g_moved = dict(g, means=sgf.transform_points(T, g["means"]),
                    quats=sgf.quat_multiply(q_yaw.expand_as(g["quats"]), g["quats"]))
@@ -728,8 +729,8 @@ def test_augmentation_moves_scene_action_and_cameras_together(demo, cfg, vocab):
 
 def test_augmentation_is_skipped_when_it_would_push_the_action_out(demo, cfg, vocab):
     far = {"translation": torch.tensor([0.5, 0.0, 0.0]), "yaw": 10.0, "views": torch.tensor([0])}
-    base = sgf.make_example(demo, 0, cfg, vocab)
-    ex = sgf.make_example(demo, 0, cfg, vocab, far)
+    base = train.make_example(demo, 0, cfg, vocab)
+    ex = train.make_example(demo, 0, cfg, vocab, far)
     for key in base:
         torch.testing.assert_close(ex[key], base[key])
 
@@ -737,14 +738,14 @@ def test_augmentation_is_skipped_when_it_would_push_the_action_out(demo, cfg, vo
 @given(seed=st.integers(0, 2 ** 31 - 1))
 def test_sample_augmentation_ranges(seed):
     cfg = synthetic.tiny_config()
-    a = sgf.sample_augmentation(torch.Generator().manual_seed(seed), cfg)
+    a = train.sample_augmentation(torch.Generator().manual_seed(seed), cfg)
     assert a["translation"][2].item() == 0.0
     assert a["translation"][:2].abs().max().item() <= cfg.aug_translation
     assert abs(a["yaw"]) <= cfg.aug_yaw
     views = a["views"].tolist()
     assert len(views) == cfg.render_views and len(set(views)) == len(views)
     assert all(0 <= v < cfg.n_views for v in views)
-    b = sgf.sample_augmentation(torch.Generator().manual_seed(seed), cfg)
+    b = train.sample_augmentation(torch.Generator().manual_seed(seed), cfg)
     assert torch.equal(a["translation"], b["translation"]) and a["yaw"] == b["yaw"]
 
 
@@ -753,7 +754,7 @@ def test_make_example_without_points_in_bounds_raises(demo, cfg, vocab, frame):
     empty = dict(demo, depth=demo["depth"].copy())
     empty["depth"][0 if frame == "current" else 1, 0] = synthetic.FAR_DEPTH
     with pytest.raises(ValueError, match="no points"):
-        sgf.make_example(empty, 0, cfg, vocab)
+        train.make_example(empty, 0, cfg, vocab)
 
 
 # ----------------------------------------------------------------------------------------------
