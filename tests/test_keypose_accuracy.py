@@ -1,0 +1,39 @@
+"""benchmarks/keypose_accuracy.py's sorting of a missed key pose, against hand-made cases."""
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+import keypose_accuracy as ka  # noqa: E402
+
+TARGETS = torch.tensor([[5, 5, 5], [20, 5, 5], [20, 20, 10]])  # three key poses of one demo
+
+
+def kind(predicted_first):
+    predicted = TARGETS.clone()
+    predicted[0] = torch.tensor(predicted_first)
+    return ka.miss_kind(predicted, TARGETS, 0)
+
+
+def test_within_one_voxel_on_every_axis_is_no_miss():
+    assert kind([5, 5, 5]) is None and kind([6, 4, 6]) is None
+
+
+def test_a_prediction_on_another_key_poses_target_is_the_wrong_stage():
+    assert kind([21, 5, 4]) == "another key pose of the demo"  # one voxel from key pose 1's target
+    assert kind([20, 20, 10]) == "another key pose of the demo"
+
+
+def test_two_or_three_voxels_off_is_a_near_miss_and_further_is_elsewhere():
+    assert kind([7, 5, 5]) == "2-3 voxels off"
+    assert kind([5, 2, 8]) == "2-3 voxels off"
+    assert kind([5, 5, 9]) == "elsewhere"  # four voxels off, near no other target
+    assert kind([12, 12, 12]) == "elsewhere"
+
+
+def test_the_key_pose_itself_does_not_count_as_another():
+    predicted = TARGETS.clone()
+    predicted[0] = torch.tensor([30, 30, 30])
+    assert ka.miss_kind(predicted, TARGETS, 0) == "elsewhere"
+    assert ka.miss_kind(predicted, TARGETS, 1) is None
