@@ -596,7 +596,7 @@ def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
 
 def yaw_transform(translation: torch.Tensor, yaw_deg: float, bounds) -> torch.Tensor:
     """[4,4]: rotate by yaw about the workspace centre's vertical axis, then translate."""
-    b = torch.as_tensor(bounds, dtype=translation.dtype).reshape(2, 3)
+    b = sgf._as_bounds(bounds, translation)
     centre = (b[0] + b[1]) / 2
     Rz = sgf.quat_to_matrix(sgf.euler_to_quat(torch.tensor([0.0, 0.0, yaw_deg], dtype=translation.dtype)))
     T = torch.eye(4, dtype=translation.dtype)
@@ -638,9 +638,9 @@ def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
     the [H*W] mask of the pixels they came from. Every input may be an array of any dtype: the
     work is float32, as the model's."""
     cam = sgf.Camera(K=torch.as_tensor(K, dtype=torch.float32), world_to_camera=torch.as_tensor(T, dtype=torch.float32),
-                 width=depth.shape[1], height=depth.shape[0])
+                     width=depth.shape[1], height=depth.shape[0])
     points = sgf.transform_points(torch.as_tensor(aug, dtype=torch.float32),
-                              sgf.depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
+                                  sgf.depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
     colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
     keep = sgf.in_bounds(points, bounds)
     return points[keep], colors[keep], keep
@@ -654,7 +654,7 @@ def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> to
     masks = []
     for d, k, t in zip(depth, K, world_to_camera):
         cam = sgf.Camera(K=torch.as_tensor(k, dtype=torch.float32), world_to_camera=torch.as_tensor(t, dtype=torch.float32),
-                     width=d.shape[1], height=d.shape[0])
+                         width=d.shape[1], height=d.shape[0])
         points = sgf.transform_points(aug, sgf.depth_to_points(torch.as_tensor(d, dtype=torch.float32), cam))
         masks.append(sgf.in_bounds(points, bounds).reshape(d.shape))
     return torch.stack(masks)
@@ -718,7 +718,7 @@ def make_example(demo: dict, k: int, cfg: sgf.Config, vocab: sgf.Vocabulary, aug
     next_seg = torch.as_tensor(demo["seg"][k + 1, 0].astype("int64"))  # [H,W]
     action_pos = sgf.transform_points(aug, pos[None])[0]
     action_quat = canonical_grasp(sgf.quat_multiply(sgf.matrix_to_quat(aug[:3, :3]),
-                                                torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32)))
+                                                    torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32)))
     example.update({
         "next_points": next_points[next_pick],  # [N,3]
         "next_point_labels": next_seg.reshape(-1)[next_keep][next_pick],  # [N] (privileged: training only)
