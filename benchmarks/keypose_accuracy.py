@@ -65,8 +65,7 @@ def miss_kind(predicted: torch.Tensor, target: torch.Tensor, k: int) -> str | No
     off = (predicted[k] - target[k]).abs().max().item()
     if off <= 1:
         return None
-    others = [j for j in range(len(target)) if j != k]
-    if any((predicted[k] - target[j]).abs().max().item() <= 1 for j in others):
+    if ((predicted[k] - target).abs().amax(1) <= 1).any():  # its own target is > 1 voxel away: another's
         return MISS_KINDS[0]
     return MISS_KINDS[1] if off <= 3 else MISS_KINDS[2]
 
