@@ -122,8 +122,8 @@ class Args:
     expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
     ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
     detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
-                                            "(sgf.visible_outlier_distance) or 'object-outliers' "
-                                            "(sgf.object_outlier_distance, per task object)")
+                                            "(visible_outlier_distance) or 'object-outliers' "
+                                            "(object_outlier_distance, per task object)")
     budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
     workers: int = arg(2, "parallel episode processes")
     figures: bool = arg(True, "write the figures as SVG: Fig. 4 / Fig. 5 style, Table 5's curve, one test episode "
@@ -286,22 +286,19 @@ def parse_baselines(text: str) -> list[tuple[str, str]]:
     return pairs
 
 
-ROBOT = tasks.SEMANTIC_CLASSES.index("robot")
-
-
 def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timestep: int,
                  ignore_robot: bool) -> dict:
     """A live observation -> a batch of one for the policy; with ignore_robot, the Gaussians that
     come from the robot's own pixels do not count for d (foresight_mask)."""
     batch = train.policy_batch(obs, env.cameras[0], cfg, vocab, timestep)
     if ignore_robot:
-        batch["foresight_mask"] = batch["point_labels"] != ROBOT
+        batch["foresight_mask"] = batch["point_labels"] != train.ROBOT_LABEL
     return batch
 
 
 def robot_pixels(obs: dict) -> torch.Tensor:
     """[H,W] bool: the front camera's pixels that show the robot (what self-filtering knows)."""
-    return torch.as_tensor(obs["seg"][0].astype(np.int64)) == ROBOT
+    return torch.as_tensor(obs["seg"][0].astype(np.int64)) == train.ROBOT_LABEL
 
 
 def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool = False):
@@ -312,7 +309,7 @@ def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool 
     seg = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
     keep = sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS)
     if ignore_robot:
-        keep &= seg != ROBOT
+        keep &= seg != train.ROBOT_LABEL
     return (points[keep], seg[keep]) if labels else points[keep]
 
 
@@ -375,6 +372,64 @@ def policy_failure(before: dict, after: dict) -> bool:
     return bool(lost or (after["closed_on_nothing"] and before["first_grasps"]))
 
 
+# ----------------------------------------------------------------------------------------------
+# Detectors beside Eq. (8), an extension not in the paper: the outlier share where the front
+# camera sees both frames (the default d), for the scene and per task object
+# ----------------------------------------------------------------------------------------------
+
+def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = train.OUTLIER_RADIUS) -> torch.Tensor:
+    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
+    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
+    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
+    empty, 1 when exactly one is."""
+    sgf._check("x", x, (None, 3), floating=True)
+    sgf._check("y", y, (None, 3), like=("x", x))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
+    x_far = ((x - y[sgf.nearest_neighbours(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
+    y_far = ((y - x[sgf.nearest_neighbours(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
+    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
+
+
+def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: sgf.Camera,
+                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
+    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
+    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
+    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by
+    the outlier share instead of Chamfer's mean of squares. Both clouds lose the same pixels (the
+    arm in either frame, dilated), so what one side loses cannot show up as an outlier of the
+    other. Measured: the arm hiding and revealing the table dominates Eq. (8)'s d on correct steps
+    (benchmarks/detection_breakdown.py)."""
+    sgf._check_camera(camera)
+    train._check_mask("robot_before", robot_before, camera)
+    train._check_mask("robot_after", robot_after, camera)
+    hidden = robot_before | robot_after  # [H,W]
+    return outlier_share(P_tilde[train.visible_points(P_tilde, camera, hidden)],
+                         P_plus[train.visible_points(P_plus, camera, hidden)])
+
+
+NOT_OBJECTS = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
+OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
+
+
+def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
+                            plus_labels: torch.Tensor, camera: sgf.Camera, robot_before: torch.Tensor,
+                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
+    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
+    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
+    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
+    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
+    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
+    sgf._check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
+    sgf._check("plus_labels", plus_labels, (P_plus.shape[0],))
+    worst = P_tilde.new_zeros(())
+    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
+        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
+        if max(a.shape[0], b.shape[0]) >= min_points:
+            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
+    return worst
+
+
 class StepDistances:
     """The distances of one key-pose step that start from observation `obs` (`o`: its policy
     input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
@@ -397,13 +452,13 @@ class StepDistances:
         return self.cloud_and_labels(o)[0]
 
     def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
-        return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
+        return visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
 
     def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
         """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
-        return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
-                                           self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
-                                           robot_pixels(o_plus))
+        return object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
+                                       self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
+                                       robot_pixels(o_plus))
 
     def line14(self, detector: str):
         """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""
@@ -1076,7 +1131,7 @@ def objects_seen(obs: dict, camera: sgf.Camera) -> torch.Tensor:
     """[M,3] the front camera's points of the task's objects: its cloud without the robot, the
     table and the background."""
     points, labels = scene_cloud(obs, camera, True, labels=True)
-    return points[~torch.isin(labels, torch.tensor(sgf.NOT_OBJECTS))]
+    return points[~torch.isin(labels, torch.tensor(NOT_OBJECTS))]
 
 
 def fig5_svg(task: str, frames: list) -> str:
@@ -1123,7 +1178,7 @@ def foresight_of_objects(frame: dict) -> torch.Tensor:
     labels = frame["batch"]["point_labels"][0]  # [N], one per Gaussian
     if "foresight_mask" in frame["batch"]:
         labels = labels[frame["batch"]["foresight_mask"][0]]  # [N'], as P~
-    return frame["predicted"][~torch.isin(labels, torch.tensor(sgf.NOT_OBJECTS))]
+    return frame["predicted"][~torch.isin(labels, torch.tensor(NOT_OBJECTS))]
 
 
 def episode_strip(record: dict, frames: list, job: dict) -> str:

@@ -1,52 +1,30 @@
 """sgf: self-correcting robot manipulation via Gaussian-splatted foresight, in one file.
 
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
-The pieces, in the paper's order (its method: "Foresight-driven self-correction", Eq. 1-8, then
-"Foresight-driven self-correcting manipulation", Eq. 9-11), after the geometry they all use; each section uses only those above it, and the plumbing at the
-end (phase 3's loss also the extension's visible_points):
+The file follows the paper's method section: "Foresight-driven self-correction" (Eq. 1-8),
+then "Foresight-driven self-correcting manipulation" (Eq. 9-11) and Algorithm 1, after the
+geometry they use (quaternions, PerAct's rotation bins, OpenCV pinhole cameras, the voxel grid)
+and Config (every size, the paper's value beside the CPU default). Each section uses only those
+above it, apart from the plumbing at the end: the input checks (every public function names
+the argument that is wrong, Config its field) and the exact nearest-neighbour search behind
+chamfer_distance. What is not in the paper lives with its user: phase 3 in train.py, the
+detectors beside Eq. (8) in evaluate.py.
 
-- geometry: quaternions (w, x, y, z), PerAct's rotation bins, pinhole cameras (OpenCV
-  convention; tasks.camera_from_pybullet builds them from PyBullet's matrices), depth -> world
-  point clouds, the voxel grid;
-- Config: every size, the paper's value beside the CPU default;
-- GaussianRegressor: f_reg, Eq. (1);
-- render_gaussians: differentiable alpha blending of 3D Gaussians, Eq. (2)-(3), with the rules of
-  the original 3DGS rasteriser (EWA projection, 0.99 cap on the weight omega, 1/255 skip, 1e-4 stop);
-- SegmentationFeatures: psi of Eq. (4) (a stand-in for Stable Diffusion features);
-  current_scene_loss: l_cur, Eq. (4);
-- ForesightPredictor: f_predict, Eq. (5)-(6);
-- chamfer_distance: Eq. (8)'s D, three lines (Eq. 7 uses it too);
-- future_scene_loss: l_pre, Eq. (7) (phase 3's loss for f_predict alone, not in the paper, is
-  train.foresight_fit_loss);
-- Vocabulary: the words of the instruction q (a stand-in for CLIP's tokenizer);
-- VoxelEncoder: f_sem, Eq. (9);
-- ActionTransformer: f_action, Eq. (10), PerceiverIO with PerAct's heads; beside it
-  LanguageEncoder, q's stand-in for CLIP's text tower (built from the same attention block);
-- action_loss: l_action; total_loss: Eq. (11);
-- ForesightPolicy: the parts together;
-- self_correcting_step: Algorithm 1, its lines numbered as in the paper;
-- an extension, not in the paper, after the method: visible_outlier_distance, the share of
-  points off by 1.5 cm where the camera sees both frames, and object_outlier_distance, the same
-  share per task object, the largest (evaluate.py's default d beside Eq. (8)); it stays in this
-  file because two users share it: evaluate.py's detector and train.py's phase-3 loss;
-- plumbing: the input checks (every public function names the argument that is wrong, Config
-  its field), and the exact, memory-bounded nearest-neighbour search chamfer_distance uses (a
-  uniform grid picks the pairs to compare).
-
-Reading path, in the paper's order (search for the name, or for "Eq. (n)"):
+Reading path (search for the name, or for "Eq. (n)"):
   Eq. (1)      Omega = f_reg(z)                  class GaussianRegressor
-  Eq. (2)-(3)  alpha-blended colour and feature  def render_gaussians
-  Eq. (4)      l_cur                             def current_scene_loss (psi: SegmentationFeatures)
+  Eq. (2)-(3)  alpha-blended colour and feature  def render_gaussians (the rules of 3DGS's rasteriser)
+  Eq. (4)      l_cur                             def current_scene_loss (psi: SegmentationFeatures,
+                                                 a stand-in for Stable Diffusion features)
   Eq. (5)-(6)  Omega+ = f_predict(Omega, a)      class ForesightPredictor
   Eq. (7)      l_pre                             def future_scene_loss
   Eq. (8)      d = D(mu+, P)                     def chamfer_distance
-  Algorithm 1  detect and roll back              def self_correcting_step (lines numbered 1-17; after
-                                                 the policy it runs)
   Eq. (9)      z = f_sem(o)                      class VoxelEncoder (o: def voxelize)
-  Eq. (10)     a = f_action(z, q, p)             class ActionTransformer (l_action: def action_loss)
+  Eq. (10)     a = f_action(z, q, p)             class ActionTransformer (q: Vocabulary and
+                                                 LanguageEncoder, stand-ins for CLIP; l_action)
   Eq. (11)     l_total, two phases               def total_loss, ForesightPolicy.losses
-Names: the paper's f_cur / f_pre in Algorithm 1 are f_reg / f_predict here; in Algorithm 1, o is
-the observation and d the distance, as in the paper.
+  Algorithm 1  detect and roll back              def self_correcting_step (its lines numbered 1-17)
+Names: the paper's f_cur / f_pre in Algorithm 1 are f_reg / f_predict here; o is the
+observation and d the distance, as in the paper.
 
 References: Kerbl et al. 2023, "3D Gaussian Splatting for Real-Time Radiance Field Rendering"
 (3DGS); Zwicker et al. 2002, "EWA Splatting" (EWA); Jaegle et al. 2021, "Perceiver IO";
@@ -79,12 +57,9 @@ OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly op
 HAND_SCALE = 0.05  # m, f_predict: a Gaussian's position in the gripper's frame is read in units of this
 # (about the fingers' reach), squashed by tanh, so that the MLP resolves "between the fingers"
 GATE_START_LOGIT = -5.0  # f_predict: sigmoid(-5) = 0.007, at first nothing follows the gripper
-ROBOT_LABEL = 2  # tasks.SEMANTIC_CLASSES.index("robot") (a test keeps the two equal)
 INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
 MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
 COLOR_CLAMP = 0.02  # f_reg: a pixel colour is clamped to [0.02, 0.98] before its logit (0 and 1 have none)
-OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off" (the detector's
-# resolution, about a pixel of the front camera at the table; phase 3 calls a point moving beyond it)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -729,14 +704,14 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
 
     Exact and differentiable (the gradient flows through the nearest pair, as for min); memory is
-    O(chunk + N + M) rather than O(N M). _nearest, the exact search, is plumbing at the file's end.
+    O(chunk + N + M) rather than O(N M). nearest_neighbours, the exact search, is plumbing at the file's end.
     """
     _check("x", x, (None, 3), floating=True)
     _check("y", y, (None, 3), like=("x", x))
     if x.shape[0] == 0 or y.shape[0] == 0:
         raise ValueError(f"chamfer_distance needs non-empty clouds, got x {list(x.shape)} and y {list(y.shape)}")
-    x_to_y = ((x - y[_nearest(x, y)]) ** 2).sum(1).mean()
-    y_to_x = ((y - x[_nearest(y, x)]) ** 2).sum(1).mean()
+    x_to_y = ((x - y[nearest_neighbours(x, y)]) ** 2).sum(1).mean()
+    y_to_x = ((y - x[nearest_neighbours(y, x)]) ** 2).sum(1).mean()
     return x_to_y + y_to_x
 
 
@@ -1167,98 +1142,6 @@ def self_correcting_step(policy: ForesightPolicy, o: dict, a_prev: dict, execute
                        observation=observation, predicted_points=P_tilde, observed_points=P_plus)
 
 
-# ----------------------------------------------------------------------------------------------
-# An extension, not in the paper: a visibility-aware, robust detector beside Eq. (8) (evaluate.py's default d)
-# ----------------------------------------------------------------------------------------------
-
-ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
-
-
-def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
-    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
-    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
-    _check_camera(camera)
-    _check("points", points, (None, 3), floating=True)
-    cam = transform_points(camera.world_to_camera.to(points), points)  # [N,3]
-    z = cam[:, 2]
-    K = camera.K.to(points)
-    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
-    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
-    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
-    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
-
-
-def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
-    _check(name, mask, (camera.height, camera.width))
-    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
-        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
-
-
-def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
-                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
-    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
-    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
-    _check_camera(camera)
-    _check_mask("hidden", hidden, camera)
-    if dilation > 0:
-        hidden = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0.5
-    pixels = pixel_of(points, camera)
-    keep = pixels >= 0
-    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
-    return keep
-
-
-def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
-    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
-    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
-    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
-    empty, 1 when exactly one is."""
-    _check("x", x, (None, 3), floating=True)
-    _check("y", y, (None, 3), like=("x", x))
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
-    x_far = ((x - y[_nearest(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
-    y_far = ((y - x[_nearest(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
-
-
-def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
-                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
-    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
-    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
-    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by the outlier share instead of Chamfer's mean of
-    squares. Both clouds lose the same pixels (the arm in either frame, dilated), so what one side
-    loses cannot show up as an outlier of the other. Measured: the arm hiding and revealing the
-    table dominates Eq. (8)'s d on correct steps (benchmarks/detection_breakdown.py)."""
-    _check_camera(camera)
-    _check_mask("robot_before", robot_before, camera)
-    _check_mask("robot_after", robot_after, camera)
-    hidden = robot_before | robot_after  # [H,W]
-    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)], P_plus[visible_points(P_plus, camera, hidden)])
-
-
-NOT_OBJECTS = (0, 1, ROBOT_LABEL)  # the labels of the background, the table and the robot (tasks.SEMANTIC_CLASSES[:3])
-OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
-
-
-def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
-                            plus_labels: torch.Tensor, camera: Camera, robot_before: torch.Tensor,
-                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
-    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
-    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
-    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
-    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
-    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
-    _check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
-    _check("plus_labels", plus_labels, (P_plus.shape[0],))
-    worst = P_tilde.new_zeros(())
-    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
-        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
-        if max(a.shape[0], b.shape[0]) >= min_points:
-            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
-    return worst
-
-
 # ==============================================================================================
 # Plumbing: the input checks and the fast exact nearest-neighbour search the method calls
 # ==============================================================================================
@@ -1514,7 +1397,7 @@ def _nearest_grid(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         return index
 
 
-def _nearest(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def nearest_neighbours(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """For each row of x [N,3] the index of its nearest row of y [M,3]: the grid for large
     clouds, the scan for small ones."""
     if x.shape[0] * y.shape[0] < CHAMFER_GRID_MIN_PAIRS:

@@ -343,13 +343,59 @@ def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, ch
     return cached
 
 
+# ----------------------------------------------------------------------------------------------
+# What the front camera sees in both frames: phase 3's loss compares only that, as evaluate.py's
+# detectors do (not in the paper)
+# ----------------------------------------------------------------------------------------------
+
+OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off" (the detector's
+# resolution, about a pixel of the front camera at the table; phase 3 calls a point moving beyond it)
+ROBOT_LABEL = tasks.SEMANTIC_CLASSES.index("robot")  # its Gaussians and points are left out
+ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
+
+
+def pixel_of(points: torch.Tensor, camera: sgf.Camera) -> torch.Tensor:
+    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
+    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
+    sgf._check_camera(camera)
+    sgf._check("points", points, (None, 3), floating=True)
+    cam = sgf.transform_points(camera.world_to_camera.to(points), points)  # [N,3]
+    z = cam[:, 2]
+    K = camera.K.to(points)
+    uv = cam[:, :2] / z.clamp_min(sgf.NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
+    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+    inside = (z > sgf.NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
+
+
+def _check_mask(name: str, mask: torch.Tensor, camera: sgf.Camera) -> None:
+    sgf._check(name, mask, (camera.height, camera.width))
+    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
+        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
+
+
+def visible_points(points: torch.Tensor, camera: sgf.Camera, hidden: torch.Tensor,
+                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
+    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
+    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
+    sgf._check_camera(camera)
+    _check_mask("hidden", hidden, camera)
+    if dilation > 0:
+        grown = nn.functional.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)
+        hidden = grown[0, 0] > 0.5
+    pixels = pixel_of(points, camera)
+    keep = pixels >= 0
+    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
+    return keep
+
+
 def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
     """Phase 3's loss (not in the paper): Eq. (7)'s Chamfer term on the points failure detection
     compares, per semantic class, plus lambda_still x the mean squared residual delta_i, plus
     lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
     motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
     link poses, training only, as the labels are), averaged over what moves more than
-    sgf.OUTLIER_RADIUS and what does not in each class, so that one carried block among several
+    OUTLIER_RADIUS and what does not in each class, so that one carried block among several
     weighs as much as the blocks that stay.
 
     Detection compares the foresight of the scene with the observed scene where the front camera
@@ -369,18 +415,18 @@ def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
         hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
         mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
         obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
-        keep = (labels != sgf.ROBOT_LABEL) & sgf.visible_points(mu.detach(), camera, hidden)  # [N]
-        obs_keep = (obs_labels != sgf.ROBOT_LABEL) & sgf.visible_points(obs, camera, hidden)  # [M]
+        keep = (labels != ROBOT_LABEL) & visible_points(mu.detach(), camera, hidden)  # [N]
+        obs_keep = (obs_labels != ROBOT_LABEL) & visible_points(obs, camera, hidden)  # [M]
         terms = [sgf.chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
                  for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
         if terms:
             chamfer = chamfer + torch.stack(terms).mean()
-        scene = labels != sgf.ROBOT_LABEL
+        scene = labels != ROBOT_LABEL
         if bool(scene.any()):
             still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
         if cfg.lambda_flow > 0 and bool(scene.any()):
             error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
-            moving = batch["point_flow"][b].norm(dim=-1) > sgf.OUTLIER_RADIUS  # [N]
+            moving = batch["point_flow"][b].norm(dim=-1) > OUTLIER_RADIUS  # [N]
             group = labels * 2 + moving.long()  # each class split into what moves and what stays
             flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
     chamfer, still, flow = chamfer / B, still / B, flow / B
@@ -724,8 +770,8 @@ def make_example(demo: dict, k: int, cfg: sgf.Config, vocab: sgf.Vocabulary, aug
         "next_point_labels": next_seg.reshape(-1)[next_keep][next_pick],  # [N] (privileged: training only)
         "front_K": torch.as_tensor(K[0], dtype=torch.float32),  # [3,3]
         "front_T": torch.as_tensor(W2C[0], dtype=torch.float32) @ torch.linalg.inv(aug),  # [4,4] of the moved scene
-        "robot_pixels": torch.as_tensor(demo["seg"][k, 0] == sgf.ROBOT_LABEL),  # [H,W] bool, the arm before
-        "next_robot_pixels": next_seg == sgf.ROBOT_LABEL,  # [H,W] bool, the arm after
+        "robot_pixels": torch.as_tensor(demo["seg"][k, 0] == ROBOT_LABEL),  # [H,W] bool, the arm before
+        "next_robot_pixels": next_seg == ROBOT_LABEL,  # [H,W] bool, the arm after
         "trans_index": sgf.point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
         "rot_bins": sgf.discretize_rotation(action_quat),  # [3]
         "grip": torch.tensor(int(bool(demo["action_gripper_open"][k]))),

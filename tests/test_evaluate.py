@@ -714,7 +714,7 @@ def test_fig_5_draws_the_objects_and_leaves_out_the_table_the_background_and_the
         seen = evaluate.objects_seen(obs, cam)
     finally:
         env.close()
-    objects = ~torch.isin(labels, torch.tensor(sgf.NOT_OBJECTS))
+    objects = ~torch.isin(labels, torch.tensor(evaluate.NOT_OBJECTS))
     assert 0 < len(seen) == int(objects.sum()) < len(points)
     assert torch.equal(seen, points[objects])
 
