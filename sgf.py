@@ -50,8 +50,6 @@ MIN_TRANSMITTANCE = 1e-4  # 3DGS: a pixel stops before transmittance would fall 
 EWA_LOWPASS = 0.3  # 3DGS: low-pass filter added to the 2D covariance, in px^2 (EWA Eq. 31)
 NEAR_Z = 0.01  # gsplat's near_plane: camera z <= 0.01 is dropped (the 3DGS rasteriser culls z <= 0.2)
 FRUSTUM_CLAMP = 1.3  # 3DGS: x/z, y/z clamped to 1.3 x the half field of view when forming J
-ROTATION_BINS = 72  # PerAct: 72 bins of 5 degrees per Euler axis
-ROTATION_RESOLUTION = 360.0 / ROTATION_BINS  # degrees per bin
 SCALE_START_LOGIT = -2.0  # f_reg: sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
 OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly opaque
 HAND_SCALE = 0.05  # m, f_predict: a Gaussian's position in the gripper's frame is read in units of this
@@ -135,16 +133,17 @@ def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.stack([x, y, z], -1))
 
 
-def discretize_rotation(q: torch.Tensor) -> torch.Tensor:
-    """[...,4] quaternions -> [...,3] long bin indices in [0, 72) per Euler axis (PerAct)."""
+def discretize_rotation(q: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """[...,4] quaternions -> [...,3] long bin indices in [0, n_bins) per Euler axis (PerAct: 72
+    bins of 5 degrees); bin b is centred at b x 360 / n_bins - 180 degrees."""
     euler = quat_to_euler(q) + 180.0  # [0, 360]
-    bins = torch.round(euler / ROTATION_RESOLUTION).long()
-    return bins % ROTATION_BINS  # 360 degrees is bin 0 again
+    bins = torch.round(euler / (360.0 / n_bins)).long()
+    return bins % n_bins  # 360 degrees is bin 0 again
 
 
-def undiscretize_rotation(bins: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
+def undiscretize_rotation(bins: torch.Tensor, n_bins: int, dtype=torch.float32) -> torch.Tensor:
     """[...,3] bin indices -> [...,4] quaternions at the bin centres."""
-    return euler_to_quat(bins.to(dtype) * ROTATION_RESOLUTION - 180.0)
+    return euler_to_quat(bins.to(dtype) * (360.0 / n_bins) - 180.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -289,7 +288,7 @@ class Config:
     max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
-    rotation_bins: int = ROTATION_BINS  # 72 per Euler axis, 5 degrees (paper)
+    rotation_bins: int = 72  # per Euler axis, 5 degrees each (paper, PerAct)
     # f_reg, f_predict
     feature_dim: int = 8  # semantic feature h per Gaussian, psi's embedding (paper: Stable Diffusion features)
     n_semantic_classes: int = 32  # labels the psi stand-in embeds
@@ -1031,7 +1030,7 @@ class ForesightPolicy(nn.Module):
         bins = logits["rotation"].argmax(-1)  # [B,3]
         return {"trans_index": index, "rot_bins": bins,
                 "position": voxel_to_point(index, self.cfg.bounds, R, dtype=logits["translation"].dtype),
-                "quaternion": undiscretize_rotation(bins, dtype=logits["translation"].dtype),
+                "quaternion": undiscretize_rotation(bins, self.cfg.rotation_bins, dtype=logits["translation"].dtype),
                 "gripper_open": logits["gripper"].argmax(1).to(logits["translation"].dtype),
                 "avoid_collisions": logits["collision"].argmax(1).bool()}
 

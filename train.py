@@ -773,7 +773,7 @@ def make_example(demo: dict, k: int, cfg: sgf.Config, vocab: sgf.Vocabulary, aug
         "robot_pixels": torch.as_tensor(demo["seg"][k, 0] == ROBOT_LABEL),  # [H,W] bool, the arm before
         "next_robot_pixels": next_seg == ROBOT_LABEL,  # [H,W] bool, the arm after
         "trans_index": sgf.point_to_voxel(action_pos, bounds, cfg.voxel_resolution),  # [3]
-        "rot_bins": sgf.discretize_rotation(action_quat),  # [3]
+        "rot_bins": sgf.discretize_rotation(action_quat, cfg.rotation_bins),  # [3]
         "grip": torch.tensor(int(bool(demo["action_gripper_open"][k]))),
         "coll": torch.tensor(int(bool(demo["action_avoid_collisions"][k]))),
         "action_position": action_pos, "action_quaternion": action_quat,  # [3], [4]

@@ -124,29 +124,32 @@ def wrap_deg(a):
 def test_rotation_bins_round_trip_per_euler_axis(e):
     R = euler_matrix(e)
     q = sgf.matrix_to_quat(R)
-    bins = sgf.discretize_rotation(q)
+    bins = sgf.discretize_rotation(q, 72)
     assert bins.dtype == torch.long and bins.shape == (3,)
     assert ((bins >= 0) & (bins < 72)).all()
     centre = bins.to(D) * 5.0 - 180.0
     err = wrap_deg(centre - torch.tensor(e, dtype=D)).abs()
     assert (err <= 2.5 + 1e-6).all(), (e, bins.tolist())
-    back = sgf.undiscretize_rotation(bins, dtype=D)
+    back = sgf.undiscretize_rotation(bins, 72, dtype=D)
     assert geodesic_deg(sgf.quat_to_matrix(back), R) <= 7.5 + 1e-6
 
 
 @settings(deadline=None)
-@given(q=quaternions)
-def test_rotation_bins_round_trip_geodesic(q):
-    """Any rotation, gimbal lock included: each of three Euler angles moves <= 2.5 degrees, so
-    the rotation moves <= 7.5 degrees (the geodesic metric is bi-invariant)."""
+@given(q=quaternions, n_bins=st.sampled_from([72, 36, 8]))
+def test_rotation_bins_round_trip_geodesic(q, n_bins):
+    """Any rotation, gimbal lock included: each of three Euler angles moves at most half a bin,
+    so the rotation moves at most 1.5 bins (the geodesic metric is bi-invariant)."""
     q = torch.tensor(q, dtype=D)
-    back = sgf.undiscretize_rotation(sgf.discretize_rotation(q), dtype=D)
-    assert geodesic_deg(sgf.quat_to_matrix(back), sgf.quat_to_matrix(q)) <= 7.5 + 1e-6
+    bins = sgf.discretize_rotation(q, n_bins)
+    assert ((bins >= 0) & (bins < n_bins)).all()
+    back = sgf.undiscretize_rotation(bins, n_bins, dtype=D)
+    assert geodesic_deg(sgf.quat_to_matrix(back), sgf.quat_to_matrix(q)) <= 1.5 * 360 / n_bins + 1e-6
 
 
-def test_rotation_bins_are_exact_at_bin_centres():
-    bins = torch.tensor([[0, 36, 71], [10, 20, 30], [36, 18, 54]])
-    assert torch.equal(sgf.discretize_rotation(sgf.undiscretize_rotation(bins, dtype=D)), bins)
+@pytest.mark.parametrize("n_bins", [72, 36])
+def test_rotation_bins_are_exact_at_bin_centres(n_bins):
+    bins = torch.tensor([[0, 36, 71], [10, 20, 30], [36, 18, 54]]) * n_bins // 72  # pitch (axis y) 0, -80, -90
+    assert torch.equal(sgf.discretize_rotation(sgf.undiscretize_rotation(bins, n_bins, dtype=D), n_bins), bins)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -61,7 +61,7 @@ def test_f_sem_and_f_action_shapes(cfg, vocab, batch):
     for name, index in (("teacher", batch["trans_index"]), ("argmax", None)):
         logits = policy.f_action(z, batch["tokens"], batch["proprio"], index)
         assert logits["translation"].shape == (B, R ** 3)
-        assert logits["rotation"].shape == (B, 3, sgf.ROTATION_BINS)
+        assert logits["rotation"].shape == (B, 3, cfg.rotation_bins)
         assert logits["gripper"].shape == (B, 2)
         assert logits["collision"].shape == (B, 2)
         assert all(bool(torch.isfinite(v).all()) for v in logits.values())
@@ -97,6 +97,23 @@ def test_a_patch_token_changes_the_heatmap_only_inside_its_own_patch(cfg, vocab,
         assert torch.equal(changed[b], inside)
 
 
+def test_another_rotation_bin_count_reaches_the_targets_the_heads_and_decode(demo, vocab):
+    """Config.rotation_bins is the one bin count: with 36 bins of 10 degrees the example's target
+    bins, the rotation head's width and decode's bin centres all use 36."""
+    cfg36 = synthetic.tiny_config(rotation_bins=36)
+    ex = train.make_example(demo, 1, cfg36, vocab)
+    assert ex["rot_bins"].tolist() == sgf.discretize_rotation(ex["action_quaternion"], 36).tolist()
+    policy = policy_for(cfg36, vocab)
+    batch = train.collate([ex])
+    logits = policy.f_action(policy.f_sem(batch["voxels"]), batch["tokens"], batch["proprio"], batch["trans_index"])
+    assert logits["rotation"].shape == (1, 3, 36)
+    one_hot = torch.full((1, 3, 36), -10.0).scatter(2, batch["rot_bins"][..., None], 10.0)
+    a = policy.decode({**logits, "rotation": one_hot})
+    angle = torch.rad2deg(2 * torch.acos((a["quaternion"] * batch["action_quaternion"]).sum(-1).abs().clamp(max=1)))
+    assert float(angle) <= 15.0 + 1e-4  # three Euler angles, each within half a 10-degree bin
+    assert sgf.action_loss(logits, batch, cfg36)["rot"].isfinite()
+
+
 def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
     """A heatmap peaked at voxel (i, j, k) decodes to that voxel's centre and is the minimum of
     the translation cross-entropy for the target (i, j, k): one flattening order everywhere."""
@@ -107,7 +124,7 @@ def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
     for b, (i, j, k) in enumerate(target.tolist()):
         heatmap.view(2, R, R, R)[b, i, j, k] = 50.0
     bins = torch.tensor([[0, 35, 71], [12, 0, 40]])
-    rotation = torch.full((2, 3, sgf.ROTATION_BINS), -10.0).scatter(2, bins[..., None], 10.0)
+    rotation = torch.full((2, 3, cfg.rotation_bins), -10.0).scatter(2, bins[..., None], 10.0)
     logits = {"translation": heatmap, "rotation": rotation,
               "gripper": torch.tensor([[0.0, 3.0], [3.0, 0.0]]), "collision": torch.tensor([[3.0, 0.0], [0.0, 3.0]])}
     a = policy.decode(logits)
@@ -116,7 +133,7 @@ def test_heatmap_index_order_matches_voxel_axes_in_decode_and_loss(cfg, vocab):
     centre = lo + (target.numpy() + 0.5) * (hi - lo) / R
     np.testing.assert_allclose(a["position"].numpy(), centre, atol=1e-6)
     assert torch.equal(a["rot_bins"], bins)
-    torch.testing.assert_close(a["quaternion"], sgf.undiscretize_rotation(bins))
+    torch.testing.assert_close(a["quaternion"], sgf.undiscretize_rotation(bins, cfg.rotation_bins))
     assert a["gripper_open"].tolist() == [1.0, 0.0]
     assert a["avoid_collisions"].tolist() == [False, True]
     one_hot = synthetic.tiny_config(trans_sigma=0.0, rot_sigma=0.0)
@@ -689,7 +706,7 @@ def test_augmentation_moves_scene_action_and_cameras_together(demo, cfg, vocab):
     R_action = oracles.quat_to_matrix_np(demo["action_quaternion"][k].astype(np.float64))
     np.testing.assert_allclose(oracles.quat_to_matrix_np(aug["action_quaternion"].numpy().astype(np.float64)),
                                Rz @ R_action, atol=1e-6)
-    assert aug["rot_bins"].tolist() == sgf.discretize_rotation(aug["action_quaternion"]).tolist()
+    assert aug["rot_bins"].tolist() == sgf.discretize_rotation(aug["action_quaternion"], cfg.rotation_bins).tolist()
     # the gripper pose
     np.testing.assert_allclose(aug["gripper_pose"][:3].numpy(), move(demo["gripper_pose"][k, :3]), atol=1e-6)
     np.testing.assert_allclose(oracles.quat_to_matrix_np(aug["gripper_pose"][3:].numpy().astype(np.float64)),
