@@ -3,9 +3,10 @@
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
 The file follows the paper's method section: "Foresight-driven self-correction" (Eq. 1-8),
 then "Foresight-driven self-correcting manipulation" (Eq. 9-11) and Algorithm 1, after the
-geometry they use (quaternions, PerAct's rotation bins, OpenCV pinhole cameras, the voxel grid)
-and Config (every size, the paper's value beside the CPU default). Each section uses only those
-above it, apart from the plumbing at the end: the input checks (every public function names
+geometry they use (quaternions, OpenCV pinhole cameras) and Config (every size, the paper's
+value beside the CPU default); PerAct's voxel grid and rotation bins sit beside f_sem and
+f_action, each constant beside its user. Each section uses only those above it, apart from the
+plumbing at the end: the input checks (every public function names
 the argument that is wrong, Config its field) and the exact nearest-neighbour search behind
 chamfer_distance. What is not in the paper lives with its user: phase 3 in train.py, the
 detectors beside Eq. (8) in evaluate.py.
@@ -41,26 +42,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------
-# Constants, each with its source
-# ----------------------------------------------------------------------------------------------
-
-MAX_OMEGA = 0.99  # 3DGS forward.cu: alpha = min(0.99, ...) (3DGS's alpha is the paper's omega, Eq. 2)
-MIN_OMEGA = 1.0 / 255.0  # 3DGS: a contribution below 1/255 is skipped
-MIN_TRANSMITTANCE = 1e-4  # 3DGS: a pixel stops before transmittance would fall below this
-EWA_LOWPASS = 0.3  # 3DGS: low-pass filter added to the 2D covariance, in px^2 (EWA Eq. 31)
-NEAR_Z = 0.01  # gsplat's near_plane: camera z <= 0.01 is dropped (the 3DGS rasteriser culls z <= 0.2)
-FRUSTUM_CLAMP = 1.3  # 3DGS: x/z, y/z clamped to 1.3 x the half field of view when forming J
-SCALE_START_LOGIT = -2.0  # f_reg: sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
-OPACITY_START_LOGIT = 2.0  # f_reg: sigmoid(2) = 0.88, Gaussians start nearly opaque
-HAND_SCALE = 0.05  # m, f_predict: a Gaussian's position in the gripper's frame is read in units of this
-# (about the fingers' reach), squashed by tanh, so that the MLP resolves "between the fingers"
-GATE_START_LOGIT = -5.0  # f_predict: sigmoid(-5) = 0.007, at first nothing follows the gripper
-INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
-MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
-COLOR_CLAMP = 0.02  # f_reg: a pixel colour is clamped to [0.02, 0.98] before its logit (0 and 1 have none)
-
-
-# ----------------------------------------------------------------------------------------------
 # Geometry: quaternions (w, x, y, z), rotation matrices act on column vectors
 # ----------------------------------------------------------------------------------------------
 
@@ -91,61 +72,6 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ], dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
-def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
-    """[...,3,3] rotation matrices -> [...,4] unit quaternions with w >= 0 (Shepperd's method)."""
-    m = R.reshape(-1, 3, 3)
-    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    # four candidate solutions; take the one with the largest, best-conditioned denominator
-    cand = torch.stack([
-        torch.stack([1 + trace, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
-        torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0]], -1),
-        torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], m[:, 1, 2] + m[:, 2, 1]], -1),
-        torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
-    ], dim=1)  # (B, 4 candidates, 4)
-    diag = torch.stack([1 + trace, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                        1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
-    best = diag.argmax(dim=-1)  # (B,)
-    q = cand[torch.arange(m.shape[0], device=R.device), best]  # (B, 4)
-    q = quat_normalize(q)
-    q = torch.where(q[:, :1] < 0, -q, q)
-    return q.reshape(R.shape[:-2] + (4,))
-
-
-def euler_to_quat(euler: torch.Tensor) -> torch.Tensor:
-    """[...,3] extrinsic xyz Euler angles in degrees (R = Rz Ry Rx, scipy's 'xyz') -> [...,4]."""
-    half = torch.deg2rad(euler) / 2
-    cx, cy, cz = half.cos().unbind(-1)
-    sx, sy, sz = half.sin().unbind(-1)
-    qx = torch.stack([cx, sx, torch.zeros_like(sx), torch.zeros_like(sx)], -1)
-    qy = torch.stack([cy, torch.zeros_like(sy), sy, torch.zeros_like(sy)], -1)
-    qz = torch.stack([cz, torch.zeros_like(sz), torch.zeros_like(sz), sz], -1)
-    return quat_multiply(qz, quat_multiply(qy, qx))
-
-
-def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
-    """[...,4] -> [...,3] extrinsic xyz Euler angles in degrees, each in [-180, 180]."""
-    R = quat_to_matrix(q)
-    sin_y = (-R[..., 2, 0]).clamp(-1.0, 1.0)
-    y = torch.asin(sin_y)
-    gimbal = sin_y.abs() > 1 - 1e-9
-    x = torch.where(gimbal, torch.zeros_like(y), torch.atan2(R[..., 2, 1], R[..., 2, 2]))
-    z = torch.where(gimbal, torch.atan2(-R[..., 0, 1], R[..., 1, 1]), torch.atan2(R[..., 1, 0], R[..., 0, 0]))
-    return torch.rad2deg(torch.stack([x, y, z], -1))
-
-
-def discretize_rotation(q: torch.Tensor, n_bins: int) -> torch.Tensor:
-    """[...,4] quaternions -> [...,3] long bin indices in [0, n_bins) per Euler axis (PerAct: 72
-    bins of 5 degrees); bin b is centred at b x 360 / n_bins - 180 degrees."""
-    euler = quat_to_euler(q) + 180.0  # [0, 360]
-    bins = torch.round(euler / (360.0 / n_bins)).long()
-    return bins % n_bins  # 360 degrees is bin 0 again
-
-
-def undiscretize_rotation(bins: torch.Tensor, n_bins: int, dtype=torch.float32) -> torch.Tensor:
-    """[...,3] bin indices -> [...,4] quaternions at the bin centres."""
-    return euler_to_quat(bins.to(dtype) * (360.0 / n_bins) - 180.0)
-
-
 # ----------------------------------------------------------------------------------------------
 # Geometry: cameras (OpenCV: x right, y down, z forward; pixel (r, c) centred at (c+.5, r+.5))
 # ----------------------------------------------------------------------------------------------
@@ -174,7 +100,6 @@ class Camera:
                       width=self.width, height=self.height)
 
 
-
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply a [4,4] rigid transform to [N,3] points."""
     _check("points", points, (None, 3), finite=False, floating=True)  # on the hot path: no sync
@@ -201,66 +126,6 @@ def in_bounds(points: torch.Tensor, bounds) -> torch.Tensor:
     _check("points", points, (None, 3), floating=True)  # integer points would round the bounds
     b = _as_bounds(bounds, points)
     return ((points >= b[0]) & (points < b[1])).all(-1)
-
-
-# ----------------------------------------------------------------------------------------------
-# Geometry: the voxel grid (PerAct's 10 channels)
-# ----------------------------------------------------------------------------------------------
-
-VOXEL_CHANNELS = 10  # mean xyz (3), mean rgb (3), normalised voxel index (3), occupancy (1)
-
-
-def point_to_voxel(points: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
-    """[...,3] world points -> [...,3] long voxel indices (clamped into the grid)."""
-    _check("points", points, (..., 3), floating=True)
-    R = _check_resolution(resolution)
-    b = _as_bounds(bounds, points)
-    idx = torch.floor((points - b[0]) / (b[1] - b[0]) * R).long()
-    return idx.clamp(0, R - 1)
-
-
-def voxel_to_point(index: torch.Tensor, bounds, resolution: int, dtype=torch.float32) -> torch.Tensor:
-    """[...,3] voxel indices -> [...,3] world points at the voxel centres."""
-    _check("index", index, (..., 3))
-    if index.is_floating_point() or index.dtype == torch.bool:
-        raise ValueError(f"index must hold integer voxel indices (e.g. from point_to_voxel), got {index.dtype}")
-    R = _check_resolution(resolution)
-    b = _as_bounds(bounds, torch.empty(0, dtype=dtype, device=index.device))
-    return b[0] + (index.to(dtype) + 0.5) * (b[1] - b[0]) / R
-
-
-
-def flat_voxel_index(ijk: torch.Tensor, R: int) -> torch.Tensor:
-    """Voxel indices [...,3] (x, y, z) -> flat indices [...] in the order of an [R,R,R] grid."""
-    return (ijk[..., 0] * R + ijk[..., 1]) * R + ijk[..., 2]
-
-
-def voxel_index_of(flat: torch.Tensor, R: int) -> torch.Tensor:
-    """Flat indices [...] -> voxel indices [...,3]; the inverse of flat_voxel_index."""
-    return torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)
-
-def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
-    """Points [P,3] with colours [P,3] -> PerAct's voxel grid [10,R,R,R] (axes x, y, z).
-
-    Channels: mean xyz of the points in each voxel, their mean rgb, the voxel's index divided by
-    R-1 (on every voxel, occupied or not), occupancy. Points outside `bounds` are ignored.
-    """
-    _check("points", points, (None, 3), floating=True)
-    _check("colors", colors, (points.shape[0], 3), like=("points", points))
-    R = _check_resolution(resolution)
-    keep = in_bounds(points, bounds)
-    p, c = points[keep], colors[keep]
-    ijk = point_to_voxel(p, bounds, R)  # [P',3]
-    flat = flat_voxel_index(ijk, R)  # [P']
-    sums = torch.zeros(R ** 3, 7, dtype=points.dtype, device=points.device)
-    sums.index_add_(0, flat, torch.cat([p, c, torch.ones_like(p[:, :1])], 1))  # xyz, rgb, count
-    count = sums[:, 6:7]
-    means = sums[:, :6] / count.clamp(min=1)  # [R^3,6]
-    occupancy = (count > 0).to(points.dtype)
-    grid = torch.cat([means, occupancy], 1).T.reshape(7, R, R, R)  # [R^3,7] -> [7,R,R,R]
-    axis = torch.arange(R, dtype=points.dtype, device=points.device) / max(R - 1, 1)
-    index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"))  # [3,R,R,R]
-    return torch.cat([grid[:6], index, grid[6:]], 0)  # [10,R,R,R]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -338,6 +203,11 @@ class Config:
 # f_reg, Eq. (1): one Gaussian per point of the front cloud, regressed from the voxel features
 # ----------------------------------------------------------------------------------------------
 
+SCALE_START_LOGIT = -2.0  # sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
+OPACITY_START_LOGIT = 2.0  # sigmoid(2) = 0.88, Gaussians start nearly opaque
+COLOR_CLAMP = 0.02  # a pixel colour is clamped to [0.02, 0.98] before its logit (0 and 1 have none)
+
+
 def normalize_points(points: torch.Tensor, bounds) -> torch.Tensor:
     """World points [...,3] -> [-1,1] over the workspace."""
     b = _as_bounds(bounds, points)
@@ -401,6 +271,14 @@ class GaussianRegressor(nn.Module):
 #                                   pairs alone (no other pixel's pair enters it: nothing drifts);
 #   w_i = omega_i T_i               per pair, set to 0 from the pair that takes T below 1e-4 on;
 #   C_p = sum_i c_i w_i             a segmented sum: index_add of every pair into its pixel.
+
+MAX_OMEGA = 0.99  # 3DGS forward.cu: alpha = min(0.99, ...) (3DGS's alpha is the paper's omega, Eq. 2)
+MIN_OMEGA = 1.0 / 255.0  # 3DGS: a contribution below 1/255 is skipped
+MIN_TRANSMITTANCE = 1e-4  # 3DGS: a pixel stops before transmittance would fall below this
+EWA_LOWPASS = 0.3  # 3DGS: low-pass filter added to the 2D covariance, in px^2 (EWA Eq. 31)
+NEAR_Z = 0.01  # gsplat's near_plane: camera z <= 0.01 is dropped (the 3DGS rasteriser culls z <= 0.2)
+FRUSTUM_CLAMP = 1.3  # 3DGS: x/z, y/z clamped to 1.3 x the half field of view when forming J
+
 
 def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     """Sigma = R S S^T R^T (3DGS Eq. 6) from [N,4] quaternions and [N,3] standard deviations."""
@@ -620,6 +498,11 @@ def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config
 # f_predict, Eq. (5)-(6): move each Gaussian as the planned action moves the scene
 # ----------------------------------------------------------------------------------------------
 
+HAND_SCALE = 0.05  # m: a Gaussian's position in the gripper's frame is read in units of this
+# (about the fingers' reach), squashed by tanh, so that the MLP resolves "between the fingers"
+GATE_START_LOGIT = -5.0  # sigmoid(-5) = 0.007, at first nothing follows the gripper
+
+
 def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
     return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
 
@@ -762,6 +645,66 @@ class Vocabulary:
 
 
 # ----------------------------------------------------------------------------------------------
+# o for Eq. (9): PerAct's voxel grid of the front cloud (10 channels)
+# ----------------------------------------------------------------------------------------------
+
+VOXEL_CHANNELS = 10  # mean xyz (3), mean rgb (3), normalised voxel index (3), occupancy (1)
+
+
+def point_to_voxel(points: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
+    """[...,3] world points -> [...,3] long voxel indices (clamped into the grid)."""
+    _check("points", points, (..., 3), floating=True)
+    R = _check_resolution(resolution)
+    b = _as_bounds(bounds, points)
+    idx = torch.floor((points - b[0]) / (b[1] - b[0]) * R).long()
+    return idx.clamp(0, R - 1)
+
+
+def voxel_to_point(index: torch.Tensor, bounds, resolution: int, dtype=torch.float32) -> torch.Tensor:
+    """[...,3] voxel indices -> [...,3] world points at the voxel centres."""
+    _check("index", index, (..., 3))
+    if index.is_floating_point() or index.dtype == torch.bool:
+        raise ValueError(f"index must hold integer voxel indices (e.g. from point_to_voxel), got {index.dtype}")
+    R = _check_resolution(resolution)
+    b = _as_bounds(bounds, torch.empty(0, dtype=dtype, device=index.device))
+    return b[0] + (index.to(dtype) + 0.5) * (b[1] - b[0]) / R
+
+
+def flat_voxel_index(ijk: torch.Tensor, R: int) -> torch.Tensor:
+    """Voxel indices [...,3] (x, y, z) -> flat indices [...] in the order of an [R,R,R] grid."""
+    return (ijk[..., 0] * R + ijk[..., 1]) * R + ijk[..., 2]
+
+
+def voxel_index_of(flat: torch.Tensor, R: int) -> torch.Tensor:
+    """Flat indices [...] -> voxel indices [...,3]; the inverse of flat_voxel_index."""
+    return torch.stack([flat // (R * R), (flat // R) % R, flat % R], -1)
+
+
+def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int) -> torch.Tensor:
+    """Points [P,3] with colours [P,3] -> PerAct's voxel grid [10,R,R,R] (axes x, y, z).
+
+    Channels: mean xyz of the points in each voxel, their mean rgb, the voxel's index divided by
+    R-1 (on every voxel, occupied or not), occupancy. Points outside `bounds` are ignored.
+    """
+    _check("points", points, (None, 3), floating=True)
+    _check("colors", colors, (points.shape[0], 3), like=("points", points))
+    R = _check_resolution(resolution)
+    keep = in_bounds(points, bounds)
+    p, c = points[keep], colors[keep]
+    ijk = point_to_voxel(p, bounds, R)  # [P',3]
+    flat = flat_voxel_index(ijk, R)  # [P']
+    sums = torch.zeros(R ** 3, 7, dtype=points.dtype, device=points.device)
+    sums.index_add_(0, flat, torch.cat([p, c, torch.ones_like(p[:, :1])], 1))  # xyz, rgb, count
+    count = sums[:, 6:7]
+    means = sums[:, :6] / count.clamp(min=1)  # [R^3,6]
+    occupancy = (count > 0).to(points.dtype)
+    grid = torch.cat([means, occupancy], 1).T.reshape(7, R, R, R)  # [R^3,7] -> [7,R,R,R]
+    axis = torch.arange(R, dtype=points.dtype, device=points.device) / max(R - 1, 1)
+    index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"))  # [3,R,R,R]
+    return torch.cat([grid[:6], index, grid[6:]], 0)  # [10,R,R,R]
+
+
+# ----------------------------------------------------------------------------------------------
 # f_sem, Eq. (9): a multi-scale voxel encoder (a shallow 3D U-Net)
 # ----------------------------------------------------------------------------------------------
 
@@ -794,6 +737,10 @@ class VoxelEncoder(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # f_action, Eq. (10): a PerceiverIO-like transformer with PerAct's heads
 # ----------------------------------------------------------------------------------------------
+
+INIT_STD = 0.02  # learned positions and latents start as N(0, 0.02^2), as in ViT and Perceiver IO
+MLP_RATIO = 2  # an attention block's MLP is this many times wider than its tokens (a CPU-sized choice)
+
 
 class AttentionBlock(nn.Module):
     """Pre-norm attention of queries over a context (self-attention when context is queries),
@@ -905,6 +852,45 @@ class ActionTransformer(nn.Module):
         nb = self.cfg.rotation_bins
         return {"translation": heatmap, "rotation": out[:, : 3 * nb].reshape(B, 3, nb),
                 "gripper": out[:, 3 * nb: 3 * nb + 2], "collision": out[:, 3 * nb + 2:]}
+
+
+# ----------------------------------------------------------------------------------------------
+# f_action's rotation: PerAct's bins per Euler angle (extrinsic xyz, in degrees)
+# ----------------------------------------------------------------------------------------------
+
+def euler_to_quat(euler: torch.Tensor) -> torch.Tensor:
+    """[...,3] extrinsic xyz Euler angles in degrees (R = Rz Ry Rx, scipy's 'xyz') -> [...,4]."""
+    half = torch.deg2rad(euler) / 2
+    cx, cy, cz = half.cos().unbind(-1)
+    sx, sy, sz = half.sin().unbind(-1)
+    qx = torch.stack([cx, sx, torch.zeros_like(sx), torch.zeros_like(sx)], -1)
+    qy = torch.stack([cy, torch.zeros_like(sy), sy, torch.zeros_like(sy)], -1)
+    qz = torch.stack([cz, torch.zeros_like(sz), torch.zeros_like(sz), sz], -1)
+    return quat_multiply(qz, quat_multiply(qy, qx))
+
+
+def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
+    """[...,4] -> [...,3] extrinsic xyz Euler angles in degrees, each in [-180, 180]."""
+    R = quat_to_matrix(q)
+    sin_y = (-R[..., 2, 0]).clamp(-1.0, 1.0)
+    y = torch.asin(sin_y)
+    gimbal = sin_y.abs() > 1 - 1e-9
+    x = torch.where(gimbal, torch.zeros_like(y), torch.atan2(R[..., 2, 1], R[..., 2, 2]))
+    z = torch.where(gimbal, torch.atan2(-R[..., 0, 1], R[..., 1, 1]), torch.atan2(R[..., 1, 0], R[..., 0, 0]))
+    return torch.rad2deg(torch.stack([x, y, z], -1))
+
+
+def discretize_rotation(q: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """[...,4] quaternions -> [...,3] long bin indices in [0, n_bins) per Euler axis (PerAct: 72
+    bins of 5 degrees); bin b is centred at b x 360 / n_bins - 180 degrees."""
+    euler = quat_to_euler(q) + 180.0  # [0, 360]
+    bins = torch.round(euler / (360.0 / n_bins)).long()
+    return bins % n_bins  # 360 degrees is bin 0 again
+
+
+def undiscretize_rotation(bins: torch.Tensor, n_bins: int, dtype=torch.float32) -> torch.Tensor:
+    """[...,3] bin indices -> [...,4] quaternions at the bin centres."""
+    return euler_to_quat(bins.to(dtype) * (360.0 / n_bins) - 180.0)
 
 
 # ----------------------------------------------------------------------------------------------

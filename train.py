@@ -640,6 +640,26 @@ def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
 # Examples: a keyframe transition of a demo -> the policy's tensors (with PerAct's SE(3) augmentation)
 # ----------------------------------------------------------------------------------------------
 
+def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
+    """[...,3,3] rotation matrices -> [...,4] unit quaternions with w >= 0 (Shepperd's method)."""
+    m = R.reshape(-1, 3, 3)
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    # four candidate solutions; take the one with the largest, best-conditioned denominator
+    cand = torch.stack([
+        torch.stack([1 + trace, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
+        torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0]], -1),
+        torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], m[:, 1, 2] + m[:, 2, 1]], -1),
+        torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
+    ], dim=1)  # (B, 4 candidates, 4)
+    diag = torch.stack([1 + trace, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+                        1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
+    best = diag.argmax(dim=-1)  # (B,)
+    q = cand[torch.arange(m.shape[0], device=R.device), best]  # (B, 4)
+    q = sgf.quat_normalize(q)
+    q = torch.where(q[:, :1] < 0, -q, q)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
 def yaw_transform(translation: torch.Tensor, yaw_deg: float, bounds) -> torch.Tensor:
     """[4,4]: rotate by yaw about the workspace centre's vertical axis, then translate."""
     b = sgf._as_bounds(bounds, translation)
@@ -719,7 +739,7 @@ def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, t
     pick = subsample(points.shape[0], cfg.n_gaussians)
     labels = torch.zeros(points.shape[0], dtype=torch.long) if seg is None else \
         torch.as_tensor(seg.astype("int64") if hasattr(seg, "astype") else seg).reshape(-1)[keep]
-    q_aug = sgf.matrix_to_quat(aug[:3, :3])
+    q_aug = matrix_to_quat(aug[:3, :3])
     pose = torch.as_tensor(gripper_pose, dtype=torch.float32)
     extra = {} if flow is None else {  # a motion turns with the scene: R_aug v for every row v
         "point_flow": (torch.as_tensor(flow, dtype=torch.float32).reshape(-1, 3)[keep] @ aug[:3, :3].T)[pick]}  # [N,3]
@@ -763,7 +783,7 @@ def make_example(demo: dict, k: int, cfg: sgf.Config, vocab: sgf.Vocabulary, aug
     next_pick = subsample(next_points.shape[0], cfg.n_gaussians)
     next_seg = torch.as_tensor(demo["seg"][k + 1, 0].astype("int64"))  # [H,W]
     action_pos = sgf.transform_points(aug, pos[None])[0]
-    action_quat = canonical_grasp(sgf.quat_multiply(sgf.matrix_to_quat(aug[:3, :3]),
+    action_quat = canonical_grasp(sgf.quat_multiply(matrix_to_quat(aug[:3, :3]),
                                                     torch.as_tensor(demo["action_quaternion"][k], dtype=torch.float32)))
     example.update({
         "next_points": next_points[next_pick],  # [N,3]

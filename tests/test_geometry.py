@@ -63,7 +63,7 @@ def test_quat_to_matrix_is_the_axis_angle_rotation(q):
 @given(q=quaternions)
 def test_quat_matrix_round_trip(q):
     q = torch.tensor(q, dtype=D)
-    back = sgf.matrix_to_quat(sgf.quat_to_matrix(q))
+    back = train.matrix_to_quat(sgf.quat_to_matrix(q))
     assert back[0] >= 0
     assert back.norm().item() == pytest.approx(1.0, abs=1e-12)
     assert same_rotation(back, q)
@@ -74,13 +74,13 @@ def test_matrix_to_quat_near_180_degrees():
     # w ~ 0: the trace-based formula is ill-conditioned here, Shepperd's branch must not be
     for q in ([0.0, 1.0, 0.0, 0.0], [1e-9, 0.0, 0.6, 0.8], [0.0, 0.6, 0.0, -0.8]):
         q = torch.tensor(q, dtype=D)
-        back = sgf.matrix_to_quat(sgf.quat_to_matrix(q))
+        back = train.matrix_to_quat(sgf.quat_to_matrix(q))
         assert torch.allclose(sgf.quat_to_matrix(back), sgf.quat_to_matrix(q), atol=1e-12)
 
 
 def test_matrix_to_quat_batched():
     q = torch.randn(5, 7, 4, dtype=D, generator=torch.Generator().manual_seed(0))
-    back = sgf.matrix_to_quat(sgf.quat_to_matrix(q))
+    back = train.matrix_to_quat(sgf.quat_to_matrix(q))
     assert back.shape == (5, 7, 4)
     assert torch.allclose(sgf.quat_to_matrix(back), sgf.quat_to_matrix(q), atol=1e-12)
 
@@ -123,7 +123,7 @@ def wrap_deg(a):
 @given(e=st.tuples(st.floats(-180, 180), st.floats(-85.0, 85.0), st.floats(-180, 180)))
 def test_rotation_bins_round_trip_per_euler_axis(e):
     R = euler_matrix(e)
-    q = sgf.matrix_to_quat(R)
+    q = train.matrix_to_quat(R)
     bins = sgf.discretize_rotation(q, 72)
     assert bins.dtype == torch.long and bins.shape == (3,)
     assert ((bins >= 0) & (bins < 72)).all()
