@@ -94,6 +94,11 @@ class Camera:
     def camera_to_world(self) -> torch.Tensor:
         return torch.linalg.inv(self.world_to_camera)
 
+    def to(self, device=None, dtype=None) -> "Camera":
+        return Camera(K=self.K.to(device=device, dtype=dtype),
+                      world_to_camera=self.world_to_camera.to(device=device, dtype=dtype),
+                      width=self.width, height=self.height)
+
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply a [4,4] rigid transform to [N,3] points."""

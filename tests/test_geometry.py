@@ -163,6 +163,8 @@ def test_camera_keyword_construction():
     assert cam.width == 64 and cam.height == 48
     assert torch.equal(cam.K, K) and torch.equal(cam.world_to_camera, T)
     assert torch.allclose(cam.camera_to_world, torch.eye(4))
+    cam64 = cam.to(dtype=D)
+    assert cam64.K.dtype == D and cam64.world_to_camera.dtype == D and cam64.width == 64
 
 
 @pytest.mark.parametrize("kwargs,name", [
