@@ -181,76 +181,6 @@ def parse_args(argv=None) -> Args:
     return args
 
 
-def argument_problems(args: Args) -> list[str]:
-    """What is wrong with the arguments, one sentence each (empty when they can run)."""
-    problems = []
-    if args.self_correction not in ("on", "off", "both"):
-        problems.append(f"--self-correction must be on, off or both, got {args.self_correction!r}")
-    try:
-        tasks.resolve_tasks(args.tasks)
-    except ValueError as e:
-        problems.append(f"--tasks: {e}")
-    seeds = [s.strip() for s in args.seeds.split(",")]
-    if not all(s.isdigit() for s in seeds):
-        problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
-    if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
-        problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
-                        f"got {args.tau}")
-    if args.split not in ("test", "val"):
-        problems.append(f"--split must be test or val, got {args.split!r}")
-    if args.tau_rule not in ("quantile", "val-sweep"):
-        problems.append(f"--tau-rule must be quantile or val-sweep, got {args.tau_rule!r}")
-    if not 0.0 < args.tau_quantile < 1.0:
-        problems.append(f"--tau-quantile must lie in (0, 1), got {args.tau_quantile}")
-    for name in ("episodes", "workers"):
-        if getattr(args, name) < 1:
-            problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
-    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes", "injected_episodes"):
-        if getattr(args, name) < 0:
-            problems.append(f"--{name.replace('_', '-')} must be at least 0, got {getattr(args, name)}")
-    for name in ("slip_prob", "disturbance_prob"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            problems.append(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(args, name)}")
-    if not (math.isfinite(args.pose_noise) and args.pose_noise >= 0):
-        problems.append(f"--pose-noise must be a finite number >= 0 (m), got {args.pose_noise}")
-    if not (math.isfinite(args.budget_factor) and args.budget_factor > 0):
-        problems.append(f"--budget-factor must be positive, got {args.budget_factor}")
-    bad = [q for q in args.perturbations.split(",") if q not in tasks.PERTURBATIONS]
-    if args.perturbations not in ("all", "none") and bad:
-        problems.append(f"--perturbations: unknown {', '.join(bad)}; valid: all, none or a list of "
-                        f"{', '.join(tasks.PERTURBATIONS)}")
-    if args.sweep not in ("auto", "none"):
-        try:
-            if not all(float(t) >= 0 for t in args.sweep.split(",")):
-                raise ValueError
-        except ValueError:
-            problems.append(f"--sweep must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
-    problem = train.out_folder_problem(Path(args.out))
-    if problem:
-        problems.append(f"--out {args.out}: {problem}")
-    if args.device not in ("cpu", "cuda"):
-        problems.append(f"--device must be cpu or cuda, got {args.device!r}")
-    if not (args.policy_actor or args.expert_actor or args.baselines.strip()):
-        problems.append("--policy-actor off and --expert-actor off leave nothing to run (unless --baselines)")
-    try:
-        for name, path in parse_baselines(args.baselines):
-            if not os.path.isfile(path):
-                problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
-    except ValueError as e:
-        problems.append(f"--baselines: {e}")
-    if args.show:
-        task, sep, seed = args.show.rpartition(":")
-        if not sep or not seed.isdigit():
-            problems.append(f"--show must be TASK:SEED with SEED a non-negative integer, e.g. close_jar:3; "
-                            f"got {args.show!r}")
-        elif task not in tasks.TASKS:
-            problems.append(f"--show: unknown task {task!r}; valid: "
-                            f"{', '.join(tasks.TASK_NAMES + tasks.TABLE2_TASK_NAMES)}")
-    if args.detector not in DETECTORS:
-        problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
-    return problems
-
-
 # ----------------------------------------------------------------------------------------------
 # One episode: the policy in the loop, Algorithm 1 at every key pose
 # ----------------------------------------------------------------------------------------------
@@ -889,6 +819,497 @@ def markdown_table(header: list, rows: list) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
+# The evaluation
+# ----------------------------------------------------------------------------------------------
+
+def argument_problems(args: Args) -> list[str]:
+    """What is wrong with the arguments, one sentence each (empty when they can run)."""
+    problems = []
+    if args.self_correction not in ("on", "off", "both"):
+        problems.append(f"--self-correction must be on, off or both, got {args.self_correction!r}")
+    try:
+        tasks.resolve_tasks(args.tasks)
+    except ValueError as e:
+        problems.append(f"--tasks: {e}")
+    seeds = [s.strip() for s in args.seeds.split(",")]
+    if not all(s.isdigit() for s in seeds):
+        problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
+    if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
+        problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
+                        f"got {args.tau}")
+    if args.split not in ("test", "val"):
+        problems.append(f"--split must be test or val, got {args.split!r}")
+    if args.tau_rule not in ("quantile", "val-sweep"):
+        problems.append(f"--tau-rule must be quantile or val-sweep, got {args.tau_rule!r}")
+    if not 0.0 < args.tau_quantile < 1.0:
+        problems.append(f"--tau-quantile must lie in (0, 1), got {args.tau_quantile}")
+    for name in ("episodes", "workers"):
+        if getattr(args, name) < 1:
+            problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
+    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes", "injected_episodes"):
+        if getattr(args, name) < 0:
+            problems.append(f"--{name.replace('_', '-')} must be at least 0, got {getattr(args, name)}")
+    for name in ("slip_prob", "disturbance_prob"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            problems.append(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(args, name)}")
+    if not (math.isfinite(args.pose_noise) and args.pose_noise >= 0):
+        problems.append(f"--pose-noise must be a finite number >= 0 (m), got {args.pose_noise}")
+    if not (math.isfinite(args.budget_factor) and args.budget_factor > 0):
+        problems.append(f"--budget-factor must be positive, got {args.budget_factor}")
+    bad = [q for q in args.perturbations.split(",") if q not in tasks.PERTURBATIONS]
+    if args.perturbations not in ("all", "none") and bad:
+        problems.append(f"--perturbations: unknown {', '.join(bad)}; valid: all, none or a list of "
+                        f"{', '.join(tasks.PERTURBATIONS)}")
+    if args.sweep not in ("auto", "none"):
+        try:
+            if not all(float(t) >= 0 for t in args.sweep.split(",")):
+                raise ValueError
+        except ValueError:
+            problems.append(f"--sweep must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
+    problem = train.out_folder_problem(Path(args.out))
+    if problem:
+        problems.append(f"--out {args.out}: {problem}")
+    if args.device not in ("cpu", "cuda"):
+        problems.append(f"--device must be cpu or cuda, got {args.device!r}")
+    if not (args.policy_actor or args.expert_actor or args.baselines.strip()):
+        problems.append("--policy-actor off and --expert-actor off leave nothing to run (unless --baselines)")
+    try:
+        for name, path in parse_baselines(args.baselines):
+            if not os.path.isfile(path):
+                problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
+    except ValueError as e:
+        problems.append(f"--baselines: {e}")
+    if args.show:
+        task, sep, seed = args.show.rpartition(":")
+        if not sep or not seed.isdigit():
+            problems.append(f"--show must be TASK:SEED with SEED a non-negative integer, e.g. close_jar:3; "
+                            f"got {args.show!r}")
+        elif task not in tasks.TASKS:
+            problems.append(f"--show: unknown task {task!r}; valid: "
+                            f"{', '.join(tasks.TASK_NAMES + tasks.TABLE2_TASK_NAMES)}")
+    if args.detector not in DETECTORS:
+        problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
+    return problems
+
+
+def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
+    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
+    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
+    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
+
+
+def check_checkpoint(args: Args):
+    if not os.path.exists(args.checkpoint):
+        if args.train_if_missing:
+            folder = os.path.dirname(args.checkpoint) or "."
+            partial = os.path.exists(os.path.join(folder, train.CHECKPOINT_NAME))  # an interrupted run: go on with it
+            print(f"no checkpoint at {args.checkpoint}: {'resuming' if partial else 'running'} the default training "
+                  f"in {folder} first", file=sys.stderr)
+            train.main(["--out", folder] + (["--resume"] if partial else []))
+            if not os.path.exists(args.checkpoint):
+                raise SystemExit(f"evaluate.py: error: training in {folder} did not write {args.checkpoint} "
+                                 f"(it writes {train.CHECKPOINT_NAME} and {train.WEIGHTS_NAME})")
+        else:
+            raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist "
+                             f"(train one with `python train.py`, or pass --train-if-missing)")
+    try:
+        return _load_model(args.checkpoint, args.device)
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
+    # command it puts in the background ('&') or as CI runners do
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return show(args) if args.show else run_evaluation(args)
+    except KeyboardInterrupt:
+        if args.show:
+            print("\ninterrupted: no strip was written", file=sys.stderr, flush=True)
+            raise SystemExit(train.EXIT_INTERRUPTED)
+        print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
+              f"the same command continues from there", file=sys.stderr, flush=True)
+        raise SystemExit(train.EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
+
+
+def interrupt(signum, frame):
+    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
+def run_evaluation(args: Args, report: str = "results") -> dict:
+    """Every table and figure of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary."""
+    names = tasks.resolve_tasks(args.tasks)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    model, cfg, vocab = check_checkpoint(args)
+    unknown = unknown_words(names, vocab)
+    if unknown:
+        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
+              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
+    baselines = parse_baselines(args.baselines)
+    for name, path in baselines:
+        try:
+            _load_model(path, args.device)
+        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
+    os.makedirs(args.out, exist_ok=True)
+    results_path = os.path.join(args.out, "episodes.jsonl")
+    done = load_done(results_path)
+    WALL_BY_PHASE.clear()
+    t0 = time.perf_counter()
+
+    # Choose tau without failure labels and never on test: the scripted expert's clean validation
+    # episodes (no injection, no correction) give d on steps that went as planned; tau is a high
+    # quantile of it. The model-free detector's threshold comes from the same steps.
+    detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
+    if args.oracle:
+        detectors = detectors + ["oracle"]
+    if args.policy_oracle:
+        detectors = detectors + ["policy-oracle"]
+    conditions = ((detectors if args.policy_actor else [])
+                  + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
+    tau, val_steps = args.tau, []
+    tau_source = "given by --tau"
+    judged = "off" if args.policy_actor else "expert-off"  # the actor whose steps d will judge
+    if args.val_episodes > 0:
+        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val",
+                                 injection=CLEAN), args, results_path, done)
+        val_steps = [s for r in val for s in r["steps"]]
+    corrected_rows = [c for c in conditions if c.endswith("on")]
+    if tau is None and val_steps and (args.tau_rule == "quantile" or not corrected_rows):
+        tau = choose_tau(val_steps, args.tau_quantile)
+        alarms = sum(s["d"] > tau for s in val_steps) / len(val_steps)
+        tau_source = (f"the d whose false-alarm rate is closest to {1 - args.tau_quantile:.0%} (it is {alarms:.1%}) "
+                      f"over {len(val_steps)} key-pose steps of {args.val_episodes * len(names)} clean validation "
+                      f"episodes of {'the learned policy' if judged == 'off' else 'the scripted expert'} without "
+                      f"correction: their {args.tau_quantile:.0%} quantile, but for ties")
+    if tau is None and val_steps:
+        # Table 5's rule: the success rate, never a failure label, picks tau among the quantiles
+        taus = sorted({choose_tau(val_steps, q) for q in SWEEP_QUANTILES})
+        success = [100.0 * np.mean([r["success"] for r in run_jobs(
+            make_jobs("valsweep", names, [0], args.val_episodes, corrected_rows, t, args, split="val"),
+            args, results_path, done)]) for t in taus]
+        tau = best_tau(taus, success)
+        tau_source = ("the best success of " + ", ".join(corrected_rows) + f" on {args.val_episodes} validation "
+                      "episodes per task over the taus at the " + ", ".join(f"{q:.0%}" for q in SWEEP_QUANTILES)
+                      + " quantiles of d on the clean validation steps: " + ", ".join(
+                          f"{t:.3g} -> {s:.1f} %" for t, s in zip(taus, success)))
+    if tau is None:
+        tau, tau_source = fallback_tau(args, cfg)
+
+    rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
+
+    def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
+        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
+                                                                 tau, args, perturbation=perturbation, checkpoint=path)]
+    test_jobs = make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
+    test = run_jobs(test_jobs + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
+
+    sweep = []
+    if args.sweep != "none" and corrected_rows:
+        for t in sweep_taus(args, tau):
+            jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
+            copy_unfired(jobs, test, results_path, done)
+            sweep.append((t, run_jobs(jobs, args, results_path, done)))
+
+    perturbed = []
+    perts = [] if args.perturbations == "none" else (
+        list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
+    p_tasks = [t for t in TABLE4_TASKS if t in names]
+    policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
+    for p in perts:
+        perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
+                                                policy_rows, tau, args, perturbation=p)
+                                      + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p),
+                                      args, results_path, done)))
+    wall = time.perf_counter() - t0
+
+    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
+    if args.figures:
+        figs = []  # (path, caption)
+        for task in names:
+            kinds = [k for k, chosen in (("fig4", FIG4_TASKS), ("fig5", FIG5_TASKS)) if task in chosen]
+            if not kinds and task == names[0] and not set(names) & set(FIG4_TASKS + FIG5_TASKS):
+                kinds = ["fig4", "fig5"]  # none of the paper's figure tasks: draw the first task's
+            paths = [write_fig4(args, task, args.out) if k == "fig4" else write_fig5(args, task, tau, args.out)
+                     for k in kinds]
+            figs += [(p, CAPTIONS[k].format(task=task)) for k, p in zip(kinds, paths)]
+        if sweep:
+            swept, series, references = sweep_summary(sweep, test, rows, args.sweep_episodes)
+            path = os.path.join(args.out, "table5_curve.svg")
+            with open(path, "w") as f:
+                f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector],
+                                  args.sweep_episodes * len(names), references))
+            figs.append((path, CAPTIONS["table5"]))
+        # one test episode of Algorithm 1 that rolled back, a caught failure first, run again with its pictures
+        fired = [(not any(s["rolled_back"] and s["failure"] for s in r["steps"]), n) for n, r in enumerate(test)
+                 if r["condition"] == "on" and r["rollbacks"]]
+        if fired:
+            uncaught, n = min(fired)
+            path, _ = show_episode(next(j for j in test_jobs if j["key"] == test[n]["key"]), args.out)
+            figs.append((path, CAPTIONS["episode"].format(
+                task=test[n]["task"], seed=test[n]["env_seed"] - tasks.SPLIT_SEEDS["test"],
+                why="the first with a rollback" if uncaught else "a rollback that caught a failed step")))
+        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
+            f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
+        print("figures: " + ", ".join(p for p, _ in figs))
+    if args.injected_episodes and args.policy_actor and args.self_correction == "both" and not any(
+            getattr(args, k) for k in CLEAN):
+        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
+        with open(os.path.join(args.out, "results_injected.md")) as f:
+            extra = f.read().replace("\n#", "\n##").removeprefix("# ")
+        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
+            f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
+    return summary
+
+
+def injected_experiment(args: Args) -> Args:
+    """The extra experiment of a clean run: where execution fails, the learned policy with and
+    without Algorithm 1 and with the simulator's truth as d, on the same test seeds, with tau from
+    the same clean validation episodes (the same keys, so they are not run again)."""
+    return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
+                               oracle=True, policy_oracle=False, expert_actor=False, baselines="", perturbations="none",
+                               sweep="none", figures=False, injected_episodes=0)
+
+
+def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
+    """tau when neither --tau nor validation episodes give one: (tau, where it comes from)."""
+    if args.detector == "eq8":
+        return cfg.tau, "the checkpoint's Config.tau"
+    return FALLBACK_TAU[args.detector], "the reference run's value of the quantile rule"
+
+
+def show(args: Args) -> str:
+    """--show TASK:SEED: one test episode of the learned policy with Algorithm 1 (--detector, and
+    --tau or fallback_tau, as the evaluation without validation episodes), drawn as a strip."""
+    task, _, seed = args.show.rpartition(":")
+    _, cfg, _ = check_checkpoint(args)
+    tau, tau_source = (args.tau, "given by --tau") if args.tau is not None else fallback_tau(args, cfg)
+    job = {**make_jobs("show", [task], [0], 1, ["on"], tau, args)[0], "episode": int(seed),
+           "env_seed": tasks.SPLIT_SEEDS["test"] + int(seed)}
+    os.makedirs(args.out, exist_ok=True)
+    path, record = show_episode(job, args.out)
+    print(f"{task} test episode {seed}: {'success' if record['success'] else 'failure'}, {len(record['steps'])} "
+          f"key poses, {record['rollbacks']} rolled back (tau {tau:.3g}: {tau_source})")
+    print(f"wrote {path}")
+    return path
+
+
+def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
+                  name: str = "results") -> dict:
+    """Write `name`.md and `name`.csv under args.out, one section per table, print the markdown and
+    return the headline numbers (each row's average success, each detector's AUROC)."""
+    md, rows_csv = report_header(args, names, seeds, conditions, tau, tau_source), []
+    first = success_tables(names, seeds, conditions, test, md, rows_csv)
+    summary = category_table(conditions, first, test, md, rows_csv)
+    detection_tables(args, tau, val_steps, test, md, rows_csv, summary)
+    if sweep:
+        threshold_table(args, sweep, test, conditions, md, rows_csv)
+    if perturbed:
+        perturbation_table(args, perturbed, test, conditions, md, rows_csv)
+    md += wall_lines(args, test, sweep, perturbed, wall)
+    text = "\n".join(md)
+    with open(os.path.join(args.out, f"{name}.md"), "w") as f:
+        f.write(text)
+    fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
+    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for row in rows_csv:
+            w.writerow({k: row.get(k, "") for k in fields})
+    print(text)
+    return summary
+
+
+def report_header(args, names, seeds, conditions, tau, tau_source) -> list[str]:
+    """The report's title, what ran (episodes, injection, budget, detector and tau) and the legend of its rows."""
+    md = [f"# Evaluation of {args.checkpoint}\n"]
+    episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
+    if args.quick:
+        n, full = args.episodes * len(seeds) * len(names), Args.episodes * len(Args.seeds.split(",")) * len(names)
+        md.append(f"--quick: a first look, not a result: {n} episodes a row, so a row's average has a standard "
+                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {full}).\n")
+    md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
+              f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
+              f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
+              f"({tau_source}).\n")
+    meanings = {**ROW_MEANINGS, **{baseline_row(name): f"the baseline checkpoint {path} without self-correction"
+                                   for name, path in parse_baselines(args.baselines)}}
+    md.append("Rows: " + "; ".join(f"`{c}`: {meanings[c]}" for c in conditions) + ".\n")
+    return md
+
+
+def average_cell(table: dict) -> str:
+    m, s, best = average_row(table)
+    return f"{m:.1f}+-{s:.1f} (best {best:.1f})"
+
+
+def success_tables(names, seeds, conditions, test, md, rows_csv) -> dict:
+    """Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task. Returns
+    each row's per-seed success on Table 1's tasks (all tasks where none of them ran), which
+    Table 3 and the averages use."""
+    tables = {c: success_by(test, c, names, seeds) for c in conditions}
+    groups = [("1", "Table 1: success rate (%) per task", [n for n in names if n not in tasks.TABLE2_TASK_NAMES]),
+              ("2", "Table 2: success rate (%) on HiveFormer's tasks", [n for n in names if n in tasks.TABLE2_TASK_NAMES])]
+    for number, title, group in groups:
+        if not group:
+            continue
+        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average: mean+-std over seeds (best seed)"]
+        rows = []
+        for c in conditions:
+            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group]
+                        + [average_cell({n: tables[c][n] for n in group})])
+            for n in group:
+                for si, rate in zip(seeds, tables[c][n]):
+                    rows_csv.append({"table": number, "condition": c, "task": n, "seed": si, "success": rate})
+        md.append(f"## {title}\n\n" + markdown_table(header, rows) + "\n")
+    first = [n for n in names if n not in tasks.TABLE2_TASK_NAMES] or list(names)
+    return {c: {n: tables[c][n] for n in first} for c in conditions}
+
+
+def category_table(conditions, tables, test, md, rows_csv) -> dict:
+    """Table 3: the categories, without / with self-correction; then what self-correction adds and
+    how often each correcting row rolled back. Returns each row's average success."""
+    cats = ["Planning", "Long", "Tools", "Motion", "Screw", "Occlusion"]
+    rows = []
+    for c in conditions:
+        g = categories_of(tables[c])
+        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [average_cell(tables[c])])
+        for k in cats:
+            rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
+    md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
+    summary = {c: average_row(tables[c])[0] for c in conditions}
+    for actor, prefix in (("the learned policy", ""), ("the scripted expert's plan", "expert-")):
+        if prefix + "on" in summary and prefix + "off" in summary:
+            md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
+                      f"average success to {actor}.\n")
+    for c in [c for c in conditions if c.endswith("on") or c.endswith("oracle")]:
+        runs = [r for r in test if r["condition"] == c]
+        if runs:  # how often Algorithm 1 fired, and whether the episodes it fired in ended well
+            fired = [r["success"] for r in runs if r["rollbacks"]]
+            rate = 100.0 * np.mean(fired) if fired else float("nan")
+            md.append(f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes "
+                      f"({len(fired)} episodes had a rollback, {fmt(rate)} % of them succeeded).\n")
+    return summary
+
+
+def detection_tables(args, tau, val_steps, test, md, rows_csv, summary) -> None:
+    """Failure detection on the uncorrected runs of each actor, against the injected ground truth
+    and (--policy-oracle) the actor's own failures; then the AUROC by kind of injected failure.
+    Every step logs each detector's d; each row's threshold is the same label-free quantile rule
+    on the clean validation steps (the row of --detector is the tau Algorithm 1 used)."""
+    for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
+        base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
+        if not base:
+            continue
+        injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
+        if not (injected or labelled):  # the clean protocol without --policy-oracle: nothing to score d against
+            md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
+                      "to score the detectors against (the failure-detection table needs --slip-prob, --pose-noise "
+                      "or --disturbance-prob, or --policy-oracle for the actor's own failures).\n")
+            continue
+        for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
+            y = [s[label_key] for s in base]
+            det = []
+            for key, label in DETECTOR_ROWS:
+                scores = [s[key] for s in base]
+                threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
+                p, r = precision_recall(np.array(scores) > threshold, y)
+                det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
+                            fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
+                summary[f"{prefix}{tag}auroc_{key}"] = auroc(scores, y)
+                rows_csv.append({"table": f"{tag}detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
+                                 "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
+                                 "auroc": det[-1][4]})
+            if label_key == "failure":
+                title = f"Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)"
+            else:
+                lost = sum(s["expert_could_finish"] and not s["expert_can_finish"] for s in base)
+                nothing = sum(s["policy_failure"] for s in base) - lost
+                title = (f"Detecting the {actor}'s own failures without correction (the policy-failure oracle: {sum(y)} "
+                         f"of {len(y)} key-pose steps failed; after {lost} the expert could no longer finish, "
+                         f"{nothing} closed the hand on nothing)")
+            md.append(f"## {title}\n\n"
+                      + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+            summary[prefix + tag + "auroc"] = summary[f"{prefix}{tag}auroc_{DETECTOR_KEYS[args.detector]}"]
+        if injected:
+            md += failure_kind_table(base)
+
+
+def failure_kind_table(base: list) -> list[str]:
+    """Each detector's AUROC on each kind of injected failure, its steps against the correct ones."""
+    by_event = []
+    correct = [s for s in base if not s["failure"]]
+    for event in FAILURE_EVENTS:
+        hit = [s for s in base if s["failure"] and event_of(s, event)]
+        if hit and correct:
+            labels = [1] * len(hit) + [0] * len(correct)
+            by_event.append([event, str(len(hit))] + [f"{auroc([s[key] for s in hit + correct], labels):.3f}"
+                                                      for key, _ in DETECTOR_ROWS])
+    if not by_event:
+        return []
+    return [f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
+            + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n"]
+
+
+def threshold_table(args, sweep, test, conditions, md, rows_csv) -> None:
+    """Table 5: success against tau, beside each swept row's level without correction."""
+    swept, series, references = sweep_summary(sweep, test, conditions, args.sweep_episodes)
+    rows = []
+    for n, (t, _) in enumerate(sweep):
+        rows.append([f"{t:.3g}"] + [f"{fmt(ys[n][0])} +- {fmt(ys[n][1])}" for ys in series])
+        rows_csv += [{"table": "5", "condition": c, "task": "all", "seed": 0, "success": ys[n][0], "tau": t}
+                     for c, ys in zip(swept, series)]
+    rows.append(["without correction (" + ", ".join(name for name, _ in references) + ")"]
+                + [fmt(level) for _, level in references])
+    md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0; +- one "
+              f"standard error)\n\n" + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
+
+
+def perturbation_table(args, perturbed, test, conditions, md, rows_csv) -> None:
+    """Table 4: success under each visual perturbation, below the unperturbed cell of Table 1's episodes."""
+    rows = []
+    cols = sorted({(r["condition"], r["task"]) for _, rs in perturbed for r in rs},
+                  key=lambda ct: (ct[1], conditions.index(ct[0])))
+    row = ["none (Table 1's test episodes)"]
+    for c, t in cols:  # the unperturbed cell, for reference
+        row.append(fmt(100.0 * np.mean([r["success"] for r in test if r["task"] == t and r["condition"] == c])))
+    rows.append(row)
+    for p, rs in perturbed:
+        row = [p]
+        for c, t in cols:
+            rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t and r["condition"] == c])
+            row.append(fmt(rate))
+            rows_csv.append({"table": "4", "condition": f"{c} {p}", "task": t, "seed": 0, "success": rate})
+        rows.append(row)
+    md.append(f"## Table 4: success (%) under visual perturbations ({args.perturbation_episodes} episodes per cell, "
+              f"seed 0)\n\n"
+              + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
+
+
+def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
+    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
+    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
+    ran = [r for r in test if "repeats" not in r]
+    repeated = sum("repeats" in r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs)
+    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
+          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
+          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
+          f"with {args.workers} workers ({n_eps} episodes in all; {repeated} episodes without self-correction "
+          f"repeat their twin with it, which never rolled back, and were not run twice).\n"]
+    if WALL_BY_PHASE:
+        md.append("Wall time by part (episodes run now): " + ", ".join(
+            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
+    return md
+
+
+# ----------------------------------------------------------------------------------------------
 # SVG, by hand: a figure that explains itself (a title, panel titles, axes with units, a legend);
 # raster panels are embedded as PNG (tasks.png_bytes). Plain text that any browser shows.
 # ----------------------------------------------------------------------------------------------
@@ -1218,387 +1639,6 @@ def show_episode(job: dict, out_dir: str) -> tuple[str, dict]:
     with open(path, "w") as f:
         f.write(episode_strip(record, frames, job))
     return path, record
-
-
-# ----------------------------------------------------------------------------------------------
-# The evaluation
-# ----------------------------------------------------------------------------------------------
-
-def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
-    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
-    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
-    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
-
-
-def check_checkpoint(args: Args):
-    if not os.path.exists(args.checkpoint):
-        if args.train_if_missing:
-            folder = os.path.dirname(args.checkpoint) or "."
-            partial = os.path.exists(os.path.join(folder, train.CHECKPOINT_NAME))  # an interrupted run: go on with it
-            print(f"no checkpoint at {args.checkpoint}: {'resuming' if partial else 'running'} the default training "
-                  f"in {folder} first", file=sys.stderr)
-            train.main(["--out", folder] + (["--resume"] if partial else []))
-            if not os.path.exists(args.checkpoint):
-                raise SystemExit(f"evaluate.py: error: training in {folder} did not write {args.checkpoint} "
-                                 f"(it writes {train.CHECKPOINT_NAME} and {train.WEIGHTS_NAME})")
-        else:
-            raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist "
-                             f"(train one with `python train.py`, or pass --train-if-missing)")
-    try:
-        return _load_model(args.checkpoint, args.device)
-    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
-
-
-def main(argv=None) -> dict:
-    args = parse_args(argv)
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
-    # command it puts in the background ('&') or as CI runners do
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        return show(args) if args.show else run_evaluation(args)
-    except KeyboardInterrupt:
-        if args.show:
-            print("\ninterrupted: no strip was written", file=sys.stderr, flush=True)
-            raise SystemExit(train.EXIT_INTERRUPTED)
-        print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
-              f"the same command continues from there", file=sys.stderr, flush=True)
-        raise SystemExit(train.EXIT_INTERRUPTED)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
-
-
-def interrupt(signum, frame):
-    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
-    raise KeyboardInterrupt
-
-
-def run_evaluation(args: Args, report: str = "results") -> dict:
-    """Every table and figure of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary."""
-    names = tasks.resolve_tasks(args.tasks)
-    seeds = [int(s) for s in args.seeds.split(",")]
-    model, cfg, vocab = check_checkpoint(args)
-    unknown = unknown_words(names, vocab)
-    if unknown:
-        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
-              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
-    baselines = parse_baselines(args.baselines)
-    for name, path in baselines:
-        try:
-            _load_model(path, args.device)
-        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
-    os.makedirs(args.out, exist_ok=True)
-    results_path = os.path.join(args.out, "episodes.jsonl")
-    done = load_done(results_path)
-    WALL_BY_PHASE.clear()
-    t0 = time.perf_counter()
-
-    # Choose tau without failure labels and never on test: the scripted expert's clean validation
-    # episodes (no injection, no correction) give d on steps that went as planned; tau is a high
-    # quantile of it. The model-free detector's threshold comes from the same steps.
-    detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
-    if args.oracle:
-        detectors = detectors + ["oracle"]
-    if args.policy_oracle:
-        detectors = detectors + ["policy-oracle"]
-    conditions = ((detectors if args.policy_actor else [])
-                  + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
-    tau, val_steps = args.tau, []
-    tau_source = "given by --tau"
-    judged = "off" if args.policy_actor else "expert-off"  # the actor whose steps d will judge
-    if args.val_episodes > 0:
-        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val",
-                                 injection=CLEAN), args, results_path, done)
-        val_steps = [s for r in val for s in r["steps"]]
-    corrected_rows = [c for c in conditions if c.endswith("on")]
-    if tau is None and val_steps and (args.tau_rule == "quantile" or not corrected_rows):
-        tau = choose_tau(val_steps, args.tau_quantile)
-        alarms = sum(s["d"] > tau for s in val_steps) / len(val_steps)
-        tau_source = (f"the d whose false-alarm rate is closest to {1 - args.tau_quantile:.0%} (it is {alarms:.1%}) "
-                      f"over {len(val_steps)} key-pose steps of {args.val_episodes * len(names)} clean validation "
-                      f"episodes of {'the learned policy' if judged == 'off' else 'the scripted expert'} without "
-                      f"correction: their {args.tau_quantile:.0%} quantile, but for ties")
-    if tau is None and val_steps:
-        # Table 5's rule: the success rate, never a failure label, picks tau among the quantiles
-        taus = sorted({choose_tau(val_steps, q) for q in SWEEP_QUANTILES})
-        success = [100.0 * np.mean([r["success"] for r in run_jobs(
-            make_jobs("valsweep", names, [0], args.val_episodes, corrected_rows, t, args, split="val"),
-            args, results_path, done)]) for t in taus]
-        tau = best_tau(taus, success)
-        tau_source = ("the best success of " + ", ".join(corrected_rows) + f" on {args.val_episodes} validation "
-                      "episodes per task over the taus at the " + ", ".join(f"{q:.0%}" for q in SWEEP_QUANTILES)
-                      + " quantiles of d on the clean validation steps: " + ", ".join(
-                          f"{t:.3g} -> {s:.1f} %" for t, s in zip(taus, success)))
-    if tau is None:
-        tau, tau_source = fallback_tau(args, cfg)
-
-    rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
-
-    def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
-        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
-                                                                 tau, args, perturbation=perturbation, checkpoint=path)]
-    test_jobs = make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
-    test = run_jobs(test_jobs + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
-
-    sweep = []
-    if args.sweep != "none" and corrected_rows:
-        for t in sweep_taus(args, tau):
-            jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
-            copy_unfired(jobs, test, results_path, done)
-            sweep.append((t, run_jobs(jobs, args, results_path, done)))
-
-    perturbed = []
-    perts = [] if args.perturbations == "none" else (
-        list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
-    p_tasks = [t for t in TABLE4_TASKS if t in names]
-    policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
-    for p in perts:
-        perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
-                                                policy_rows, tau, args, perturbation=p)
-                                      + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p),
-                                      args, results_path, done)))
-    wall = time.perf_counter() - t0
-
-    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
-    if args.figures:
-        figs = []  # (path, caption)
-        for task in names:
-            kinds = [k for k, chosen in (("fig4", FIG4_TASKS), ("fig5", FIG5_TASKS)) if task in chosen]
-            if not kinds and task == names[0] and not set(names) & set(FIG4_TASKS + FIG5_TASKS):
-                kinds = ["fig4", "fig5"]  # none of the paper's figure tasks: draw the first task's
-            paths = [write_fig4(args, task, args.out) if k == "fig4" else write_fig5(args, task, tau, args.out)
-                     for k in kinds]
-            figs += [(p, CAPTIONS[k].format(task=task)) for k, p in zip(kinds, paths)]
-        if sweep:
-            swept, series, references = sweep_summary(sweep, test, rows, args.sweep_episodes)
-            path = os.path.join(args.out, "table5_curve.svg")
-            with open(path, "w") as f:
-                f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector],
-                                  args.sweep_episodes * len(names), references))
-            figs.append((path, CAPTIONS["table5"]))
-        # one test episode of Algorithm 1 that rolled back, a caught failure first, run again with its pictures
-        fired = [(not any(s["rolled_back"] and s["failure"] for s in r["steps"]), n) for n, r in enumerate(test)
-                 if r["condition"] == "on" and r["rollbacks"]]
-        if fired:
-            uncaught, n = min(fired)
-            path, _ = show_episode(next(j for j in test_jobs if j["key"] == test[n]["key"]), args.out)
-            figs.append((path, CAPTIONS["episode"].format(
-                task=test[n]["task"], seed=test[n]["env_seed"] - tasks.SPLIT_SEEDS["test"],
-                why="the first with a rollback" if uncaught else "a rollback that caught a failed step")))
-        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
-            f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
-        print("figures: " + ", ".join(p for p, _ in figs))
-    if args.injected_episodes and args.policy_actor and args.self_correction == "both" and not any(
-            getattr(args, k) for k in CLEAN):
-        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
-        with open(os.path.join(args.out, "results_injected.md")) as f:
-            extra = f.read().replace("\n#", "\n##").removeprefix("# ")
-        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
-            f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
-    return summary
-
-
-def injected_experiment(args: Args) -> Args:
-    """The extra experiment of a clean run: where execution fails, the learned policy with and
-    without Algorithm 1 and with the simulator's truth as d, on the same test seeds, with tau from
-    the same clean validation episodes (the same keys, so they are not run again)."""
-    return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
-                               oracle=True, policy_oracle=False, expert_actor=False, baselines="", perturbations="none",
-                               sweep="none", figures=False, injected_episodes=0)
-
-
-def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
-    """tau when neither --tau nor validation episodes give one: (tau, where it comes from)."""
-    if args.detector == "eq8":
-        return cfg.tau, "the checkpoint's Config.tau"
-    return FALLBACK_TAU[args.detector], "the reference run's value of the quantile rule"
-
-
-def show(args: Args) -> str:
-    """--show TASK:SEED: one test episode of the learned policy with Algorithm 1 (--detector, and
-    --tau or fallback_tau, as the evaluation without validation episodes), drawn as a strip."""
-    task, _, seed = args.show.rpartition(":")
-    _, cfg, _ = check_checkpoint(args)
-    tau, tau_source = (args.tau, "given by --tau") if args.tau is not None else fallback_tau(args, cfg)
-    job = {**make_jobs("show", [task], [0], 1, ["on"], tau, args)[0], "episode": int(seed),
-           "env_seed": tasks.SPLIT_SEEDS["test"] + int(seed)}
-    os.makedirs(args.out, exist_ok=True)
-    path, record = show_episode(job, args.out)
-    print(f"{task} test episode {seed}: {'success' if record['success'] else 'failure'}, {len(record['steps'])} "
-          f"key poses, {record['rollbacks']} rolled back (tau {tau:.3g}: {tau_source})")
-    print(f"wrote {path}")
-    return path
-
-
-def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
-                  name: str = "results") -> dict:
-    md, rows_csv = [], []
-    md.append(f"# Evaluation of {args.checkpoint}\n")
-    episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
-    if args.quick:
-        n, full = args.episodes * len(seeds) * len(names), Args.episodes * len(Args.seeds.split(",")) * len(names)
-        md.append(f"--quick: a first look, not a result: {n} episodes a row, so a row's average has a standard "
-                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {full}).\n")
-    md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
-              f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
-              f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
-              f"({tau_source}).\n")
-    meanings = {**ROW_MEANINGS, **{baseline_row(name): f"the baseline checkpoint {path} without self-correction"
-                                   for name, path in parse_baselines(args.baselines)}}
-    md.append("Rows: " + "; ".join(f"`{c}`: {meanings[c]}" for c in conditions) + ".\n")
-
-    # Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task
-    tables = {c: success_by(test, c, names, seeds) for c in conditions}
-    groups = [("1", "Table 1: success rate (%) per task", [n for n in names if n not in tasks.TABLE2_TASK_NAMES]),
-              ("2", "Table 2: success rate (%) on HiveFormer's tasks", [n for n in names if n in tasks.TABLE2_TASK_NAMES])]
-    for number, title, group in groups:
-        if not group:
-            continue
-        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average: mean+-std over seeds (best seed)"]
-        rows = []
-        for c in conditions:
-            m, s, best = average_row({n: tables[c][n] for n in group})
-            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group] + [f"{m:.1f}+-{s:.1f} (best {best:.1f})"])
-            for n in group:
-                for si, rate in zip(seeds, tables[c][n]):
-                    rows_csv.append({"table": number, "condition": c, "task": n, "seed": si, "success": rate})
-        md.append(f"## {title}\n\n" + markdown_table(header, rows) + "\n")
-    first = [n for n in names if n not in tasks.TABLE2_TASK_NAMES] or list(names)  # Table 3 and the averages
-    tables = {c: {n: tables[c][n] for n in first} for c in conditions}
-
-    # Table 3: the categories, without / with self-correction
-    cats = ["Planning", "Long", "Tools", "Motion", "Screw", "Occlusion"]
-    rows = []
-    for c in conditions:
-        g = categories_of(tables[c])
-        m, s, best = average_row(tables[c])
-        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [f"{m:.1f}+-{s:.1f} (best {best:.1f})"])
-        for k in cats:
-            rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
-    md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
-    summary = {c: average_row(tables[c])[0] for c in conditions}
-    for actor, prefix in (("the learned policy", ""), ("the scripted expert's plan", "expert-")):
-        if prefix + "on" in summary and prefix + "off" in summary:
-            md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
-                      f"average success to {actor}.\n")
-    for c in [c for c in conditions if c.endswith("on") or c.endswith("oracle")]:
-        runs = [r for r in test if r["condition"] == c]
-        if runs:  # how often Algorithm 1 fired, and whether the episodes it fired in ended well
-            fired = [r["success"] for r in runs if r["rollbacks"]]
-            rate = 100.0 * np.mean(fired) if fired else float("nan")
-            md.append(f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes "
-                      f"({len(fired)} episodes had a rollback, {fmt(rate)} % of them succeeded).\n")
-
-    # Failure detection against the injected ground truth, on the uncorrected runs of each actor.
-    # Every step logs each detector's d; each row's threshold is the same label-free quantile rule
-    # on the clean validation steps (the row of --detector is the tau Algorithm 1 used).
-    for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
-        base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
-        if not base:
-            continue
-        injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
-        if not (injected or labelled):  # the clean protocol without --policy-oracle: nothing to score d against
-            md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
-                      "to score the detectors against (the failure-detection table needs --slip-prob, --pose-noise "
-                      "or --disturbance-prob, or --policy-oracle for the actor's own failures).\n")
-            continue
-        for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
-            y = [s[label_key] for s in base]
-            det = []
-            for key, label in DETECTOR_ROWS:
-                scores = [s[key] for s in base]
-                threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
-                p, r = precision_recall(np.array(scores) > threshold, y)
-                det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
-                            fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
-                summary[f"{prefix}{tag}auroc_{key}"] = auroc(scores, y)
-                rows_csv.append({"table": f"{tag}detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
-                                 "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
-                                 "auroc": det[-1][4]})
-            if label_key == "failure":
-                title = f"Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)"
-            else:
-                lost = sum(s["expert_could_finish"] and not s["expert_can_finish"] for s in base)
-                nothing = sum(s["policy_failure"] for s in base) - lost
-                title = (f"Detecting the {actor}'s own failures without correction (the policy-failure oracle: {sum(y)} "
-                         f"of {len(y)} key-pose steps failed; after {lost} the expert could no longer finish, "
-                         f"{nothing} closed the hand on nothing)")
-            md.append(f"## {title}\n\n"
-                      + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
-            summary[prefix + tag + "auroc"] = summary[f"{prefix}{tag}auroc_{DETECTOR_KEYS[args.detector]}"]
-        if not injected:
-            continue
-        by_event = []  # each kind of failure against the correct steps
-        correct = [s for s in base if not s["failure"]]
-        for event in FAILURE_EVENTS:
-            hit = [s for s in base if s["failure"] and event_of(s, event)]
-            if hit and correct:
-                labels = [1] * len(hit) + [0] * len(correct)
-                by_event.append([event, str(len(hit))] + [f"{auroc([s[key] for s in hit + correct], labels):.3f}"
-                                                          for key, _ in DETECTOR_ROWS])
-        if by_event:
-            md.append(f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
-                      + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n")
-
-    # Table 5: the threshold sweep
-    if sweep:
-        swept, series, references = sweep_summary(sweep, test, conditions, args.sweep_episodes)
-        rows = []
-        for n, (t, _) in enumerate(sweep):
-            rows.append([f"{t:.3g}"] + [f"{fmt(ys[n][0])} +- {fmt(ys[n][1])}" for ys in series])
-            rows_csv += [{"table": "5", "condition": c, "task": "all", "seed": 0, "success": ys[n][0], "tau": t}
-                         for c, ys in zip(swept, series)]
-        rows.append(["without correction (" + ", ".join(name for name, _ in references) + ")"]
-                    + [fmt(level) for _, level in references])
-        md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0; +- one "
-                  f"standard error)\n\n" + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
-
-    # Table 4: visual perturbations
-    if perturbed:
-        rows = []
-        cols = sorted({(r["condition"], r["task"]) for _, rs in perturbed for r in rs},
-                      key=lambda ct: (ct[1], conditions.index(ct[0])))
-        row = ["none (Table 1's test episodes)"]
-        for c, t in cols:  # the unperturbed cell, for reference
-            row.append(fmt(100.0 * np.mean([r["success"] for r in test if r["task"] == t and r["condition"] == c])))
-        rows.append(row)
-        for p, rs in perturbed:
-            row = [p]
-            for c, t in cols:
-                rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t and r["condition"] == c])
-                row.append(fmt(rate))
-                rows_csv.append({"table": "4", "condition": f"{c} {p}", "task": t, "seed": 0, "success": rate})
-            rows.append(row)
-        md.append(f"## Table 4: success (%) under visual perturbations ({args.perturbation_episodes} episodes per cell, "
-                  f"seed 0)\n\n"
-                  + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
-
-    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
-    ran = [r for r in test if "repeats" not in r]
-    repeated = sum("repeats" in r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs)
-    md.append(f"Wall time {wall / 60:.1f} min for the episodes run now; "
-              f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
-              f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-              f"with {args.workers} workers ({n_eps} episodes in all; {repeated} episodes without self-correction "
-              f"repeat their twin with it, which never rolled back, and were not run twice).\n")
-    if WALL_BY_PHASE:
-        md.append("Wall time by part (episodes run now): " + ", ".join(
-            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
-
-    text = "\n".join(md)
-    with open(os.path.join(args.out, f"{name}.md"), "w") as f:
-        f.write(text)
-    fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
-    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for row in rows_csv:
-            w.writerow({k: row.get(k, "") for k in fields})
-    print(text)
-    return summary
 
 
 if __name__ == "__main__":
