@@ -3,12 +3,12 @@
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
 The file follows the paper's method section: "Foresight-driven self-correction" (Eq. 1-8),
 then "Foresight-driven self-correcting manipulation" (Eq. 9-11) and Algorithm 1, after the
-geometry they use (quaternions, OpenCV pinhole cameras) and Config (every size, the paper's
-value beside the CPU default); PerAct's voxel grid and rotation bins sit beside f_sem and
-f_action, each constant beside its user. Each section uses only those above it, apart from the
-plumbing at the end: the input checks (every public function names
-the argument that is wrong, Config its field) and the exact nearest-neighbour search behind
-chamfer_distance. What is not in the paper lives with its user: phase 3 in train.py, the
+geometry they use (OpenCV pinhole cameras, the workspace bounds) and Config (every size, the
+paper's value beside the CPU default); quaternions sit beside f_reg, PerAct's voxel grid and
+rotation bins beside f_sem and f_action, each constant beside its user. Each section uses only
+those above it, apart from the plumbing at the end: the input checks (every public function
+names the argument that is wrong, Config its field) and the exact nearest-neighbour search
+behind chamfer_distance. What is not in the paper lives with its user: phase 3 in train.py, the
 detectors beside Eq. (8) in evaluate.py.
 
 Reading path (search for the name, or for "Eq. (n)"):
@@ -40,37 +40,6 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-# ----------------------------------------------------------------------------------------------
-# Geometry: quaternions (w, x, y, z), rotation matrices act on column vectors
-# ----------------------------------------------------------------------------------------------
-
-def quat_normalize(q: torch.Tensor) -> torch.Tensor:
-    """[...,4] -> unit quaternions [...,4]."""
-    return q / q.norm(dim=-1, keepdim=True)
-
-
-def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product a * b of [...,4] quaternions: the rotation b first, then a."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], dim=-1)
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """[...,4] quaternions (normalised here) -> [...,3,3] rotation matrices."""
-    w, x, y, z = quat_normalize(q).unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
-
 
 # ----------------------------------------------------------------------------------------------
 # Geometry: cameras (OpenCV: x right, y down, z forward; pixel (r, c) centred at (c+.5, r+.5))
@@ -202,6 +171,36 @@ class Config:
 # ----------------------------------------------------------------------------------------------
 # f_reg, Eq. (1): one Gaussian per point of the front cloud, regressed from the voxel features
 # ----------------------------------------------------------------------------------------------
+
+# Omega's rotations r_i are quaternions (w, x, y, z) for estimation, turned into rotation matrices
+# for operation (the paper, at Eq. 5-6); a rotation matrix acts on column vectors.
+
+def quat_normalize(q: torch.Tensor) -> torch.Tensor:
+    """[...,4] -> unit quaternions [...,4]."""
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a * b of [...,4] quaternions: the rotation b first, then a."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], dim=-1)
+
+
+def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """[...,4] quaternions (normalised here) -> [...,3,3] rotation matrices."""
+    w, x, y, z = quat_normalize(q).unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
+
 
 SCALE_START_LOGIT = -2.0  # sigmoid(-2) = 0.12, Gaussians start small (12 % of the scale range)
 OPACITY_START_LOGIT = 2.0  # sigmoid(2) = 0.88, Gaussians start nearly opaque
