@@ -1026,16 +1026,23 @@ class ForesightPolicy(nn.Module):
         return self.decode(logits), z
 
     @torch.no_grad()
-    def action_accuracy(self, batch: dict) -> dict:
+    def key_pose_hits(self, batch: dict) -> tuple[dict, dict]:
+        """The teacher-forced key poses of `batch` against their labels: [B] bools per metric
+        (translation voxel exact / within one on every axis, Euler bins exact / within one, the
+        gripper and collision flags), and the decoded key poses."""
         z, logits = self(batch, teacher=True)
         a = self.decode(logits)
         bin_error = bin_distance(a["rot_bins"], batch["rot_bins"], self.cfg.rotation_bins)  # [B,3]
-        return {"trans": (a["trans_index"] == batch["trans_index"]).all(1).float().mean().item(),
-                "trans_1": ((a["trans_index"] - batch["trans_index"]).abs() <= 1).all(1).float().mean().item(),
-                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1).float().mean().item(),
-                "rot_1": (bin_error <= 1).all(1).float().mean().item(),
-                "grip": (a["gripper_open"].long() == batch["grip"]).float().mean().item(),
-                "coll": (a["avoid_collisions"].long() == batch["coll"]).float().mean().item()}
+        return {"trans": (a["trans_index"] == batch["trans_index"]).all(1),
+                "trans_1": ((a["trans_index"] - batch["trans_index"]).abs() <= 1).all(1),
+                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1),
+                "rot_1": (bin_error <= 1).all(1),
+                "grip": a["gripper_open"].long() == batch["grip"],
+                "coll": a["avoid_collisions"].long() == batch["coll"]}, a
+
+    def action_accuracy(self, batch: dict) -> dict:
+        """The share of key_pose_hits per metric."""
+        return {k: v.float().mean().item() for k, v in self.key_pose_hits(batch)[0].items()}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -27,37 +27,12 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
 
 METRICS = ("trans_1", "trans", "rot_1", "grip")
 NAMES = {"trans_1": "voxel <= 1", "trans": "exact voxel", "rot_1": "rotation <= 1 bin", "grip": "gripper"}
-
-
-def measure(model, demos: list[dict], cfg, vocab) -> dict:
-    """Share of key poses per metric over `demos`, with the count."""
-    batches = train.accuracy_batches(demos, cfg, vocab)
-    return dict(train.measure_accuracy(model, batches, torch.device("cpu")),
-                n=len(train.transition_index(demos)))
-
-
-def measure_at(model, demos: list[dict], k: int, cfg, vocab) -> dict:
-    """measure() over key pose k of every demo that has one."""
-    examples = [train.make_example(d, k, cfg, vocab) for d in demos if len(d["action_position"]) > k]
-    batches = [train.collate(examples[j:j + 16]) for j in range(0, len(examples), 16)]
-    return dict(train.measure_accuracy(model, batches, torch.device("cpu")), n=len(examples))
-
-
 MISS_KINDS = ("another key pose of the demo", "2-3 voxels off", "elsewhere")
-
-
-def predicted_voxels(model, demo: dict, cfg, vocab) -> tuple[torch.Tensor, torch.Tensor]:
-    """(predicted, expert) translation voxels [K,3] of every key pose of one demo."""
-    batch = train.collate([train.make_example(demo, k, cfg, vocab) for k in range(len(demo["action_position"]))])
-    with torch.no_grad():
-        _, logits = model(batch, teacher=True)
-    return model.decode(logits)["trans_index"], batch["trans_index"]
 
 
 def miss_kind(predicted: torch.Tensor, target: torch.Tensor, k: int) -> str | None:
@@ -70,19 +45,22 @@ def miss_kind(predicted: torch.Tensor, target: torch.Tensor, k: int) -> str | No
     return MISS_KINDS[1] if off <= 3 else MISS_KINDS[2]
 
 
-def misses(model, demos: list[dict], cfg, vocab) -> tuple[dict, dict]:
-    """({miss kind: count}, {key pose index: [hits, key poses]}) over `demos`."""
-    kinds, stages = {kind: 0 for kind in MISS_KINDS}, {}
+def key_poses(model, demos: list[dict], cfg, vocab) -> list[tuple[int, dict, str | None]]:
+    """One pass of the model over every key pose of `demos` (a batch per demo): for each, its
+    index in the demo, {metric: hit} and where it went if it missed (miss_kind)."""
+    out = []
     for demo in demos:
-        predicted, target = predicted_voxels(model, demo, cfg, vocab)
-        for k in range(len(target)):
-            kind = miss_kind(predicted, target, k)
-            if kind is not None:
-                kinds[kind] += 1
-            hit_n = stages.setdefault(k, [0, 0])
-            hit_n[0] += kind is None
-            hit_n[1] += 1
-    return kinds, stages
+        batch = train.collate([train.make_example(demo, k, cfg, vocab) for k in range(len(demo["action_position"]))])
+        with torch.no_grad():
+            hits, a = model.key_pose_hits(batch)
+        out += [(k, {m: bool(hits[m][k]) for m in METRICS}, miss_kind(a["trans_index"], batch["trans_index"], k))
+                for k in range(len(batch["trans_index"]))]
+    return out
+
+
+def shares(results: list) -> dict:
+    """The share of hits per metric over key_poses results, with their count."""
+    return dict({m: sum(hit[m] for _, hit, _ in results) / len(results) for m in METRICS}, n=len(results))
 
 
 def main(argv=None):
@@ -109,15 +87,17 @@ def main(argv=None):
     tasks.generate_demos(names, args.demos, args.cache, split="val", workers=1, image_size=cfg.image_size,
                          n_views=cfg.n_views)
     torch.set_num_threads(1)
-    rows, by_index, every, kinds, stages = {}, {}, [], {}, {}
+    rows, every, kinds, stages = {}, [], {}, {}
     for name in names:
         demos = [tasks.load_demo(path) for path in sorted(tasks.list_demos(args.cache, [name], "val"))[: args.demos]]
-        every += demos
-        rows[name] = measure(model, demos, cfg, vocab)
-        kinds[name], stages[name] = misses(model, demos, cfg, vocab)
+        results = key_poses(model, demos, cfg, vocab)
+        every += results
+        rows[name] = shares(results)
+        kinds[name] = {kind: sum(miss == kind for _, _, miss in results) for kind in MISS_KINDS}
+        stages[name] = {k: [sum(miss is None for j, _, miss in results if j == k), sum(j == k for j, _, _ in results)]
+                        for k in sorted({j for j, _, _ in results})}
         print(f"  {name}: {rows[name]['n']} key poses, voxel<=1 {100 * rows[name]['trans_1']:.1f} %", flush=True)
-    for k in range(max(len(d["action_position"]) for d in every)):  # key pose k of every demo that has one
-        by_index[k] = measure_at(model, every, k, cfg, vocab)
+    by_index = {k: shares([r for r in every if r[0] == k]) for k in sorted({r[0] for r in every})}
     rows["mean over tasks"] = {m: sum(rows[n][m] for n in names) / len(names) for m in METRICS}
     rows["mean over tasks"]["n"] = sum(rows[n]["n"] for n in names)
 

@@ -1,4 +1,5 @@
-"""benchmarks/keypose_accuracy.py's sorting of a missed key pose, against hand-made cases."""
+"""benchmarks/keypose_accuracy.py: the sorting of a missed key pose against hand-made cases, and its
+one pass of the model against the training metric."""
 import os
 import sys
 
@@ -32,3 +33,22 @@ def test_two_or_three_voxels_off_is_a_near_miss_and_further_is_elsewhere():
     assert kind([12, 12, 12]) == "elsewhere"
     assert kind([30, 30, 30]) == "elsewhere"
 
+
+
+def test_one_pass_gives_the_training_metric_and_sorts_each_miss():
+    """key_poses' shares over two synthetic demos equal train.measure_accuracy on the same key
+    poses, and every key pose that is not within one voxel carries a miss kind."""
+    import synthetic
+    import train
+    cfg, vocab = synthetic.tiny_config(), synthetic.vocabulary()
+    demos = [synthetic.make_demo(), synthetic.make_demo()]
+    torch.manual_seed(0)
+    model = train.sgf.ForesightPolicy(cfg, vocab).eval()
+    results = ka.key_poses(model, demos, cfg, vocab)
+    assert len(results) == len(train.transition_index(demos))
+    expected = train.measure_accuracy(model, train.accuracy_batches(demos, cfg, vocab), torch.device("cpu"))
+    for m in ka.METRICS:  # as counts: the training metric averages in float32
+        assert sum(hit[m] for _, hit, _ in results) == round(expected[m] * len(results)), m
+        assert ka.shares(results)[m] == sum(hit[m] for _, hit, _ in results) / len(results)
+    assert all((miss is None) == hit["trans_1"] for _, hit, miss in results)
+    assert [k for k, _, _ in results] == [k for d in demos for k in range(len(d["action_position"]))]
