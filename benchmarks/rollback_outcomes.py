@@ -1,0 +1,93 @@
+"""What happened around Algorithm 1's rollbacks in a finished evaluation, read from its episodes.jsonl.
+
+    python benchmarks/rollback_outcomes.py                # runs/reference/eval_injected/episodes.jsonl
+    python benchmarks/rollback_outcomes.py --episodes runs/probe/episodes.jsonl
+
+For each condition of the test episodes: its success, what each rollback undid (the injected event
+of the step, a lost grasp, or nothing: a false alarm) with the share of those episodes that
+succeed, whether the step after a rollback failed again, and how many of the failed episodes that
+rolled back ran out of their key-pose budget. Then, paired by episode (task, seed, index), what
+each correcting condition won and lost against 'off'; and how many failed steps the uncorrected
+episodes met, by outcome.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+
+
+def undone(step: dict) -> str:
+    """What a rolled-back step's rollback undid."""
+    if step["events"]:
+        return "+".join(sorted(set(step["events"])))
+    return "grasp lost" if step["grasp_lost"] else ("failed" if step["failure"] else "false alarm")
+
+
+def outcomes(episodes: list[dict]) -> dict:
+    """One condition's rollbacks: {undone: [rollbacks, of them in successful episodes]}, what followed
+    each rollback, and (failed episodes that rolled back, of them out of budget)."""
+    kinds, after, failed = collections.defaultdict(lambda: [0, 0]), collections.Counter(), [0, 0]
+    for e in episodes:
+        steps = e["steps"]
+        fired = [i for i, s in enumerate(steps) if s["rolled_back"]]
+        for i in fired:
+            kinds[undone(steps[i])][0] += 1
+            kinds[undone(steps[i])][1] += e["success"]
+            after["episode ended" if i + 1 == len(steps) else
+                  "next step failed" if steps[i + 1]["failure"] else "next step fine"] += 1
+        if fired and not e["success"]:
+            failed[0] += 1
+            failed[1] += e["key_poses"] >= e["budget"]
+    return {"undone": dict(kinds), "after": dict(after), "failed_out_of_budget": failed}
+
+
+def paired(off: list[dict], other: list[dict]) -> tuple[int, int]:
+    """(episodes `other` wins that 'off' lost, episodes it loses that 'off' won), same task, seed and index."""
+    key = lambda e: (e["task"], e["seed"], e["episode"])  # noqa: E731
+    base = {key(e): e["success"] for e in off}
+    won = sum(e["success"] and not base[key(e)] for e in other if key(e) in base)
+    lost = sum(base[key(e)] and not e["success"] for e in other if key(e) in base)
+    return won, lost
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--episodes", default="runs/reference/eval_injected/episodes.jsonl",
+                   help="an evaluate.py episodes.jsonl (the default: where docs/detection.md's injected run writes it)")
+    args = p.parse_args(argv)
+    try:
+        with open(args.episodes) as f:
+            test = [e for e in map(json.loads, f) if e["phase"] == "test"]
+    except OSError as e:
+        p.error(f"--episodes: {e}")
+    if not test:
+        p.error(f"{args.episodes} holds no test episodes")
+    by = collections.defaultdict(list)
+    for e in test:
+        by[e["condition"]].append(e)
+    report = {}
+    for c, episodes in by.items():
+        report[c] = dict(outcomes(episodes), episodes=len(episodes),
+                         success=100.0 * sum(e["success"] for e in episodes) / len(episodes))
+        r = report[c]
+        print(f"{c}: {r['episodes']} episodes, {r['success']:.1f} % succeed")
+        for kind, (n, ok) in sorted(r["undone"].items(), key=lambda kv: -kv[1][0]):
+            print(f"  rollbacks undoing {kind}: {n} ({100 * ok / n:.0f} % of them in episodes that succeed)")
+        if r["undone"]:
+            print(f"  after a rollback: {r['after']}")
+            print(f"  failed episodes that rolled back: {r['failed_out_of_budget'][0]}, "
+                  f"{r['failed_out_of_budget'][1]} of them out of key-pose budget")
+        if c != "off" and "off" in by:
+            r["won_lost_vs_off"] = paired(by["off"], episodes)
+            print(f"  paired with off: won {r['won_lost_vs_off'][0]}, lost {r['won_lost_vs_off'][1]}")
+    if "off" in by:
+        met = collections.Counter((min(sum(s["failure"] for s in e["steps"]), 3), e["success"]) for e in by["off"])
+        report["off_failed_steps"] = {f"{n}{'+' if n == 3 else ''} failed, {'success' if ok else 'failure'}": count
+                                      for (n, ok), count in sorted(met.items())}
+        print("off, episodes by failed steps met (3: three or more):", report["off_failed_steps"])
+    return report
+
+
+if __name__ == "__main__":
+    main()
