@@ -3,18 +3,25 @@
     python benchmarks/rollback_outcomes.py                # runs/reference/eval_injected/episodes.jsonl
     python benchmarks/rollback_outcomes.py --episodes runs/probe/episodes.jsonl
 
-For each condition of the test episodes: its success, what each rollback undid (the injected event
-of the step, a lost grasp, or nothing: a false alarm) with the share of those episodes that
-succeed, whether the step after a rollback failed again, and how many of the failed episodes that
-rolled back ran out of their key-pose budget. Then, paired by episode (task, seed, index), what
-each correcting condition won and lost against 'off'; and how many failed steps the uncorrected
-episodes met, by outcome.
+A log can hold several runs (another checkpoint, injection, budget or detector writes its own
+keys into the same OUT); each setting of its test episodes is reported on its own. For each
+condition: its success, what each rollback undid (the injected event of the step, a lost grasp,
+or nothing: a false alarm) with the share of those episodes that succeed, whether the step after
+a rollback failed again, and how many of the failed episodes that rolled back ran out of their
+key-pose budget. Then, paired by episode (task, seed, index), what each correcting condition won
+and lost against its actor's uncorrected row ('off', 'expert-off'); and how many failed steps the
+uncorrected episodes met, by outcome.
 """
 from __future__ import annotations
 
 import argparse
 import collections
 import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import evaluate  # noqa: E402
 
 
 def undone(step: dict) -> str:
@@ -51,6 +58,44 @@ def paired(off: list[dict], other: list[dict]) -> tuple[int, int]:
     return won, lost
 
 
+def setting_of(episode: dict) -> str:
+    """What an episode's run was, from its key (evaluate.make_jobs: phase|condition|task|seed|
+    episode|tau|perturbation|slip|pose noise|disturbance|budget|ignore robot|detector|checkpoint|
+    split[|policy-labels]): everything but the condition, the episode and tau, which only 'on' reads."""
+    f = episode["key"].split("|")
+    return (f"slip {f[7]}, pose noise {f[8]}, disturbance {f[9]}, budget {f[10]} x, detector {f[12]}, "
+            f"checkpoint {f[13]}, split {f[14]}" + (", policy labels" if len(f) > 15 else ""))
+
+
+def report_setting(episodes: list[dict]) -> dict:
+    """Print and return the outcomes of one setting's episodes, condition by condition."""
+    by = collections.defaultdict(list)
+    for e in episodes:
+        by[e["condition"]].append(e)
+    report = {}
+    for c, runs in by.items():
+        actor, detector = evaluate.parts_of(c)
+        uncorrected = f"{actor}-off" if actor else "off"
+        r = report[c] = dict(outcomes(runs), episodes=len(runs),
+                             success=100.0 * sum(e["success"] for e in runs) / len(runs))
+        print(f"{c}: {r['episodes']} episodes, {r['success']:.1f} % succeed")
+        for kind, (n, ok) in sorted(r["undone"].items(), key=lambda kv: -kv[1][0]):
+            print(f"  rollbacks undoing {kind}: {n} ({100 * ok / n:.0f} % of them in episodes that succeed)")
+        if r["undone"]:
+            print(f"  after a rollback: {r['after']}")
+            print(f"  failed episodes that rolled back: {r['failed_out_of_budget'][0]}, "
+                  f"{r['failed_out_of_budget'][1]} of them out of key-pose budget")
+        if detector == "off":
+            met = collections.Counter((min(sum(s["failure"] for s in e["steps"]), 3), e["success"]) for e in runs)
+            r["failed_steps"] = {f"{n}{'+' if n == 3 else ''} failed, {'success' if ok else 'failure'}": count
+                                 for (n, ok), count in sorted(met.items())}
+            print(f"  episodes by failed steps met (3: three or more): {r['failed_steps']}")
+        elif uncorrected in by:
+            r["won_lost_vs_off"] = paired(by[uncorrected], runs)
+            print(f"  paired with {uncorrected}: won {r['won_lost_vs_off'][0]}, lost {r['won_lost_vs_off'][1]}")
+    return report
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--episodes", default="runs/reference/eval_injected/episodes.jsonl",
@@ -63,29 +108,13 @@ def main(argv=None) -> dict:
         p.error(f"--episodes: {e}")
     if not test:
         p.error(f"{args.episodes} holds no test episodes")
-    by = collections.defaultdict(list)
+    settings = collections.defaultdict(list)
     for e in test:
-        by[e["condition"]].append(e)
+        settings[setting_of(e)].append(e)
     report = {}
-    for c, episodes in by.items():
-        report[c] = dict(outcomes(episodes), episodes=len(episodes),
-                         success=100.0 * sum(e["success"] for e in episodes) / len(episodes))
-        r = report[c]
-        print(f"{c}: {r['episodes']} episodes, {r['success']:.1f} % succeed")
-        for kind, (n, ok) in sorted(r["undone"].items(), key=lambda kv: -kv[1][0]):
-            print(f"  rollbacks undoing {kind}: {n} ({100 * ok / n:.0f} % of them in episodes that succeed)")
-        if r["undone"]:
-            print(f"  after a rollback: {r['after']}")
-            print(f"  failed episodes that rolled back: {r['failed_out_of_budget'][0]}, "
-                  f"{r['failed_out_of_budget'][1]} of them out of key-pose budget")
-        if c != "off" and "off" in by:
-            r["won_lost_vs_off"] = paired(by["off"], episodes)
-            print(f"  paired with off: won {r['won_lost_vs_off'][0]}, lost {r['won_lost_vs_off'][1]}")
-    if "off" in by:
-        met = collections.Counter((min(sum(s["failure"] for s in e["steps"]), 3), e["success"]) for e in by["off"])
-        report["off_failed_steps"] = {f"{n}{'+' if n == 3 else ''} failed, {'success' if ok else 'failure'}": count
-                                      for (n, ok), count in sorted(met.items())}
-        print("off, episodes by failed steps met (3: three or more):", report["off_failed_steps"])
+    for setting, episodes in settings.items():
+        print(f"== {setting}")
+        report[setting] = report_setting(episodes)
     return report
 
 
