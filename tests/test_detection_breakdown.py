@@ -1,5 +1,5 @@
-"""benchmarks/detection_breakdown.py: its own helpers against hand computations, and its step
-records as evaluate.run_episode's steps (the benchmark is built on the evaluator, not a copy)."""
+"""studies/detection_breakdown.py: its own helpers against hand computations, and its step
+records as evaluate.run_episode's steps (the study is built on the evaluator, not a copy)."""
 import os
 import sys
 
@@ -12,7 +12,7 @@ import evaluate
 import sgf
 import train
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "studies"))
 import detection_breakdown as db  # noqa: E402
 
 D = torch.float64

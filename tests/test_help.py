@@ -1,4 +1,4 @@
-"""Every script's --help: it exits 0 at once (a benchmark must not start), every flag says what
+"""Every script's --help: it exits 0 at once (a benchmark or a study must not start), every flag says what
 it does and its default, and the default it shows is the value the script runs with when the
 flag is absent."""
 import argparse
@@ -15,20 +15,19 @@ import train
 from run_scripts import run_scripts
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "studies"))
 import detection_breakdown  # noqa: E402
 
-SCRIPTS = ["train.py", "evaluate.py"] + sorted(str(p.relative_to(ROOT)) for p in (ROOT / "benchmarks").glob("*.py"))
+SCRIPTS = ["train.py", "evaluate.py"] + sorted(str(p.relative_to(ROOT)) for folder in ("benchmarks", "studies")
+                                               for p in (ROOT / folder).glob("*.py"))  # studies/: STYLE.md 18
 NO_DEFAULT = {("benchmarks/bench_foundations.py", "--only"),  # absent: every case
               ("benchmarks/bench_foundations.py", "--case")}  # internal: one case in a subprocess
 PARSE_ARGS = {"train.py": train.parse_args,  # scripts that finish their arguments after argparse's parse:
               "evaluate.py": evaluate.parse_args,  # what runs is what their own parse_args returns
-              "benchmarks/detection_breakdown.py": detection_breakdown.parse_args}
+              "studies/detection_breakdown.py": detection_breakdown.parse_args}
 ARGS_DATACLASS = {"train.py": train.Args, "evaluate.py": evaluate.Args}  # each flag a field of one dataclass
-RESOLVED = {("benchmarks/detection_breakdown.py", "--out")}  # shows '' and says what '' resolves to; checked
+RESOLVED = {("studies/detection_breakdown.py", "--out")}  # shows '' and says what '' resolves to; checked
 # against the parser's value
-DEFAULT_IN_WORDS = {("benchmarks/false_alarm_recovery.py", "--tasks"): "Table 1's ten"}  # what its '' means,
-# written as a second "(default: ...)"
 
 
 def flag_helps(text: str) -> dict:
@@ -77,7 +76,7 @@ def parser_of(script: str, monkeypatch) -> argparse.ArgumentParser:
 
     with monkeypatch.context() as m:
         m.setattr(argparse.ArgumentParser, "parse_args", stop)
-        m.setattr(sys, "path", list(sys.path))  # a benchmark puts the root first
+        m.setattr(sys, "path", list(sys.path))  # a benchmark or a study puts the root first
         m.setattr(sys, "argv", [str(ROOT / script)])
         try:
             runpy.run_path(str(ROOT / script), run_name="__main__")
@@ -115,9 +114,6 @@ def test_each_default_the_help_shows_is_the_value_the_script_uses(script, monkey
             continue
         shown = shown_defaults(helps[flag])
         assert shown, f"{script} {flag} shows no default: {helps[flag]}"
-        if (script, flag) in DEFAULT_IN_WORDS:
-            assert DEFAULT_IN_WORDS[script, flag] in shown, f"{script} {flag} no longer needs its DEFAULT_IN_WORDS entry"
-            shown.remove(DEFAULT_IN_WORDS[script, flag])
         value = parsed[action.dest] if (script, flag) in RESOLVED else used[action.dest]
         for text in shown:
             assert text == str(value), f"{script} {flag}: the help shows {text!r}, the script uses {value!r}"

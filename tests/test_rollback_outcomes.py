@@ -1,9 +1,9 @@
-"""benchmarks/rollback_outcomes.py on a hand-made evaluation log."""
+"""studies/rollback_outcomes.py on a hand-made evaluation log."""
 import json
 import os
 import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "studies"))
 import rollback_outcomes as ro  # noqa: E402
 
 

@@ -4,7 +4,7 @@ Algorithm 1 rolls back after a step that its detector flags: the arm goes to the
 a^- plus noise (sgf.rollback_target), then the expert plans afresh from the live state. When the
 step was in fact fine, the task must still succeed within evaluate.py's budget. Each case runs
 evaluate.run_episode itself, with line 15's test scripted to fire on chosen steps. Every case below
-failed before the experts planned from the live state (benchmarks/false_alarm_recovery.py measures
+failed before the experts planned from the live state (studies/false_alarm_recovery.py measures
 all tasks, seeds and rollback positions).
 """
 import functools

@@ -1,10 +1,10 @@
-"""Is the foresight right on correct steps? On the expert's validation transitions (clean, so
-every step is a correct one), f_predict driven by the expert's action against what happened:
+"""Is the foresight right on correct steps (f_predict on the expert's clean validation transitions)?
 
-    python benchmarks/foresight_quality.py --checkpoint reference/weights.pt
+    python studies/foresight_quality.py --checkpoint reference/weights.pt
 
-For every keyframe transition of --val-demos validation demos per task (generated into --cache
-when missing), un-augmented:
+f_predict driven by the expert's action against what happened, on the expert's validation
+transitions (clean, so every step is a correct one): for every keyframe transition of --val-demos
+validation demos per task (generated into --cache when missing), un-augmented:
 - hand-only steps (no object class moved, see below): the share of the scene's Gaussians (not the
   robot's) that the foresight moves more than train.OUTLIER_RADIUS (1.5 cm), over the whole scene
   and within NEAR_HAND_M of the gripper; the truth is 0;

@@ -1,4 +1,4 @@
-"""Benchmark: does the scripted expert recover from a false alarm, a rollback after a step that was fine?
+"""Does the scripted expert recover from a false alarm, a rollback after a step that was fine?
 
 For every task and test seed (tasks.SPLIT_SEEDS["test"] + i) it runs the clean expert (no failure
 injection) and forces one rollback after key pose j of the plan, as evaluate.run_episode does when
@@ -12,8 +12,9 @@ detector instead cries wolf after each step with probability p, up to Config.max
 (what a detector with false-positive rate p does in evaluate.py). Prints the success rate per task
 and per rollback position j, next to the clean expert's.
 
-    python benchmarks/false_alarm_recovery.py [--seeds 10] [--tasks open_drawer,push_buttons]
-    python benchmarks/false_alarm_recovery.py --alarm-prob 0.5 --seeds 20
+    python studies/false_alarm_recovery.py                 # Table 1's ten tasks, 10 test seeds each
+    python studies/false_alarm_recovery.py --seeds 10 --tasks open_drawer,push_buttons
+    python studies/false_alarm_recovery.py --alarm-prob 0.5 --seeds 20
 
 Target: success after false alarms as high as the clean expert's, on every task and every j.
 """
@@ -106,7 +107,7 @@ def once_after(j: int):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--seeds", type=int, default=10, help="test seeds per task")
-    parser.add_argument("--tasks", default="", help="comma-separated task names, table2 or all16 (default: Table 1's ten)")
+    parser.add_argument("--tasks", default="", help="comma-separated task names, table2 or all16; empty: Table 1's ten")
     parser.add_argument("--random-position", action="store_true",
                         help="one random rollback position j per seed instead of every j")
     parser.add_argument("--alarm-prob", type=float, default=None,

@@ -1,7 +1,7 @@
-"""Can the default recipe fit one task? The learning probe of the policy issue.
+"""Can train.py's default recipe fit one task's demos (phase 1, l_action only)?
 
-    python benchmarks/probe_policy.py                       # open_drawer, 10 demos, 1500 iterations, ~8 min
-    python benchmarks/probe_policy.py --task stack_blocks --iterations 1000
+    python studies/probe_policy.py                       # open_drawer, 10 demos, 1500 iterations, ~8 min
+    python studies/probe_policy.py --task stack_blocks --iterations 1000
 
 Trains with train.py's default recipe (its optimiser, lr schedule, warm-up, targets and
 augmentation) on one task, phase 1 only (l_action), one torch thread, and prints the action

@@ -1,7 +1,7 @@
-"""What happened around Algorithm 1's rollbacks in a finished evaluation, read from its episodes.jsonl.
+"""What did Algorithm 1's rollbacks undo in a finished evaluation, and what followed them (its episodes.jsonl)?
 
-    python benchmarks/rollback_outcomes.py                # runs/reference/eval_injected/episodes.jsonl
-    python benchmarks/rollback_outcomes.py --episodes runs/probe/episodes.jsonl
+    python studies/rollback_outcomes.py                # runs/reference/eval_injected/episodes.jsonl
+    python studies/rollback_outcomes.py --episodes runs/probe/episodes.jsonl
 
 A log can hold several runs (another checkpoint, injection, budget or detector writes its own
 keys into the same OUT); each setting of its test episodes is reported on its own. For each

@@ -1,7 +1,7 @@
 """Where does Eq. (8)'s d come from, and which detector d' separates failed key-pose steps?
 
-Algorithm 1 rolls back when d = D(P~, P+) > tau (sgf.self_correcting_step, Eq. 8). This benchmark
-runs evaluate.run_episode on the scripted expert's plan ('expert-off': the plan made at reset,
+Algorithm 1 rolls back when d = D(P~, P+) > tau (sgf.self_correcting_step, Eq. 8). This study runs
+evaluate.run_episode on the scripted expert's plan ('expert-off': the plan made at reset,
 followed blindly, never rolled back) for each task and seed twice: with failure injection (slip,
 disturbance, pose noise) and without (clean, the same seed). From each key-pose step's on_step
 frame (the observations before and after, the policy's input, the foresight P~ of Algorithm 1
@@ -20,8 +20,10 @@ later without re-running. The rows that evaluate.py's detection table also has (
 model-free Chamfer, evaluate.visible_outlier_distance, evaluate.object_outlier_distance, with and without
 the model) are run_episode's own logged values.
 
-    python benchmarks/detection_breakdown.py --checkpoint reference/weights.pt
-    python benchmarks/detection_breakdown.py --tasks open_drawer,stack_blocks --episodes 2
+    python studies/detection_breakdown.py --checkpoint reference/weights.pt --out runs/reference/detection_breakdown.json
+    python studies/detection_breakdown.py --tasks open_drawer,stack_blocks --episodes 2 --out runs/probe/breakdown.json
+
+Without --out the records go next to the checkpoint (reference/detection_breakdown.json).
 """
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
 
-OBJECT_MOVED_M = 0.01  # as benchmarks/foresight_quality.py: objects moved when their Chamfer > (1 cm)^2
+OBJECT_MOVED_M = 0.01  # as studies/foresight_quality.py: objects moved when their Chamfer > (1 cm)^2
 SAMPLING_POINTS = 2048  # the sampling floor compares two disjoint subsamples of this size (Config.n_gaussians)
 MISSING_M2 = 0.04  # d' when exactly one of two clouds is empty: (20 cm)^2; measured objects-only d' <= 0.026
 TABLE = tasks.SEMANTIC_CLASSES.index("table")
@@ -240,7 +242,7 @@ def ablation_table(injected: list) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# The benchmark
+# The study
 # ----------------------------------------------------------------------------------------------
 
 def parse_args(argv=None) -> argparse.Namespace:
