@@ -3,14 +3,12 @@
 Reproduces, at CPU scale on the PyBullet suite of tasks.py, the paper's Table 1 (success per task
 and category), Table 3 (without / with self-correction), Table 4 (visual perturbations), Table 5
 (the threshold tau) and the quality of failure detection against the injected ground truth (or,
-with --policy-oracle, against the actor's own failures), and writes the Fig. 4 / Fig. 5 style
-figures, Table 5's curve and one episode in pictures as SVG.
+with --policy-oracle, against the actor's own failures). The figures are studies/figures.py's.
 
     python evaluate.py                                   # the committed reference, the paper's protocol, then
                                                          # the learned policy under injected failures (an extra)
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
     python evaluate.py --policy-oracle --episodes 10 --out runs/oracle  # + the policy-failure oracle's row
-    python evaluate.py --show open_drawer:2 --out runs/show  # one test episode of Algorithm 1 as a strip
     python evaluate.py --split val --seeds 1,2 --out runs/probe  # the tables on validation scenes, to compare recipes
 
 Every finished episode is appended to OUT/episodes.jsonl under a key that names the checkpoint by
@@ -20,7 +18,6 @@ Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same comm
 from __future__ import annotations
 
 import argparse
-import base64
 import csv
 import dataclasses
 import functools
@@ -34,7 +31,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from xml.sax.saxutils import escape
 
 try:  # importing torch, pybullet and the tasks takes seconds: a Ctrl-C then stops with one line too
     import numpy as np
@@ -126,10 +122,6 @@ class Args:
                                             "(object_outlier_distance, per task object)")
     budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
     workers: int = arg(2, "parallel episode processes")
-    figures: bool = arg(True, "write the figures as SVG: Fig. 4 / Fig. 5 style, Table 5's curve, one test episode "
-                              "that rolled back in pictures")
-    show: str = arg("", "TASK:SEED: only run test episode SEED (0, 1, ...; seed s's episode i is 1000 s + i) of TASK "
-                        "with Algorithm 1 and write it as OUT/episode_TASK_SEED.svg, one column per key pose")
     out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
                                           "another --checkpoint's default is the eval folder beside it")
     train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
@@ -138,8 +130,8 @@ class Args:
                                     "episodes per task and seed of the learned policy under tasks.INJECTED_FAILURES "
                                     "(slips and knocks) without correction, with Algorithm 1 and with the "
                                     "simulator's truth as d, into OUT/results_injected.md (0: none)")
-    quick: bool = arg(False, "a first look in about 3 minutes: Table 1 from 3 test episodes per task and seed, "
-                             "the figures and the strip, into OUT_quick (its numbers are mostly noise)")
+    quick: bool = arg(False, "a first look: Tables 1 and 3 from 3 test episodes per task and seed, into OUT_quick "
+                             "(its numbers are mostly noise)")
     device: str = arg("cpu", "'cpu' or 'cuda'")
 
 
@@ -329,7 +321,7 @@ def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera
     the outlier share instead of Chamfer's mean of squares. Both clouds lose the same pixels (the
     arm in either frame, dilated), so what one side loses cannot show up as an outlier of the
     other. Measured: the arm hiding and revealing the table dominates Eq. (8)'s d on correct steps
-    (benchmarks/detection_breakdown.py)."""
+    (studies/detection_breakdown.py)."""
     sgf._check_camera(camera)
     train._check_mask("robot_before", robot_before, camera)
     train._check_mask("robot_after", robot_after, camera)
@@ -879,14 +871,6 @@ def argument_problems(args: Args) -> list[str]:
                 problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
     except ValueError as e:
         problems.append(f"--baselines: {e}")
-    if args.show:
-        task, sep, seed = args.show.rpartition(":")
-        if not sep or not seed.isdigit():
-            problems.append(f"--show must be TASK:SEED with SEED a non-negative integer, e.g. close_jar:3; "
-                            f"got {args.show!r}")
-        elif task not in tasks.TASKS:
-            problems.append(f"--show: unknown task {task!r}; valid: "
-                            f"{', '.join(tasks.TASK_NAMES + tasks.TABLE2_TASK_NAMES)}")
     if args.detector not in DETECTORS:
         problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
     return problems
@@ -925,11 +909,8 @@ def main(argv=None) -> dict:
     # command it puts in the background ('&') or as CI runners do
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return show(args) if args.show else run_evaluation(args)
+        return run_evaluation(args)
     except KeyboardInterrupt:
-        if args.show:
-            print("\ninterrupted: no strip was written", file=sys.stderr, flush=True)
-            raise SystemExit(train.EXIT_INTERRUPTED)
         print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
               f"the same command continues from there", file=sys.stderr, flush=True)
         raise SystemExit(train.EXIT_INTERRUPTED)
@@ -1031,34 +1012,6 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
     wall = time.perf_counter() - t0
 
     summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
-    if args.figures:
-        figs = []  # (path, caption)
-        for task in names:
-            kinds = [k for k, chosen in (("fig4", FIG4_TASKS), ("fig5", FIG5_TASKS)) if task in chosen]
-            if not kinds and task == names[0] and not set(names) & set(FIG4_TASKS + FIG5_TASKS):
-                kinds = ["fig4", "fig5"]  # none of the paper's figure tasks: draw the first task's
-            paths = [write_fig4(args, task, args.out) if k == "fig4" else write_fig5(args, task, tau, args.out)
-                     for k in kinds]
-            figs += [(p, CAPTIONS[k].format(task=task)) for k, p in zip(kinds, paths)]
-        if sweep:
-            swept, series, references = sweep_summary(sweep, test, rows, args.sweep_episodes)
-            path = os.path.join(args.out, "table5_curve.svg")
-            with open(path, "w") as f:
-                f.write(curve_svg([t for t, _ in sweep], series, swept, TAU_UNITS[args.detector],
-                                  args.sweep_episodes * len(names), references))
-            figs.append((path, CAPTIONS["table5"]))
-        # one test episode of Algorithm 1 that rolled back, a caught failure first, run again with its pictures
-        fired = [(not any(s["rolled_back"] and s["failure"] for s in r["steps"]), n) for n, r in enumerate(test)
-                 if r["condition"] == "on" and r["rollbacks"]]
-        if fired:
-            uncaught, n = min(fired)
-            path, _ = show_episode(next(j for j in test_jobs if j["key"] == test[n]["key"]), args.out)
-            figs.append((path, CAPTIONS["episode"].format(
-                task=test[n]["task"], seed=test[n]["env_seed"] - tasks.SPLIT_SEEDS["test"],
-                why="the first with a rollback" if uncaught else "a rollback that caught a failed step")))
-        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
-            f.write("\n## Figures\n\n" + "".join(f"- `{os.path.basename(p)}`: {caption}\n" for p, caption in figs))
-        print("figures: " + ", ".join(p for p, _ in figs))
     if args.injected_episodes and args.policy_actor and args.self_correction == "both" and not any(
             getattr(args, k) for k in CLEAN):
         summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
@@ -1075,7 +1028,7 @@ def injected_experiment(args: Args) -> Args:
     the same clean validation episodes (the same keys, so they are not run again)."""
     return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
                                oracle=True, policy_oracle=False, expert_actor=False, baselines="", perturbations="none",
-                               sweep="none", figures=False, injected_episodes=0)
+                               sweep="none", injected_episodes=0)
 
 
 def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
@@ -1083,22 +1036,6 @@ def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
     if args.detector == "eq8":
         return cfg.tau, "the checkpoint's Config.tau"
     return FALLBACK_TAU[args.detector], "the reference run's value of the quantile rule"
-
-
-def show(args: Args) -> str:
-    """--show TASK:SEED: one test episode of the learned policy with Algorithm 1 (--detector, and
-    --tau or fallback_tau, as the evaluation without validation episodes), drawn as a strip."""
-    task, _, seed = args.show.rpartition(":")
-    _, cfg, _ = check_checkpoint(args)
-    tau, tau_source = (args.tau, "given by --tau") if args.tau is not None else fallback_tau(args, cfg)
-    job = {**make_jobs("show", [task], [0], 1, ["on"], tau, args)[0], "episode": int(seed),
-           "env_seed": tasks.SPLIT_SEEDS["test"] + int(seed)}
-    os.makedirs(args.out, exist_ok=True)
-    path, record = show_episode(job, args.out)
-    print(f"{task} test episode {seed}: {'success' if record['success'] else 'failure'}, {len(record['steps'])} "
-          f"key poses, {record['rollbacks']} rolled back (tau {tau:.3g}: {tau_source})")
-    print(f"wrote {path}")
-    return path
 
 
 def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
@@ -1307,338 +1244,6 @@ def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
         md.append("Wall time by part (episodes run now): " + ", ".join(
             f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
     return md
-
-
-# ----------------------------------------------------------------------------------------------
-# SVG, by hand: a figure that explains itself (a title, panel titles, axes with units, a legend);
-# raster panels are embedded as PNG (tasks.png_bytes). Plain text that any browser shows.
-# ----------------------------------------------------------------------------------------------
-
-SVG_FONT = "Helvetica, Arial, sans-serif"
-SERIES_COLOURS = ("#2850dc", "#dc2828", "#28a03c", "#f09614")  # blue, red, green, orange
-
-
-def text_width(s: str, size: int = 12) -> float:
-    """About how wide `s` is in px in a sans-serif font of `size` px (the layout's estimate)."""
-    return 0.6 * size * len(s)
-
-
-def svg_text(x: float, y: float, s: str, size: int = 12, anchor: str = "middle", rotate: bool = False,
-             weight: str = "normal", color: str = "black") -> str:
-    turn = f' transform="rotate(-90 {x:.1f} {y:.1f})"' if rotate else ""
-    return (f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size}" text-anchor="{anchor}" font-weight="{weight}" '
-            f'fill="{color}"{turn}>{escape(s)}</text>')
-
-
-def svg_line(x1: float, y1: float, x2: float, y2: float, color: str = "black", width: float = 1,
-             dash: str = "") -> str:
-    return (f'<line x1="{x1:.1f}" y1="{y1:.1f}" x2="{x2:.1f}" y2="{y2:.1f}" stroke="{color}" stroke-width="{width}" '
-            f'stroke-dasharray="{dash or "none"}"/>')
-
-
-def svg_polyline(points: list, color: str, width: float = 2, dash: str = "") -> str:
-    path = " ".join(f"{x:.1f},{y:.1f}" for x, y in points)
-    return (f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="{width}" '
-            f'stroke-dasharray="{dash or "none"}"/>')
-
-
-def svg_circle(x: float, y: float, r: float, color: str) -> str:
-    return f'<circle cx="{x:.1f}" cy="{y:.1f}" r="{r}" fill="{color}"/>'
-
-
-def svg_image(x: float, y: float, image: np.ndarray, width: float, height: float) -> str:
-    """An [H,W,3] uint8 raster panel as an embedded PNG, stretched to width x height px with its
-    pixels kept square-edged."""
-    data = base64.b64encode(tasks.png_bytes(image)).decode("ascii")
-    return (f'<image x="{x:.1f}" y="{y:.1f}" width="{width:.1f}" height="{height:.1f}" preserveAspectRatio="none" '
-            f'style="image-rendering:pixelated" href="data:image/png;base64,{data}"/>')
-
-
-def svg_axes(box: tuple, x_ticks: list, y_ticks: list, x_title: str, y_title: str) -> list[str]:
-    """A plot's frame, box = (left, top, right, bottom) in px; ticks are (px, label) pairs, the y
-    ones with a grey grid line across; the axis titles below and (turned) left of it."""
-    left, top, right, bottom = box
-    out = []
-    for y, label in y_ticks:
-        out += [svg_line(left, y, right, y, "#dddddd"), svg_text(left - 6, y + 4, label, 11, "end")]
-    for x, label in x_ticks:
-        out += [svg_line(x, bottom, x, bottom + 4), svg_text(x, bottom + 17, label, 11)]
-    out.append(f'<rect x="{left:.1f}" y="{top:.1f}" width="{right - left:.1f}" height="{bottom - top:.1f}" '
-               f'fill="none" stroke="black"/>')
-    out += [svg_text((left + right) / 2, bottom + 38, x_title), svg_text(left - 46, (top + bottom) / 2, y_title,
-                                                                         rotate=True)]
-    return out
-
-
-def svg_legend(x: float, y: float, entries: list, columns: int = 1, column_width: float = 400) -> list[str]:
-    """entries: (label, colour, 'line' or 'dot', dash) in rows of `columns`, 18 px apart."""
-    out = []
-    for n, (label, color, kind, dash) in enumerate(entries):
-        ex, ey = x + (n % columns) * column_width, y + 18 * (n // columns)
-        out.append(svg_line(ex, ey - 4, ex + 30, ey - 4, color, 2, dash) if kind == "line"
-                   else svg_circle(ex + 15, ey - 4, 5, color))
-        out.append(svg_text(ex + 38, ey, label, 12, "start"))
-    return out
-
-
-def svg_document(width: float, height: float, title: str, parts: list[str], subtitle: str = "") -> str:
-    """A whole SVG on white: `title` in bold along the top (and as its <title>), a subtitle line
-    under it when given (18 px more), then the parts."""
-    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0f}" height="{height:.0f}" '
-            f'viewBox="0 0 {width:.0f} {height:.0f}" font-family="{SVG_FONT}">\n<title>{escape(title)}</title>\n'
-            f'<rect width="{width:.0f}" height="{height:.0f}" fill="white"/>\n'
-            + "\n".join([svg_text(width / 2, 20, title, 15, weight="bold")]
-                        + ([svg_text(width / 2, 38, subtitle)] if subtitle else []) + parts) + "\n</svg>\n")
-
-
-def svg_image_grid(title: str, cells: list, column_titles: list, row_titles=(), cell: int = 256, notes=(),
-                   legend=(), subtitle: str = "") -> str:
-    """Raster panels in rows (cells[row][column], [H,W,3] uint8 each, drawn cell x cell px), a title
-    over each column, the row titles left of the rows, lines of text under each column
-    (notes[column] = [(text, colour), ...]) and a legend below."""
-    gap, top = 12, 54 + (18 if subtitle else 0)
-    left = 16 + (7 * max(map(len, row_titles)) if row_titles else 0)
-    n_cols = len(column_titles)
-    n_notes = max((len(n) for n in notes), default=0)
-    parts = [svg_text(left + c * (cell + gap) + cell / 2, top - 8, t, 13, weight="bold")
-             for c, t in enumerate(column_titles)]
-    for r, row in enumerate(cells):
-        y = top + r * (cell + gap)
-        if row_titles:
-            parts.append(svg_text(left - 8, y + cell / 2, row_titles[r], 12, "end", weight="bold"))
-        parts += [svg_image(left + c * (cell + gap), y, image, cell, cell) for c, image in enumerate(row)]
-    bottom = top + len(cells) * (cell + gap)
-    for c, lines in enumerate(notes):
-        parts += [svg_text(left + c * (cell + gap) + cell / 2, bottom + 8 + 16 * i, s, 12, color=color)
-                  for i, (s, color) in enumerate(lines)]
-    bottom += 16 * n_notes + (12 if legend else 0)
-    parts += svg_legend(left, bottom + 8, legend)
-    width = max([left + n_cols * (cell + gap) + 4, text_width(title, 15) + 24, text_width(subtitle) + 24]
-                + [left + 46 + text_width(label) for label, *_ in legend])
-    return svg_document(width, bottom + 18 * len(legend) + 8, title, parts, subtitle)
-
-
-# ----------------------------------------------------------------------------------------------
-# Figures: Fig. 4 (rendered views), Fig. 5 (predicted against observed clouds), Table 5's curve,
-# and one episode of Algorithm 1 in pictures (Fig. 3 at this scale)
-# ----------------------------------------------------------------------------------------------
-
-def upscale(image: np.ndarray, factor: int) -> np.ndarray:
-    return image.repeat(factor, 0).repeat(factor, 1)
-
-
-def to_uint8(x) -> np.ndarray:
-    return (np.clip(np.asarray(x, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
-
-
-def scatter_image(clouds: list, colors: list, camera: sgf.Camera, size: int, background=None) -> np.ndarray:
-    """Project world clouds into a camera and draw each point as a 2x2 dot, on white or on
-    `background` (that camera's [H,W,3] view, enlarged to size)."""
-    img = (np.full((size, size, 3), 255, np.uint8) if background is None
-           else upscale(np.asarray(background, np.uint8), size // background.shape[0]).copy())
-    s = size / camera.width
-    for pts, col in zip(clouds, colors):
-        cam = sgf.transform_points(camera.world_to_camera, pts.float())
-        front = cam[:, 2] > sgf.NEAR_Z
-        uv = (cam[front, :2] / cam[front, 2:]) @ camera.K[:2, :2].T + camera.K[:2, 2]
-        uv = (uv.numpy() * s).astype(int)
-        for du in (0, 1):
-            for dv in (0, 1):
-                u, v = uv[:, 0] + du, uv[:, 1] + dv
-                ok = (u >= 0) & (u < size) & (v >= 0) & (v < size)
-                img[v[ok], u[ok]] = col
-    return img
-
-
-FIG4_TASKS = ("stack_blocks", "close_jar")  # the paper's Fig. 4
-FIG5_TASKS = ("open_drawer", "turn_tap")  # the paper's Fig. 5
-RED, BLUE = (220, 40, 40), (40, 80, 220)  # Fig. 5 and the episode strip: the foresight, the observation
-
-
-def hex_colour(rgb: tuple) -> str:
-    return "#" + "".join(f"{c:02x}" for c in rgb)
-CAPTIONS = {
-    "fig4": "Fig. 4, {task}: the first key pose of test episode 0 seen by supervision camera 1: does the "
-            "foresight (third panel) look like the view observed after the action (fourth)?",
-    "fig5": "Fig. 5, {task}: test episode 0's key pose that moved the objects most, from the front camera: "
-            "the foresight's means of the objects (red) against the objects' observed points (blue) before and "
-            "after the action; where red misses blue after the action is what d measures.",
-    "table5": "Table 5 as a curve: success (%) of each self-correcting condition against tau, +- one standard "
-              "error, beside its row without correction on the same episodes (dashed); a flat curve means the "
-              "threshold rarely changes an outcome.",
-    "episode": "Algorithm 1 in pictures, {task} test episode {seed} (re-run; {why}): per key pose, the front "
-               "view before, the foresight over the view after, the view after, d against tau and the decision.",
-}
-
-
-def nice_ticks(top: float, most: int = 6) -> list[float]:
-    """Tick values 0, step, 2 step, ... <= top, the step 1, 2, 2.5 or 5 x 10^k that gives at most `most`."""
-    for k in range(math.floor(math.log10(top)) - 1, math.floor(math.log10(top)) + 2):
-        for m in (1, 2, 2.5, 5):
-            step = m * 10.0 ** k
-            if top / step < most:
-                return [n * step for n in range(int(top / step + 1e-9) + 1)]
-    return [0.0, top]
-
-
-def curve_svg(taus: list, series: list, names: list, unit: str, episodes: int, references: list) -> str:
-    """Table 5 as a line chart: success (%, y) of each corrected condition against tau (x, linear),
-    +- one standard error; series[c] = [(mean, standard error), ...] over taus, `episodes` the
-    episodes behind each point; references[c] = (name, success) of the row without correction on
-    the same episodes, drawn dashed in the same colour."""
-    left, top, right, bottom = 70, 58, 520, 328
-    x_max = 1.1 * max(taus)
-    if unit.startswith("share"):
-        x_max = min(x_max, max(1.0, max(taus)))  # d is a share: a tau of 1 never fires
-
-    def px(t, p):
-        return left + (right - left) * t / x_max, bottom - (bottom - top) * p / 100.0
-
-    parts = svg_axes((left, top, right, bottom), [(px(t, 0)[0], f"{t:.3g}") for t in nice_ticks(x_max)],
-                     [(px(0, p)[1], f"{p}") for p in range(0, 101, 25)], f"tau, the threshold on d ({unit})",
-                     "success (%)")
-    entries = []
-    for ys, name, (reference, level), color in zip(series, names, references, SERIES_COLOURS):
-        points = [px(t, y) for t, (y, _) in zip(taus, ys)]
-        parts += [svg_polyline(points, color)] + [svg_circle(x, y, 3.5, color) for x, y in points]
-        parts += [svg_line(x, px(0, y - se)[1], x, px(0, y + se)[1], color, 1.5) for (x, _), (y, se) in zip(points, ys)]
-        entries.append((f"{name}: {ROW_MEANINGS.get(name, name)}", color, "line", ""))
-        if not math.isnan(level):  # the row without correction ran (--self-correction both)
-            parts.append(svg_line(left, px(0, level)[1], right, px(0, level)[1], color, 1.5, "6,4"))
-            entries.append((f"{reference}: {ROW_MEANINGS.get(reference, reference)} ({level:.1f} %)", color, "line",
-                            "6,4"))
-    parts += svg_legend(left, bottom + 64, entries)
-    title = "Table 5 as a curve: success against tau, seed 0"
-    subtitle = f"{episodes} episodes a point; bars: +- one standard error; dashed: the same episodes without correction"
-    width = max([right + 24, text_width(title, 15) + 24, text_width(subtitle) + 24]
-                + [left + 46 + text_width(label) for label, *_ in entries])
-    return svg_document(width, bottom + 64 + 18 * len(entries), title, parts, subtitle)
-
-
-def write_fig4(args: Args, task: str, out_dir: str) -> str:
-    """Fig. 4 at the first key pose of test episode 0 of `task`: the observed supervision view
-    before and after, the current Gaussians and the foresight rendered into it."""
-    model, cfg, vocab = _load_model(args.checkpoint, args.device)
-    env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
-    try:
-        obs = env.reset(tasks.SPLIT_SEEDS["test"])
-        batch = policy_input(obs, env, cfg, vocab, 0, args.ignore_robot)
-        with torch.no_grad():
-            a, z = model.act(batch)
-            current, future = model.foresee(z, batch, a)
-        after, _ = env.step(to_env_action({k: (v[0] if torch.is_tensor(v) else v) for k, v in a.items()}))
-        view = min(1, len(env.cameras) - 1)
-        cam = env.cameras[view]
-        g0 = {k: v[0] for k, v in current.items()}
-        g1 = {k: v[0] for k, v in future.items()}
-        with torch.no_grad():
-            r0, r1 = (sgf.over_background(sgf.render_in_views(g, cam.K[None], cam.world_to_camera[None],
-                                                              cfg.image_size, False)[0], cfg.background)
-                      for g in (g0, g1))
-        fig4 = svg_image_grid(f'Fig. 4 at this scale, {task}: the first key pose of test episode 0 '
-                              f'("{obs["instruction"]}")',
-                              [[obs["rgb"][view], to_uint8(r0), to_uint8(r1), after["rgb"][view]]],
-                              [f"observed view (camera {view})", "current Gaussians rendered", "foresight rendered",
-                               "observed after the action"])
-        path = os.path.join(out_dir, f"fig4_{task}.svg")
-        with open(path, "w") as f:
-            f.write(fig4)
-        return path
-    finally:
-        env.close()
-
-
-def objects_seen(obs: dict, camera: sgf.Camera) -> torch.Tensor:
-    """[M,3] the front camera's points of the task's objects: its cloud without the robot, the
-    table and the background."""
-    points, labels = scene_cloud(obs, camera, True, labels=True)
-    return points[~torch.isin(labels, torch.tensor(NOT_OBJECTS))]
-
-
-def fig5_svg(task: str, frames: list) -> str:
-    """Fig. 5 from one episode's frames (run_episode's on_step): at the key pose that moved the
-    objects most, the foresight of the objects against the objects seen before and after the
-    action, over the front views."""
-    def moved(f):
-        before, after = objects_seen(f["before"], f["camera"]), objects_seen(f["after"], f["camera"])
-        return float(sgf.chamfer_distance(before, after)) if len(before) and len(after) else 0.0
-    n = max(range(len(frames)), key=lambda k: moved(frames[k]))
-    f = frames[n]
-    cam, predicted = f["camera"], foresight_of_objects(f)
-    size = 4 * cam.width
-    cells = [[scatter_image([objects_seen(f[when], cam), predicted], [BLUE, RED], cam, size, f[when]["rgb"][0] // 2 + 128)
-              for when in ("before", "after")]]
-    decision = "rolled back" if f["rolled_back"] else "kept"
-    notes = [[("where the objects are now", "black")],
-             [(f"d = {f['d']:.3f}, tau {f['tau']:.3f}: {decision}" if not math.isinf(f["tau"])
-               else f"d = {f['d']:.3f}", "black")]]
-    return svg_image_grid(f"Fig. 5 at this scale, {task}: the foresight against the objects seen, key pose {n + 1}",
-                          cells, ["before the action", "after the action"], notes=notes,
-                          subtitle=f'"{f["before"]["instruction"]}", front camera; robot, table and background left out',
-                          legend=[("foresight: the predicted Gaussians' means of the objects (P~)", hex_colour(RED),
-                                   "dot", ""),
-                                  ("observed: the front camera's points of the objects (P)", hex_colour(BLUE), "dot",
-                                   "")])
-
-
-def write_fig5(args: Args, task: str, tau: float, out_dir: str) -> str:
-    """Run test episode 0 of `task` clean, with Algorithm 1 at tau, and draw Fig. 5 from it."""
-    frames = []
-    run_episode(make_jobs("figure", [task], [0], 1, ["on"], tau, args, injection=CLEAN)[0], on_step=frames.append)
-    path = os.path.join(out_dir, f"fig5_{task}.svg")
-    with open(path, "w") as f:
-        f.write(fig5_svg(task, frames))
-    return path
-
-
-
-
-def foresight_of_objects(frame: dict) -> torch.Tensor:
-    """[K,3] the foresight's means of the task's objects: P~ without the table and background, whose
-    thousand dots would hide the scene (d compares them too)."""
-    labels = frame["batch"]["point_labels"][0]  # [N], one per Gaussian
-    if "foresight_mask" in frame["batch"]:
-        labels = labels[frame["batch"]["foresight_mask"][0]]  # [N'], as P~
-    return frame["predicted"][~torch.isin(labels, torch.tensor(NOT_OBJECTS))]
-
-
-def episode_strip(record: dict, frames: list, job: dict) -> str:
-    """One episode of Algorithm 1 as a strip, one column per key-pose step (run_episode's on_step
-    frames of `job`): the front view before, the foresight of the objects over the view after, the
-    view after, d against tau and the decision; titled with the task, the instruction, the outcome,
-    the detector and any failure injection."""
-    cells = [[f["before"]["rgb"][0] for f in frames],
-             [scatter_image([foresight_of_objects(f)], [RED], f["camera"], 2 * f["camera"].width,
-                            f["after"]["rgb"][0] // 2 + 128) for f in frames],
-             [f["after"]["rgb"][0] for f in frames]]
-    notes = []
-    for f in frames:
-        if math.isinf(f["tau"]):
-            comparison = f"d = {f['d']:.3f} (no rollback left)"
-        else:
-            comparison = f"d = {f['d']:.3f} {'>' if f['d'] > f['tau'] else '<='} tau {f['tau']:.3f}"
-        lines = [(comparison, "black"), ("rolled back", "#dc2828") if f["rolled_back"] else ("kept", "#28a03c")]
-        notes.append(lines + ([("simulator: failed", "#dc2828")] if f["failure"] else []))
-    instruction = frames[0]["before"]["instruction"] if frames else ""
-    seed = record["env_seed"] - tasks.SPLIT_SEEDS["test"]
-    injected = ", ".join(f"{k.replace('_', ' ')} {job[k]}" for k in CLEAN if job[k])
-    title = f'{record["task"]}, test episode {seed}: "{instruction}" - {"success" if record["success"] else "failure"}'
-    subtitle = (f'{len(frames)} key poses, {record["rollbacks"]} rolled back; d: {job["detector"]} '
-                f'({TAU_UNITS[job["detector"]]})' + (f"; injected: {injected}" if injected else ""))
-    return svg_image_grid(title, cells, [f"key pose {n + 1}" for n in range(len(frames))],
-                          ["observed before", "foresight (red) on the view after", "observed after"], cell=160,
-                          notes=notes, subtitle=subtitle)
-
-
-def show_episode(job: dict, out_dir: str) -> tuple[str, dict]:
-    """Run one episode's job recording each step's pictures, and write its strip as
-    OUT/episode_<task>_<seed>.svg."""
-    frames = []
-    record = run_episode(job, on_step=frames.append)
-    path = os.path.join(out_dir, f"episode_{job['task']}_{job['env_seed'] - tasks.SPLIT_SEEDS['test']}.svg")
-    with open(path, "w") as f:
-        f.write(episode_strip(record, frames, job))
-    return path, record
 
 
 if __name__ == "__main__":

@@ -18,8 +18,9 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "studies"))
 
-from evaluate import svg_axes, svg_circle, svg_document, svg_legend, svg_polyline, svg_text  # noqa: E402
+from figures import svg_axes, svg_circle, svg_document, svg_legend, svg_polyline, svg_text  # noqa: E402
 
 PANEL_W, PANEL_H, LEFT, RIGHT, TOP, BOTTOM = 430, 300, 62, 16, 40, 52  # px
 SERIES = (("train_trans_1", "#1f3fa0", "", "training: translation within one voxel"),

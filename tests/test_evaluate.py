@@ -1,7 +1,6 @@
-"""evaluate.py: the detection metrics against brute force, the PNG writer against a decoder, the
-SVG writer against an XML parser, and a subprocess smoke run on a tiny checkpoint whose tables
-parse, whose figures are well-formed SVGs and which resumes without rerunning episodes; --show's
-episode strip against the episode's record; missing and mismatched checkpoints stop with a message."""
+"""evaluate.py: the detection metrics against brute force, the PNG writer against a decoder, and a
+subprocess smoke run on a tiny checkpoint whose tables parse and which resumes without rerunning
+episodes; missing and mismatched checkpoints stop with a message."""
 from __future__ import annotations
 
 import base64
@@ -128,46 +127,6 @@ def test_png_round_trip(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
-# SVG
-# ----------------------------------------------------------------------------------------------
-
-SVG = "{http://www.w3.org/2000/svg}"
-
-
-def svg_texts(text: str) -> list[str]:
-    """Parse an SVG (ET raises on malformed XML) and give every <text>'s string, in order."""
-    return [t.text for t in ET.fromstring(text).iter(SVG + "text")]
-
-
-def test_the_svg_writer_is_well_formed_xml_with_the_titles_axes_and_legend_it_is_given():
-    box = (60, 40, 300, 200)
-    parts = evaluate.svg_axes(box, [(60, "0"), (300, "0.2")], [(200, "0"), (40, "100")], "tau <m^2> & more",
-                              "success (%)")
-    parts += [evaluate.svg_polyline([(60, 200), (300, 40)], "#2850dc")]
-    parts += evaluate.svg_legend(60, 240, [("on: Algorithm 1", "#2850dc", "line", ""), ("dots", "#dc2828", "dot", "")])
-    doc = evaluate.svg_document(400, 280, 'Fig. "x" < y', parts)
-    root = ET.fromstring(doc)
-    assert root.find(SVG + "title").text == 'Fig. "x" < y'
-    texts = svg_texts(doc)
-    assert texts[0] == 'Fig. "x" < y'  # drawn along the top, first
-    for s in ("tau <m^2> & more", "success (%)", "on: Algorithm 1", "dots", "0.2", "100"):
-        assert s in texts
-    assert [t.get("transform", "").startswith("rotate(-90") for t in root.iter(SVG + "text")
-            if t.text == "success (%)"] == [True]  # the y axis's title runs up the axis
-
-
-def test_an_embedded_panel_decodes_back_to_its_pixels():
-    image = np.random.default_rng(1).integers(0, 256, (6, 9, 3), dtype=np.uint8)
-    doc = evaluate.svg_image_grid("one panel", [[image]], ["its title"], cell=64)
-    (element,) = ET.fromstring(doc).iter(SVG + "image")
-    head, data = element.get("href").split(",", 1)
-    assert head == "data:image/png;base64"
-    np.testing.assert_array_equal(decode_png(base64.b64decode(data)), image)
-    assert (element.get("width"), element.get("height")) == ("64.0", "64.0")
-    assert svg_texts(doc) == ["one panel", "its title"]
-
-
-# ----------------------------------------------------------------------------------------------
 # The resume log, OUT/episodes.jsonl
 # ----------------------------------------------------------------------------------------------
 
@@ -246,7 +205,7 @@ def smoke_runs(folder: Path, stop) -> dict:
 
 
 @pytest.mark.starts_early(body=smoke_runs, seconds=35)
-def test_smoke_run_writes_tables_and_figures_and_resumes(started):
+def test_smoke_run_writes_tables_and_resumes(started):
     out, first = started["out"], started["first"]
     assert first.returncode == 0, first.stderr[-2000:]
 
@@ -267,21 +226,13 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(started):
     assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
     assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
 
-    fig5 = svg_texts((out / f"fig5_{TASK}.svg").read_text())  # open_drawer is one of Fig. 5's tasks, not Fig. 4's
-    assert fig5[0].startswith(f"Fig. 5 at this scale, {TASK}") and {"before the action", "after the action"} <= set(fig5)
-    curve = svg_texts((out / "table5_curve.svg").read_text())
-    assert {"success (%)", f"tau, the threshold on d ({evaluate.TAU_UNITS[evaluate.parse_args([]).detector]})"} <= set(curve)
-    assert [t.split(" (")[0] for t in curve if t.startswith(("on: ", "off: ", "expert-on: ", "expert-off: "))] == [
-        f"{c}: {evaluate.ROW_MEANINGS[c]}".split(" (")[0]
-        for c in ("on", "off", "expert-on", "expert-off")]  # the legend: each swept row and its row without correction
-    assert not (out / f"fig4_{TASK}.svg").exists() and not list(out.glob("*.png"))
+    assert not list(out.glob("*.svg")) and not list(out.glob("*.png"))  # figures are studies/figures.py's
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     for c in ("on", "oracle", "expert-on", "expert-oracle"):  # how often each corrected row fired
         runs = [r for r in records if r["phase"] == "test" and r["condition"] == c]
         assert (f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes"
                 in (out / "results.md").read_text())
-    figures = (out / "results.md").read_text().split("## Figures", 1)[1]
-    assert f"`fig5_{TASK}.svg`: Fig. 5, {TASK}:" in figures and "`table5_curve.svg`: Table 5 as a curve" in figures
+    assert "## Figures" not in (out / "results.md").read_text()
 
     episodes = started["episodes"]  # as the first run left them
     # validation (the learned policy, the actor d judges, clean, no correction), test (six conditions
@@ -294,52 +245,6 @@ def test_smoke_run_writes_tables_and_figures_and_resumes(started):
     assert (out / "episodes.jsonl").read_text().splitlines() == episodes  # nothing was run again
 
 
-def report_and_show_runs(folder: Path, stop) -> dict:
-    checkpoint = str(tiny_checkpoint_path())
-    run = evaluate_until_stopped(stop, "--checkpoint", checkpoint, "--tasks", TASK, "--episodes", "1", "--seeds", "0",
-                                 "--self-correction", "on", "--val-episodes", "0", "--tau", "0", "--sweep", "none",
-                                 "--perturbations", "none", "--workers", "1", "--out", str(folder / "eval"))
-    shown = evaluate_until_stopped(stop, "--checkpoint", checkpoint, "--show", f"{TASK}:0", "--tau", "0", "--out",
-                                   str(folder / "show"))
-    return {"folder": folder, "run": run, "shown": shown}
-
-
-@pytest.mark.starts_early(body=report_and_show_runs, seconds=18)
-def test_the_report_draws_an_episode_that_rolled_back_and_show_draws_the_same_one(started):
-    """At tau 0 every step rolls back while rollbacks are left: the report's strip is test episode
-    0, run again; --show of that episode writes the same SVG, one column per key-pose step of the
-    episode's record, each with its d and decision, titled with the task and the outcome."""
-    tmp_path, run, shown = started["folder"], started["run"], started["shown"]
-    out = tmp_path / "eval"
-    assert run.returncode == 0, run.stderr[-2000:]
-    (record,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert record["rollbacks"] > 0
-    strip = out / f"episode_{TASK}_0.svg"
-    assert f"- `{strip.name}`: Algorithm 1 in pictures" in (out / "results.md").read_text().split("## Figures", 1)[1]
-
-    assert shown.returncode == 0, shown.stderr[-2000:]
-    assert shown.stdout.strip().splitlines()[-1] == f"wrote {tmp_path / 'show' / strip.name}"
-    text = (tmp_path / "show" / strip.name).read_text()
-    assert text == strip.read_text()  # the same episode, the same pictures
-    texts, steps = svg_texts(text), record["steps"]
-    outcome = "success" if record["success"] else "failure"
-    assert texts[0].startswith(f"{TASK}, test episode 0: ") and texts[0].endswith(f" - {outcome}")
-    assert [t for t in texts if t.startswith("key pose ")] == [f"key pose {n + 1}" for n in range(len(steps))]
-    assert len(list(ET.fromstring(text).iter(SVG + "image"))) == 3 * len(steps)  # before, foresight, after
-    assert [t for t in texts if t in ("kept", "rolled back")] == ["rolled back" if s["rolled_back"] else "kept"
-                                                                  for s in steps]
-    d_lines = [t for t in texts if t.startswith("d = ")]
-    assert [t.split()[2] for t in d_lines] == [f"{s['d']:.3f}" for s in steps]
-    assert all(t.endswith("> tau 0.000") for t, s in zip(d_lines, steps) if s["rolled_back"])
-
-
-def test_a_bad_show_spec_is_one_error_line_and_exit_2():
-    run = run_evaluate("--show", "close_jar:x")
-    assert run.returncode == 2 and "Traceback" not in run.stderr
-    assert run.stderr.strip().splitlines()[-1] == ("evaluate.py: error: --show must be TASK:SEED with SEED a "
-                                                   "non-negative integer, e.g. close_jar:3; got 'close_jar:x'")
-
-
 def interrupted_run(folder: Path, stop_session, signal_name: str) -> dict:
     """evaluate.py stopped by `signal_name` once it recorded an episode, then (after Ctrl-C) the
     same command again; early work (conftest.py's starts_early)."""
@@ -347,7 +252,7 @@ def interrupted_run(folder: Path, stop_session, signal_name: str) -> dict:
     log = out / "episodes.jsonl"
     argv = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK,
             "--episodes", "6", "--seeds", "0", "--self-correction", "off", "--val-episodes", "0", "--sweep", "none",
-            "--perturbations", "none", "--figures", "off", "--workers", "2", "--out", str(out)]
+            "--perturbations", "none", "--workers", "2", "--out", str(out)]
     run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            start_new_session=True)
     result = {"log": log, "recorded": False, "waited": math.inf, "returncode": None, "err": ""}
@@ -460,7 +365,6 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     """The README's main command passes --train-if-missing without a value."""
     assert evaluate.parse_args(["--train-if-missing"]).train_if_missing is True
     assert evaluate.parse_args(["--oracle", "off"]).oracle is False
-    assert evaluate.parse_args(["--figures", "on"]).figures is True
     with pytest.raises(SystemExit) as e:
         evaluate.parse_args(["--oracle", "maybe"])
     assert e.value.code == 2 and "expected on or off" in capsys.readouterr().err
@@ -476,8 +380,6 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     (["--policy-actor", "off", "--expert-actor", "off"], "leave nothing to run"), (["--detector", "x"], "--detector"),
     (["--baselines", "peract"], "expected NAME=CHECKPOINT"), (["--baselines", "p=/no/such.pt"], "does not exist"),
     (["--baselines", "expert=README.md"], "reserved"), (["--baselines", "a=README.md,a=README.md"], "given twice"),
-    (["--show", "fly_to_the_moon:1"], "--show: unknown task 'fly_to_the_moon'"), (["--show", "close_jar"], "TASK:SEED"),
-    (["--show", "close_jar:-1"], "TASK:SEED"), (["--show", ":3"], "--show: unknown task ''"),
 ])
 def test_bad_arguments_get_one_error_line_and_exit_2(argv, phrase, capsys):
     with pytest.raises(SystemExit) as e:
@@ -514,7 +416,7 @@ def baselines_run(folder: Path, stop) -> dict:
                                    "--tasks", f"{TASK},{tasks.TABLE2_TASK_NAMES[1]}", "--episodes", "1", "--seeds", "0",
                                    "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations",
                                    "light_color", "--perturbation-episodes", "1", "--injected-episodes", "0",
-                                   "--workers", "1", "--figures", "off",
+                                   "--workers", "1",
                                    "--out", str(out))
     return {"out": out, "checkpoint": checkpoint, "first": first}
 
@@ -554,7 +456,7 @@ def baselines_alone_then_every_row(folder: Path, stop) -> dict:
     checkpoint, out = tiny_checkpoint_path(), folder / "eval"
     common = ["--baselines", f"peract={checkpoint}", "--tasks", TASK, "--episodes", "1", "--seeds", "0",
               "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations", "light_color",
-              "--perturbation-episodes", "1", "--injected-episodes", "0", "--workers", "1", "--figures", "off",
+              "--perturbation-episodes", "1", "--injected-episodes", "0", "--workers", "1",
               "--out", str(out)]
     alone = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--policy-actor", "off", *common)
     if alone.returncode != 0:
@@ -601,7 +503,7 @@ def val_sweep_run(folder: Path, stop) -> dict:
     run = evaluate_until_stopped(stop, "--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK, "--episodes",
                                  "1", "--seeds", "0", "--val-episodes", "1", "--tau-rule", "val-sweep", "--sweep",
                                  "none", "--perturbations", "none", "--self-correction", "on", "--workers", "1",
-                                 "--figures", "off", "--out", str(out))
+                                 "--out", str(out))
     return {"out": out, "run": run}
 
 
@@ -705,20 +607,6 @@ def test_a_swept_episode_at_the_tests_tau_is_the_test_episode(checkpoint, tmp_pa
     assert evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], -0.5, args), runs, path, done) == []
 
 
-def test_fig_5_draws_the_objects_and_leaves_out_the_table_the_background_and_the_robot():
-    env = tasks.make(TASK, image_size=32, n_views=2)
-    try:
-        obs = env.reset(tasks.SPLIT_SEEDS["test"])
-        cam = env.cameras[0]
-        points, labels = evaluate.scene_cloud(obs, cam, False, labels=True)
-        seen = evaluate.objects_seen(obs, cam)
-    finally:
-        env.close()
-    objects = ~torch.isin(labels, torch.tensor(evaluate.NOT_OBJECTS))
-    assert 0 < len(seen) == int(objects.sum()) < len(points)
-    assert torch.equal(seen, points[objects])
-
-
 def test_table_5s_automatic_taus_of_a_share_stop_at_1_and_eq_8s_do_not():
     share = evaluate.parse_args(["--detector", "object-outliers"])
     assert evaluate.sweep_taus(share, 0.8) == pytest.approx([0.4, 0.6, 0.8, 1.0])
@@ -731,33 +619,6 @@ def test_table_5s_automatic_taus_of_a_share_stop_at_1_and_eq_8s_do_not():
 def test_mean_and_error_by_hand():
     assert evaluate.mean_and_error([True, False, True, True]) == pytest.approx((75.0, 50.0 / 2))  # std 0.5, n 4
     assert evaluate.mean_and_error([True]) == (100.0, 0.0)
-
-
-@given(st.floats(1e-4, 1e4))
-def test_ticks_start_at_zero_stay_inside_the_axis_and_step_by_a_round_number(top):
-    ticks = evaluate.nice_ticks(top)
-    step = ticks[1] - ticks[0]
-    assert ticks[0] == 0.0 and 2 <= len(ticks) <= 6
-    assert ticks[-1] <= top * (1 + 1e-9) < ticks[-1] + step  # the last tick inside, the next one past the axis
-    assert np.allclose(np.diff(ticks), step)
-    mantissa = step / 10.0 ** math.floor(math.log10(step) + 1e-12)
-    assert min(abs(mantissa - m) for m in (1, 2, 2.5, 5)) < 1e-6
-
-
-def test_table_5s_curve_keeps_a_share_inside_0_1_and_draws_each_row_without_correction():
-    taus = [0.3, 0.6, 0.9, 0.95]  # 10 % of room past the last tau would pass 1, which a share cannot
-    text = evaluate.curve_svg(taus, [[(50.0, 5.0)] * 4], ["on"], "share of points", 40, [("off", 40.0)])
-    root = ET.fromstring(text)
-    ticks = [float(t.text) for t in root.iter(SVG + "text") if t.text.replace(".", "").isdigit()
-             and float(t.attrib["y"]) > 328]  # below the plot: the x axis
-    assert ticks and max(ticks) <= 1.0
-    legend = [t.text for t in root.iter(SVG + "text")]
-    assert f"off: {evaluate.ROW_MEANINGS['off']} (40.0 %)" in legend and "40 episodes a point; bars: +- one standard " \
-        "error; dashed: the same episodes without correction" in legend
-    dashed = [l for l in root.iter(SVG + "line") if l.attrib["stroke-dasharray"] == "6,4"]
-    bars = [l for l in root.iter(SVG + "line") if l.attrib["x1"] == l.attrib["x2"]
-            and abs(float(l.attrib["y1"]) - float(l.attrib["y2"])) == pytest.approx(2 * 5.0 * (328 - 58) / 100, abs=0.2)]
-    assert len(bars) == 4 and any(l.attrib["y1"] == l.attrib["y2"] for l in dashed)
 
 
 def test_the_average_column_is_the_mean_over_tasks_and_seeds_the_std_over_seeds_and_the_best_seed():

@@ -198,7 +198,7 @@ def test_the_report_scores_the_detectors_against_the_verdict_and_has_the_row(tin
     out = tmp_path / "eval"
     summary = evaluate.main(["--checkpoint", str(tiny_checkpoint), "--tasks", "open_drawer", "--episodes", "1",
                              "--seeds", "0", "--val-episodes", "0", "--tau", "0.5", "--sweep", "none",
-                             "--perturbations", "none", "--figures", "off", "--workers", "1", "--policy-oracle",
+                             "--perturbations", "none", "--workers", "1", "--policy-oracle",
                              "--injected-episodes", "0", "--out", str(out)])
     text = (out / "results.md").read_text()
     assert "| policy-oracle |" in text and "`policy-oracle` rolled back 1 times in 1 test episodes" in text
