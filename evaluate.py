@@ -1,19 +1,21 @@
-"""Closed-loop evaluation of the foresight policy, with and without self-correction (Algorithm 1).
+"""The paper's protocol: closed-loop episodes of the foresight policy without and with
+self-correction (Algorithm 1), at CPU scale on the PyBullet suite of tasks.py.
 
-Reproduces, at CPU scale on the PyBullet suite of tasks.py, the paper's Table 1 (success per task
-and category), Table 3 (without / with self-correction), Table 4 (visual perturbations), Table 5
-(the threshold tau) and the quality of failure detection against the injected ground truth (or,
-with --policy-oracle, against the actor's own failures). The figures are studies/figures.py's.
+It chooses tau without a failure label on clean validation episodes, then writes the paper's
+Table 1 (success per task; Table 2 with --tasks table2), Table 3 (by category, without and with
+self-correction), Table 4 (visual perturbations) and Table 5 (success against tau), and, where
+failures are injected, how well each detector's d finds them. After the clean protocol it runs the
+learned policy under injected slips and knocks, an extra beside the paper.
 
     python evaluate.py                                   # the committed reference, the paper's protocol, then
                                                          # the learned policy under injected failures (an extra)
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
-    python evaluate.py --policy-oracle --episodes 10 --out runs/oracle  # + the policy-failure oracle's row
-    python evaluate.py --split val --seeds 1,2 --out runs/probe  # the tables on validation scenes, to compare recipes
+    python evaluate.py --quick --out runs/reference/eval_quick   # a first look: Tables 1 and 3, 3 episodes a cell
 
-Every finished episode is appended to OUT/episodes.jsonl under a key that names the checkpoint by
-its content; a rerun with the same OUT skips them, and another checkpoint runs its own.
-Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
+The studies beyond the paper (studies/README.md) are scripts built on run_episode and
+run_evaluation. Every finished episode is appended to OUT/episodes.jsonl under a key that names the
+checkpoint by its content; a rerun with the same OUT skips them, and another checkpoint runs its
+own. Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
 """
 from __future__ import annotations
 
@@ -44,11 +46,6 @@ except KeyboardInterrupt:
     raise SystemExit(130)
 
 TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
-# actor "policy" (the learned f_action) or "expert" (the scripted keyframe plan, made at reset and
-# followed blindly, re-planned from the live state after a rollback); detector "off" (never roll
-# back), "on" (the foresight, Algorithm 1), "oracle" (the simulator's truth about injected failures)
-# or "policy-oracle" (the scripted expert tried from before and after each step: the truth about
-# the actor's own failures, see policy_failure)
 DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
                  "object-outliers": "object_outliers"}
@@ -62,8 +59,11 @@ DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers_free", "model-free: visible outlier share(pre, post)"),
                  ("object_outliers", "foresight, the largest visible outlier share of one object (not Eq. 8)"),
                  ("object_outliers_free", "model-free: the largest visible outlier share of one object(pre, post)"))
-CONDITIONS = ("off", "on", "oracle", "policy-oracle", "expert-off", "expert-on", "expert-oracle")
-ROW_MEANINGS = {  # the report's legend of its rows
+# A row (condition) is an actor and a detector: '' the learned policy or 'expert-' the scripted
+# expert's plan (studies/expert_plan.py), then 'off' (never roll back), 'on' (Algorithm 1 with the
+# foresight's d) or 'oracle' (Algorithm 1 with a truth as d: the simulator's; studies/policy_oracle.py's
+# 'policy-oracle' is the expert's verdict on the policy's own steps).
+ROW_MEANINGS = {  # the report's legend of its rows, the protocol's and those of the studies that share its report
     "off": "the checkpoint's policy without self-correction (for the full Eq. (11) training: ManiGaussian-style)",
     "on": "the same policy with Algorithm 1 (self-correction)",
     "oracle": "Algorithm 1 with the simulator's truth as d (the ceiling; it sees injected failures only)",
@@ -79,6 +79,12 @@ ROW_MEANINGS = {  # the report's legend of its rows
 arg = train.arg  # a dataclass field that carries its --help text
 
 
+def setting(default, help: str):
+    """A field of Args that is not a flag of its own: `--set NAME=VALUE` changes it (the studies and
+    the tests use it; the paper's protocol never needs it)."""
+    return dataclasses.field(default=default, metadata={"help": help, "flag": False})
+
+
 @dataclass
 class Args:
     checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
@@ -89,53 +95,40 @@ class Args:
                          "Table 1's ten (tasks.TASK_NAMES)")
     episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
     seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
-    split: str = arg("test", "the episodes of the tables: 'test', or 'val' to compare recipes without the test split "
-                             "(with --seeds 1,2: seed 0's first --val-episodes choose tau)")
     tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
                                   "None: chosen on the validation episodes")
     self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
-    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips")
-    pose_noise: float = arg(0.0, "failure injection: sigma of the commanded position noise, m")
+    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips; "
+                                "with any injection the simulator's truth as d is a row too")
     disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
     perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
-    perturbation_episodes: int = arg(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
-    val_episodes: int = arg(4, "clean validation episodes per task, without correction, of the actor Algorithm 1 "
-                               "will judge (the learned policy; the scripted expert with --policy-actor off), whose "
-                               "d sets tau")
-    tau_quantile: float = arg(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this (their "
-                                    "quantile, but for ties): no failure label is used")
-    tau_rule: str = arg("quantile", "how tau is chosen when --tau is not given: 'quantile' (--tau-quantile of d over "
-                                    "the clean validation steps) or 'val-sweep' (Table 5's rule: the best success of "
-                                    "the corrected conditions on validation episodes, with this run's failure "
-                                    "injection, over the taus at SWEEP_QUANTILES of those d)")
-    sweep: str = arg("auto", "Table 5 taus: comma-separated, 'auto' (around the chosen tau) or 'none'")
-    sweep_episodes: int = arg(8, "episodes per task for each swept tau (seed 0 only)")
-    oracle: bool = arg(False, "also run the ground-truth detector (the ceiling; it sees only injected failures)")
-    policy_oracle: bool = arg(False, "label every test step with the policy-failure oracle (the scripted expert "
-                                     "tried from before and after it, tasks.expert_probe: ~0.2 s a step), score "
-                                     "the detectors against it and add the row 'policy-oracle' (it as d)")
-    policy_actor: bool = arg(True, "run the learned policy's conditions (off, on, oracle)")
-    expert_actor: bool = arg(False, "also wrap the scripted expert's blind plan in the same detector")
-    ignore_robot: bool = arg(True, "d compares the scene without the robot's own body (self-filtering)")
     detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
                                             "(visible_outlier_distance) or 'object-outliers' "
                                             "(object_outlier_distance, per task object)")
-    budget_factor: float = arg(3.0, "key-pose budget per episode = this x the expert's key poses (room to recover)")
     workers: int = arg(2, "parallel episode processes")
     out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
                                           "another --checkpoint's default is the eval folder beside it")
-    train_if_missing: bool = arg(False, "train the default policy first when the checkpoint is absent")
-    injected_episodes: int = arg(3, "an extra experiment beside the paper's protocol, run after a clean one with "
-                                    "--self-correction both: test "
-                                    "episodes per task and seed of the learned policy under tasks.INJECTED_FAILURES "
-                                    "(slips and knocks) without correction, with Algorithm 1 and with the "
-                                    "simulator's truth as d, into OUT/results_injected.md (0: none)")
     quick: bool = arg(False, "a first look: Tables 1 and 3 from 3 test episodes per task and seed, into OUT_quick "
                              "(its numbers are mostly noise)")
-    device: str = arg("cpu", "'cpu' or 'cuda'")
+    # Settings (--set NAME=VALUE)
+    sweep: str = setting("auto", "Table 5's taus: comma-separated, 'auto' (0.5-3 x the chosen tau) or 'none'")
+    sweep_episodes: int = setting(8, "episodes per task for each swept tau (seed 0 only)")
+    perturbation_episodes: int = setting(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
+    val_episodes: int = setting(4, "clean validation episodes per task, without correction, whose d sets tau")
+    tau_quantile: float = setting(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this")
+    injected_episodes: int = setting(3, "after a clean run with self-correction both: test episodes per task and "
+                                        "seed of the learned policy under tasks.INJECTED_FAILURES, into "
+                                        "OUT/results_injected.md (0: none)")
+    pose_noise: float = setting(0.0, "failure injection: sigma of the commanded position noise, m")
+    budget_factor: float = setting(3.0, "key-pose budget per episode = this x the expert's key poses")
+    split: str = setting("test", "the tables' episodes: 'test', or 'val' to compare recipes without the test split "
+                                 "(with seeds 1,2: seed 0's first val_episodes choose tau)")
+    device: str = setting("cpu", "'cpu' or 'cuda'")
 
 
+IGNORE_ROBOT = True  # d compares the scene without the robot's own body (self-filtering)
 QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
+SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
 
 
 def on_off(text: str) -> bool:
@@ -147,26 +140,48 @@ def on_off(text: str) -> bool:
     return value
 
 
-def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+def parse_setting(text: str) -> tuple[str, object]:
+    """'NAME=VALUE' of one of SETTINGS -> (name, the value in the field's type)."""
+    name, sep, value = text.partition("=")
+    field = next((f for f in SETTINGS if f.name == name.strip().replace("-", "_")), None)
+    if not sep or field is None:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(f.name for f in SETTINGS)}; "
+                                         f"got {text!r}")
+    try:
+        return field.name, type(field.default)(value.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{field.name} takes a {type(field.default).__name__}, got {value!r}")
+
+
+def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
+    """The command line -> Args; a study gives its own description and `defaults` (Args field -> value)."""
+    unknown = set(defaults) - {f.name for f in dataclasses.fields(Args)}
+    assert not unknown, f"not fields of evaluate.Args: {sorted(unknown)}"
+    default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
+    p = argparse.ArgumentParser(description=(description or __doc__).split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Args):
         flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"]
-        if f.type in ("bool",) or isinstance(f.default, bool):  # --flag alone means on
-            p.add_argument(flag, type=on_off, nargs="?", const=True, default=f.default, metavar="on|off",
+        if f in SETTINGS:
+            continue
+        if isinstance(f.default, bool):  # --flag alone means on
+            p.add_argument(flag, type=on_off, nargs="?", const=True, default=default[f.name], metavar="on|off",
                            help=help + "; the flag alone means on")
-        elif f.name == "tau":
-            p.add_argument(flag, type=float, default=None, help=help)
         else:
-            p.add_argument(flag, type=type(f.default), default=f.default, help=help)
-    args = Args(**vars(p.parse_args(argv)))
-    if args.out == Args.out:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
+            p.add_argument(flag, type=float if f.name == "tau" else type(f.default), default=default[f.name], help=help)
+    p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,
+                   metavar="NAME=VALUE", help="change a setting that has no flag (repeatable); each shown as NAME=its default: what it "
+                   "is: " + "; ".join(f"{f.name}={default[f.name]}: {f.metadata['help']}" for f in SETTINGS))
+    parsed = vars(p.parse_args(argv))
+    settings = {f.name: default[f.name] for f in SETTINGS} | dict(parsed.pop("settings", []))
+    args = Args(**parsed, **settings)
+    if args.out == default["out"]:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
         if os.path.abspath(args.checkpoint) != os.path.abspath(Args.checkpoint):
-            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", "eval")
+            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", os.path.basename(args.out))
         args.out += "_quick" if args.quick else ""
     if args.quick:  # the counts the command line left at their defaults
         for name, value in QUICK.items():
-            if getattr(args, name) == getattr(Args, name):
+            if getattr(args, name) == default[name]:
                 setattr(args, name, value)
     for problem in argument_problems(args):
         p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
@@ -266,32 +281,6 @@ def start_pose(obs: dict) -> dict:
     return {"position": torch.tensor(pose[:3], dtype=torch.float32),
             "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
             "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
-
-
-def expert_batch(a: tasks.Action) -> dict:
-    """A scripted expert's Action as line 4's a, a batch of one as policy.decode returns it."""
-    return {"position": torch.tensor([a.position], dtype=torch.float32),
-            "quaternion": torch.tensor([a.quaternion], dtype=torch.float32),
-            "gripper_open": torch.tensor([float(a.gripper_open)]),
-            "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
-
-
-def parts_of(condition: str) -> tuple[str, str]:
-    """(actor, detector) of a condition: 'expert-on' -> ('expert', 'on'), 'on' -> ('', 'on'),
-    'expert-policy-oracle' -> ('expert', 'policy-oracle')."""
-    if condition.endswith("policy-oracle"):
-        return condition[:-len("policy-oracle")].rstrip("-"), "policy-oracle"
-    actor, _, detector = condition.rpartition("-")
-    return actor, detector
-
-
-def policy_failure(before: dict, after: dict) -> bool:
-    """The policy-failure oracle's verdict on one executed step, from tasks.expert_probe of the
-    states before and after it (`after`: the step's info with its probe and closed_on_nothing):
-    the step failed when the expert could finish from before it but no longer from after it, or
-    when the hand closed on nothing where the expert's own next key pose would have grasped."""
-    lost = before["finishes"] and not after["probe"]["finishes"]
-    return bool(lost or (after["closed_on_nothing"] and before["first_grasps"]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -400,38 +389,34 @@ class StepDistances:
 class Execution:
     """Line 6 of Algorithm 1 on the env, for one episode: execute(a) steps the env and keeps each
     call's info in `infos` (a step's, then its rollback's; the episode clears it before each
-    step). With labels, each info also holds the expert's probe from the state the call left and
-    whether the hand closed on nothing, and `probe` is the one from before the step. oracle and
-    policy_oracle are line 14's d from the simulator's truth and from the expert's verdict."""
+    step). `truth` is line 14's d of the 'oracle' rows: the simulator's word on the step. A study
+    that labels steps subclasses it (step_labels, and its own truth)."""
 
-    def __init__(self, env, labels: bool):
-        self.env, self.labels, self.infos = env, labels, []
-        self.probe = env.expert_probe() if labels else None
+    def __init__(self, env):
+        self.env, self.infos = env, []
 
     def execute(self, a: dict) -> dict:
-        env = self.env
-        action, was_open = to_env_action(a), env.robot.gripper_open
-        o, info = env.step(action)
-        if self.labels:  # the expert tried from the state this left; did the hand close on nothing?
-            info = {**info, "probe": env.expert_probe(),
-                    "closed_on_nothing": bool(was_open and not action.gripper_open and env.held() is None)}
+        o, info = self.env.step(to_env_action(a))
         self.infos.append({**info, "observation": o})
         return o
 
-    def oracle(self, P_tilde, P_plus, o_plus) -> float:
+    def truth(self, P_tilde, P_plus, o_plus) -> float:
         """1 on a step the simulator calls failed, else 0."""
         return float(tasks.step_failed(self.infos[0]))
 
-    def policy_oracle(self, P_tilde, P_plus, o_plus) -> float:
-        """1 on a step the expert's probes call failed (policy_failure), else 0."""
-        return float(policy_failure(self.probe, self.infos[0]))
+    def step_labels(self) -> dict:
+        """What a study adds to a step's log (called once per step, after it and any rollback)."""
+        return {}
 
 
-def run_episode(job: dict, on_step=None) -> dict:
+def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
-    on_step, when given, is called after each key-pose step with its log entry plus what a picture
-    of it needs: tau, the observations before and after, the policy's input, the foresight cloud,
-    the env's info of the step."""
+    The condition's last word is the detector: 'off' (never roll back), 'on' (Algorithm 1 with
+    job['detector']) or 'oracle' (the execution's truth as d). `actor`, when given, makes line 4's
+    a in place of the policy: actor(env) has next() -> a batch of one action (StopIteration when
+    done) and replan() after a rollback. on_step, when given, is called after each key-pose step
+    with its log entry plus what a picture of it needs: tau, the observations before and after,
+    the policy's input, the foresight cloud, the env's info of the step."""
     model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
     budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
         job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
@@ -443,32 +428,26 @@ def run_episode(job: dict, on_step=None) -> dict:
         generator = torch.Generator().manual_seed(job["env_seed"])
         a_prev = start_pose(obs)
         timestep, executed, rollbacks, log = 0, 0, 0, []
-        actor, detector = parts_of(job["condition"])
-        plan = env.expert() if actor == "expert" else None
-        run = Execution(env, labels=job.get("label_policy", False) or detector == "policy-oracle")
-
-        def act():
-            return expert_batch(next(plan))
-
+        detector = job["condition"].rpartition("-")[2]
+        plan = actor(env) if actor is not None else None
+        run = execution(env)
         while executed < budget and not env.success():
             run.infos = []
             o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
             step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
             if detector == "oracle":
-                line14, used = run.oracle, "oracle"
-            elif detector == "policy-oracle":
-                line14, used = run.policy_oracle, "policy-oracle"
+                line14, used = run.truth, "oracle"
             else:
                 line14, used = step_d.line14(job["detector"]), job["detector"]
             if detector == "off" or not allow:
                 tau = math.inf
             else:
-                tau = ORACLE_TAU if detector in ("oracle", "policy-oracle") else job["tau"]
+                tau = ORACLE_TAU if detector == "oracle" else job["tau"]
             try:
                 outcome = sgf.self_correcting_step(model, o, a_prev, run.execute, step_d.cloud_of, tau, generator,
-                                                   act=act if plan is not None else None, distance=line14)
-            except StopIteration:  # the expert's plan is spent
+                                                   act=plan.next if plan is not None else None, distance=line14)
+            except StopIteration:  # the actor's plan is spent
                 break
             P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
             events = list(run.infos[0].get("events", []))
@@ -479,12 +458,7 @@ def run_episode(job: dict, on_step=None) -> dict:
             step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
                     "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
                     "ok": bool(run.infos[0].get("ok", True))}
-            if run.labels:
-                step.update({"policy_failure": policy_failure(run.probe, run.infos[0]),
-                             "expert_could_finish": run.probe["finishes"],
-                             "expert_can_finish": run.infos[0]["probe"]["finishes"],
-                             "closed_on_nothing": run.infos[0]["closed_on_nothing"]})
-                run.probe = run.infos[-1]["probe"]  # after the step, or after its rollback
+            step.update(run.step_labels())
             if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
                 step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
@@ -494,7 +468,7 @@ def run_episode(job: dict, on_step=None) -> dict:
             if rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
                 if plan is not None:
-                    plan = env.expert()
+                    plan.replan()
             else:
                 a_prev = {k: outcome.action[k] for k in ("position", "quaternion", "gripper_open", "avoid_collisions")}
                 timestep += 1
@@ -557,7 +531,7 @@ def pair_of(job: dict) -> tuple:
     return (fields[0], TWINS.get(job["condition"], job["condition"]), *fields[2:5], *fields[6:])
 
 
-def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
+def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None) -> list:
     """Run the jobs not in `done` (appending each result to results_path as it comes). An 'off'
     episode is the same episode as its 'on' twin (same seed, same actions, the same d at every
     step) until the twin's first rollback, so an 'off' job whose twin ran without rolling back is
@@ -569,7 +543,7 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
     twins = {pair_of(j): j["key"] for j in jobs if j.get("condition") in TWINS.values()}
     later = [j for j in todo if j.get("condition") in TWINS and pair_of(j) in twins]
     waiting = {j["key"] for j in later}
-    out += _run(args, results_path, done, [j for j in todo if j["key"] not in waiting])
+    out += _run(args, results_path, done, [j for j in todo if j["key"] not in waiting], episode)
     copies, rest = [], []
     for j in later:
         twin = done.get(twins[pair_of(j)])
@@ -578,7 +552,7 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict) -> list:
         else:
             rest.append(j)
     record(copies, results_path, done)
-    return out + copies + _run(args, results_path, done, rest)
+    return out + copies + _run(args, results_path, done, rest, episode)
 
 
 def sweep_taus(args: Args, tau: float) -> list[float]:
@@ -614,8 +588,8 @@ def record(results: list, results_path: str, done: dict) -> None:
             done[r["key"]] = r
 
 
-def _run(args: Args, results_path: str, done: dict, todo: list) -> list:
-    """run_episode on each of `todo`, in --workers processes, with a progress line."""
+def _run(args: Args, results_path: str, done: dict, todo: list, episode=None) -> list:
+    """episode (a study's; None: run_episode) on each of `todo`, in --workers processes, with a progress line."""
     out = []
     if not todo:
         return out
@@ -623,7 +597,8 @@ def _run(args: Args, results_path: str, done: dict, todo: list) -> list:
     with open(results_path, "a") as f:
         pool = start_workers(args.workers) if args.workers > 1 else None
         try:
-            it = pool.imap_unordered(run_episode, todo) if pool else map(run_episode, todo)
+            episode = episode or run_episode
+            it = pool.imap_unordered(episode, todo) if pool else map(episode, todo)
             for n, r in enumerate(it, 1):
                 f.write(json.dumps(r) + "\n")
                 f.flush()
@@ -692,19 +667,16 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, 
                     env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
                     used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
                     key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
-                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{args.ignore_robot}|"
+                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{IGNORE_ROBOT}|"
                            f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
                     # the detection table scores every detector on the test steps of runs with an
                     # injected failure, with thresholds from the validation steps; elsewhere d alone
-                    label = args.policy_oracle and phase == "test"
-                    key += "|policy-labels" if label else ""
-                    every = phase == "val" or any(inj[k] for k in CLEAN) or label
+                    every = phase == "val" or any(inj[k] for k in CLEAN)
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
-                                 "every_detector": every, "label_policy": label,
-                                 "episode": i, "env_seed": env_seed, "tau": tau, "perturbation": perturbation,
-                                 "checkpoint": checkpoint or args.checkpoint, "device": args.device, **inj,
-                                 "budget_factor": args.budget_factor, "ignore_robot": args.ignore_robot,
-                                 "detector": args.detector})
+                                 "every_detector": every, "episode": i, "env_seed": env_seed, "tau": tau,
+                                 "perturbation": perturbation, "checkpoint": checkpoint or args.checkpoint,
+                                 "device": args.device, **inj, "budget_factor": args.budget_factor,
+                                 "ignore_robot": IGNORE_ROBOT, "detector": args.detector})
     return jobs
 
 
@@ -728,15 +700,6 @@ def precision_recall(flags, labels) -> tuple[float, float]:
     precision = tp / flags.sum() if flags.sum() else float("nan")
     recall = tp / labels.sum() if labels.sum() else float("nan")
     return float(precision), float(recall)
-
-
-SWEEP_QUANTILES = (0.5, 0.7, 0.8, 0.9, 0.95)  # --tau-rule val-sweep: the candidate taus
-
-
-def best_tau(taus: list, success: list) -> float:
-    """The tau of the best validation success; of equal ones the largest (the fewest rollbacks)."""
-    best = max(success)
-    return max(t for t, s in zip(taus, success) if s == best)
 
 
 def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
@@ -830,24 +793,22 @@ def argument_problems(args: Args) -> list[str]:
         problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
                         f"got {args.tau}")
     if args.split not in ("test", "val"):
-        problems.append(f"--split must be test or val, got {args.split!r}")
-    if args.tau_rule not in ("quantile", "val-sweep"):
-        problems.append(f"--tau-rule must be quantile or val-sweep, got {args.tau_rule!r}")
+        problems.append(f"--set split= must be test or val, got {args.split!r}")
     if not 0.0 < args.tau_quantile < 1.0:
-        problems.append(f"--tau-quantile must lie in (0, 1), got {args.tau_quantile}")
+        problems.append(f"--set tau_quantile= must lie in (0, 1), got {args.tau_quantile}")
     for name in ("episodes", "workers"):
         if getattr(args, name) < 1:
             problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
     for name in ("val_episodes", "sweep_episodes", "perturbation_episodes", "injected_episodes"):
         if getattr(args, name) < 0:
-            problems.append(f"--{name.replace('_', '-')} must be at least 0, got {getattr(args, name)}")
+            problems.append(f"--set {name}= must be at least 0, got {getattr(args, name)}")
     for name in ("slip_prob", "disturbance_prob"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             problems.append(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(args, name)}")
     if not (math.isfinite(args.pose_noise) and args.pose_noise >= 0):
-        problems.append(f"--pose-noise must be a finite number >= 0 (m), got {args.pose_noise}")
+        problems.append(f"--set pose_noise= must be a finite number >= 0 (m), got {args.pose_noise}")
     if not (math.isfinite(args.budget_factor) and args.budget_factor > 0):
-        problems.append(f"--budget-factor must be positive, got {args.budget_factor}")
+        problems.append(f"--set budget_factor= must be positive, got {args.budget_factor}")
     bad = [q for q in args.perturbations.split(",") if q not in tasks.PERTURBATIONS]
     if args.perturbations not in ("all", "none") and bad:
         problems.append(f"--perturbations: unknown {', '.join(bad)}; valid: all, none or a list of "
@@ -857,14 +818,12 @@ def argument_problems(args: Args) -> list[str]:
             if not all(float(t) >= 0 for t in args.sweep.split(",")):
                 raise ValueError
         except ValueError:
-            problems.append(f"--sweep must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
+            problems.append(f"--set sweep= must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
     problem = train.out_folder_problem(Path(args.out))
     if problem:
         problems.append(f"--out {args.out}: {problem}")
     if args.device not in ("cpu", "cuda"):
-        problems.append(f"--device must be cpu or cuda, got {args.device!r}")
-    if not (args.policy_actor or args.expert_actor or args.baselines.strip()):
-        problems.append("--policy-actor off and --expert-actor off leave nothing to run (unless --baselines)")
+        problems.append(f"--set device= must be cpu or cuda, got {args.device!r}")
     try:
         for name, path in parse_baselines(args.baselines):
             if not os.path.isfile(path):
@@ -884,18 +843,7 @@ def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
 
 def check_checkpoint(args: Args):
     if not os.path.exists(args.checkpoint):
-        if args.train_if_missing:
-            folder = os.path.dirname(args.checkpoint) or "."
-            partial = os.path.exists(os.path.join(folder, train.CHECKPOINT_NAME))  # an interrupted run: go on with it
-            print(f"no checkpoint at {args.checkpoint}: {'resuming' if partial else 'running'} the default training "
-                  f"in {folder} first", file=sys.stderr)
-            train.main(["--out", folder] + (["--resume"] if partial else []))
-            if not os.path.exists(args.checkpoint):
-                raise SystemExit(f"evaluate.py: error: training in {folder} did not write {args.checkpoint} "
-                                 f"(it writes {train.CHECKPOINT_NAME} and {train.WEIGHTS_NAME})")
-        else:
-            raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist "
-                             f"(train one with `python train.py`, or pass --train-if-missing)")
+        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
     try:
         return _load_model(args.checkpoint, args.device)
     except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
@@ -904,14 +852,19 @@ def check_checkpoint(args: Args):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    return interruptible(lambda: run_evaluation(args), args.out)
+
+
+def interruptible(run, out: str):
+    """run() with Ctrl-C and SIGTERM stopping it in one line, exit 130, the finished episodes kept."""
     previous = signal.signal(signal.SIGTERM, interrupt)
     # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
     # command it puts in the background ('&') or as CI runners do
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return run_evaluation(args)
+        return run()
     except KeyboardInterrupt:
-        print(f"\ninterrupted: every finished episode is kept in {os.path.join(args.out, 'episodes.jsonl')}; "
+        print(f"\ninterrupted: every finished episode is kept in {os.path.join(out, 'episodes.jsonl')}; "
               f"the same command continues from there", file=sys.stderr, flush=True)
         raise SystemExit(train.EXIT_INTERRUPTED)
     finally:
@@ -924,8 +877,19 @@ def interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def run_evaluation(args: Args, report: str = "results") -> dict:
-    """Every table and figure of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary."""
+def protocol_rows(args: Args) -> list[str]:
+    """The learned policy's rows: without and/or with Algorithm 1, and with failures injected, the
+    simulator's truth as d (the ceiling: it sees injected failures only)."""
+    rows = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
+    return rows + (["oracle"] if any(getattr(args, k) for k in CLEAN) else [])
+
+
+def run_evaluation(args: Args, report: str = "results", rows: list | None = None, episode=None,
+                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None) -> dict:
+    """Every table of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary.
+    A study changes what runs: `rows` (default protocol_rows), `episode` (default run_episode; a
+    study's runs it with its own actor or execution), `judged` (the row whose clean validation steps set tau), `tau_source`
+    (where a given tau came from) and `tag_test` (jobs -> jobs, applied to the test jobs)."""
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
@@ -945,59 +909,41 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
     WALL_BY_PHASE.clear()
     t0 = time.perf_counter()
 
-    # Choose tau without failure labels and never on test: the scripted expert's clean validation
-    # episodes (no injection, no correction) give d on steps that went as planned; tau is a high
-    # quantile of it. The model-free detector's threshold comes from the same steps.
-    detectors = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
-    if args.oracle:
-        detectors = detectors + ["oracle"]
-    if args.policy_oracle:
-        detectors = detectors + ["policy-oracle"]
-    conditions = ((detectors if args.policy_actor else [])
-                  + ([f"expert-{d}" for d in detectors] if args.expert_actor else []))
+    def run(jobs):
+        return run_jobs(jobs, args, results_path, done, episode)
+
+    # Choose tau without failure labels and never on test: the clean validation episodes of the
+    # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
+    # a high quantile of it. The other detectors' thresholds come from the same steps.
+    conditions, protocol = (protocol_rows(args), True) if rows is None else (rows, False)
     tau, val_steps = args.tau, []
-    tau_source = "given by --tau"
-    judged = "off" if args.policy_actor else "expert-off"  # the actor whose steps d will judge
     if args.val_episodes > 0:
-        val = run_jobs(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val",
-                                 injection=CLEAN), args, results_path, done)
+        val = run(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val", injection=CLEAN))
         val_steps = [s for r in val for s in r["steps"]]
-    corrected_rows = [c for c in conditions if c.endswith("on")]
-    if tau is None and val_steps and (args.tau_rule == "quantile" or not corrected_rows):
+    if tau is None and val_steps:
         tau = choose_tau(val_steps, args.tau_quantile)
         alarms = sum(s["d"] > tau for s in val_steps) / len(val_steps)
         tau_source = (f"the d whose false-alarm rate is closest to {1 - args.tau_quantile:.0%} (it is {alarms:.1%}) "
                       f"over {len(val_steps)} key-pose steps of {args.val_episodes * len(names)} clean validation "
                       f"episodes of {'the learned policy' if judged == 'off' else 'the scripted expert'} without "
                       f"correction: their {args.tau_quantile:.0%} quantile, but for ties")
-    if tau is None and val_steps:
-        # Table 5's rule: the success rate, never a failure label, picks tau among the quantiles
-        taus = sorted({choose_tau(val_steps, q) for q in SWEEP_QUANTILES})
-        success = [100.0 * np.mean([r["success"] for r in run_jobs(
-            make_jobs("valsweep", names, [0], args.val_episodes, corrected_rows, t, args, split="val"),
-            args, results_path, done)]) for t in taus]
-        tau = best_tau(taus, success)
-        tau_source = ("the best success of " + ", ".join(corrected_rows) + f" on {args.val_episodes} validation "
-                      "episodes per task over the taus at the " + ", ".join(f"{q:.0%}" for q in SWEEP_QUANTILES)
-                      + " quantiles of d on the clean validation steps: " + ", ".join(
-                          f"{t:.3g} -> {s:.1f} %" for t, s in zip(taus, success)))
     if tau is None:
         tau, tau_source = fallback_tau(args, cfg)
-
+    corrected_rows = [c for c in conditions if c.endswith("on")]
     rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
 
     def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
         return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
                                                                  tau, args, perturbation=perturbation, checkpoint=path)]
     test_jobs = make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
-    test = run_jobs(test_jobs + baseline_jobs("test", names, seeds, args.episodes), args, results_path, done)
+    test = run((tag_test(test_jobs) if tag_test else test_jobs) + baseline_jobs("test", names, seeds, args.episodes))
 
     sweep = []
     if args.sweep != "none" and corrected_rows:
         for t in sweep_taus(args, tau):
             jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
             copy_unfired(jobs, test, results_path, done)
-            sweep.append((t, run_jobs(jobs, args, results_path, done)))
+            sweep.append((t, run(jobs)))
 
     perturbed = []
     perts = [] if args.perturbations == "none" else (
@@ -1005,14 +951,13 @@ def run_evaluation(args: Args, report: str = "results") -> dict:
     p_tasks = [t for t in TABLE4_TASKS if t in names]
     policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
     for p in perts:
-        perturbed.append((p, run_jobs(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes,
-                                                policy_rows, tau, args, perturbation=p)
-                                      + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p),
-                                      args, results_path, done)))
+        perturbed.append((p, run(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes, policy_rows, tau, args,
+                                           perturbation=p)
+                                 + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p))))
     wall = time.perf_counter() - t0
 
     summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
-    if args.injected_episodes and args.policy_actor and args.self_correction == "both" and not any(
+    if protocol and args.injected_episodes and args.self_correction == "both" and not any(
             getattr(args, k) for k in CLEAN):
         summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
         with open(os.path.join(args.out, "results_injected.md")) as f:
@@ -1027,8 +972,7 @@ def injected_experiment(args: Args) -> Args:
     without Algorithm 1 and with the simulator's truth as d, on the same test seeds, with tau from
     the same clean validation episodes (the same keys, so they are not run again)."""
     return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
-                               oracle=True, policy_oracle=False, expert_actor=False, baselines="", perturbations="none",
-                               sweep="none", injected_episodes=0)
+                               baselines="", perturbations="none", sweep="none", injected_episodes=0)
 
 
 def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:

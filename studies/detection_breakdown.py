@@ -39,6 +39,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import evaluate  # noqa: E402
+import expert_plan  # noqa: E402
 import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
@@ -175,7 +176,7 @@ def measured_episode(job: dict, model, clean_posts: list | None = None) -> tuple
     """run_episode(job) with every step measured; returns its record, the step records and the
     post clouds. clean_posts: the clean run's post clouds of the same seed, for the counterfactual."""
     frames = []
-    record = evaluate.run_episode(job, on_step=frames.append)
+    record = expert_plan.episode(job, on_step=frames.append)
     generator = torch.Generator().manual_seed(job["env_seed"])
     steps, posts, first_failure = [], [], None
     for k, f in enumerate(frames):
@@ -278,7 +279,7 @@ def main(argv=None) -> dict:
         raise SystemExit(f"error: {e}")
     model.eval()
     injection = dict(slip_prob=args.slip_prob, pose_noise=args.pose_noise, disturbance_prob=args.disturbance_prob)
-    episodes = evaluate.parse_args(["--checkpoint", args.checkpoint, "--split", args.split, "--workers", "1",
+    episodes = evaluate.parse_args(["--checkpoint", args.checkpoint, "--set", f"split={args.split}", "--workers", "1",
                                     "--out", os.path.dirname(os.path.abspath(args.out))])
 
     def jobs(task, inj):  # the expert's blind plan, every detector's d logged (evaluate.py's detection table)

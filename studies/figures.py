@@ -5,6 +5,7 @@ episode of Algorithm 1 in pictures, as SVG files that any browser shows.
     python studies/figures.py --log runs/reference/eval --out runs/reference/figures  # and, from an evaluation's
                               # log: Table 5's curve and the first test episode that rolled back, run again
     python studies/figures.py --show open_drawer:2 --out runs/show  # test episode 2 of Algorithm 1 as a strip
+    python studies/figures.py --show close_jar:1005 --injected on --out runs/show  # under injected failures
 
 Fig. 4 renders the current Gaussians and the foresight into a supervision view; Fig. 5 draws the
 foresight of the objects against the objects observed; the strip shows per key pose the view
@@ -232,7 +233,7 @@ def write_fig4(args: Args, task: str, out_dir: str) -> str:
     env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
     try:
         obs = env.reset(tasks.SPLIT_SEEDS["test"])
-        batch = policy_input(obs, env, cfg, vocab, 0, args.ignore_robot)
+        batch = policy_input(obs, env, cfg, vocab, 0, evaluate.IGNORE_ROBOT)
         with torch.no_grad():
             a, z = model.act(batch)
             current, future = model.foresee(z, batch, a)
@@ -378,7 +379,7 @@ def table5_curve(runs: list, detector: str) -> str | None:
     same = {settings_of(r) for r in swept}
     test = [r for r in runs if r["phase"] == "test" and settings_of(r) in same]
     sweep = [(t, [r for r in swept if r["tau"] == t]) for t in sorted({r["tau"] for r in swept})]
-    rows = [c for c in evaluate.CONDITIONS if any(r["condition"] == c for r in swept + test)]
+    rows = [c for c in ROW_MEANINGS if any(r["condition"] == c for r in swept + test)]
     episodes = max(r["episode"] for r in swept) + 1
     swept_rows, series, references = evaluate.sweep_summary(sweep, test, rows, episodes)
     tasks_swept = len({r["task"] for r in swept})
@@ -412,6 +413,7 @@ class FigureArgs:
     log: str = train.arg("", "an evaluate.py --out folder: also Table 5's curve and the first test episode of "
                              "Algorithm 1 that rolled back, from its episodes.jsonl")
     show: str = train.arg("", "TASK:SEED: only draw test episode SEED of TASK with Algorithm 1 as a strip")
+    injected: bool = train.arg(False, "--show's episode under tasks.INJECTED_FAILURES (slips and knocks)")
     tau: float | None = train.arg(None, "tau for Fig. 5 and --show; None: evaluate.fallback_tau")
     detector: str = train.arg(Args.detector, "d, as evaluate.py's --detector")
     out: str = train.arg("runs/reference/figures", "folder for the SVG files")
@@ -420,7 +422,7 @@ class FigureArgs:
 def parse_args(argv=None) -> FigureArgs:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(FigureArgs):
-        kind = float if f.name == "tau" else type(f.default)
+        kind = float if f.name == "tau" else evaluate.on_off if isinstance(f.default, bool) else type(f.default)
         p.add_argument("--" + f.name, type=kind, default=f.default, help=f.metadata["help"])
     a = FigureArgs(**vars(p.parse_args(argv)))
     if a.show:
@@ -440,7 +442,8 @@ def parse_args(argv=None) -> FigureArgs:
 
 def main(argv=None) -> list[str]:
     a = parse_args(argv)
-    args = dataclasses.replace(Args(), checkpoint=a.checkpoint, detector=a.detector, out=a.out, tau=a.tau)
+    args = dataclasses.replace(Args(), checkpoint=a.checkpoint, detector=a.detector, out=a.out, tau=a.tau,
+                               **(tasks.INJECTED_FAILURES if a.injected else {}))
     _, cfg, _ = evaluate.check_checkpoint(args)
     tau, tau_source = (a.tau, "given by --tau") if a.tau is not None else evaluate.fallback_tau(args, cfg)
     os.makedirs(a.out, exist_ok=True)

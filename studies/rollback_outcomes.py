@@ -74,8 +74,8 @@ def report_setting(episodes: list[dict]) -> dict:
         by[e["condition"]].append(e)
     report = {}
     for c, runs in by.items():
-        actor, detector = evaluate.parts_of(c)
-        uncorrected = f"{actor}-off" if actor else "off"
+        uncorrected = "expert-off" if c.startswith("expert-") else "off"  # its actor's row without correction
+        detector = c.rpartition("-")[2]  # off, on or oracle
         r = report[c] = dict(outcomes(runs), episodes=len(runs),
                              success=100.0 * sum(e["success"] for e in runs) / len(runs))
         print(f"{c}: {r['episodes']} episodes, {r['success']:.1f} % succeed")

@@ -6,6 +6,8 @@ back through the same sgf.self_correcting_step as the foresight does."""
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +18,9 @@ import sgf
 import synthetic
 import tasks
 import train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+import expert_plan  # noqa: E402
 
 TASK = "open_drawer"
 
@@ -73,7 +78,7 @@ def same(a: dict, b: dict) -> bool:
 
 def test_a_rollback_keeps_a_prev_and_the_timestep_and_a_kept_step_advances_both(checkpoint, recorded):
     calls, timesteps, _ = recorded
-    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=-1.0))  # fires while it may
+    result = expert_plan.episode(job(checkpoint, "expert-on", tau=-1.0))  # fires while it may
     flags = [c["outcome"].rolled_back for c in calls]
     assert any(flags) and not all(flags), flags  # both branches ran
     for i in range(len(calls) - 1):
@@ -106,7 +111,7 @@ def test_a_rollback_right_after_a_kept_step_goes_back_to_that_step(recorded, mon
         return step(policy, o, a_prev, execute, observe_cloud, -math.inf if fire else math.inf, generator, **kwargs)
 
     monkeypatch.setattr(sgf, "self_correcting_step", alternating)
-    result = evaluate.run_episode(job("untrained", "expert-on", tau=0.0))
+    result = expert_plan.episode(job("untrained", "expert-on", tau=0.0))
     flags = [c["outcome"].rolled_back for c in calls]
     rollbacks = sum(flags)
     assert rollbacks >= 2 and flags[:2 * rollbacks] == [False, True] * rollbacks, flags
@@ -127,7 +132,7 @@ def test_a_rollback_right_after_a_kept_step_goes_back_to_that_step(recorded, mon
 def test_rollbacks_stop_at_the_cap_and_each_costs_a_key_pose(checkpoint, recorded):
     calls, _, _ = recorded
     cap = train.load_checkpoint(checkpoint)[1].max_rollbacks
-    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=-1.0))
+    result = expert_plan.episode(job(checkpoint, "expert-on", tau=-1.0))
     assert result["rollbacks"] == cap
     assert sum(c["outcome"].rolled_back for c in calls) == cap
     assert result["key_poses"] == len(calls) + cap  # a rolled-back step executes a and a^- + eps
@@ -136,14 +141,14 @@ def test_rollbacks_stop_at_the_cap_and_each_costs_a_key_pose(checkpoint, recorde
 
 def test_the_expert_replans_after_every_rollback(checkpoint, recorded):
     calls, _, plans = recorded
-    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=-1.0))
+    result = expert_plan.episode(job(checkpoint, "expert-on", tau=-1.0))
     assert result["rollbacks"] > 0
     assert len(plans) == 1 + result["rollbacks"] + 1  # + 1: expert_keyframes counts the plan at reset
 
 
 def test_no_rollback_without_the_detector_firing(checkpoint, recorded):
     calls, _, plans = recorded
-    result = evaluate.run_episode(job(checkpoint, "expert-on", tau=np.inf))
+    result = expert_plan.episode(job(checkpoint, "expert-on", tau=np.inf))
     assert result["rollbacks"] == 0 and not any(c["outcome"].rolled_back for c in calls)
     assert result["success"]  # the clean expert plan, untouched
 
@@ -151,8 +156,8 @@ def test_no_rollback_without_the_detector_firing(checkpoint, recorded):
 def test_a_step_logs_every_detector_only_when_the_job_asks(checkpoint):
     """every_detector (runs that score the detectors) logs all six distances per step; without
     it only Algorithm 1's d, the same value, and the same episode."""
-    every = evaluate.run_episode(job(checkpoint, "expert-on", tau=np.inf))
-    alone = evaluate.run_episode({**job(checkpoint, "expert-on", tau=np.inf), "every_detector": False})
+    every = expert_plan.episode(job(checkpoint, "expert-on", tau=np.inf))
+    alone = expert_plan.episode({**job(checkpoint, "expert-on", tau=np.inf), "every_detector": False})
     keys = {"d_free", "eq8", "visible_outliers", "visible_outliers_free", "object_outliers", "object_outliers_free"}
     assert all(keys <= set(s) and s["d"] == s["visible_outliers"] for s in every["steps"])
     assert all(not keys & set(s) for s in alone["steps"])
@@ -162,7 +167,7 @@ def test_a_step_logs_every_detector_only_when_the_job_asks(checkpoint):
 
 def test_the_oracle_rolls_back_through_algorithm_1_exactly_on_failed_steps(checkpoint, recorded):
     calls, _, _ = recorded
-    result = evaluate.run_episode(job(checkpoint, "expert-oracle", disturbance_prob=1.0, task="slide_block_to_target"))
+    result = expert_plan.episode(job(checkpoint, "expert-oracle", disturbance_prob=1.0, task="slide_block_to_target"))
     steps = result["steps"]
     assert any(s["failure"] for s in steps)
     allowed = 0
@@ -178,7 +183,7 @@ def test_the_oracle_rolls_back_through_algorithm_1_exactly_on_failed_steps(check
 
 def test_the_oracle_never_rolls_back_a_clean_run(checkpoint, recorded):
     calls, _, _ = recorded
-    result = evaluate.run_episode(job(checkpoint, "expert-oracle"))
+    result = expert_plan.episode(job(checkpoint, "expert-oracle"))
     assert len(calls) > 0 and not any(s["failure"] for s in result["steps"])
     assert result["rollbacks"] == 0 and result["success"]
 
@@ -187,11 +192,11 @@ def test_the_per_object_detector_is_line_14s_d_and_fires_on_a_nudged_object(chec
     """--detector object-outliers: Algorithm 1 thresholds evaluate.object_outlier_distance (the step's
     d is the logged object_outliers), and with a nudge after every step it rolls back at tau 0.1
     where the clean run of the same seed does not (the tiny camera sees few points per object)."""
-    nudged = evaluate.run_episode({**job(checkpoint, "expert-on", tau=0.1, disturbance_prob=1.0,
+    nudged = expert_plan.episode({**job(checkpoint, "expert-on", tau=0.1, disturbance_prob=1.0,
                                          task="slide_block_to_target"), "detector": "object-outliers"})
     assert all(s["d"] == s["object_outliers"] for s in nudged["steps"])
     assert nudged["rollbacks"] > 0
-    clean = evaluate.run_episode({**job(checkpoint, "expert-on", tau=0.1, task="slide_block_to_target"),
+    clean = expert_plan.episode({**job(checkpoint, "expert-on", tau=0.1, task="slide_block_to_target"),
                                   "detector": "object-outliers"})
     assert clean["rollbacks"] == 0 and clean["success"]
 

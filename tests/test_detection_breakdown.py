@@ -62,7 +62,7 @@ def test_the_step_records_are_run_episodes_steps_and_a_clean_run_is_its_own_coun
     failure flags and the same logged d's; measured against the same clean run's post clouds,
     the counterfactual of a clean run is 0 at every step."""
     model = train.load_checkpoint(tiny_checkpoint)[0].eval()
-    args = evaluate.parse_args(["--checkpoint", str(tiny_checkpoint), "--split", "val", "--workers", "1"])
+    args = evaluate.parse_args(["--checkpoint", str(tiny_checkpoint), "--set", "split=val", "--workers", "1"])
     job = {**evaluate.make_jobs("breakdown", [TASK], [0], 1, ["expert-off"], None, args,
                                 injection={**evaluate.CLEAN, "disturbance_prob": 1.0})[0], "every_detector": True}
     record, steps, posts = db.measured_episode(job, model)

@@ -195,8 +195,8 @@ def smoke_runs(folder: Path, stop) -> dict:
     """The smoke run and the same command again (early work: conftest.py's starts_early)."""
     out = folder / "eval"
     argv = ["--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK, "--episodes", "1", "--seeds", "0,1",
-            "--val-episodes", "1", "--sweep", "auto", "--sweep-episodes", "1", "--perturbations", "light_color",
-            "--perturbation-episodes", "1", "--slip-prob", "0.5", "--pose-noise", "0.05", "--oracle", "--expert-actor",
+            "--set", "val_episodes=1", "--set", "sweep=auto", "--set", "sweep_episodes=1", "--perturbations", "light_color",
+            "--set", "perturbation_episodes=1", "--slip-prob", "0.5", "--set", "pose_noise=0.05",
             "--workers", "1", "--out", str(out)]
     first = evaluate_until_stopped(stop, *argv)
     episodes = (out / "episodes.jsonl").read_text().splitlines() if first.returncode == 0 else []
@@ -210,12 +210,12 @@ def test_smoke_run_writes_tables_and_resumes(started):
     assert first.returncode == 0, first.stderr[-2000:]
 
     tables = parse_markdown_tables((out / "results.md").read_text())
-    assert len(tables) == 6  # Table 1, Table 3, detection for each actor, Table 5, Table 4
+    assert len(tables) == 5  # Table 1, Table 3, failure detection, Table 5, Table 4
     for table in tables:
         assert len(table) >= 3 and all(len(row) == len(table[0]) for row in table)
         assert set(table[1]) == {"---"}
     table1 = tables[0]
-    run = [c for c in evaluate.CONDITIONS if c != "policy-oracle"]  # every row but the one --policy-oracle adds
+    run = ["off", "on", "oracle"]  # with failures injected, the simulator's truth as d is a row too
     assert [row[0] for row in table1[2:]] == run
     for row in table1[2:]:
         assert 0.0 <= float(row[1]) <= 100.0
@@ -224,20 +224,20 @@ def test_smoke_run_writes_tables_and_resumes(started):
     t1 = [r for r in rows if r["table"] == "1"]
     assert {(r["condition"], r["seed"]) for r in t1} == {(c, s) for c in run for s in ("0", "1")}
     assert all(0.0 <= float(r["success"]) <= 100.0 for r in t1)
-    assert len([r for r in rows if r["table"] == "5"]) == 6 * 2  # six taus x (policy, expert) with correction
+    assert len([r for r in rows if r["table"] == "5"]) == 6  # six taus x the one row with correction
 
     assert not list(out.glob("*.svg")) and not list(out.glob("*.png"))  # figures are studies/figures.py's
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    for c in ("on", "oracle", "expert-on", "expert-oracle"):  # how often each corrected row fired
+    for c in ("on", "oracle"):  # how often each corrected row fired
         runs = [r for r in records if r["phase"] == "test" and r["condition"] == c]
         assert (f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes"
                 in (out / "results.md").read_text())
     assert "## Figures" not in (out / "results.md").read_text()
 
     episodes = started["episodes"]  # as the first run left them
-    # validation (the learned policy, the actor d judges, clean, no correction), test (six conditions
-    # x two seeds), the sweep (six taus x two corrected conditions) and the perturbation (two corrected conditions)
-    assert len(episodes) == 1 + 6 * 2 + 6 * 2 + 2
+    # validation (the learned policy, clean, no correction), test (three conditions x two seeds), the
+    # sweep (six taus x the corrected condition) and the perturbation (off and on)
+    assert len(episodes) == 1 + 3 * 2 + 6 + 2
     val = [json.loads(line) for line in episodes if json.loads(line)["phase"] == "val"]
     assert [r["condition"] for r in val] == ["off"] and "|0.0|0.0|0.0|" in val[0]["key"]  # no injection
     second = started["second"]
@@ -251,7 +251,7 @@ def interrupted_run(folder: Path, stop_session, signal_name: str) -> dict:
     out = folder / "eval"
     log = out / "episodes.jsonl"
     argv = [sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK,
-            "--episodes", "6", "--seeds", "0", "--self-correction", "off", "--val-episodes", "0", "--sweep", "none",
+            "--episodes", "6", "--seeds", "0", "--self-correction", "off", "--set", "val_episodes=0", "--set", "sweep=none",
             "--perturbations", "none", "--workers", "2", "--out", str(out)]
     run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            start_new_session=True)
@@ -362,11 +362,10 @@ def test_unknown_task_is_a_clear_error(refused):
 
 
 def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
-    """The README's main command passes --train-if-missing without a value."""
-    assert evaluate.parse_args(["--train-if-missing"]).train_if_missing is True
-    assert evaluate.parse_args(["--oracle", "off"]).oracle is False
+    assert evaluate.parse_args(["--quick"]).quick is True
+    assert evaluate.parse_args(["--quick", "off"]).quick is False
     with pytest.raises(SystemExit) as e:
-        evaluate.parse_args(["--oracle", "maybe"])
+        evaluate.parse_args(["--quick", "maybe"])
     assert e.value.code == 2 and "expected on or off" in capsys.readouterr().err
 
 
@@ -375,9 +374,10 @@ def test_on_off_flags_alone_mean_on_and_garbage_is_refused(capsys):
     (["--tau", "-1"], "--tau must be"), (["--tau", "nan"], "--tau must be"),
     (["--episodes", "0"], "--episodes must be at least 1"), (["--episodes", "-3"], "--episodes must be at least 1"),
     (["--slip-prob", "2"], "--slip-prob is a probability"), (["--perturbations", "bogus"], "unknown bogus"),
-    (["--budget-factor", "0"], "--budget-factor must be positive"), (["--workers", "0"], "--workers must be"),
-    (["--tasks", "nope"], "unknown task(s) nope"), (["--tau-quantile", "1.5"], "--tau-quantile"),
-    (["--policy-actor", "off", "--expert-actor", "off"], "leave nothing to run"), (["--detector", "x"], "--detector"),
+    (["--set", "budget_factor=0"], "--set budget_factor= must be positive"), (["--workers", "0"], "--workers must be"),
+    (["--tasks", "nope"], "unknown task(s) nope"), (["--set", "tau_quantile=1.5"], "--set tau_quantile="),
+    (["--set", "nope=1"], "expected NAME=VALUE with NAME one of sweep,"), (["--set", "val_episodes"], "NAME=VALUE"),
+    (["--set", "val_episodes=x"], "val_episodes takes a int, got 'x'"), (["--detector", "x"], "--detector"),
     (["--baselines", "peract"], "expected NAME=CHECKPOINT"), (["--baselines", "p=/no/such.pt"], "does not exist"),
     (["--baselines", "expert=README.md"], "reserved"), (["--baselines", "a=README.md,a=README.md"], "given twice"),
 ])
@@ -405,8 +405,7 @@ def test_the_default_protocol_is_the_papers_but_for_the_detector():
     assert (a.slip_prob, a.disturbance_prob, a.pose_noise) == (0.0, 0.0, 0.0)
     assert (a.episodes, a.seeds, a.self_correction) == (25, "0,1,2", "both")
     assert a.checkpoint == "reference/weights.pt" and (ROOT / a.checkpoint).is_file()
-    assert (a.detector, a.ignore_robot, a.tau, a.tau_rule, a.tau_quantile) == ("object-outliers", True, None,
-                                                                               "quantile", 0.95)
+    assert (a.detector, evaluate.IGNORE_ROBOT, a.tau, a.tau_quantile) == ("object-outliers", True, None, 0.95)
     assert a.val_episodes > 0 and sgf.Config().rollback_noise == 0.001
 
 
@@ -414,8 +413,8 @@ def baselines_run(folder: Path, stop) -> dict:
     checkpoint, out = tiny_checkpoint_path(), folder / "eval"
     first = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--baselines", f"peract={checkpoint}",
                                    "--tasks", f"{TASK},{tasks.TABLE2_TASK_NAMES[1]}", "--episodes", "1", "--seeds", "0",
-                                   "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations",
-                                   "light_color", "--perturbation-episodes", "1", "--injected-episodes", "0",
+                                   "--set", "val_episodes=0", "--tau", "0.1", "--set", "sweep=none", "--perturbations",
+                                   "light_color", "--set", "perturbation_episodes=1", "--set", "injected_episodes=0",
                                    "--workers", "1",
                                    "--out", str(out))
     return {"out": out, "checkpoint": checkpoint, "first": first}
@@ -452,36 +451,6 @@ def test_baselines_are_rows_of_tables_1_2_3_and_4(started):
     assert {(r["table"], r["task"]) for r in rows if r["table"] in ("1", "2")} == {("1", TASK), ("2", second)}
 
 
-def baselines_alone_then_every_row(folder: Path, stop) -> dict:
-    checkpoint, out = tiny_checkpoint_path(), folder / "eval"
-    common = ["--baselines", f"peract={checkpoint}", "--tasks", TASK, "--episodes", "1", "--seeds", "0",
-              "--val-episodes", "0", "--tau", "0.1", "--sweep", "none", "--perturbations", "light_color",
-              "--perturbation-episodes", "1", "--injected-episodes", "0", "--workers", "1",
-              "--out", str(out)]
-    alone = evaluate_until_stopped(stop, "--checkpoint", str(checkpoint), "--policy-actor", "off", *common)
-    if alone.returncode != 0:
-        return {"alone": alone}
-    left = {"log": (out / "episodes.jsonl").read_text(), "report": (out / "results.md").read_text()}
-    return {"alone": alone, **left, "out": out, "every": evaluate_until_stopped(stop, "--checkpoint", str(checkpoint),
-                                                                                *common)}
-
-
-@pytest.mark.starts_early(body=baselines_alone_then_every_row, seconds=16)
-def test_baselines_alone_run_only_their_rows(started):
-    """--policy-actor off with --baselines runs the baselines' episodes only: the same resume log
-    then serves a later run with every row (the keys do not depend on the other rows)."""
-    alone = started["alone"]
-    assert alone.returncode == 0, alone.stderr[-2000:]
-    records = [json.loads(line) for line in started["log"].splitlines()]
-    assert {(r["phase"], r["condition"]) for r in records} == {("test", "peract-off"), ("perturb", "peract-off")}
-    table1 = parse_markdown_tables(started["report"])[0]
-    assert [r[0] for r in table1[2:]] == ["peract-off"]
-    out, every = started["out"], started["every"]
-    assert every.returncode == 0, every.stderr[-2000:]
-    again = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert again[:len(records)] == records and not [r for r in again[len(records):] if r["condition"] == "peract-off"]
-
-
 def test_quick_runs_table_1s_protocol_with_fewer_episodes_and_keeps_what_the_command_line_says():
     full, quick = evaluate.parse_args([]), evaluate.parse_args(["--quick"])
     assert quick.episodes < full.episodes and quick.val_episodes < full.val_episodes
@@ -491,37 +460,6 @@ def test_quick_runs_table_1s_protocol_with_fewer_episodes_and_keeps_what_the_com
     assert quick.out == full.out + "_quick"  # the full protocol's report is not overwritten
     given = evaluate.parse_args(["--quick", "--episodes", "5", "--perturbations", "light_color", "--out", "x"])
     assert (given.episodes, given.perturbations, given.out) == (5, "light_color", "x")
-
-
-def test_best_tau_takes_the_best_success_and_of_ties_the_largest_tau():
-    assert evaluate.best_tau([0.1, 0.2, 0.3], [50.0, 60.0, 55.0]) == 0.2
-    assert evaluate.best_tau([0.1, 0.2, 0.3], [60.0, 50.0, 60.0]) == 0.3
-
-
-def val_sweep_run(folder: Path, stop) -> dict:
-    out = folder / "eval"
-    run = evaluate_until_stopped(stop, "--checkpoint", str(tiny_checkpoint_path()), "--tasks", TASK, "--episodes",
-                                 "1", "--seeds", "0", "--val-episodes", "1", "--tau-rule", "val-sweep", "--sweep",
-                                 "none", "--perturbations", "none", "--self-correction", "on", "--workers", "1",
-                                 "--out", str(out))
-    return {"out": out, "run": run}
-
-
-@pytest.mark.starts_early(body=val_sweep_run, seconds=9)
-def test_the_val_sweep_rule_picks_tau_by_validation_success(started):
-    """--tau-rule val-sweep runs the corrected condition on validation episodes (never test) at
-    each candidate tau and reports the tau whose success was best."""
-    out, run = started["out"], started["run"]
-    assert run.returncode == 0, run.stderr[-2000:]
-    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    swept = [r for r in records if r["phase"] == "valsweep"]
-    assert swept and all(r["condition"] == "on" and r["env_seed"] >= evaluate.tasks.SPLIT_SEEDS["val"] for r in swept)
-    assert all(r["env_seed"] < evaluate.tasks.SPLIT_SEEDS["test"] for r in swept)
-    taus = sorted({r["tau"] for r in swept})
-    success = [100.0 * np.mean([r["success"] for r in swept if r["tau"] == t]) for t in taus]
-    used = {r["tau"] for r in records if r["phase"] == "test"}
-    assert used == {evaluate.best_tau(taus, success)}
-    assert "the best success of on on 1 validation episodes" in (out / "results.md").read_text()
 
 
 def test_ctrl_c_while_evaluate_starts_prints_one_line_and_exits_130():
@@ -613,7 +551,7 @@ def test_table_5s_automatic_taus_of_a_share_stop_at_1_and_eq_8s_do_not():
     assert evaluate.sweep_taus(share, 0.1) == pytest.approx([0.05, 0.075, 0.1, 0.15, 0.2, 0.3])
     assert evaluate.sweep_taus(evaluate.parse_args(["--detector", "eq8"]), 0.8) == pytest.approx(
         [0.4, 0.6, 0.8, 1.2, 1.6, 2.4])
-    assert evaluate.sweep_taus(evaluate.parse_args(["--sweep", "0.5,2"]), 0.8) == [0.5, 2.0]
+    assert evaluate.sweep_taus(evaluate.parse_args(["--set", "sweep=0.5,2"]), 0.8) == [0.5, 2.0]
 
 
 def test_mean_and_error_by_hand():

@@ -118,8 +118,8 @@ def evaluation_and_figures(folder: Path, stop) -> dict:
     conftest.py's starts_early)."""
     checkpoint = str(tiny_checkpoint_path())
     run = run_until_stopped([sys.executable, str(ROOT / "evaluate.py"), "--checkpoint", checkpoint, "--tasks", TASK,
-                             "--episodes", "1", "--seeds", "0", "--val-episodes", "0", "--tau", "0", "--sweep", "0,0.5",
-                             "--sweep-episodes", "1", "--perturbations", "none", "--injected-episodes", "0",
+                             "--episodes", "1", "--seeds", "0", "--set", "val_episodes=0", "--tau", "0", "--set", "sweep=0,0.5",
+                             "--set", "sweep_episodes=1", "--perturbations", "none", "--set", "injected_episodes=0",
                              "--workers", "1", "--out", str(folder / "eval")], stop)
     drawn = run_figures(stop, "--checkpoint", checkpoint, "--tasks", TASK, "--log", str(folder / "eval"), "--tau", "0",
                         "--out", str(folder / "figures")) if run.returncode == 0 else None

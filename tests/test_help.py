@@ -17,6 +17,9 @@ from run_scripts import run_scripts
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "studies"))
 import detection_breakdown  # noqa: E402
+import expert_plan  # noqa: E402
+import policy_oracle  # noqa: E402
+import tau_rules  # noqa: E402
 
 SCRIPTS = ["train.py", "evaluate.py"] + sorted(str(p.relative_to(ROOT)) for folder in ("benchmarks", "studies")
                                                for p in (ROOT / folder).glob("*.py"))  # studies/: STYLE.md 18
@@ -24,7 +27,10 @@ NO_DEFAULT = {("benchmarks/bench_foundations.py", "--only"),  # absent: every ca
               ("benchmarks/bench_foundations.py", "--case")}  # internal: one case in a subprocess
 PARSE_ARGS = {"train.py": train.parse_args,  # scripts that finish their arguments after argparse's parse:
               "evaluate.py": evaluate.parse_args,  # what runs is what their own parse_args returns
-              "studies/detection_breakdown.py": detection_breakdown.parse_args}
+              "studies/detection_breakdown.py": detection_breakdown.parse_args,
+              "studies/expert_plan.py": expert_plan.parse_args, "studies/policy_oracle.py": policy_oracle.parse_args,
+              "studies/tau_rules.py": tau_rules.parse_args}  # the last three: evaluate.parse_args with their defaults
+EVALUATE_PARSER = ("evaluate.py", "studies/expert_plan.py", "studies/policy_oracle.py", "studies/tau_rules.py")
 ARGS_DATACLASS = {"train.py": train.Args, "evaluate.py": evaluate.Args}  # each flag a field of one dataclass
 RESOLVED = {("studies/detection_breakdown.py", "--out")}  # shows '' and says what '' resolves to; checked
 # against the parser's value
@@ -111,6 +117,13 @@ def test_each_default_the_help_shows_is_the_value_the_script_uses(script, monkey
     for action in parser._actions:
         flag = action.option_strings[-1]
         if flag == "--help" or (script, flag) in NO_DEFAULT:
+            continue
+        if flag == "--set" and script in EVALUATE_PARSER:  # its settings: 'NAME=its default: what it is' each
+            shown = dict(re.findall(r"(\w+)=([^:;]*): ", helps[flag].split("what it is: ", 1)[1]))
+            assert list(shown) == [f.name for f in evaluate.SETTINGS], helps[flag]
+            for name, text in shown.items():
+                assert text == str(used[name]), f"{script} --set {name}: the help shows {text!r}, the script uses " \
+                                                f"{used[name]!r}"
             continue
         shown = shown_defaults(helps[flag])
         assert shown, f"{script} {flag} shows no default: {helps[flag]}"

@@ -1,11 +1,17 @@
-"""The policy-failure oracle: the world saved and put back (tasks' snapshot / restore), the
-scripted expert tried from a state (expert_probe), the verdict on one step (evaluate.policy_failure)
-and its use as line 14's d (the 'policy-oracle' row)."""
+"""The policy-failure oracle (studies/policy_oracle.py): the world saved and put back (tasks'
+snapshot / restore), the scripted expert tried from a state (expert_probe), the verdict on one step
+(policy_failure) and its use as line 14's d (the 'policy-oracle' row)."""
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import evaluate
 import tasks
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+import policy_oracle  # noqa: E402
 
 FAST = dict(image_size=16, n_views=0)
 
@@ -135,14 +141,7 @@ PROBE = lambda finishes, grasps=False: {"finishes": finishes, "steps": 3, "first
     (PROBE(True, False), PROBE(True), True, False),   # closed on nothing where the expert would not (a push)
 ])
 def test_the_policy_failure_verdict(before, after, nothing, failed):
-    assert evaluate.policy_failure(before, {"probe": after, "closed_on_nothing": nothing}) is failed
-
-
-def test_conditions_split_into_actor_and_detector():
-    assert [evaluate.parts_of(c) for c in evaluate.CONDITIONS] == [
-        ("", "off"), ("", "on"), ("", "oracle"), ("", "policy-oracle"),
-        ("expert", "off"), ("expert", "on"), ("expert", "oracle")]
-    assert evaluate.parts_of("expert-policy-oracle") == ("expert", "policy-oracle")
+    assert policy_oracle.policy_failure(before, {"probe": after, "closed_on_nothing": nothing}) is failed
 
 
 @pytest.fixture(scope="module")
@@ -150,8 +149,7 @@ def scripted(tiny_checkpoint, tmp_path_factory):
     """The tiny checkpoint's episodes with the expert's verdict scripted: the expert can finish
     from every state but the one after the second executed key pose, so step 2 (index 1) fails."""
     out = tmp_path_factory.mktemp("policy_oracle")
-    args = evaluate.parse_args(["--checkpoint", str(tiny_checkpoint), "--workers", "1", "--policy-oracle",
-                                "--out", str(out)])
+    args = evaluate.parse_args(["--checkpoint", str(tiny_checkpoint), "--workers", "1", "--out", str(out)])
     calls = []
 
     def probe(env, max_steps=tasks.EXPERT_PROBE_STEPS):
@@ -161,8 +159,9 @@ def scripted(tiny_checkpoint, tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(tasks._Env, "expert_probe", probe)
     try:
-        jobs = evaluate.make_jobs("test", ["open_drawer"], [0], 1, ["off", "policy-oracle"], 0.1, args)
-        yield {j["condition"]: evaluate.run_episode(j) for j in jobs}, jobs, calls
+        jobs = policy_oracle.labelled(evaluate.make_jobs("test", ["open_drawer"], [0], 1, ["off", "policy-oracle"], 0.1,
+                                                         args))
+        yield {j["condition"]: policy_oracle.episode(j) for j in jobs}, jobs, calls
     finally:
         mp.undo()
 
@@ -186,20 +185,22 @@ def test_the_policy_oracle_row_rolls_back_where_the_verdict_says_failed(scripted
     assert steps[2]["expert_could_finish"] is True  # after the rollback (timestep 3), not after the failed step
 
 
-def test_without_the_flag_nothing_is_probed(tiny_checkpoint, tmp_path):
+def test_evaluate_py_labels_nothing(tiny_checkpoint, tmp_path):
     args = evaluate.parse_args(["--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path)])
     jobs = evaluate.make_jobs("test", ["open_drawer"], [0], 1, ["off", "on"], 0.1, args)
-    assert not any(j["label_policy"] for j in jobs) and not any(j["key"].endswith("labels") for j in jobs)
+    assert not any("label_policy" in j for j in jobs) and not any(j["key"].endswith("labels") for j in jobs)
+    record = evaluate.run_episode(jobs[0])
+    assert record["steps"] and not any("policy_failure" in s for s in record["steps"])
 
 
 def test_the_report_scores_the_detectors_against_the_verdict_and_has_the_row(tiny_checkpoint, tmp_path, monkeypatch):
     monkeypatch.setattr(tasks._Env, "expert_probe", lambda env, max_steps=20: {
         "finishes": env.timestep != 2, "steps": 1, "first_grasps": False})
     out = tmp_path / "eval"
-    summary = evaluate.main(["--checkpoint", str(tiny_checkpoint), "--tasks", "open_drawer", "--episodes", "1",
-                             "--seeds", "0", "--val-episodes", "0", "--tau", "0.5", "--sweep", "none",
-                             "--perturbations", "none", "--workers", "1", "--policy-oracle",
-                             "--injected-episodes", "0", "--out", str(out)])
+    summary = policy_oracle.main(["--checkpoint", str(tiny_checkpoint), "--tasks", "open_drawer", "--episodes", "1",
+                             "--seeds", "0", "--set", "val_episodes=0", "--tau", "0.5", "--set", "sweep=none",
+                             "--perturbations", "none", "--workers", "1",
+                             "--set", "injected_episodes=0", "--out", str(out)])
     text = (out / "results.md").read_text()
     assert "| policy-oracle |" in text and "`policy-oracle` rolled back 1 times in 1 test episodes" in text
     title = next(line for line in text.splitlines() if line.startswith("## Detecting the learned policy's own"))

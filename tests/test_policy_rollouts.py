@@ -120,8 +120,8 @@ def test_the_main_command_reports_the_learned_policy_under_injected_failures(tin
     in results.md."""
     out = tmp_path / "eval"
     report = evaluate.main(["--checkpoint", str(tiny_checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0",
-                            "--val-episodes", "1", "--sweep", "none", "--perturbations", "none",
-                            "--injected-episodes", "2", "--workers", "1", "--out", str(out)])
+                            "--set", "val_episodes=1", "--set", "sweep=none", "--perturbations", "none",
+                            "--set", "injected_episodes=2", "--workers", "1", "--out", str(out)])
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     val = [r for r in records if r["phase"] == "val"]
     assert [r["condition"] for r in val] == ["off"]  # run once, shared by both reports

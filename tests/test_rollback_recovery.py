@@ -9,6 +9,8 @@ all tasks, seeds and rollback positions).
 """
 import functools
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +20,9 @@ import evaluate
 import sgf
 import synthetic
 import tasks
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+import expert_plan  # noqa: E402
 
 FAST = dict(image_size=16, n_views=0)  # the tests that step an env themselves: rendering is not under test
 SEED = tasks.SPLIT_SEEDS["test"]
@@ -75,7 +80,7 @@ def run_with_false_alarms(name: str, seed: int, alarm) -> dict:
         patch.setattr(tasks, "make", recording_make)
         patch.setattr(sgf, "self_correcting_step", scripted)
         patch.setitem(evaluate._MODELS, MODEL, untrained_model())
-        result = evaluate.run_episode(job)
+        result = expert_plan.episode(job)
     return {"success": result["success"], "rollbacks": result["rollbacks"], "key_poses": result["key_poses"],
             "budget": result["budget"], "errors": errors, "after_rollback": after_rollback}
 
