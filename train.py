@@ -151,9 +151,9 @@ def make_optimizer(model: nn.Module, cfg: sgf.Config) -> torch.optim.Optimizer:
     return Lamb(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
-def wrap_for_training(model: nn.Module, device: torch.device, d: Dist) -> nn.Module:
+def wrap_for_training(model: nn.Module, device: torch.device, ranks: Ranks) -> nn.Module:
     loss_module = PolicyLoss(model)
-    if not d.enabled:
+    if not ranks.enabled:
         return loss_module
     # Phase 1 leaves the Gaussian regressor and predictor without gradients, hence find_unused.
     return nn.parallel.DistributedDataParallel(
@@ -196,7 +196,7 @@ def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict, stop_at: i
             + (0 if stopped else cfg.foresight_iterations * s1 * PHASE3_COST))
 
 
-def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, device, start: int,
+def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, ranks: Ranks, device, start: int,
           ckpt_path: Path, metrics, accuracy_sets: dict) -> bool:
     """Iterations start..cfg.iterations-1; returns 'finished', 'stopped' (--stop-at) or
     'interrupted' (a signal).
@@ -208,8 +208,8 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
     with StopRequest() as stop:
         for i in range(start, cfg.iterations):
             step_start = time.time()
-            generator = seed_iteration(args.seed, i, d.rank)
-            batch = to_device(sample_batch(pairs, demos, cfg, vocab, generator, d), device)
+            generator = seed_iteration(args.seed, i, ranks.rank)
+            batch = to_device(sample_batch(pairs, demos, cfg, vocab, generator, ranks), device)
             phase, lr = phase_of(i, cfg), lr_at(cfg.lr, i, cfg.iterations, warmup)
             losses = train_step(trainer, optimizer, batch, phase, lr, cfg.grad_clip)
             done = i + 1
@@ -217,8 +217,8 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
             counted[phase] += 1
 
             if done % args.log_every == 0 or done == cfg.iterations:
-                losses = mean_over_ranks(losses, d)
-                if d.is_main:
+                losses = mean_over_ranks(losses, ranks)
+                if ranks.is_main:
                     rates = {p: spent[p] / counted[p] for p in (1, 2) if counted[p]}
                     record = dict(iteration=done, iterations=cfg.iterations, phase=phase, lr=lr,
                                   **{f"loss_{k}": v for k, v in losses.items()},
@@ -231,14 +231,14 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, d: Dist, dev
                     metrics.write(json.dumps(record) + "\n")
                     print(progress_line(record), flush=True)
 
-            interrupted = stop.agreed(d, device)
+            interrupted = stop.agreed(ranks, device)
             stopping = interrupted or done == args.stop_at
-            if d.is_main and (done % args.checkpoint_every == 0 or done == cfg.iterations or stopping):
+            if ranks.is_main and (done % args.checkpoint_every == 0 or done == cfg.iterations or stopping):
                 save_checkpoint(ckpt_path, model, optimizer, done, cfg, vocab, args)
-            if d.is_main and done == round(cfg.phase1_fraction * cfg.iterations):
+            if ranks.is_main and done == round(cfg.phase1_fraction * cfg.iterations):
                 save_checkpoint(ckpt_path.parent / PHASE1_NAME, model, optimizer, done, cfg, vocab, args)
             if stopping:
-                if d.is_main:
+                if ranks.is_main:
                     print(f"stopped at iteration {done}; checkpoint written to {ckpt_path} "
                           f"(continue with --resume)", flush=True)
                 return "interrupted" if interrupted else "stopped"
@@ -509,10 +509,10 @@ def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_p
     if unexpected or any(not k.startswith("f_predict.") for k in missing):
         fail(f"{ckpt_path} does not fit this model: missing {missing}, unexpected {unexpected}")
     with StopRequest() as stop:  # from here on, Ctrl-C stops phase 3 cleanly, even while it loads
-        demos = load_demos(ensure_demos(args, cfg, task_names, Dist()), cfg)
+        demos = load_demos(ensure_demos(args, cfg, task_names, Ranks()), cfg)
         if cfg.foresight_rollouts and not stop.requested:
             demos += policy_rollouts(ckpt_path, cfg, task_names, args.workers, stop)
-        val_demos = load_demos(ensure_demos(args, cfg, task_names, Dist(), split="val", count=args.val_demos),
+        val_demos = load_demos(ensure_demos(args, cfg, task_names, Ranks(), split="val", count=args.val_demos),
                                cfg) if args.val_demos else []
         metrics = open_metrics(ckpt_path.parent, cfg.iterations)  # drops the records of an interrupted phase 3
         try:
@@ -548,7 +548,7 @@ def foresight_from_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str
         fail("--foresight-from runs phase 3 alone; it takes neither --resume nor --branch-from")
     device = torch.device(args.device)
     ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-    write_config(ckpt_path.parent, cfg, vocab, args, Dist())
+    write_config(ckpt_path.parent, cfg, vocab, args, Ranks())
     done = [line for line in (source.parent / "metrics.jsonl").read_text().splitlines()
             if json.loads(line)["iteration"] <= cfg.iterations] if (source.parent / "metrics.jsonl").is_file() else []
     atomic_write(ckpt_path.parent / "metrics.jsonl", lambda tmp: tmp.write_text("".join(l + "\n" for l in done)))
@@ -589,11 +589,11 @@ def demo_paths(args: Args, task_names: list[str], split: str = "train", count: i
     return {t: sorted(tasks.list_demos(args.cache, [t], split))[:count] for t in task_names}
 
 
-def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, split: str = "train",
+def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], ranks: Ranks, split: str = "train",
                  count: int | None = None) -> dict[str, list[str]]:
     """Rank 0 generates the demos the cache lacks or cannot read; every rank then lists the same files."""
     count = args.demos_per_task if count is None else count
-    if d.is_main:
+    if ranks.is_main:
         short = [t for t, paths in demo_paths(args, task_names, split, count).items()
                  if len(paths) < count or any(tasks.demo_problem(p) for p in paths)]  # generate_demos names each broken file
         if short:
@@ -605,14 +605,14 @@ def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], d: Dist, sp
             torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
             print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
                   f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
-    barrier(d)
+    barrier(ranks)
     paths = demo_paths(args, task_names, split, count)
     empty = [t for t, p in paths.items() if not p]
     if empty:
         fail(f"no {split} demos for {', '.join(empty)} in {args.cache} after generation "
              f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
     for t, p in paths.items():
-        if len(p) < count and d.is_main:
+        if len(p) < count and ranks.is_main:
             print(f"warning: {t} has {len(p)} {split} demos, fewer than the {count} asked for", flush=True)
     return paths
 
@@ -718,11 +718,11 @@ def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> to
     Computed in float32, whatever the inputs' dtype."""
     aug = torch.as_tensor(aug, dtype=torch.float32)
     masks = []
-    for d, k, t in zip(depth, K, world_to_camera):
+    for image, k, t in zip(depth, K, world_to_camera):
         cam = sgf.Camera(K=torch.as_tensor(k, dtype=torch.float32), world_to_camera=torch.as_tensor(t, dtype=torch.float32),
-                         width=d.shape[1], height=d.shape[0])
-        points = sgf.transform_points(aug, sgf.depth_to_points(torch.as_tensor(d, dtype=torch.float32), cam))
-        masks.append(sgf.in_bounds(points, bounds).reshape(d.shape))
+                         width=image.shape[1], height=image.shape[0])
+        points = sgf.transform_points(aug, sgf.depth_to_points(torch.as_tensor(image, dtype=torch.float32), cam))
+        masks.append(sgf.in_bounds(points, bounds).reshape(image.shape))
     return torch.stack(masks)
 
 
@@ -819,13 +819,13 @@ def transition_index(demos: list[dict]) -> list[tuple[int, int]]:
     return [(i, k) for i, demo in enumerate(demos) for k in range(len(demo["action_position"]))]
 
 
-def sample_batch(pairs, demos, cfg: sgf.Config, vocab, generator: torch.Generator, d: Dist) -> dict:
+def sample_batch(pairs, demos, cfg: sgf.Config, vocab, generator: torch.Generator, ranks: Ranks) -> dict:
     """Iteration i's global batch of cfg.batch_size examples is drawn from the iteration's
     generator alone; each rank keeps its own disjoint slice of it."""
     picks = torch.randint(len(pairs), (cfg.batch_size,), generator=generator).tolist()
     augments = [sample_augmentation(generator, cfg) for _ in picks]
-    share = cfg.batch_size // d.world_size
-    mine = range(d.rank * share, (d.rank + 1) * share)
+    share = cfg.batch_size // ranks.world_size
+    mine = range(ranks.rank * share, (ranks.rank + 1) * share)
     return collate([make_example(demos[pairs[picks[j]][0]], pairs[picks[j]][1], cfg, vocab,
                                          augment=augments[j]) for j in mine])
 
@@ -886,39 +886,39 @@ def main(argv: list[str] | None = None) -> nn.Module:
         return foresight_from_main(args, cfg, vocab, task_names, ckpt_path)
     if args.processes > 1 and "WORLD_SIZE" not in os.environ:  # this process only starts the ranks
         return launcher_main(args, cfg, vocab, task_names, ckpt_path, argv)
-    d = setup_distributed(args.device)
-    if cfg.batch_size % d.world_size:
-        fail(f"batch_size {cfg.batch_size} does not split over {d.world_size} processes; "
-             f"use --set batch_size=<a multiple of {d.world_size}>")
-    device = pick_device(args, d)
+    ranks = setup_distributed(args.device)
+    if cfg.batch_size % ranks.world_size:
+        fail(f"batch_size {cfg.batch_size} does not split over {ranks.world_size} processes; "
+             f"use --set batch_size=<a multiple of {ranks.world_size}>")
+    device = pick_device(args, ranks)
     seed_everything(args.seed)
     model, optimizer, start = starting_point(args, cfg, vocab, ckpt_path, device)
-    demos, accuracy_sets = training_data(args, cfg, vocab, task_names, d)
-    if d.is_main:
+    demos, accuracy_sets = training_data(args, cfg, vocab, task_names, ranks)
+    if ranks.is_main:
         print(f"{len(demos)} demos, {len(transition_index(demos))} transitions, tasks: {', '.join(task_names)}; "
               f"{sum(p.numel() for p in model.parameters()):,} parameters; device {device}, "
-              f"{d.world_size} process(es); iterations {start}..{cfg.iterations}, phase 2 (Eq. 11) from "
+              f"{ranks.world_size} process(es); iterations {start}..{cfg.iterations}, phase 2 (Eq. 11) from "
               f"{round(cfg.phase1_fraction * cfg.iterations)}", flush=True)
 
     metrics = None  # the outputs: rank 0 only
-    if d.is_main:
+    if ranks.is_main:
         ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-        write_config(ckpt_path.parent, cfg, vocab, args, d)
+        write_config(ckpt_path.parent, cfg, vocab, args, ranks)
         metrics = open_metrics(ckpt_path.parent, start)
-    trainer = wrap_for_training(model, device, d)
+    trainer = wrap_for_training(model, device, ranks)
     try:
-        outcome = train(model, optimizer, trainer, demos, cfg, vocab, args, d, device, start, ckpt_path, metrics,
+        outcome = train(model, optimizer, trainer, demos, cfg, vocab, args, ranks, device, start, ckpt_path, metrics,
                         accuracy_sets)
-        barrier(d)  # the ranks leave together: one that tore gloo down while rank 0 still wrote its checkpoint aborted
+        barrier(ranks)  # the ranks leave together: one that tore gloo down while rank 0 still wrote its checkpoint aborted
     finally:
         if metrics is not None:
             metrics.close()
-        if d.enabled:
+        if ranks.enabled:
             dist.destroy_process_group()
     if outcome == "interrupted":
         raise SystemExit(EXIT_INTERRUPTED)
     launched = os.environ.get(LAUNCHED_ENV) == "1"  # by launch_ranks, whose process runs phase 3
-    if outcome == "finished" and d.is_main:
+    if outcome == "finished" and ranks.is_main:
         if cfg.foresight_iterations and not launched:
             return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
         if not cfg.foresight_iterations:
@@ -963,13 +963,13 @@ def starting_point(args: Args, cfg: sgf.Config, vocab, ckpt_path: Path, device) 
     return model, optimizer, int(payload["iteration"])
 
 
-def training_data(args: Args, cfg: sgf.Config, vocab, task_names: list[str], d: Dist) -> tuple[list, dict]:
+def training_data(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ranks: Ranks) -> tuple[list, dict]:
     """The training demos in memory, and (rank 0) the un-augmented transitions whose accuracy is
     logged every --eval-every iterations: 'train' and, with --val-demos, 'val'."""
-    demos = load_demos(ensure_demos(args, cfg, task_names, d), cfg)
-    val_paths = ensure_demos(args, cfg, task_names, d, split="val", count=args.val_demos) if args.val_demos else {}
+    demos = load_demos(ensure_demos(args, cfg, task_names, ranks), cfg)
+    val_paths = ensure_demos(args, cfg, task_names, ranks, split="val", count=args.val_demos) if args.val_demos else {}
     accuracy_sets = {}
-    if d.is_main:
+    if ranks.is_main:
         accuracy_sets["train"] = accuracy_batches(demos, cfg, vocab, limit=ACCURACY_TRANSITIONS)
         if val_paths:
             accuracy_sets["val"] = accuracy_batches(load_demos(val_paths, cfg), cfg, vocab)
@@ -1125,7 +1125,8 @@ def check_args(args: Args, cfg: sgf.Config) -> None:
 # ----------------------------------------------------------------------------------------------
 
 @dataclass
-class Dist:
+class Ranks:
+    """Which data-parallel process this is, of how many."""
     rank: int = 0
     local_rank: int = 0
     world_size: int = 1
@@ -1139,19 +1140,19 @@ class Dist:
         return self.rank == 0
 
 
-def setup_distributed(device_kind: str) -> Dist:
+def setup_distributed(device_kind: str) -> Ranks:
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size <= 1:
-        return Dist()
-    d = Dist(rank=int(os.environ["RANK"]), local_rank=int(os.environ.get("LOCAL_RANK", "0")),
-             world_size=world_size)
+        return Ranks()
+    ranks = Ranks(rank=int(os.environ["RANK"]), local_rank=int(os.environ.get("LOCAL_RANK", "0")),
+                  world_size=world_size)
     if device_kind == "cuda":
-        torch.cuda.set_device(d.local_rank)
+        torch.cuda.set_device(ranks.local_rank)
     else:  # share the cores between the ranks on this machine instead of oversubscribing them
         local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world_size))
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
     dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
-    return d
+    return ranks
 
 
 def free_port() -> int:
@@ -1167,37 +1168,37 @@ def launch_ranks(argv: list[str], n: int) -> int:
     the iteration and checkpoint; a second Ctrl-C aborts them. If one rank fails, the others stop."""
     env = {**os.environ, LAUNCHED_ENV: "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
            "WORLD_SIZE": str(n), "LOCAL_WORLD_SIZE": str(n)}
-    ranks = [subprocess.Popen([sys.executable, os.path.abspath(__file__), *argv], start_new_session=True,
-                              env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}) for r in range(n)]
+    processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), *argv], start_new_session=True,
+                                  env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}) for r in range(n)]
 
     def forward(signum, frame):
-        for p in ranks:
+        for p in processes:
             if p.poll() is None:
                 p.send_signal(signum)
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while any(p.poll() is None for p in ranks):
-            failed = [p for p in ranks if p.poll() not in (None, 0, EXIT_INTERRUPTED)]  # 130: stopped, checkpointing
+        while any(p.poll() is None for p in processes):
+            failed = [p for p in processes if p.poll() not in (None, 0, EXIT_INTERRUPTED)]  # 130: stopped, checkpointing
             if failed:  # a rank that died leaves the others waiting in an all-reduce
-                for p in ranks:
+                for p in processes:
                     if p.poll() is None:
                         p.kill()
             time.sleep(0.2)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return next((p.returncode for p in ranks if p.returncode != 0), 0)
+    return next((p.returncode for p in processes if p.returncode != 0), 0)
 
 
-def pick_device(args: Args, d: Dist) -> torch.device:
+def pick_device(args: Args, ranks: Ranks) -> torch.device:
     if args.device == "cuda":
-        return torch.device("cuda", d.local_rank if d.enabled else torch.cuda.current_device())
+        return torch.device("cuda", ranks.local_rank if ranks.enabled else torch.cuda.current_device())
     return torch.device("cpu")
 
 
-def barrier(d: Dist) -> None:
-    if d.enabled:
+def barrier(ranks: Ranks) -> None:
+    if ranks.enabled:
         dist.barrier()
 
 
@@ -1257,9 +1258,9 @@ def load_checkpoint(path, device="cpu"):
     return model, cfg, vocab, payload
 
 
-def comparable(d: dict) -> dict:
+def comparable(record: dict) -> dict:
     """JSON round trip, so that tuples and lists (checkpoint vs command line) compare equal."""
-    return json.loads(json.dumps(d))
+    return json.loads(json.dumps(record))
 
 
 RUN_DEFINING_ARGS = ("tasks", "demos_per_task", "seed")
@@ -1338,9 +1339,9 @@ def prepare_out(args: Args) -> Path:
 # Logging: config.json once, metrics.jsonl one line per logged iteration, a progress line
 # ----------------------------------------------------------------------------------------------
 
-def write_config(out: Path, cfg, vocab, args: Args, d: Dist) -> None:
+def write_config(out: Path, cfg, vocab, args: Args, ranks: Ranks) -> None:
     record = dict(config=dataclasses.asdict(cfg), args=dataclasses.asdict(args), vocab=list(vocab.words),
-                  world_size=d.world_size, threads=torch.get_num_threads(), torch=torch.__version__)
+                  world_size=ranks.world_size, threads=torch.get_num_threads(), torch=torch.__version__)
     atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(record, indent=2) + "\n"))
 
 
@@ -1359,12 +1360,12 @@ def open_metrics(out: Path, start_iteration: int):
     return open(path, "a", buffering=1)
 
 
-def mean_over_ranks(values: dict[str, torch.Tensor], d: Dist) -> dict[str, float]:
-    if d.enabled:
+def mean_over_ranks(values: dict[str, torch.Tensor], ranks: Ranks) -> dict[str, float]:
+    if ranks.enabled:
         names = sorted(values)
         stacked = torch.stack([values[k].float() for k in names])
         dist.all_reduce(stacked)
-        return {k: float(v) / d.world_size for k, v in zip(names, stacked)}
+        return {k: float(v) / ranks.world_size for k, v in zip(names, stacked)}
     return {k: float(v) for k, v in values.items()}
 
 
@@ -1411,8 +1412,8 @@ class StopRequest:
         self.requested = True
         signal.signal(signum, self.previous[signum])
 
-    def agreed(self, d: Dist, device: torch.device) -> bool:
-        if not d.enabled:
+    def agreed(self, ranks: Ranks, device: torch.device) -> bool:
+        if not ranks.enabled:
             return self.requested
         flag = torch.tensor([float(self.requested)], device=device)
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)
