@@ -26,7 +26,6 @@ import functools
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
 import signal
 import sys
@@ -96,7 +95,7 @@ class Args:
     episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
     seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
     tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
-                                  "None: chosen on the validation episodes")
+                                  "None: chosen on the validation episodes", type=float)
     self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
     slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips; "
                                 "with any injection the simulator's truth as d is a row too")
@@ -131,15 +130,6 @@ QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "no
 SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
 
 
-def on_off(text: str) -> bool:
-    """'on' / 'off' (or true/false, yes/no, 1/0) -> bool; anything else is an error."""
-    value = {"on": True, "true": True, "yes": True, "1": True, "off": False, "false": False, "no": False,
-             "0": False}.get(text.lower())
-    if value is None:
-        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
-    return value
-
-
 def parse_setting(text: str) -> tuple[str, object]:
     """'NAME=VALUE' of one of SETTINGS -> (name, the value in the field's type)."""
     name, sep, value = text.partition("=")
@@ -160,15 +150,7 @@ def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
     default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
     p = argparse.ArgumentParser(description=(description or __doc__).split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Args):
-        flag, help = "--" + f.name.replace("_", "-"), f.metadata["help"]
-        if f in SETTINGS:
-            continue
-        if isinstance(f.default, bool):  # --flag alone means on
-            p.add_argument(flag, type=on_off, nargs="?", const=True, default=default[f.name], metavar="on|off",
-                           help=help + "; the flag alone means on")
-        else:
-            p.add_argument(flag, type=float if f.name == "tau" else type(f.default), default=default[f.name], help=help)
+    train.add_arguments(p, [f for f in dataclasses.fields(Args) if f not in SETTINGS], default)
     p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,
                    metavar="NAME=VALUE", help="change a setting that has no flag (repeatable); each shown as NAME=its default: what it "
                    "is: " + "; ".join(f"{f.name}={default[f.name]}: {f.metadata['help']}" for f in SETTINGS))
@@ -191,18 +173,6 @@ def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
 # ----------------------------------------------------------------------------------------------
 # One episode: the policy in the loop, Algorithm 1 at every key pose
 # ----------------------------------------------------------------------------------------------
-
-_MODELS = {}  # per worker process: checkpoint path -> (model, cfg, vocab)
-
-
-def _load_model(checkpoint: str, device: str):
-    if checkpoint not in _MODELS:
-        torch.set_num_threads(1)
-        model, cfg, vocab, _ = train.load_checkpoint(checkpoint, device=device)
-        model.eval()
-        _MODELS[checkpoint] = (model, cfg, vocab)
-    return _MODELS[checkpoint]
-
 
 def baseline_row(name: str) -> str:
     """The row (condition) of the baseline called `name`: its checkpoint without self-correction."""
@@ -242,18 +212,11 @@ def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool 
     """The front camera's world cloud inside the workspace, without the robot's own points when
     ignore_robot (what a real robot does by self-filtering with its forward kinematics); with
     `labels`, (cloud, the semantic label of each of its points)."""
-    points = sgf.depth_to_points(torch.as_tensor(obs["depth"][0]), camera)
+    points, keep = train.workspace_cloud(torch.as_tensor(obs["depth"][0]), camera, tasks.WORKSPACE_BOUNDS)
     seg = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
-    keep = sgf.in_bounds(points, tasks.WORKSPACE_BOUNDS)
     if ignore_robot:
         keep &= seg != train.ROBOT_LABEL
     return (points[keep], seg[keep]) if labels else points[keep]
-
-
-def to_env_action(a: dict) -> tasks.Action:
-    return tasks.Action(position=np.asarray(a["position"], dtype=np.float64),
-                        quaternion=np.asarray(a["quaternion"], dtype=np.float64),
-                        gripper_open=bool(a["gripper_open"]), avoid_collisions=bool(a["avoid_collisions"]))
 
 
 FAILURE_EVENTS = ("slip", "disturbance", "pose_noise", "grasp_lost")  # the kinds of failure the detection table splits
@@ -396,7 +359,7 @@ class Execution:
         self.env, self.infos = env, []
 
     def execute(self, a: dict) -> dict:
-        o, info = self.env.step(to_env_action(a))
+        o, info = self.env.step(train.env_action(a))
         self.infos.append({**info, "observation": o})
         return o
 
@@ -417,7 +380,7 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
     done) and replan() after a rollback. on_step, when given, is called after each key-pose step
     with its log entry plus what a picture of it needs: tau, the observations before and after,
     the policy's input, the foresight cloud, the env's info of the step."""
-    model, cfg, vocab = _load_model(job["checkpoint"], job["device"])
+    model, cfg, vocab = train.cached_model(job["checkpoint"], job["device"])
     budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
         job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
     env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
@@ -595,43 +558,19 @@ def _run(args: Args, results_path: str, done: dict, todo: list, episode=None) ->
         return out
     start = time.perf_counter()
     with open(results_path, "a") as f:
-        pool = start_workers(args.workers) if args.workers > 1 else None
-        try:
-            episode = episode or run_episode
-            it = pool.imap_unordered(episode, todo) if pool else map(episode, todo)
-            for n, r in enumerate(it, 1):
-                f.write(json.dumps(r) + "\n")
-                f.flush()
-                done[r["key"]] = r
-                out.append(r)
-                rate = n / (time.perf_counter() - start)
-                phase = todo[0]["phase"]
-                print(f"\r[{phase}] {n}/{len(todo)} episodes, {rate * 60:.1f}/min, "
-                      f"eta {(len(todo) - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
-        finally:
-            if pool:
-                pool.terminate()  # idle after the last result; on Ctrl-C it cancels the running episodes
-                pool.join()
+        for n, r in enumerate(tasks.in_processes(episode or run_episode, todo, args.workers), 1):
+            f.write(json.dumps(r) + "\n")
+            f.flush()
+            done[r["key"]] = r
+            out.append(r)
+            rate = n / (time.perf_counter() - start)
+            print(f"\r[{todo[0]['phase']}] {n}/{len(todo)} episodes, {rate * 60:.1f}/min, "
+                  f"eta {(len(todo) - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
     spent = WALL_BY_PHASE.setdefault(todo[0]["phase"], [0.0, 0])
     spent[0] += time.perf_counter() - start
     spent[1] += len(todo)
     return out
-
-
-def start_workers(n: int):
-    """n spawned episode processes that leave Ctrl-C to this one: a terminal sends SIGINT to every
-    process of the group, and a worker that died of it would print a traceback and be replaced."""
-    default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
-    try:
-        return mp.get_context("spawn").Pool(n, initializer=ignore_interrupts)
-    finally:
-        signal.signal(signal.SIGINT, default)
-
-
-def ignore_interrupts() -> None:
-    """The pool's initializer, for a worker it starts later in place of one that died."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
@@ -845,7 +784,7 @@ def check_checkpoint(args: Args):
     if not os.path.exists(args.checkpoint):
         raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
     try:
-        return _load_model(args.checkpoint, args.device)
+        return train.cached_model(args.checkpoint, args.device)
     except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
         raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
 
@@ -900,7 +839,7 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     baselines = parse_baselines(args.baselines)
     for name, path in baselines:
         try:
-            _load_model(path, args.device)
+            train.cached_model(path, args.device)
         except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
             raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
     os.makedirs(args.out, exist_ok=True)
@@ -1082,7 +1021,7 @@ def category_table(conditions, tables, test, md, rows_csv) -> dict:
 
 def detection_tables(args, tau, val_steps, test, md, rows_csv, summary) -> None:
     """Failure detection on the uncorrected runs of each actor, against the injected ground truth
-    and (--policy-oracle) the actor's own failures; then the AUROC by kind of injected failure.
+    and (studies/policy_oracle.py) the actor's own failures; then the AUROC by kind of injected failure.
     Every step logs each detector's d; each row's threshold is the same label-free quantile rule
     on the clean validation steps (the row of --detector is the tau Algorithm 1 used)."""
     for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
@@ -1090,10 +1029,10 @@ def detection_tables(args, tau, val_steps, test, md, rows_csv, summary) -> None:
         if not base:
             continue
         injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
-        if not (injected or labelled):  # the clean protocol without --policy-oracle: nothing to score d against
+        if not (injected or labelled):  # the clean protocol: nothing to score d against
             md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
-                      "to score the detectors against (the failure-detection table needs --slip-prob, --pose-noise "
-                      "or --disturbance-prob, or --policy-oracle for the actor's own failures).\n")
+                      "to score the detectors against (the failure-detection table needs --slip-prob or "
+                      "--disturbance-prob, or studies/policy_oracle.py for the actor's own failures).\n")
             continue
         for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
             y = [s[label_key] for s in base]

@@ -35,6 +35,7 @@ import math
 import multiprocessing
 import os
 import shutil
+import signal
 import string
 import struct
 import sys
@@ -2435,6 +2436,34 @@ class BrokenDemo(ValueError):
                          f"tasks.generate_demos write the missing demos again")
 
 
+def in_processes(function, jobs: list, workers: int, ordered: bool = False) -> Iterator:
+    """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`), in
+    `workers` spawned processes (fresh interpreters: no forked PyBullet or torch state); with one
+    worker, here. The workers ignore Ctrl-C, which a terminal sends to its whole process group: the
+    caller alone handles it. Leaving the loop early, by a break or an exception, cancels the jobs
+    still running."""
+    if workers <= 1:
+        yield from map(function, jobs)
+        return
+    if not jobs:
+        return
+    default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
+    try:
+        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_ignore_interrupts)
+    finally:
+        signal.signal(signal.SIGINT, default)
+    try:
+        yield from (pool.imap if ordered else pool.imap_unordered)(function, jobs)
+    finally:
+        pool.terminate()  # idle after the last result; early, it cancels the running jobs
+        pool.join()
+
+
+def _ignore_interrupts() -> None:
+    """The pool's initializer, for a worker it starts later in place of one that died."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _demo_worker(job) -> tuple:
     """Run one episode in a worker and write it; returns (task, seed, kept, keyframes)."""
     task, seed, split, cache_dir, image_size, n_views = job
@@ -2489,25 +2518,17 @@ def generate_demos(task_names, n_per_task: int, cache_dir: str, split: str = "tr
                 jobs.append((name, seed, split, cache_dir, image_size, n_views))
         return jobs
 
-    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: no forked PyBullet or torch state
     jobs = pending_jobs()
-    pool = ctx.Pool(workers) if workers > 1 and jobs else None
-    try:
-        while jobs:
-            results = pool.imap_unordered(_demo_worker, jobs) if pool else map(_demo_worker, jobs)
-            for name, seed, kept, k in results:
-                counts[name]["kept" if kept else "dropped"] += 1
-                transitions += k
-                done = sum(c["kept"] + c["skipped"] for c in counts.values())
-                dropped = sum(c["dropped"] for c in counts.values())
-                rate = transitions / max(time.time() - start, 1e-9)
-                print(f"\rdemos {split}: {done}/{n_per_task * len(task_names)} kept, {dropped} dropped, "
-                      f"{rate:.1f} transitions/s", end="", file=sys.stderr, flush=True)
-            jobs = pending_jobs()  # replacements for dropped seeds
-    finally:
-        if pool:
-            pool.close()
-            pool.join()
+    while jobs:
+        for name, seed, kept, k in in_processes(_demo_worker, jobs, workers):
+            counts[name]["kept" if kept else "dropped"] += 1
+            transitions += k
+            done = sum(c["kept"] + c["skipped"] for c in counts.values())
+            dropped = sum(c["dropped"] for c in counts.values())
+            rate = transitions / max(time.time() - start, 1e-9)
+            print(f"\rdemos {split}: {done}/{n_per_task * len(task_names)} kept, {dropped} dropped, "
+                  f"{rate:.1f} transitions/s", end="", file=sys.stderr, flush=True)
+        jobs = pending_jobs()  # replacements for dropped seeds
     print(file=sys.stderr)
     total = {k: sum(c[k] for c in counts.values()) for k in ("kept", "dropped", "skipped")}
     return {**total, "transitions": transitions, "seconds": time.time() - start, "per_task": counts}

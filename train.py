@@ -26,7 +26,6 @@ import argparse
 import dataclasses
 import json
 import math
-import multiprocessing
 import os
 import random
 import signal
@@ -255,7 +254,6 @@ FORESIGHT_KEYS = ("point_labels", "gripper_pose", "action_position", "action_qua
 
 ROLLOUT_SEED_OFFSET = 50_000  # the policy's rollouts use training-split seeds from here on: scenes no demo shows
 ROLLOUT_BUDGET = 3  # key poses per rollout = this x the expert's (evaluate.py's --budget-factor)
-_ROLLOUT_MODELS = {}  # per worker process: checkpoint path -> (model, cfg, vocab)
 
 
 def policy_batch(obs: dict, camera: sgf.Camera, cfg: sgf.Config, vocab, timestep: int) -> dict:
@@ -265,16 +263,23 @@ def policy_batch(obs: dict, camera: sgf.Camera, cfg: sgf.Config, vocab, timestep
         timestep, obs["instruction"], cfg, vocab, seg=obs["seg"][0])])
 
 
+def env_action(a: dict) -> tasks.Action:
+    """The policy's action, one (position [3], quaternion [4], gripper_open, avoid_collisions) or a
+    batch of one ([1,3], [1,4], [1], [1]), as the simulator takes it."""
+    first = lambda x: torch.as_tensor(x).reshape(-1)[0]  # noqa: E731
+    return tasks.Action(position=np.asarray(a["position"], dtype=np.float64).reshape(3),
+                        quaternion=np.asarray(a["quaternion"], dtype=np.float64).reshape(4),
+                        gripper_open=bool(first(a["gripper_open"]) > 0.5),
+                        avoid_collisions=bool(first(a["avoid_collisions"])))
+
+
 def policy_rollout(job: tuple) -> dict:
     """(checkpoint, task, seed, injection) -> one episode of the checkpoint's policy without
     correction, recorded as a demo (tasks.record_episode: with the true motion and which steps
     had an injected failure)."""
     checkpoint, task, seed, injection = job
     torch.set_num_threads(1)  # each worker is one core
-    if checkpoint not in _ROLLOUT_MODELS:
-        model, cfg, vocab, _ = load_checkpoint(checkpoint)
-        _ROLLOUT_MODELS[checkpoint] = (model.eval(), cfg, vocab)
-    model, cfg, vocab = _ROLLOUT_MODELS[checkpoint]
+    model, cfg, vocab = cached_model(checkpoint)
     env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views, **injection)
     try:
         env.reset(seed)
@@ -282,13 +287,7 @@ def policy_rollout(job: tuple) -> dict:
         obs = env.reset(seed)
 
         def choose(o: dict, k: int) -> tasks.Action | None:
-            if env.success():
-                return None
-            a, _ = model.act(policy_batch(o, env.cameras[0], cfg, vocab, k))
-            return tasks.Action(position=a["position"][0].double().numpy(),
-                                quaternion=a["quaternion"][0].double().numpy(),
-                                gripper_open=bool(a["gripper_open"][0] > 0.5),
-                                avoid_collisions=bool(a["avoid_collisions"][0]))
+            return None if env.success() else env_action(model.act(policy_batch(o, env.cameras[0], cfg, vocab, k))[0])
         return tasks.record_episode(env, obs, choose)
     finally:
         env.close()
@@ -302,20 +301,13 @@ def policy_rollouts(checkpoint: Path, cfg: sgf.Config, task_names: list[str], wo
     jobs = [(str(checkpoint), task, tasks.SPLIT_SEEDS["train"] + ROLLOUT_SEED_OFFSET + i, injection)
             for injection in ({}, tasks.INJECTED_FAILURES) for task in task_names for i in range(cfg.foresight_rollouts)]
     start, episodes = time.time(), []
-    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=signal.signal,  # Ctrl-C is the main's
-                                                      initargs=(signal.SIGINT, signal.SIG_IGN)) if workers > 1 else None
-    try:
-        for n, episode in enumerate(pool.imap(policy_rollout, jobs) if pool else map(policy_rollout, jobs), 1):
-            if stop.requested:
-                break
-            episodes.append(episode)
-            rate = n / (time.time() - start)
-            print(f"\rphase 3: the policy's rollouts {n}/{len(jobs)}, eta {(len(jobs) - n) / rate / 60:.1f} min   ",
-                  end="", flush=True)
-    finally:
-        if pool:
-            pool.terminate()
-            pool.join()
+    for n, episode in enumerate(tasks.in_processes(policy_rollout, jobs, workers, ordered=True), 1):
+        if stop.requested:
+            break
+        episodes.append(episode)
+        rate = n / (time.time() - start)
+        print(f"\rphase 3: the policy's rollouts {n}/{len(jobs)}, eta {(len(jobs) - n) / rate / 60:.1f} min   ",
+              end="", flush=True)
     print(flush=True)
     return episodes
 
@@ -699,16 +691,28 @@ def subsample(n: int, count: int) -> torch.Tensor:
     return torch.linspace(0, n - 1, count).round().long()
 
 
+def float_camera(K, world_to_camera, image) -> sgf.Camera:
+    """A camera from arrays of any dtype, in float32 as the model works, sized as `image` [H,W,...]."""
+    return sgf.Camera(K=torch.as_tensor(K, dtype=torch.float32), width=image.shape[1], height=image.shape[0],
+                      world_to_camera=torch.as_tensor(world_to_camera, dtype=torch.float32))
+
+
+def workspace_cloud(depth: torch.Tensor, camera: sgf.Camera, bounds, aug: torch.Tensor | None = None) -> tuple:
+    """Depth [H,W] -> (the world points of every pixel [H*W,3], moved by `aug` [4,4] when given,
+    and the [H*W] mask of those inside bounds), in the dtype of depth and camera."""
+    points = sgf.depth_to_points(depth, camera)
+    if aug is not None:
+        points = sgf.transform_points(aug, points)
+    return points, sgf.in_bounds(points, bounds)
+
+
 def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
     """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds, and
     the [H*W] mask of the pixels they came from. Every input may be an array of any dtype: the
     work is float32, as the model's."""
-    cam = sgf.Camera(K=torch.as_tensor(K, dtype=torch.float32), world_to_camera=torch.as_tensor(T, dtype=torch.float32),
-                     width=depth.shape[1], height=depth.shape[0])
-    points = sgf.transform_points(torch.as_tensor(aug, dtype=torch.float32),
-                                  sgf.depth_to_points(torch.as_tensor(depth, dtype=torch.float32), cam))
+    points, keep = workspace_cloud(torch.as_tensor(depth, dtype=torch.float32), float_camera(K, T, depth), bounds,
+                                   torch.as_tensor(aug, dtype=torch.float32))
     colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
-    keep = sgf.in_bounds(points, bounds)
     return points[keep], colors[keep], keep
 
 
@@ -717,13 +721,8 @@ def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> to
     whose point, moved by `aug` [4,4], lies inside the workspace (what the Gaussians can explain).
     Computed in float32, whatever the inputs' dtype."""
     aug = torch.as_tensor(aug, dtype=torch.float32)
-    masks = []
-    for image, k, t in zip(depth, K, world_to_camera):
-        cam = sgf.Camera(K=torch.as_tensor(k, dtype=torch.float32), world_to_camera=torch.as_tensor(t, dtype=torch.float32),
-                         width=image.shape[1], height=image.shape[0])
-        points = sgf.transform_points(aug, sgf.depth_to_points(torch.as_tensor(image, dtype=torch.float32), cam))
-        masks.append(sgf.in_bounds(points, bounds).reshape(image.shape))
-    return torch.stack(masks)
+    return torch.stack([workspace_cloud(torch.as_tensor(image, dtype=torch.float32), float_camera(k, t, image), bounds,
+                                        aug)[1].reshape(image.shape) for image, k, t in zip(depth, K, world_to_camera)])
 
 
 def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,
@@ -1025,17 +1024,34 @@ class Args:
 def parse_args(argv: list[str] | None) -> Args:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Args):
-        options = dict(f.metadata)
-        flag = options.pop("flag", "--" + f.name.replace("_", "-"))
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if isinstance(default, bool):
-            parser.add_argument(flag, dest=f.name, action="store_true", **options)
-        elif isinstance(default, list):
-            parser.add_argument(flag, dest=f.name, default=default, **options)
-        else:
-            parser.add_argument(flag, dest=f.name, type=type(default), default=default, **options)
+    add_arguments(parser, dataclasses.fields(Args), {f.name: f.default if f.default is not dataclasses.MISSING
+                                                     else f.default_factory() for f in dataclasses.fields(Args)})
     return Args(**vars(parser.parse_args(argv)))
+
+
+def add_arguments(parser: argparse.ArgumentParser, fields, defaults: dict) -> None:
+    """A flag for each dataclass field, from its metadata (help, and argparse options such as
+    flag=, action=, type=): --name VALUE in the type of its default, a bool --name [on|off]."""
+    for f in fields:
+        options = dict(f.metadata)
+        flag, help, default = options.pop("flag", "--" + f.name.replace("_", "-")), options.pop("help"), defaults[f.name]
+        if isinstance(default, bool):  # the flag alone means on
+            parser.add_argument(flag, dest=f.name, type=on_off, nargs="?", const=True, default=default,
+                                metavar="on|off", help=help + "; the flag alone means on", **options)
+        elif isinstance(default, list):
+            parser.add_argument(flag, dest=f.name, default=default, help=help, **options)
+        else:
+            parser.add_argument(flag, dest=f.name, type=options.pop("type", type(default)), default=default,
+                                help=help, **options)
+
+
+def on_off(text: str) -> bool:
+    """'on' / 'off' (or true/false, yes/no, 1/0) -> bool; anything else is an error."""
+    value = {"on": True, "true": True, "yes": True, "1": True, "off": False, "false": False, "no": False,
+             "0": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return value
 
 
 def fail(message: str) -> None:
@@ -1256,6 +1272,19 @@ def load_checkpoint(path, device="cpu"):
     except (TypeError, RuntimeError, ValueError) as e:
         raise ValueError(f"{path} does not match this version of sgf.ForesightPolicy: {e}") from e
     return model, cfg, vocab, payload
+
+
+_MODELS = {}  # per process: (checkpoint path, device) -> (model, cfg, vocab)
+
+
+def cached_model(checkpoint: str, device: str = "cpu") -> tuple:
+    """(model in eval mode, cfg, vocab) of a checkpoint, loaded once per process (an episode
+    worker's first load also pins it to one torch thread: each worker is one core)."""
+    if (checkpoint, device) not in _MODELS:
+        torch.set_num_threads(1)
+        model, cfg, vocab, _ = load_checkpoint(checkpoint, device=device)
+        _MODELS[checkpoint, device] = (model.eval(), cfg, vocab)
+    return _MODELS[checkpoint, device]
 
 
 def comparable(record: dict) -> dict:

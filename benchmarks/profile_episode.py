@@ -25,6 +25,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import evaluate  # noqa: E402
 import sgf  # noqa: E402
+import train  # noqa: E402
 
 
 def forward_of(module: type) -> tuple:
@@ -66,7 +67,7 @@ def main() -> None:
     torch.set_num_threads(1)
     args = evaluate.parse_args(["--checkpoint", a.checkpoint, "--tau", str(a.tau)])
     jobs = evaluate.make_jobs("test", a.tasks.split(","), [0], a.episodes, [a.condition], a.tau, args)
-    _, cfg, _ = evaluate._load_model(a.checkpoint, "cpu")  # loading is once per worker, not per episode
+    _, cfg, _ = train.cached_model(a.checkpoint, "cpu")  # loading is once per worker, not per episode
     start = time.perf_counter()  # the budget's clean expert run, shared by every condition of an episode
     for job in jobs:
         evaluate.expert_keyframes(job["task"], job["env_seed"], None, cfg.image_size, cfg.n_views)

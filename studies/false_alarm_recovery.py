@@ -5,7 +5,7 @@ injection) and forces one rollback after key pose j of the plan, as evaluate.run
 its detector fires: a_prev is the pose before the step (at reset the start gripper pose, gripper
 state from proprio[0] > 0.5, avoid_collisions on), the arm executes
 sgf.rollback_target(a_prev, Config.rollback_noise, Config.bounds, generator) through
-evaluate.to_env_action, env.expert() plans afresh from the live state and is followed to the end,
+train.env_action, env.expert() plans afresh from the live state and is followed to the end,
 within budget_factor x the expert's key poses (the rollback counts as a key pose). Every j of the
 clean plan is tried (or one random j per seed with --random-position). With --alarm-prob p the
 detector instead cries wolf after each step with probability p, up to Config.max_rollbacks times
@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import evaluate  # noqa: E402
 import sgf  # noqa: E402
 import tasks  # noqa: E402
+import train  # noqa: E402
 
 FAST = dict(image_size=16, n_views=0)  # rendering does not change the physics; it only costs time
 
@@ -72,7 +73,7 @@ def episode_with_false_alarms(env, seed: int, alarm, budget: int, cfg: sgf.Confi
         except StopIteration:  # the plan is spent
             break
         allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget  # evaluate.run_episode's `allow`
-        _, info = env.step(evaluate.to_env_action(action))
+        _, info = env.step(train.env_action(action))
         executed += 1
         if not info["ok"]:
             errors.append(info["error"])
@@ -80,7 +81,7 @@ def episode_with_false_alarms(env, seed: int, alarm, budget: int, cfg: sgf.Confi
             target = sgf.rollback_target(a_prev, cfg.rollback_noise, cfg.bounds, generator)
             if keep_gripper:
                 target["gripper_open"] = bool(env.robot.gripper_open)
-            _, info = env.step(evaluate.to_env_action(target))
+            _, info = env.step(train.env_action(target))
             executed += 1
             rollbacks += 1
             if not info["ok"]:

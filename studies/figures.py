@@ -31,8 +31,8 @@ import evaluate  # noqa: E402
 import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
-from evaluate import (CLEAN, NOT_OBJECTS, ROW_MEANINGS, TAU_UNITS, Args, _load_model, make_jobs,  # noqa: E402
-                      policy_input, run_episode, scene_cloud, to_env_action)
+from evaluate import (CLEAN, NOT_OBJECTS, ROW_MEANINGS, TAU_UNITS, Args, make_jobs,  # noqa: E402
+                      policy_input, run_episode, scene_cloud)
 
 # ----------------------------------------------------------------------------------------------
 # SVG, by hand: a figure that explains itself (a title, panel titles, axes with units, a legend);
@@ -229,7 +229,7 @@ def curve_svg(taus: list, series: list, names: list, unit: str, episodes: int, r
 def write_fig4(args: Args, task: str, out_dir: str) -> str:
     """Fig. 4 at the first key pose of test episode 0 of `task`: the observed supervision view
     before and after, the current Gaussians and the foresight rendered into it."""
-    model, cfg, vocab = _load_model(args.checkpoint, args.device)
+    model, cfg, vocab = train.cached_model(args.checkpoint, args.device)
     env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views)
     try:
         obs = env.reset(tasks.SPLIT_SEEDS["test"])
@@ -237,7 +237,7 @@ def write_fig4(args: Args, task: str, out_dir: str) -> str:
         with torch.no_grad():
             a, z = model.act(batch)
             current, future = model.foresee(z, batch, a)
-        after, _ = env.step(to_env_action({k: (v[0] if torch.is_tensor(v) else v) for k, v in a.items()}))
+        after, _ = env.step(train.env_action(a))
         view = min(1, len(env.cameras) - 1)
         cam = env.cameras[view]
         g0 = {k: v[0] for k, v in current.items()}
@@ -414,16 +414,14 @@ class FigureArgs:
                              "Algorithm 1 that rolled back, from its episodes.jsonl")
     show: str = train.arg("", "TASK:SEED: only draw test episode SEED of TASK with Algorithm 1 as a strip")
     injected: bool = train.arg(False, "--show's episode under tasks.INJECTED_FAILURES (slips and knocks)")
-    tau: float | None = train.arg(None, "tau for Fig. 5 and --show; None: evaluate.fallback_tau")
+    tau: float | None = train.arg(None, "tau for Fig. 5 and --show; None: evaluate.fallback_tau", type=float)
     detector: str = train.arg(Args.detector, "d, as evaluate.py's --detector")
     out: str = train.arg("runs/reference/figures", "folder for the SVG files")
 
 
 def parse_args(argv=None) -> FigureArgs:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(FigureArgs):
-        kind = float if f.name == "tau" else evaluate.on_off if isinstance(f.default, bool) else type(f.default)
-        p.add_argument("--" + f.name, type=kind, default=f.default, help=f.metadata["help"])
+    train.add_arguments(p, dataclasses.fields(FigureArgs), {f.name: f.default for f in dataclasses.fields(FigureArgs)})
     a = FigureArgs(**vars(p.parse_args(argv)))
     if a.show:
         task, sep, seed = a.show.rpartition(":")

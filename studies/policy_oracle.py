@@ -19,6 +19,7 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import evaluate  # noqa: E402
+import train  # noqa: E402
 
 ROW = "policy-oracle"
 
@@ -40,7 +41,7 @@ class LabelledExecution(evaluate.Execution):
 
     def execute(self, a: dict) -> dict:
         env = self.env
-        action, was_open = evaluate.to_env_action(a), env.robot.gripper_open
+        action, was_open = train.env_action(a), env.robot.gripper_open
         o, info = env.step(action)
         info = {**info, "probe": env.expert_probe(),
                 "closed_on_nothing": bool(was_open and not action.gripper_open and env.held() is None)}

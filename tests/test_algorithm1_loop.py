@@ -66,7 +66,7 @@ def recorded(monkeypatch):
     monkeypatch.setattr(sgf, "self_correcting_step", recording_step)
     monkeypatch.setattr(evaluate, "policy_input", recording_input)
     monkeypatch.setattr(tasks, "make", counting_make)
-    monkeypatch.setattr(evaluate, "_MODELS", {})
+    monkeypatch.setattr(train, "_MODELS", {})
     evaluate.expert_keyframes.cache_clear()  # so that every run counts the plan at reset once
     return calls, timesteps, plans
 
@@ -102,7 +102,7 @@ def test_a_rollback_right_after_a_kept_step_goes_back_to_that_step(recorded, mon
     calls, timesteps, _ = recorded
     cfg, vocab = synthetic.tiny_config(n_views=1), synthetic.vocabulary()
     torch.manual_seed(0)
-    monkeypatch.setitem(evaluate._MODELS, "untrained", (sgf.ForesightPolicy(cfg, vocab).eval(), cfg, vocab))
+    monkeypatch.setitem(train._MODELS, ("untrained", "cpu"), (sgf.ForesightPolicy(cfg, vocab).eval(), cfg, vocab))
     step, generator_states = sgf.self_correcting_step, []  # the recording step
 
     def alternating(policy, o, a_prev, execute, observe_cloud, tau, generator, **kwargs):

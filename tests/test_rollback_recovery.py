@@ -20,18 +20,19 @@ import evaluate
 import sgf
 import synthetic
 import tasks
+import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
 import expert_plan  # noqa: E402
 
 FAST = dict(image_size=16, n_views=0)  # the tests that step an env themselves: rendering is not under test
 SEED = tasks.SPLIT_SEEDS["test"]
-MODEL = "untrained tiny policy"  # evaluate._MODELS key: the expert acts, so no weights are needed
+MODEL = "untrained tiny policy"  # train._MODELS key (with the device): the expert acts, so no weights are needed
 
 
 @functools.lru_cache(maxsize=None)
 def untrained_model():
-    """(policy, cfg, vocab) as evaluate._load_model returns them: 16 px images, one supervision
+    """(policy, cfg, vocab) as train.cached_model returns them: 16 px images, one supervision
     view (what run_episode's env renders), the rollback settings of sgf.Config."""
     cfg, vocab = synthetic.tiny_config(n_views=1), synthetic.vocabulary()
     torch.manual_seed(0)
@@ -79,7 +80,7 @@ def run_with_false_alarms(name: str, seed: int, alarm) -> dict:
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(tasks, "make", recording_make)
         patch.setattr(sgf, "self_correcting_step", scripted)
-        patch.setitem(evaluate._MODELS, MODEL, untrained_model())
+        patch.setitem(train._MODELS, (MODEL, "cpu"), untrained_model())
         result = expert_plan.episode(job)
     return {"success": result["success"], "rollbacks": result["rollbacks"], "key_poses": result["key_poses"],
             "budget": result["budget"], "errors": errors, "after_rollback": after_rollback}
