@@ -12,8 +12,10 @@ learned policy under injected slips and knocks, an extra beside the paper.
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
     python evaluate.py --quick --out runs/reference/eval_quick   # a first look: Tables 1 and 3, 3 episodes a cell
 
-The studies beyond the paper (studies/README.md) are scripts built on run_episode and
-run_evaluation. Every finished episode is appended to OUT/episodes.jsonl under a key that names the
+Read top to bottom: the command line; the protocol (main, run_evaluation); one episode
+(run_episode, Algorithm 1 at every key pose); the label-free tau rule; the tables; the default d
+beside Eq. (8); the plumbing (jobs, the resume log, workers). The studies beyond the paper
+(studies/README.md) are scripts built on run_episode and run_evaluation. Every finished episode is appended to OUT/episodes.jsonl under a key that names the
 checkpoint by its content; a rerun with the same OUT skips them, and another checkpoint runs its
 own. Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
 """
@@ -44,13 +46,17 @@ except KeyboardInterrupt:
     print("\ninterrupted while starting: nothing was run", file=sys.stderr, flush=True)
     raise SystemExit(130)
 
+
 TABLE4_TASKS = ("open_drawer", "reach_and_drag")  # the paper's Colosseum tasks
 DETECTORS = ("eq8", "visible-outliers", "object-outliers")  # the d that Algorithm 1 thresholds, see Args.detector
 DETECTOR_KEYS = {"eq8": "eq8", "visible-outliers": "visible_outliers",  # -> the key of each step's log
                  "object-outliers": "object_outliers"}
 TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points", "object-outliers": "share of an object's points"}
-FALLBACK_TAU = {"visible-outliers": 0.0446, "object-outliers": 0.974}  # without validation episodes: the tau
-# rule's value for reference/ on the 399 clean validation steps of 40 episodes of its policy
+
+# without validation episodes: the tau rule's value for reference/ on the 399 clean validation steps of 40
+# episodes of its policy
+FALLBACK_TAU = {"visible-outliers": 0.0446, "object-outliers": 0.974}
+
 ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
@@ -58,6 +64,7 @@ DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers_free", "model-free: visible outlier share(pre, post)"),
                  ("object_outliers", "foresight, the largest visible outlier share of one object (not Eq. 8)"),
                  ("object_outliers_free", "model-free: the largest visible outlier share of one object(pre, post)"))
+
 # A row (condition) is an actor and a detector: '' the learned policy or 'expert-' the scripted
 # expert's plan (studies/expert_plan.py), then 'off' (never roll back), 'on' (Algorithm 1 with the
 # foresight's d) or 'oracle' (Algorithm 1 with a truth as d: the simulator's; studies/policy_oracle.py's
@@ -74,6 +81,12 @@ ROW_MEANINGS = {  # the report's legend of its rows, the protocol's and those of
     "expert-oracle": "that plan with the simulator's truth as d",
 }
 
+IGNORE_ROBOT = True  # d compares the scene without the robot's own body (self-filtering)
+
+
+# ----------------------------------------------------------------------------------------------
+# The command line: Args (what --help shows), then parse_args
+# ----------------------------------------------------------------------------------------------
 
 arg = train.arg  # a dataclass field that carries its --help text
 
@@ -125,7 +138,6 @@ class Args:
     device: str = setting("cpu", "'cpu' or 'cuda'")
 
 
-IGNORE_ROBOT = True  # d compares the scene without the robot's own body (self-filtering)
 QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
 SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
 
@@ -171,8 +183,126 @@ def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
 
 
 # ----------------------------------------------------------------------------------------------
-# One episode: the policy in the loop, Algorithm 1 at every key pose
+# The protocol: main -> tau from clean validation episodes -> Tables 1-3, Table 5, Table 4 -> the injected-failure extra
 # ----------------------------------------------------------------------------------------------
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    return interruptible(lambda: run_evaluation(args), args.out)
+
+
+def run_evaluation(args: Args, report: str = "results", rows: list | None = None, episode=None,
+                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None) -> dict:
+    """Every table of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary.
+    A study changes what runs: `rows` (default protocol_rows), `episode` (default run_episode; a
+    study's runs it with its own actor or execution), `judged` (the row whose clean validation steps set tau), `tau_source`
+    (where a given tau came from) and `tag_test` (jobs -> jobs, applied to the test jobs)."""
+    names = tasks.resolve_tasks(args.tasks)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    model, cfg, vocab = check_checkpoint(args)
+    unknown = unknown_words(names, vocab)
+    if unknown:
+        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
+              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
+    baselines = parse_baselines(args.baselines)
+    for name, path in baselines:
+        try:
+            train.cached_model(path, args.device)
+        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
+    os.makedirs(args.out, exist_ok=True)
+    results_path = os.path.join(args.out, "episodes.jsonl")
+    done = load_done(results_path)
+    WALL_BY_PHASE.clear()
+    t0 = time.perf_counter()
+
+    def run(jobs):
+        return run_jobs(jobs, args, results_path, done, episode)
+
+    # Choose tau without failure labels and never on test: the clean validation episodes of the
+    # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
+    # a high quantile of it. The other detectors' thresholds come from the same steps.
+    conditions, protocol = (protocol_rows(args), True) if rows is None else (rows, False)
+    tau, val_steps = args.tau, []
+    if args.val_episodes > 0:
+        val = run(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val", injection=CLEAN))
+        val_steps = [s for r in val for s in r["steps"]]
+    if tau is None and val_steps:
+        tau = choose_tau(val_steps, args.tau_quantile)
+        alarms = sum(s["d"] > tau for s in val_steps) / len(val_steps)
+        tau_source = (f"the d whose false-alarm rate is closest to {1 - args.tau_quantile:.0%} (it is {alarms:.1%}) "
+                      f"over {len(val_steps)} key-pose steps of {args.val_episodes * len(names)} clean validation "
+                      f"episodes of {'the learned policy' if judged == 'off' else 'the scripted expert'} without "
+                      f"correction: their {args.tau_quantile:.0%} quantile, but for ties")
+    if tau is None:
+        tau, tau_source = fallback_tau(args, cfg)
+    corrected_rows = [c for c in conditions if c.endswith("on")]
+    rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
+
+    def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
+        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
+                                                                 tau, args, perturbation=perturbation, checkpoint=path)]
+    test_jobs = make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
+    test = run((tag_test(test_jobs) if tag_test else test_jobs) + baseline_jobs("test", names, seeds, args.episodes))
+
+    sweep = []
+    if args.sweep != "none" and corrected_rows:
+        for t in sweep_taus(args, tau):
+            jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
+            copy_unfired(jobs, test, results_path, done)
+            sweep.append((t, run(jobs)))
+
+    perturbed = []
+    perts = [] if args.perturbations == "none" else (
+        list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
+    p_tasks = [t for t in TABLE4_TASKS if t in names]
+    policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
+    for p in perts:
+        perturbed.append((p, run(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes, policy_rows, tau, args,
+                                           perturbation=p)
+                                 + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p))))
+    wall = time.perf_counter() - t0
+
+    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
+    if protocol and args.injected_episodes and args.self_correction == "both" and not any(
+            getattr(args, k) for k in CLEAN):
+        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
+        with open(os.path.join(args.out, "results_injected.md")) as f:
+            extra = f.read().replace("\n#", "\n##").removeprefix("# ")
+        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
+            f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
+    return summary
+
+
+def protocol_rows(args: Args) -> list[str]:
+    """The learned policy's rows: without and/or with Algorithm 1, and with failures injected, the
+    simulator's truth as d (the ceiling: it sees injected failures only)."""
+    rows = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
+    return rows + (["oracle"] if any(getattr(args, k) for k in CLEAN) else [])
+
+
+def injected_experiment(args: Args) -> Args:
+    """The extra experiment of a clean run: where execution fails, the learned policy with and
+    without Algorithm 1 and with the simulator's truth as d, on the same test seeds, with tau from
+    the same clean validation episodes (the same keys, so they are not run again)."""
+    return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
+                               baselines="", perturbations="none", sweep="none", injected_episodes=0)
+
+
+def check_checkpoint(args: Args):
+    if not os.path.exists(args.checkpoint):
+        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
+    try:
+        return train.cached_model(args.checkpoint, args.device)
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
+
+
+def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
+    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
+    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
+    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
+
 
 def baseline_row(name: str) -> str:
     """The row (condition) of the baseline called `name`: its checkpoint without self-correction."""
@@ -193,6 +323,113 @@ def parse_baselines(text: str) -> list[tuple[str, str]]:
     return pairs
 
 
+# ----------------------------------------------------------------------------------------------
+# One episode: the policy in the loop, Algorithm 1 at every key pose
+# ----------------------------------------------------------------------------------------------
+
+class Execution:
+    """Line 6 of Algorithm 1 on the env, for one episode: execute(a) steps the env and keeps each
+    call's info in `infos` (a step's, then its rollback's; the episode clears it before each
+    step). `truth` is line 14's d of the 'oracle' rows: the simulator's word on the step. A study
+    that labels steps subclasses it (step_labels, and its own truth)."""
+
+    def __init__(self, env):
+        self.env, self.infos = env, []
+
+    def execute(self, a: dict) -> dict:
+        o, info = self.env.step(train.env_action(a))
+        self.infos.append({**info, "observation": o})
+        return o
+
+    def truth(self, P_tilde, P_plus, o_plus) -> float:
+        """1 on a step the simulator calls failed, else 0."""
+        return float(tasks.step_failed(self.infos[0]))
+
+    def step_labels(self) -> dict:
+        """What a study adds to a step's log (called once per step, after it and any rollback)."""
+        return {}
+
+
+def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dict:
+    """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
+    The condition's last word is the detector: 'off' (never roll back), 'on' (Algorithm 1 with
+    job['detector']) or 'oracle' (the execution's truth as d). `actor`, when given, makes line 4's
+    a in place of the policy: actor(env) has next() -> a batch of one action (StopIteration when
+    done) and replan() after a rollback. on_step, when given, is called after each key-pose step
+    with its log entry plus what a picture of it needs: tau, the observations before and after,
+    the policy's input, the foresight cloud, the env's info of the step."""
+    model, cfg, vocab = train.cached_model(job["checkpoint"], job["device"])
+    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
+        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
+    env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
+                     pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"], max_steps=budget)
+    start = time.perf_counter()
+    try:
+        obs = env.reset(job["env_seed"], perturbation=job["perturbation"])
+        generator = torch.Generator().manual_seed(job["env_seed"])
+        a_prev = start_pose(obs)
+        timestep, executed, rollbacks, log = 0, 0, 0, []
+        detector = job["condition"].rpartition("-")[2]
+        plan = actor(env) if actor is not None else None
+        run = execution(env)
+        while executed < budget and not env.success():
+            run.infos = []
+            o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
+            step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
+            allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
+            if detector == "oracle":
+                line14, used = run.truth, "oracle"
+            else:
+                line14, used = step_d.line14(job["detector"]), job["detector"]
+            if detector == "off" or not allow:
+                tau = math.inf
+            else:
+                tau = ORACLE_TAU if detector == "oracle" else job["tau"]
+            try:
+                outcome = sgf.self_correcting_step(model, o, a_prev, run.execute, step_d.cloud_of, tau, generator,
+                                                   act=plan.next if plan is not None else None, distance=line14)
+            except StopIteration:  # the actor's plan is spent
+                break
+            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
+            events = list(run.infos[0].get("events", []))
+            failure = tasks.step_failed(run.infos[0])
+            rolled_back = outcome.rolled_back
+            obs = outcome.observation
+            executed += len(run.infos)
+            step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
+                    "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
+                    "ok": bool(run.infos[0].get("ok", True))}
+            step.update(run.step_labels())
+            if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
+                step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
+            log.append(step)
+            if on_step is not None:
+                on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
+                         "camera": env.cameras[0], "info": run.infos[0]})
+            if rolled_back:
+                rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
+                if plan is not None:
+                    plan.replan()
+            else:
+                a_prev = {k: outcome.action[k] for k in ("position", "quaternion", "gripper_open", "avoid_collisions")}
+                timestep += 1
+        success = bool(env.success())
+    finally:
+        env.close()
+    return {**{k: job[k] for k in ("key", "phase", "condition", "task", "seed", "episode", "env_seed", "tau",
+                                   "perturbation")},
+            "success": success, "key_poses": executed, "budget": budget, "rollbacks": rollbacks,
+            "wall_s": time.perf_counter() - start, "steps": log}
+
+
+def start_pose(obs: dict) -> dict:
+    """a^- at reset (Algorithm 1 line 1): the gripper's pose and open state as the observation gives them."""
+    pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
+    return {"position": torch.tensor(pose[:3], dtype=torch.float32),
+            "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
+            "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
+
+
 def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timestep: int,
                  ignore_robot: bool) -> dict:
     """A live observation -> a batch of one for the policy; with ignore_robot, the Gaussians that
@@ -201,11 +438,6 @@ def policy_input(obs: dict, env, cfg: sgf.Config, vocab: sgf.Vocabulary, timeste
     if ignore_robot:
         batch["foresight_mask"] = batch["point_labels"] != train.ROBOT_LABEL
     return batch
-
-
-def robot_pixels(obs: dict) -> torch.Tensor:
-    """[H,W] bool: the front camera's pixels that show the robot (what self-filtering knows)."""
-    return torch.as_tensor(obs["seg"][0].astype(np.int64)) == train.ROBOT_LABEL
 
 
 def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool = False):
@@ -219,12 +451,9 @@ def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool 
     return (points[keep], seg[keep]) if labels else points[keep]
 
 
-FAILURE_EVENTS = ("slip", "disturbance", "pose_noise", "grasp_lost")  # the kinds of failure the detection table splits
-
-
-def event_of(step: dict, event: str) -> bool:
-    """Did this logged step have `event` (an injected event type, or 'grasp_lost': the hand ran without its object)?"""
-    return bool(step.get("grasp_lost")) if event == "grasp_lost" else event in step.get("events", [])
+def robot_pixels(obs: dict) -> torch.Tensor:
+    """[H,W] bool: the front camera's pixels that show the robot (what self-filtering knows)."""
+    return torch.as_tensor(obs["seg"][0].astype(np.int64)) == train.ROBOT_LABEL
 
 
 @functools.lru_cache(maxsize=None)
@@ -238,17 +467,342 @@ def expert_keyframes(task: str, seed: int, perturbation, image_size: int, n_view
         env.close()
 
 
-def start_pose(obs: dict) -> dict:
-    """a^- at reset (Algorithm 1 line 1): the gripper's pose and open state as the observation gives them."""
-    pose = np.asarray(obs["gripper_pose"], dtype=np.float64)
-    return {"position": torch.tensor(pose[:3], dtype=torch.float32),
-            "quaternion": torch.tensor(pose[3:], dtype=torch.float32),
-            "gripper_open": bool(obs["proprio"][0] > 0.5), "avoid_collisions": True}
+# ----------------------------------------------------------------------------------------------
+# The label-free tau rule, and Table 5's taus around it
+# ----------------------------------------------------------------------------------------------
+
+def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
+    """The label-free threshold: over the key-pose steps of clean episodes of the actor that d will
+    judge, the observed d whose false-alarm rate (the share of those steps with d above it) is
+    closest to 1 - quantile, the larger of two as close. That is d's `quantile` but where many
+    steps share one value: a share of points saturates at 1, and when more than 1 - quantile of
+    the steps sit there, the quantile is 1, a threshold no step can pass. Nothing here reads a
+    failure label."""
+    d = np.sort(np.array([s[key] for s in steps], dtype=float))
+    if not len(d):
+        return math.inf
+    values = np.unique(d)
+    above = len(d) - np.searchsorted(d, values, side="right")  # steps with d > each value
+    gap = np.abs(above - (1.0 - quantile) * len(d))
+    return float(values[len(values) - 1 - np.argmin(gap[::-1])])  # argmin of the reversed: the larger on a tie
+
+
+def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
+    """tau when neither --tau nor validation episodes give one: (tau, where it comes from)."""
+    if args.detector == "eq8":
+        return cfg.tau, "the checkpoint's Config.tau"
+    return FALLBACK_TAU[args.detector], "the reference run's value of the quantile rule"
+
+
+def sweep_taus(args: Args, tau: float) -> list[float]:
+    """Table 5's taus: --sweep's, or with 'auto' 0.5-3 x the chosen tau, those of a share capped at 1
+    (d <= 1, so every tau from 1 on gives the row without correction)."""
+    if args.sweep != "auto":
+        return [float(t) for t in args.sweep.split(",")]
+    taus = [tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)]
+    return sorted({min(t, 1.0) for t in taus}) if TAU_UNITS[args.detector].startswith("share") else taus
 
 
 # ----------------------------------------------------------------------------------------------
-# Detectors beside Eq. (8), an extension not in the paper: the outlier share where the front
-# camera sees both frames (the default d), for the scene and per task object
+# The tables: Tables 1-5, failure detection, the wall time
+# ----------------------------------------------------------------------------------------------
+
+def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
+                  name: str = "results") -> dict:
+    """Write `name`.md and `name`.csv under args.out, one section per table, print the markdown and
+    return the headline numbers (each row's average success, each detector's AUROC)."""
+    md, rows_csv = report_header(args, names, seeds, conditions, tau, tau_source), []
+    first = success_tables(names, seeds, conditions, test, md, rows_csv)
+    summary = category_table(conditions, first, test, md, rows_csv)
+    detection_tables(args, tau, val_steps, test, md, rows_csv, summary)
+    if sweep:
+        threshold_table(args, sweep, test, conditions, md, rows_csv)
+    if perturbed:
+        perturbation_table(args, perturbed, test, conditions, md, rows_csv)
+    md += wall_lines(args, test, sweep, perturbed, wall)
+    text = "\n".join(md)
+    with open(os.path.join(args.out, f"{name}.md"), "w") as f:
+        f.write(text)
+    fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
+    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for row in rows_csv:
+            w.writerow({k: row.get(k, "") for k in fields})
+    print(text)
+    return summary
+
+
+def report_header(args, names, seeds, conditions, tau, tau_source) -> list[str]:
+    """The report's title, what ran (episodes, injection, budget, detector and tau) and the legend of its rows."""
+    md = [f"# Evaluation of {args.checkpoint}\n"]
+    episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
+    if args.quick:
+        n, full = args.episodes * len(seeds) * len(names), Args.episodes * len(Args.seeds.split(",")) * len(names)
+        md.append(f"--quick: a first look, not a result: {n} episodes a row, so a row's average has a standard "
+                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {full}).\n")
+    md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
+              f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
+              f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
+              f"({tau_source}).\n")
+    meanings = {**ROW_MEANINGS, **{baseline_row(name): f"the baseline checkpoint {path} without self-correction"
+                                   for name, path in parse_baselines(args.baselines)}}
+    md.append("Rows: " + "; ".join(f"`{c}`: {meanings[c]}" for c in conditions) + ".\n")
+    return md
+
+
+def success_tables(names, seeds, conditions, test, md, rows_csv) -> dict:
+    """Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task. Returns
+    each row's per-seed success on Table 1's tasks (all tasks where none of them ran), which
+    Table 3 and the averages use."""
+    tables = {c: success_by(test, c, names, seeds) for c in conditions}
+    groups = [("1", "Table 1: success rate (%) per task", [n for n in names if n not in tasks.TABLE2_TASK_NAMES]),
+              ("2", "Table 2: success rate (%) on HiveFormer's tasks", [n for n in names if n in tasks.TABLE2_TASK_NAMES])]
+    for number, title, group in groups:
+        if not group:
+            continue
+        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average: mean+-std over seeds (best seed)"]
+        rows = []
+        for c in conditions:
+            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group]
+                        + [average_cell({n: tables[c][n] for n in group})])
+            for n in group:
+                for si, rate in zip(seeds, tables[c][n]):
+                    rows_csv.append({"table": number, "condition": c, "task": n, "seed": si, "success": rate})
+        md.append(f"## {title}\n\n" + markdown_table(header, rows) + "\n")
+    first = [n for n in names if n not in tasks.TABLE2_TASK_NAMES] or list(names)
+    return {c: {n: tables[c][n] for n in first} for c in conditions}
+
+
+def success_by(results: list, condition: str, names, seeds) -> dict:
+    """{task: [success rate per seed]} in percent."""
+    table = {}
+    for task in names:
+        table[task] = []
+        for s in seeds:
+            rs = [r["success"] for r in results if r["condition"] == condition and r["task"] == task and r["seed"] == s]
+            table[task].append(100.0 * np.mean(rs) if rs else float("nan"))
+    return table
+
+
+def average_row(table: dict) -> tuple[float, float, float]:
+    """Average over tasks: (mean over tasks and seeds, std over seeds, best seed)."""
+    per_seed = np.nanmean(np.array(list(table.values())), axis=0)  # [seeds]
+    return float(per_seed.mean()), float(per_seed.std()), float(per_seed.max())
+
+
+def average_cell(table: dict) -> str:
+    m, s, best = average_row(table)
+    return f"{m:.1f}+-{s:.1f} (best {best:.1f})"
+
+
+def category_table(conditions, tables, test, md, rows_csv) -> dict:
+    """Table 3: the categories, without / with self-correction; then what self-correction adds and
+    how often each correcting row rolled back. Returns each row's average success."""
+    cats = ["Planning", "Long", "Tools", "Motion", "Screw", "Occlusion"]
+    rows = []
+    for c in conditions:
+        g = categories_of(tables[c])
+        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [average_cell(tables[c])])
+        for k in cats:
+            rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
+    md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
+    summary = {c: average_row(tables[c])[0] for c in conditions}
+    for actor, prefix in (("the learned policy", ""), ("the scripted expert's plan", "expert-")):
+        if prefix + "on" in summary and prefix + "off" in summary:
+            md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
+                      f"average success to {actor}.\n")
+    for c in [c for c in conditions if c.endswith("on") or c.endswith("oracle")]:
+        runs = [r for r in test if r["condition"] == c]
+        if runs:  # how often Algorithm 1 fired, and whether the episodes it fired in ended well
+            fired = [r["success"] for r in runs if r["rollbacks"]]
+            rate = 100.0 * np.mean(fired) if fired else float("nan")
+            md.append(f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes "
+                      f"({len(fired)} episodes had a rollback, {fmt(rate)} % of them succeeded).\n")
+    return summary
+
+
+def categories_of(table: dict) -> dict:
+    groups = {}
+    for task, rates in table.items():
+        if task in tasks.CATEGORIES:  # Table 2's tasks have no category
+            groups.setdefault(tasks.CATEGORIES[task], []).append(np.nanmean(rates))
+    return {c: float(np.mean(v)) for c, v in groups.items()}
+
+
+def detection_tables(args, tau, val_steps, test, md, rows_csv, summary) -> None:
+    """Failure detection on the uncorrected runs of each actor, against the injected ground truth
+    and (studies/policy_oracle.py) the actor's own failures; then the AUROC by kind of injected failure.
+    Every step logs each detector's d; each row's threshold is the same label-free quantile rule
+    on the clean validation steps (the row of --detector is the tau Algorithm 1 used)."""
+    for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
+        base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
+        if not base:
+            continue
+        injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
+        if not (injected or labelled):  # the clean protocol: nothing to score d against
+            md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
+                      "to score the detectors against (the failure-detection table needs --slip-prob or "
+                      "--disturbance-prob, or studies/policy_oracle.py for the actor's own failures).\n")
+            continue
+        for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
+            y = [s[label_key] for s in base]
+            det = []
+            for key, label in DETECTOR_ROWS:
+                scores = [s[key] for s in base]
+                threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
+                p, r = precision_recall(np.array(scores) > threshold, y)
+                det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
+                            fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
+                summary[f"{prefix}{tag}auroc_{key}"] = auroc(scores, y)
+                rows_csv.append({"table": f"{tag}detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
+                                 "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
+                                 "auroc": det[-1][4]})
+            if label_key == "failure":
+                title = f"Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)"
+            else:
+                lost = sum(s["expert_could_finish"] and not s["expert_can_finish"] for s in base)
+                nothing = sum(s["policy_failure"] for s in base) - lost
+                title = (f"Detecting the {actor}'s own failures without correction (the policy-failure oracle: {sum(y)} "
+                         f"of {len(y)} key-pose steps failed; after {lost} the expert could no longer finish, "
+                         f"{nothing} closed the hand on nothing)")
+            md.append(f"## {title}\n\n"
+                      + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
+            summary[prefix + tag + "auroc"] = summary[f"{prefix}{tag}auroc_{DETECTOR_KEYS[args.detector]}"]
+        if injected:
+            md += failure_kind_table(base)
+
+
+FAILURE_EVENTS = ("slip", "disturbance", "pose_noise", "grasp_lost")  # the kinds of failure the detection table splits
+
+
+def event_of(step: dict, event: str) -> bool:
+    """Did this logged step have `event` (an injected event type, or 'grasp_lost': the hand ran without its object)?"""
+    return bool(step.get("grasp_lost")) if event == "grasp_lost" else event in step.get("events", [])
+
+
+def precision_recall(flags, labels) -> tuple[float, float]:
+    flags, labels = np.asarray(flags, dtype=bool), np.asarray(labels, dtype=bool)
+    tp = (flags & labels).sum()
+    precision = tp / flags.sum() if flags.sum() else float("nan")
+    recall = tp / labels.sum() if labels.sum() else float("nan")
+    return float(precision), float(recall)
+
+
+def auroc(scores, labels) -> float:
+    """Area under the ROC curve by the rank-sum (Mann-Whitney U) statistic; ties count half."""
+    scores, labels = np.asarray(scores, dtype=float), np.asarray(labels, dtype=bool)
+    pos, neg = scores[labels], scores[~labels]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def failure_kind_table(base: list) -> list[str]:
+    """Each detector's AUROC on each kind of injected failure, its steps against the correct ones."""
+    by_event = []
+    correct = [s for s in base if not s["failure"]]
+    for event in FAILURE_EVENTS:
+        hit = [s for s in base if s["failure"] and event_of(s, event)]
+        if hit and correct:
+            labels = [1] * len(hit) + [0] * len(correct)
+            by_event.append([event, str(len(hit))] + [f"{auroc([s[key] for s in hit + correct], labels):.3f}"
+                                                      for key, _ in DETECTOR_ROWS])
+    if not by_event:
+        return []
+    return [f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
+            + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n"]
+
+
+def threshold_table(args, sweep, test, conditions, md, rows_csv) -> None:
+    """Table 5: success against tau, beside each swept row's level without correction."""
+    swept, series, references = sweep_summary(sweep, test, conditions, args.sweep_episodes)
+    rows = []
+    for n, (t, _) in enumerate(sweep):
+        rows.append([f"{t:.3g}"] + [f"{fmt(ys[n][0])} +- {fmt(ys[n][1])}" for ys in series])
+        rows_csv += [{"table": "5", "condition": c, "task": "all", "seed": 0, "success": ys[n][0], "tau": t}
+                     for c, ys in zip(swept, series)]
+    rows.append(["without correction (" + ", ".join(name for name, _ in references) + ")"]
+                + [fmt(level) for _, level in references])
+    md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0; +- one "
+              f"standard error)\n\n" + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
+
+
+def sweep_summary(sweep: list, test: list, rows: list, episodes: int) -> tuple[list, list, list]:
+    """Table 5: the swept rows (in `rows` order), each one's (success, standard error) per tau, and
+    each one's row without correction on the same episodes (test seed 0, the first `episodes`)
+    as (name, success)."""
+    swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=rows.index)
+    series = [[mean_and_error([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep] for c in swept]
+    uncorrected = [next(off for off, on in TWINS.items() if on == c) for c in swept]
+    references = [(off, mean_and_error([r["success"] for r in test if r["condition"] == off and r["seed"] == 0
+                                        and r["episode"] < episodes])[0]) for off in uncorrected]
+    return swept, series, references
+
+
+def mean_and_error(successes: list) -> tuple[float, float]:
+    """Success (%) of these episodes and its standard error (%): the sample std over sqrt(n)."""
+    x = 100.0 * np.asarray(successes, dtype=float)
+    if len(x) == 0:
+        return math.nan, math.nan
+    return float(x.mean()), float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def perturbation_table(args, perturbed, test, conditions, md, rows_csv) -> None:
+    """Table 4: success under each visual perturbation, below the unperturbed cell of Table 1's episodes."""
+    rows = []
+    cols = sorted({(r["condition"], r["task"]) for _, rs in perturbed for r in rs},
+                  key=lambda ct: (ct[1], conditions.index(ct[0])))
+    row = ["none (Table 1's test episodes)"]
+    for c, t in cols:  # the unperturbed cell, for reference
+        row.append(fmt(100.0 * np.mean([r["success"] for r in test if r["task"] == t and r["condition"] == c])))
+    rows.append(row)
+    for p, rs in perturbed:
+        row = [p]
+        for c, t in cols:
+            rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t and r["condition"] == c])
+            row.append(fmt(rate))
+            rows_csv.append({"table": "4", "condition": f"{c} {p}", "task": t, "seed": 0, "success": rate})
+        rows.append(row)
+    md.append(f"## Table 4: success (%) under visual perturbations ({args.perturbation_episodes} episodes per cell, "
+              f"seed 0)\n\n"
+              + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
+
+
+def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
+    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
+    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
+    ran = [r for r in test if "repeats" not in r]
+    repeated = sum("repeats" in r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs)
+    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
+          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
+          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
+          f"with {args.workers} workers ({n_eps} episodes in all; {repeated} episodes without self-correction "
+          f"repeat their twin with it, which never rolled back, and were not run twice).\n"]
+    if WALL_BY_PHASE:
+        md.append("Wall time by part (episodes run now): " + ", ".join(
+            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
+    return md
+
+
+PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
+               "sweep": "Table 5", "perturb": "Table 4"}
+
+
+def fmt(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+
+
+def markdown_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# The default d, beside Eq. (8) and not in the paper: the outlier share where the front camera sees
+# both frames, for the scene and per task object
 # ----------------------------------------------------------------------------------------------
 
 def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = train.OUTLIER_RADIUS) -> torch.Tensor:
@@ -349,149 +903,54 @@ class StepDistances:
                 "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
 
 
-class Execution:
-    """Line 6 of Algorithm 1 on the env, for one episode: execute(a) steps the env and keeps each
-    call's info in `infos` (a step's, then its rollback's; the episode clears it before each
-    step). `truth` is line 14's d of the 'oracle' rows: the simulator's word on the step. A study
-    that labels steps subclasses it (step_labels, and its own truth)."""
-
-    def __init__(self, env):
-        self.env, self.infos = env, []
-
-    def execute(self, a: dict) -> dict:
-        o, info = self.env.step(train.env_action(a))
-        self.infos.append({**info, "observation": o})
-        return o
-
-    def truth(self, P_tilde, P_plus, o_plus) -> float:
-        """1 on a step the simulator calls failed, else 0."""
-        return float(tasks.step_failed(self.infos[0]))
-
-    def step_labels(self) -> dict:
-        """What a study adds to a step's log (called once per step, after it and any rollback)."""
-        return {}
-
-
-def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dict:
-    """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
-    The condition's last word is the detector: 'off' (never roll back), 'on' (Algorithm 1 with
-    job['detector']) or 'oracle' (the execution's truth as d). `actor`, when given, makes line 4's
-    a in place of the policy: actor(env) has next() -> a batch of one action (StopIteration when
-    done) and replan() after a rollback. on_step, when given, is called after each key-pose step
-    with its log entry plus what a picture of it needs: tau, the observations before and after,
-    the policy's input, the foresight cloud, the env's info of the step."""
-    model, cfg, vocab = train.cached_model(job["checkpoint"], job["device"])
-    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
-        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
-    env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
-                     pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"], max_steps=budget)
-    start = time.perf_counter()
-    try:
-        obs = env.reset(job["env_seed"], perturbation=job["perturbation"])
-        generator = torch.Generator().manual_seed(job["env_seed"])
-        a_prev = start_pose(obs)
-        timestep, executed, rollbacks, log = 0, 0, 0, []
-        detector = job["condition"].rpartition("-")[2]
-        plan = actor(env) if actor is not None else None
-        run = execution(env)
-        while executed < budget and not env.success():
-            run.infos = []
-            o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
-            step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
-            allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            if detector == "oracle":
-                line14, used = run.truth, "oracle"
-            else:
-                line14, used = step_d.line14(job["detector"]), job["detector"]
-            if detector == "off" or not allow:
-                tau = math.inf
-            else:
-                tau = ORACLE_TAU if detector == "oracle" else job["tau"]
-            try:
-                outcome = sgf.self_correcting_step(model, o, a_prev, run.execute, step_d.cloud_of, tau, generator,
-                                                   act=plan.next if plan is not None else None, distance=line14)
-            except StopIteration:  # the actor's plan is spent
-                break
-            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
-            events = list(run.infos[0].get("events", []))
-            failure = tasks.step_failed(run.infos[0])
-            rolled_back = outcome.rolled_back
-            obs = outcome.observation
-            executed += len(run.infos)
-            step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
-                    "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
-                    "ok": bool(run.infos[0].get("ok", True))}
-            step.update(run.step_labels())
-            if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
-                step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
-            log.append(step)
-            if on_step is not None:
-                on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
-                         "camera": env.cameras[0], "info": run.infos[0]})
-            if rolled_back:
-                rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
-                if plan is not None:
-                    plan.replan()
-            else:
-                a_prev = {k: outcome.action[k] for k in ("position", "quaternion", "gripper_open", "avoid_collisions")}
-                timestep += 1
-        success = bool(env.success())
-    finally:
-        env.close()
-    return {**{k: job[k] for k in ("key", "phase", "condition", "task", "seed", "episode", "env_seed", "tau",
-                                   "perturbation")},
-            "success": success, "key_poses": executed, "budget": budget, "rollbacks": rollbacks,
-            "wall_s": time.perf_counter() - start, "steps": log}
-
-
 # ----------------------------------------------------------------------------------------------
-# Running many episodes: worker processes, a progress line, resumable results
+# Plumbing: jobs and their keys, the resume log, worker processes, Ctrl-C, the arguments' checks
 # ----------------------------------------------------------------------------------------------
 
-def load_done(path: str) -> dict:
-    """The finished episodes of OUT/episodes.jsonl by key. A last line cut short by an interrupted
-    run is reported and cut off the file (its episode runs again), and the file is left ending in a
-    newline, so that the next record starts on a line of its own; other unreadable lines are
-    reported and skipped."""
-    done = {}
-    if not os.path.exists(path):
-        return done
+def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
+              injection: dict | None = None, checkpoint: str | None = None) -> list:
+    """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
+    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN; `checkpoint`
+    replaces --checkpoint (a baseline's row); `split` replaces --split. A job's key names everything
+    its result depends on, the checkpoint by its content."""
+    inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
+    split = split or args.split
+    jobs = []
+    for condition in conditions:
+        for task in names:
+            for s in seeds:
+                for i in range(episodes):
+                    env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
+                    used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
+                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
+                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{IGNORE_ROBOT}|"
+                           f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
+                    # the detection table scores every detector on the test steps of runs with an
+                    # injected failure, with thresholds from the validation steps; elsewhere d alone
+                    every = phase == "val" or any(inj[k] for k in CLEAN)
+                    jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
+                                 "every_detector": every, "episode": i, "env_seed": env_seed, "tau": tau,
+                                 "perturbation": perturbation, "checkpoint": checkpoint or args.checkpoint,
+                                 "device": args.device, **inj, "budget_factor": args.budget_factor,
+                                 "ignore_robot": IGNORE_ROBOT, "detector": args.detector})
+    return jobs
+
+
+CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
+
+
+@functools.lru_cache(maxsize=None)
+def content_id(path: str, stamp: tuple) -> str:
+    """The first 12 hex digits of the SHA-256 of the file at `path` (stamp: its size and mtime,
+    so that a rewritten file is hashed again): what names an evaluated checkpoint in the resume
+    log, so that no episode of one model is ever reported for another."""
     with open(path, "rb") as f:
-        lines = f.read().splitlines(keepends=True)
-    unreadable = []
-    for number, line in enumerate(lines, 1):
-        try:
-            record = json.loads(line)
-            done[record["key"]] = record
-        except (ValueError, KeyError, TypeError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-            unreadable.append(number)
-    if unreadable and unreadable[-1] == len(lines) and not lines[-1].endswith(b"\n"):
-        with open(path, "r+b") as f:
-            f.truncate(sum(len(line) for line in lines[:-1]))
-        print(f"{path}: dropped its last line, cut short by an interrupted run (that episode runs again)",
-              file=sys.stderr)
-        unreadable.pop()
-    elif lines and not lines[-1].endswith(b"\n"):  # a whole record whose newline was never written
-        with open(path, "ab") as f:
-            f.write(b"\n")
-    if unreadable:
-        print(f"{path}: skipped unreadable line(s) {', '.join(map(str, unreadable))} (those episodes run again)",
-              file=sys.stderr)
-    return done
+        return hashlib.file_digest(f, "sha256").hexdigest()[:12]
 
 
-PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
-               "sweep": "Table 5", "perturb": "Table 4"}
-WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
-
-
-TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
-
-
-def pair_of(job: dict) -> tuple:
-    """What two jobs share when they run the same episode, one with and one without rollbacks."""
-    fields = job["key"].split("|")  # phase|condition|task|seed|episode|tau|...
-    return (fields[0], TWINS.get(job["condition"], job["condition"]), *fields[2:5], *fields[6:])
+def checkpoint_id(path: str) -> str:
+    status = os.stat(path)
+    return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
 
 
 def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None) -> list:
@@ -518,13 +977,13 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None
     return out + copies + _run(args, results_path, done, rest, episode)
 
 
-def sweep_taus(args: Args, tau: float) -> list[float]:
-    """Table 5's taus: --sweep's, or with 'auto' 0.5-3 x the chosen tau, those of a share capped at 1
-    (d <= 1, so every tau from 1 on gives the row without correction)."""
-    if args.sweep != "auto":
-        return [float(t) for t in args.sweep.split(",")]
-    taus = [tau * f for f in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)]
-    return sorted({min(t, 1.0) for t in taus}) if TAU_UNITS[args.detector].startswith("share") else taus
+TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
+
+
+def pair_of(job: dict) -> tuple:
+    """What two jobs share when they run the same episode, one with and one without rollbacks."""
+    fields = job["key"].split("|")  # phase|condition|task|seed|episode|tau|...
+    return (fields[0], TWINS.get(job["condition"], job["condition"]), *fields[2:5], *fields[6:])
 
 
 def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
@@ -573,148 +1032,62 @@ def _run(args: Args, results_path: str, done: dict, todo: list, episode=None) ->
     return out
 
 
-CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
+WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
 
 
-@functools.lru_cache(maxsize=None)
-def content_id(path: str, stamp: tuple) -> str:
-    """The first 12 hex digits of the SHA-256 of the file at `path` (stamp: its size and mtime,
-    so that a rewritten file is hashed again): what names an evaluated checkpoint in the resume
-    log, so that no episode of one model is ever reported for another."""
+def load_done(path: str) -> dict:
+    """The finished episodes of OUT/episodes.jsonl by key. A last line cut short by an interrupted
+    run is reported and cut off the file (its episode runs again), and the file is left ending in a
+    newline, so that the next record starts on a line of its own; other unreadable lines are
+    reported and skipped."""
+    done = {}
+    if not os.path.exists(path):
+        return done
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()[:12]
+        lines = f.read().splitlines(keepends=True)
+    unreadable = []
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+            done[record["key"]] = record
+        except (ValueError, KeyError, TypeError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            unreadable.append(number)
+    if unreadable and unreadable[-1] == len(lines) and not lines[-1].endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(sum(len(line) for line in lines[:-1]))
+        print(f"{path}: dropped its last line, cut short by an interrupted run (that episode runs again)",
+              file=sys.stderr)
+        unreadable.pop()
+    elif lines and not lines[-1].endswith(b"\n"):  # a whole record whose newline was never written
+        with open(path, "ab") as f:
+            f.write(b"\n")
+    if unreadable:
+        print(f"{path}: skipped unreadable line(s) {', '.join(map(str, unreadable))} (those episodes run again)",
+              file=sys.stderr)
+    return done
 
 
-def checkpoint_id(path: str) -> str:
-    status = os.stat(path)
-    return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
+def interruptible(run, out: str):
+    """run() with Ctrl-C and SIGTERM stopping it in one line, exit 130, the finished episodes kept."""
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
+    # command it puts in the background ('&') or as CI runners do
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return run()
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: every finished episode is kept in {os.path.join(out, 'episodes.jsonl')}; "
+              f"the same command continues from there", file=sys.stderr, flush=True)
+        raise SystemExit(train.EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
 
 
-def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
-              injection: dict | None = None, checkpoint: str | None = None) -> list:
-    """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
-    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN; `checkpoint`
-    replaces --checkpoint (a baseline's row); `split` replaces --split. A job's key names everything
-    its result depends on, the checkpoint by its content."""
-    inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
-    split = split or args.split
-    jobs = []
-    for condition in conditions:
-        for task in names:
-            for s in seeds:
-                for i in range(episodes):
-                    env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
-                    used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
-                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
-                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{IGNORE_ROBOT}|"
-                           f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
-                    # the detection table scores every detector on the test steps of runs with an
-                    # injected failure, with thresholds from the validation steps; elsewhere d alone
-                    every = phase == "val" or any(inj[k] for k in CLEAN)
-                    jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
-                                 "every_detector": every, "episode": i, "env_seed": env_seed, "tau": tau,
-                                 "perturbation": perturbation, "checkpoint": checkpoint or args.checkpoint,
-                                 "device": args.device, **inj, "budget_factor": args.budget_factor,
-                                 "ignore_robot": IGNORE_ROBOT, "detector": args.detector})
-    return jobs
+def interrupt(signum, frame):
+    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
+    raise KeyboardInterrupt
 
-
-# ----------------------------------------------------------------------------------------------
-# Metrics: success tables and failure-detection quality
-# ----------------------------------------------------------------------------------------------
-
-def auroc(scores, labels) -> float:
-    """Area under the ROC curve by the rank-sum (Mann-Whitney U) statistic; ties count half."""
-    scores, labels = np.asarray(scores, dtype=float), np.asarray(labels, dtype=bool)
-    pos, neg = scores[labels], scores[~labels]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
-    return float(greater / (len(pos) * len(neg)))
-
-
-def precision_recall(flags, labels) -> tuple[float, float]:
-    flags, labels = np.asarray(flags, dtype=bool), np.asarray(labels, dtype=bool)
-    tp = (flags & labels).sum()
-    precision = tp / flags.sum() if flags.sum() else float("nan")
-    recall = tp / labels.sum() if labels.sum() else float("nan")
-    return float(precision), float(recall)
-
-
-def choose_tau(steps: list, quantile: float, key: str = "d") -> float:
-    """The label-free threshold: over the key-pose steps of clean episodes of the actor that d will
-    judge, the observed d whose false-alarm rate (the share of those steps with d above it) is
-    closest to 1 - quantile, the larger of two as close. That is d's `quantile` but where many
-    steps share one value: a share of points saturates at 1, and when more than 1 - quantile of
-    the steps sit there, the quantile is 1, a threshold no step can pass. Nothing here reads a
-    failure label."""
-    d = np.sort(np.array([s[key] for s in steps], dtype=float))
-    if not len(d):
-        return math.inf
-    values = np.unique(d)
-    above = len(d) - np.searchsorted(d, values, side="right")  # steps with d > each value
-    gap = np.abs(above - (1.0 - quantile) * len(d))
-    return float(values[len(values) - 1 - np.argmin(gap[::-1])])  # argmin of the reversed: the larger on a tie
-
-
-def success_by(results: list, condition: str, names, seeds) -> dict:
-    """{task: [success rate per seed]} in percent."""
-    table = {}
-    for task in names:
-        table[task] = []
-        for s in seeds:
-            rs = [r["success"] for r in results if r["condition"] == condition and r["task"] == task and r["seed"] == s]
-            table[task].append(100.0 * np.mean(rs) if rs else float("nan"))
-    return table
-
-
-def categories_of(table: dict) -> dict:
-    groups = {}
-    for task, rates in table.items():
-        if task in tasks.CATEGORIES:  # Table 2's tasks have no category
-            groups.setdefault(tasks.CATEGORIES[task], []).append(np.nanmean(rates))
-    return {c: float(np.mean(v)) for c, v in groups.items()}
-
-
-def average_row(table: dict) -> tuple[float, float, float]:
-    """Average over tasks: (mean over tasks and seeds, std over seeds, best seed)."""
-    per_seed = np.nanmean(np.array(list(table.values())), axis=0)  # [seeds]
-    return float(per_seed.mean()), float(per_seed.std()), float(per_seed.max())
-
-
-def mean_and_error(successes: list) -> tuple[float, float]:
-    """Success (%) of these episodes and its standard error (%): the sample std over sqrt(n)."""
-    x = 100.0 * np.asarray(successes, dtype=float)
-    if len(x) == 0:
-        return math.nan, math.nan
-    return float(x.mean()), float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
-
-
-def sweep_summary(sweep: list, test: list, rows: list, episodes: int) -> tuple[list, list, list]:
-    """Table 5: the swept rows (in `rows` order), each one's (success, standard error) per tau, and
-    each one's row without correction on the same episodes (test seed 0, the first `episodes`)
-    as (name, success)."""
-    swept = sorted({r["condition"] for _, rs in sweep for r in rs}, key=rows.index)
-    series = [[mean_and_error([r["success"] for r in rs if r["condition"] == c]) for _, rs in sweep] for c in swept]
-    uncorrected = [next(off for off, on in TWINS.items() if on == c) for c in swept]
-    references = [(off, mean_and_error([r["success"] for r in test if r["condition"] == off and r["seed"] == 0
-                                        and r["episode"] < episodes])[0]) for off in uncorrected]
-    return swept, series, references
-
-
-def fmt(x: float) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
-
-
-def markdown_table(header: list, rows: list) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------------------------
-# The evaluation
-# ----------------------------------------------------------------------------------------------
 
 def argument_problems(args: Args) -> list[str]:
     """What is wrong with the arguments, one sentence each (empty when they can run)."""
@@ -774,360 +1147,6 @@ def argument_problems(args: Args) -> list[str]:
     return problems
 
 
-def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
-    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
-    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
-    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
-
-
-def check_checkpoint(args: Args):
-    if not os.path.exists(args.checkpoint):
-        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
-    try:
-        return train.cached_model(args.checkpoint, args.device)
-    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
-
-
-def main(argv=None) -> dict:
-    args = parse_args(argv)
-    return interruptible(lambda: run_evaluation(args), args.out)
-
-
-def interruptible(run, out: str):
-    """run() with Ctrl-C and SIGTERM stopping it in one line, exit 130, the finished episodes kept."""
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
-    # command it puts in the background ('&') or as CI runners do
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        return run()
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: every finished episode is kept in {os.path.join(out, 'episodes.jsonl')}; "
-              f"the same command continues from there", file=sys.stderr, flush=True)
-        raise SystemExit(train.EXIT_INTERRUPTED)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
-
-
-def interrupt(signum, frame):
-    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
-    raise KeyboardInterrupt
-
-
-def protocol_rows(args: Args) -> list[str]:
-    """The learned policy's rows: without and/or with Algorithm 1, and with failures injected, the
-    simulator's truth as d (the ceiling: it sees injected failures only)."""
-    rows = {"on": ["on"], "off": ["off"], "both": ["off", "on"]}[args.self_correction]
-    return rows + (["oracle"] if any(getattr(args, k) for k in CLEAN) else [])
-
-
-def run_evaluation(args: Args, report: str = "results", rows: list | None = None, episode=None,
-                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None) -> dict:
-    """Every table of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary.
-    A study changes what runs: `rows` (default protocol_rows), `episode` (default run_episode; a
-    study's runs it with its own actor or execution), `judged` (the row whose clean validation steps set tau), `tau_source`
-    (where a given tau came from) and `tag_test` (jobs -> jobs, applied to the test jobs)."""
-    names = tasks.resolve_tasks(args.tasks)
-    seeds = [int(s) for s in args.seeds.split(",")]
-    model, cfg, vocab = check_checkpoint(args)
-    unknown = unknown_words(names, vocab)
-    if unknown:
-        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
-              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
-    baselines = parse_baselines(args.baselines)
-    for name, path in baselines:
-        try:
-            train.cached_model(path, args.device)
-        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
-    os.makedirs(args.out, exist_ok=True)
-    results_path = os.path.join(args.out, "episodes.jsonl")
-    done = load_done(results_path)
-    WALL_BY_PHASE.clear()
-    t0 = time.perf_counter()
-
-    def run(jobs):
-        return run_jobs(jobs, args, results_path, done, episode)
-
-    # Choose tau without failure labels and never on test: the clean validation episodes of the
-    # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
-    # a high quantile of it. The other detectors' thresholds come from the same steps.
-    conditions, protocol = (protocol_rows(args), True) if rows is None else (rows, False)
-    tau, val_steps = args.tau, []
-    if args.val_episodes > 0:
-        val = run(make_jobs("val", names, [0], args.val_episodes, [judged], None, args, split="val", injection=CLEAN))
-        val_steps = [s for r in val for s in r["steps"]]
-    if tau is None and val_steps:
-        tau = choose_tau(val_steps, args.tau_quantile)
-        alarms = sum(s["d"] > tau for s in val_steps) / len(val_steps)
-        tau_source = (f"the d whose false-alarm rate is closest to {1 - args.tau_quantile:.0%} (it is {alarms:.1%}) "
-                      f"over {len(val_steps)} key-pose steps of {args.val_episodes * len(names)} clean validation "
-                      f"episodes of {'the learned policy' if judged == 'off' else 'the scripted expert'} without "
-                      f"correction: their {args.tau_quantile:.0%} quantile, but for ties")
-    if tau is None:
-        tau, tau_source = fallback_tau(args, cfg)
-    corrected_rows = [c for c in conditions if c.endswith("on")]
-    rows = conditions + [baseline_row(name) for name, _ in baselines]  # every row of Tables 1, 3 and 4
-
-    def baseline_jobs(phase, task_names, job_seeds, episodes, perturbation=None):
-        return [j for name, path in baselines for j in make_jobs(phase, task_names, job_seeds, episodes, [baseline_row(name)],
-                                                                 tau, args, perturbation=perturbation, checkpoint=path)]
-    test_jobs = make_jobs("test", names, seeds, args.episodes, conditions, tau, args)
-    test = run((tag_test(test_jobs) if tag_test else test_jobs) + baseline_jobs("test", names, seeds, args.episodes))
-
-    sweep = []
-    if args.sweep != "none" and corrected_rows:
-        for t in sweep_taus(args, tau):
-            jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
-            copy_unfired(jobs, test, results_path, done)
-            sweep.append((t, run(jobs)))
-
-    perturbed = []
-    perts = [] if args.perturbations == "none" else (
-        list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
-    p_tasks = [t for t in TABLE4_TASKS if t in names]
-    policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
-    for p in perts:
-        perturbed.append((p, run(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes, policy_rows, tau, args,
-                                           perturbation=p)
-                                 + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p))))
-    wall = time.perf_counter() - t0
-
-    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
-    if protocol and args.injected_episodes and args.self_correction == "both" and not any(
-            getattr(args, k) for k in CLEAN):
-        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
-        with open(os.path.join(args.out, "results_injected.md")) as f:
-            extra = f.read().replace("\n#", "\n##").removeprefix("# ")
-        with open(os.path.join(args.out, f"{report}.md"), "a") as f:
-            f.write("\n# An extra experiment beside the paper's protocol: where execution fails\n\n## " + extra)
-    return summary
-
-
-def injected_experiment(args: Args) -> Args:
-    """The extra experiment of a clean run: where execution fails, the learned policy with and
-    without Algorithm 1 and with the simulator's truth as d, on the same test seeds, with tau from
-    the same clean validation episodes (the same keys, so they are not run again)."""
-    return dataclasses.replace(args, **tasks.INJECTED_FAILURES, episodes=args.injected_episodes, self_correction="both",
-                               baselines="", perturbations="none", sweep="none", injected_episodes=0)
-
-
-def fallback_tau(args: Args, cfg: sgf.Config) -> tuple[float, str]:
-    """tau when neither --tau nor validation episodes give one: (tau, where it comes from)."""
-    if args.detector == "eq8":
-        return cfg.tau, "the checkpoint's Config.tau"
-    return FALLBACK_TAU[args.detector], "the reference run's value of the quantile rule"
-
-
-def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
-                  name: str = "results") -> dict:
-    """Write `name`.md and `name`.csv under args.out, one section per table, print the markdown and
-    return the headline numbers (each row's average success, each detector's AUROC)."""
-    md, rows_csv = report_header(args, names, seeds, conditions, tau, tau_source), []
-    first = success_tables(names, seeds, conditions, test, md, rows_csv)
-    summary = category_table(conditions, first, test, md, rows_csv)
-    detection_tables(args, tau, val_steps, test, md, rows_csv, summary)
-    if sweep:
-        threshold_table(args, sweep, test, conditions, md, rows_csv)
-    if perturbed:
-        perturbation_table(args, perturbed, test, conditions, md, rows_csv)
-    md += wall_lines(args, test, sweep, perturbed, wall)
-    text = "\n".join(md)
-    with open(os.path.join(args.out, f"{name}.md"), "w") as f:
-        f.write(text)
-    fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
-    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for row in rows_csv:
-            w.writerow({k: row.get(k, "") for k in fields})
-    print(text)
-    return summary
-
-
-def report_header(args, names, seeds, conditions, tau, tau_source) -> list[str]:
-    """The report's title, what ran (episodes, injection, budget, detector and tau) and the legend of its rows."""
-    md = [f"# Evaluation of {args.checkpoint}\n"]
-    episodes = "Test episodes" if args.split == "test" else "Validation episodes (--split val)"
-    if args.quick:
-        n, full = args.episodes * len(seeds) * len(names), Args.episodes * len(Args.seeds.split(",")) * len(names)
-        md.append(f"--quick: a first look, not a result: {n} episodes a row, so a row's average has a standard "
-                  f"error of up to {50 / math.sqrt(n):.1f} points (the main command: {full}).\n")
-    md.append(f"{episodes}: {args.episodes} per task x seeds {seeds}; failure injection: slip {args.slip_prob}, "
-              f"pose noise {args.pose_noise} m, disturbance {args.disturbance_prob}; key-pose budget "
-              f"{args.budget_factor} x the expert's. Detector d: {args.detector}; tau = {tau:.3g} {TAU_UNITS[args.detector]} "
-              f"({tau_source}).\n")
-    meanings = {**ROW_MEANINGS, **{baseline_row(name): f"the baseline checkpoint {path} without self-correction"
-                                   for name, path in parse_baselines(args.baselines)}}
-    md.append("Rows: " + "; ".join(f"`{c}`: {meanings[c]}" for c in conditions) + ".\n")
-    return md
-
-
-def average_cell(table: dict) -> str:
-    m, s, best = average_row(table)
-    return f"{m:.1f}+-{s:.1f} (best {best:.1f})"
-
-
-def success_tables(names, seeds, conditions, test, md, rows_csv) -> dict:
-    """Table 1 (the paper's ten tasks) and Table 2 (HiveFormer's six): success per task. Returns
-    each row's per-seed success on Table 1's tasks (all tasks where none of them ran), which
-    Table 3 and the averages use."""
-    tables = {c: success_by(test, c, names, seeds) for c in conditions}
-    groups = [("1", "Table 1: success rate (%) per task", [n for n in names if n not in tasks.TABLE2_TASK_NAMES]),
-              ("2", "Table 2: success rate (%) on HiveFormer's tasks", [n for n in names if n in tasks.TABLE2_TASK_NAMES])]
-    for number, title, group in groups:
-        if not group:
-            continue
-        header = ["condition"] + [n.replace("_", " ") for n in group] + ["Average: mean+-std over seeds (best seed)"]
-        rows = []
-        for c in conditions:
-            rows.append([c] + [fmt(np.nanmean(tables[c][n])) for n in group]
-                        + [average_cell({n: tables[c][n] for n in group})])
-            for n in group:
-                for si, rate in zip(seeds, tables[c][n]):
-                    rows_csv.append({"table": number, "condition": c, "task": n, "seed": si, "success": rate})
-        md.append(f"## {title}\n\n" + markdown_table(header, rows) + "\n")
-    first = [n for n in names if n not in tasks.TABLE2_TASK_NAMES] or list(names)
-    return {c: {n: tables[c][n] for n in first} for c in conditions}
-
-
-def category_table(conditions, tables, test, md, rows_csv) -> dict:
-    """Table 3: the categories, without / with self-correction; then what self-correction adds and
-    how often each correcting row rolled back. Returns each row's average success."""
-    cats = ["Planning", "Long", "Tools", "Motion", "Screw", "Occlusion"]
-    rows = []
-    for c in conditions:
-        g = categories_of(tables[c])
-        rows.append([c] + [fmt(g.get(k, float("nan"))) for k in cats] + [average_cell(tables[c])])
-        for k in cats:
-            rows_csv.append({"table": "3", "condition": c, "task": k, "seed": "", "success": g.get(k, float("nan"))})
-    md.append("## Table 3: self-correction ablation by category (%)\n\n" + markdown_table(["condition"] + cats + ["Average"], rows) + "\n")
-    summary = {c: average_row(tables[c])[0] for c in conditions}
-    for actor, prefix in (("the learned policy", ""), ("the scripted expert's plan", "expert-")):
-        if prefix + "on" in summary and prefix + "off" in summary:
-            md.append(f"Self-correction adds {summary[prefix + 'on'] - summary[prefix + 'off']:+.1f} points of "
-                      f"average success to {actor}.\n")
-    for c in [c for c in conditions if c.endswith("on") or c.endswith("oracle")]:
-        runs = [r for r in test if r["condition"] == c]
-        if runs:  # how often Algorithm 1 fired, and whether the episodes it fired in ended well
-            fired = [r["success"] for r in runs if r["rollbacks"]]
-            rate = 100.0 * np.mean(fired) if fired else float("nan")
-            md.append(f"`{c}` rolled back {sum(r['rollbacks'] for r in runs)} times in {len(runs)} test episodes "
-                      f"({len(fired)} episodes had a rollback, {fmt(rate)} % of them succeeded).\n")
-    return summary
-
-
-def detection_tables(args, tau, val_steps, test, md, rows_csv, summary) -> None:
-    """Failure detection on the uncorrected runs of each actor, against the injected ground truth
-    and (studies/policy_oracle.py) the actor's own failures; then the AUROC by kind of injected failure.
-    Every step logs each detector's d; each row's threshold is the same label-free quantile rule
-    on the clean validation steps (the row of --detector is the tau Algorithm 1 used)."""
-    for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
-        base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
-        if not base:
-            continue
-        injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
-        if not (injected or labelled):  # the clean protocol: nothing to score d against
-            md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
-                      "to score the detectors against (the failure-detection table needs --slip-prob or "
-                      "--disturbance-prob, or studies/policy_oracle.py for the actor's own failures).\n")
-            continue
-        for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
-            y = [s[label_key] for s in base]
-            det = []
-            for key, label in DETECTOR_ROWS:
-                scores = [s[key] for s in base]
-                threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
-                p, r = precision_recall(np.array(scores) > threshold, y)
-                det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
-                            fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
-                summary[f"{prefix}{tag}auroc_{key}"] = auroc(scores, y)
-                rows_csv.append({"table": f"{tag}detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
-                                 "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
-                                 "auroc": det[-1][4]})
-            if label_key == "failure":
-                title = f"Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)"
-            else:
-                lost = sum(s["expert_could_finish"] and not s["expert_can_finish"] for s in base)
-                nothing = sum(s["policy_failure"] for s in base) - lost
-                title = (f"Detecting the {actor}'s own failures without correction (the policy-failure oracle: {sum(y)} "
-                         f"of {len(y)} key-pose steps failed; after {lost} the expert could no longer finish, "
-                         f"{nothing} closed the hand on nothing)")
-            md.append(f"## {title}\n\n"
-                      + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
-            summary[prefix + tag + "auroc"] = summary[f"{prefix}{tag}auroc_{DETECTOR_KEYS[args.detector]}"]
-        if injected:
-            md += failure_kind_table(base)
-
-
-def failure_kind_table(base: list) -> list[str]:
-    """Each detector's AUROC on each kind of injected failure, its steps against the correct ones."""
-    by_event = []
-    correct = [s for s in base if not s["failure"]]
-    for event in FAILURE_EVENTS:
-        hit = [s for s in base if s["failure"] and event_of(s, event)]
-        if hit and correct:
-            labels = [1] * len(hit) + [0] * len(correct)
-            by_event.append([event, str(len(hit))] + [f"{auroc([s[key] for s in hit + correct], labels):.3f}"
-                                                      for key, _ in DETECTOR_ROWS])
-    if not by_event:
-        return []
-    return [f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
-            + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n"]
-
-
-def threshold_table(args, sweep, test, conditions, md, rows_csv) -> None:
-    """Table 5: success against tau, beside each swept row's level without correction."""
-    swept, series, references = sweep_summary(sweep, test, conditions, args.sweep_episodes)
-    rows = []
-    for n, (t, _) in enumerate(sweep):
-        rows.append([f"{t:.3g}"] + [f"{fmt(ys[n][0])} +- {fmt(ys[n][1])}" for ys in series])
-        rows_csv += [{"table": "5", "condition": c, "task": "all", "seed": 0, "success": ys[n][0], "tau": t}
-                     for c, ys in zip(swept, series)]
-    rows.append(["without correction (" + ", ".join(name for name, _ in references) + ")"]
-                + [fmt(level) for _, level in references])
-    md.append(f"## Table 5: success (%) against tau ({args.sweep_episodes} episodes per task, seed 0; +- one "
-              f"standard error)\n\n" + markdown_table([f"tau ({TAU_UNITS[args.detector]})"] + swept, rows) + "\n")
-
-
-def perturbation_table(args, perturbed, test, conditions, md, rows_csv) -> None:
-    """Table 4: success under each visual perturbation, below the unperturbed cell of Table 1's episodes."""
-    rows = []
-    cols = sorted({(r["condition"], r["task"]) for _, rs in perturbed for r in rs},
-                  key=lambda ct: (ct[1], conditions.index(ct[0])))
-    row = ["none (Table 1's test episodes)"]
-    for c, t in cols:  # the unperturbed cell, for reference
-        row.append(fmt(100.0 * np.mean([r["success"] for r in test if r["task"] == t and r["condition"] == c])))
-    rows.append(row)
-    for p, rs in perturbed:
-        row = [p]
-        for c, t in cols:
-            rate = 100.0 * np.mean([r["success"] for r in rs if r["task"] == t and r["condition"] == c])
-            row.append(fmt(rate))
-            rows_csv.append({"table": "4", "condition": f"{c} {p}", "task": t, "seed": 0, "success": rate})
-        rows.append(row)
-    md.append(f"## Table 4: success (%) under visual perturbations ({args.perturbation_episodes} episodes per cell, "
-              f"seed 0)\n\n"
-              + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
-
-
-def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
-    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
-    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
-    ran = [r for r in test if "repeats" not in r]
-    repeated = sum("repeats" in r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs)
-    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
-          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
-          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-          f"with {args.workers} workers ({n_eps} episodes in all; {repeated} episodes without self-correction "
-          f"repeat their twin with it, which never rolled back, and were not run twice).\n"]
-    if WALL_BY_PHASE:
-        md.append("Wall time by part (episodes run now): " + ", ".join(
-            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
-    return md
-
-
 if __name__ == "__main__":
     main()
+
