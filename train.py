@@ -44,10 +44,12 @@ import torch.nn as nn
 import sgf
 import tasks
 
+
 # The default run: ten tasks x 20 demos and sgf.Config's iterations (its one source), two processes
 # of one thread each at global batch 4. Measured on this machine: generating the 200 demos takes
 # ~40 s, a phase-1 step 0.6 s and a phase-2 step 0.9-1.3 s (docs/learning_probes.md).
 DEFAULT_ITERATIONS = sgf.Config.iterations
+
 SEED_STRIDE = 1_000_003  # a prime: the seeds of (seed, iteration) pairs never collide for i < stride
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("model", "iteration", "config", "vocab", "args")  # plus "optimizer" in a resumable one
@@ -179,6 +181,7 @@ def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict
 
 PHASE2_COST = 2.0  # a phase-2 iteration costs about this many phase-1 iterations (renders); for the ETA only
 PHASE3_COST = 0.37  # a phase-3 step (two threads), caching included, per phase-1 iteration (measured: 5.6 min
+
 # for 1500 steps after 1.77 phase-1 iterations a second); for the ETA only
 
 
@@ -250,8 +253,6 @@ def train(model, optimizer, trainer, demos, cfg, vocab, args: Args, ranks: Ranks
 
 FORESIGHT_KEYS = ("point_labels", "gripper_pose", "action_position", "action_quaternion", "grip", "next_points",
                   "next_point_labels", "front_K", "front_T", "robot_pixels", "next_robot_pixels")
-
-
 ROLLOUT_SEED_OFFSET = 50_000  # the policy's rollouts use training-split seeds from here on: scenes no demo shows
 ROLLOUT_BUDGET = 3  # key poses per rollout = this x the expert's (evaluate.py's --budget-factor)
 
@@ -341,6 +342,7 @@ def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, ch
 # ----------------------------------------------------------------------------------------------
 
 OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off" (the detector's
+
 # resolution, about a pixel of the front camera at the table; phase 3 calls a point moving beyond it)
 ROBOT_LABEL = tasks.SEMANTIC_CLASSES.index("robot")  # its Gaussians and points are left out
 ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
@@ -520,32 +522,6 @@ def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_p
     atomic_write(ckpt_path, lambda tmp: torch.save(payload, tmp))
     export_and_report(ckpt_path)
     return model
-
-
-def foresight_from_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path) -> nn.Module:
-    """--foresight-from CHECKPOINT: phase 3 alone on another run's finished phases 1-2, into --out
-    (with that run's metrics of phases 1-2 copied beside it, when its folder has them)."""
-    source = Path(args.foresight_from)
-    try:
-        _, _, _, payload = load_checkpoint(source)
-    except (FileNotFoundError, ValueError) as e:
-        fail(f"--foresight-from: {e}")
-    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE3_FIELDS)
-    if diffs:
-        fail(f"--foresight-from {source}: it was trained with other settings than phase 3's:\n  " + "\n  ".join(diffs))
-    if int(payload["iteration"]) < cfg.iterations:
-        fail(f"--foresight-from {source}: its iteration {payload['iteration']} has not finished phases 1-2 "
-             f"({cfg.iterations})")
-    if args.resume or args.branch_from:
-        fail("--foresight-from runs phase 3 alone; it takes neither --resume nor --branch-from")
-    device = torch.device(args.device)
-    ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-    write_config(ckpt_path.parent, cfg, vocab, args, Ranks())
-    done = [line for line in (source.parent / "metrics.jsonl").read_text().splitlines()
-            if json.loads(line)["iteration"] <= cfg.iterations] if (source.parent / "metrics.jsonl").is_file() else []
-    atomic_write(ckpt_path.parent / "metrics.jsonl", lambda tmp: tmp.write_text("".join(l + "\n" for l in done)))
-    atomic_write(ckpt_path, lambda tmp: torch.save({**payload, "iteration": cfg.iterations}, tmp))
-    return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1135,7 +1111,6 @@ def check_args(args: Args, cfg: sgf.Config) -> None:
 # Plumbing: processes, checkpoints, logging and Ctrl-C, which the loop and main call
 # ==============================================================================================
 
-
 # ----------------------------------------------------------------------------------------------
 # Distributed setup: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK; without them this is one process
 # ----------------------------------------------------------------------------------------------
@@ -1293,22 +1268,6 @@ def comparable(record: dict) -> dict:
 
 
 RUN_DEFINING_ARGS = ("tasks", "demos_per_task", "seed")
-PHASE2_ONLY_FIELDS = ("lambda_cur", "lambda_pre", "lambda_sem", "lambda_p")  # no effect on phase 1
-
-
-def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: str) -> None:
-    """--branch-from: the checkpoint is this run's own phase 1, so that branching from it gives
-    the run from scratch exactly: same Config but phase 2's loss weights, same vocabulary, tasks,
-    demos and seed, and an iteration inside phase 1."""
-    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE2_ONLY_FIELDS)
-    if diffs:
-        fail(f"--branch-from {path}: it was trained with other settings than phase 2's loss weights:\n  "
-             + "\n  ".join(diffs))
-    if "optimizer" not in payload:
-        fail(f"--branch-from {path}: it holds weights only (no optimiser state)")
-    if int(payload["iteration"]) > round(cfg.phase1_fraction * cfg.iterations):
-        fail(f"--branch-from {path}: its iteration {payload['iteration']} is past phase 1 "
-             f"(which ends at {round(cfg.phase1_fraction * cfg.iterations)})")
 
 
 def settings_diffs(payload: dict, cfg: sgf.Config, vocab, args: Args, ignore=()) -> list[str]:
@@ -1449,5 +1408,55 @@ class StopRequest:
         return bool(flag.item())
 
 
+# ----------------------------------------------------------------------------------------------
+# Starting from another run: --branch-from (the PerAct-style row, from phase 1) and --foresight-from
+# (phase 3 alone, for the foresight probes)
+# ----------------------------------------------------------------------------------------------
+
+def foresight_from_main(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_path: Path) -> nn.Module:
+    """--foresight-from CHECKPOINT: phase 3 alone on another run's finished phases 1-2, into --out
+    (with that run's metrics of phases 1-2 copied beside it, when its folder has them)."""
+    source = Path(args.foresight_from)
+    try:
+        _, _, _, payload = load_checkpoint(source)
+    except (FileNotFoundError, ValueError) as e:
+        fail(f"--foresight-from: {e}")
+    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE3_FIELDS)
+    if diffs:
+        fail(f"--foresight-from {source}: it was trained with other settings than phase 3's:\n  " + "\n  ".join(diffs))
+    if int(payload["iteration"]) < cfg.iterations:
+        fail(f"--foresight-from {source}: its iteration {payload['iteration']} has not finished phases 1-2 "
+             f"({cfg.iterations})")
+    if args.resume or args.branch_from:
+        fail("--foresight-from runs phase 3 alone; it takes neither --resume nor --branch-from")
+    device = torch.device(args.device)
+    ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+    write_config(ckpt_path.parent, cfg, vocab, args, Ranks())
+    done = [line for line in (source.parent / "metrics.jsonl").read_text().splitlines()
+            if json.loads(line)["iteration"] <= cfg.iterations] if (source.parent / "metrics.jsonl").is_file() else []
+    atomic_write(ckpt_path.parent / "metrics.jsonl", lambda tmp: tmp.write_text("".join(l + "\n" for l in done)))
+    atomic_write(ckpt_path, lambda tmp: torch.save({**payload, "iteration": cfg.iterations}, tmp))
+    return run_phase3(args, cfg, vocab, task_names, ckpt_path, device)
+
+
+PHASE2_ONLY_FIELDS = ("lambda_cur", "lambda_pre", "lambda_sem", "lambda_p")  # no effect on phase 1
+
+
+def check_branch_point(payload: dict, cfg: sgf.Config, vocab, args: Args, path: str) -> None:
+    """--branch-from: the checkpoint is this run's own phase 1, so that branching from it gives
+    the run from scratch exactly: same Config but phase 2's loss weights, same vocabulary, tasks,
+    demos and seed, and an iteration inside phase 1."""
+    diffs = settings_diffs(payload, cfg, vocab, args, ignore=PHASE2_ONLY_FIELDS)
+    if diffs:
+        fail(f"--branch-from {path}: it was trained with other settings than phase 2's loss weights:\n  "
+             + "\n  ".join(diffs))
+    if "optimizer" not in payload:
+        fail(f"--branch-from {path}: it holds weights only (no optimiser state)")
+    if int(payload["iteration"]) > round(cfg.phase1_fraction * cfg.iterations):
+        fail(f"--branch-from {path}: its iteration {payload['iteration']} is past phase 1 "
+             f"(which ends at {round(cfg.phase1_fraction * cfg.iterations)})")
+
+
 if __name__ == "__main__":
     main()
+
