@@ -82,6 +82,8 @@ ROW_MEANINGS = {  # the report's legend of its rows, the protocol's and those of
 }
 
 IGNORE_ROBOT = True  # d compares the scene without the robot's own body (self-filtering)
+EPISODE_VIEWS = 0  # an episode renders the front camera alone: the supervision ring serves training only, and
+# rendering changes no physics, only the time
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,7 +251,7 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     if args.sweep != "none" and corrected_rows:
         for t in sweep_taus(args, tau):
             jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
-            copy_unfired(jobs, test, results_path, done)
+            copy_unfired(jobs, test + [r for _, rs in sweep for r in rs], results_path, done)
             sweep.append((t, run(jobs)))
 
     perturbed = []
@@ -350,6 +352,7 @@ class Execution:
         return {}
 
 
+@torch.inference_mode()  # nothing of an episode is ever differentiated
 def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dict:
     """Run one episode; job holds checkpoint, task, env seed, condition, tau, injection, ...
     The condition's last word is the detector: 'off' (never roll back), 'on' (Algorithm 1 with
@@ -360,8 +363,8 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
     the policy's input, the foresight cloud, the env's info of the step."""
     model, cfg, vocab = train.cached_model(job["checkpoint"], job["device"])
     budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
-        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, cfg.n_views))))
-    env = tasks.make(job["task"], image_size=cfg.image_size, n_views=cfg.n_views, slip_prob=job["slip_prob"],
+        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, EPISODE_VIEWS))))
+    env = tasks.make(job["task"], image_size=cfg.image_size, n_views=EPISODE_VIEWS, slip_prob=job["slip_prob"],
                      pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"], max_steps=budget)
     start = time.perf_counter()
     try:
@@ -774,12 +777,14 @@ def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
     """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
     n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
     ran = [r for r in test if "repeats" not in r]
-    repeated = sum("repeats" in r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs)
+    copies = [r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs if "repeats" in r]
+    twins = sum(r["condition"] in TWINS for r in copies)
     md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
           f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
           f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-          f"with {args.workers} workers ({n_eps} episodes in all; {repeated} episodes without self-correction "
-          f"repeat their twin with it, which never rolled back, and were not run twice).\n"]
+          f"with {args.workers} workers ({n_eps} episodes in all, of which copies not run twice: {twins} episodes "
+          f"without self-correction whose twin with it never rolled back, and {len(copies) - twins} with it whose "
+          f"every step a run at another tau decided alike).\n"]
     if WALL_BY_PHASE:
         md.append("Wall time by part (episodes run now): " + ", ".join(
             f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
@@ -987,16 +992,21 @@ def pair_of(job: dict) -> tuple:
 
 
 def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
-    """The results of the 'on' jobs at tau that `runs` already holds: the same episode run 'on' at
-    the same tau, or its 'off' twin when that kept d <= tau at every step (no step rolls back, so
-    every step is the same). They are recorded as the jobs' own, marked `repeats`, and not run."""
+    """The results of the 'on' jobs at tau that `runs` already holds: a run of the same episode
+    that decided every step as this tau decides it. A step rolls back when d > tau, so a run at
+    tau' (tau' = inf for the 'off' twin) whose every d lies on the same side of tau as of tau'
+    is the job's episode step for step. They are recorded as the jobs' own, marked `repeats`,
+    and not run."""
     runs_of = {}  # by pair_of without the phase: the same episode, whichever table ran it
     for r in runs:
         runs_of.setdefault(pair_of(r)[1:], []).append(r)
+
+    def same_decisions(r: dict, tau: float) -> bool:
+        ran_at = math.inf if r["condition"] in TWINS else r["tau"]
+        return all((s["d"] > tau) == (s["d"] > ran_at) for s in r["steps"])
     copies = []
     for j in jobs:
-        same = [r for r in runs_of.get(pair_of(j)[1:], []) if (r["condition"] == j["condition"] and r["tau"] == j["tau"]) or (
-            r["condition"] in TWINS and all(s["d"] <= j["tau"] for s in r["steps"]))]
+        same = [r for r in runs_of.get(pair_of(j)[1:], []) if same_decisions(r, j["tau"])]
         if j["key"] not in done and same:
             copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
     record(copies, results_path, done)

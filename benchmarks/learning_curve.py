@@ -58,7 +58,9 @@ def panel(records: list[dict], success: list, x_of, x_max: float, x_title: str, 
 
 
 def svg(records: list[dict], success: list, run: str) -> str:
-    iterations = max(r["iterations"] for r in records)
+    # the axes end where the policy's accuracy does: phase 3 (f_predict alone) logs none
+    records = [r for r in records if "train_trans_1" in r]
+    iterations = max(r["iteration"] for r in records)
     minutes = max(r["elapsed_s"] for r in records) / 60
     width, legend_y = 2 * PANEL_W, TOP + PANEL_H + 8
     parts = panel(records, success, lambda r: r["iteration"], iterations, "training iteration",
@@ -69,7 +71,8 @@ def svg(records: list[dict], success: list, run: str) -> str:
                                                                        if success else [])
     parts += svg_legend(70, legend_y, entries, columns=2, column_width=400)
     height = legend_y + 18 * ((len(entries) + 1) // 2) + 6
-    return svg_document(width, height, f"Learning curve of {run}: action accuracy on held-out and training key poses",
+    return svg_document(width, height, f"Learning curve of {run} (phases 1-2): action accuracy on held-out and "
+                        f"training key poses",
                         parts)
 
 

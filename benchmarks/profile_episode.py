@@ -8,6 +8,7 @@ detectors (Chamfer and visible-outlier distances, including the ones only logged
 Each part is the cumulative time of its entry functions, so nested calls are not counted twice.
 
     python benchmarks/profile_episode.py [--tasks open_drawer,stack_blocks] [--episodes 2]
+    python benchmarks/profile_episode.py --against 642b69a   # that commit first, then this tree, one after the other
 
 It is what evaluate.py's time budget (the full default protocol within 60 minutes on two cores)
 is checked against: an episode's cost is the sum of these parts.
@@ -17,7 +18,9 @@ import cProfile
 import inspect
 import os
 import pstats
+import subprocess
 import sys
+import tempfile
 import time
 
 import torch
@@ -63,7 +66,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2, help="test episodes per task (seed 0)")
     parser.add_argument("--condition", default="on", help="off or on (self-correction, Algorithm 1)")
     parser.add_argument("--tau", type=float, default=evaluate.FALLBACK_TAU["visible-outliers"], help="threshold of the 'on' rows")
+    parser.add_argument("--against", default="", help="a git revision to measure first, in a temporary worktree, "
+                        "with the same arguments")
     a = parser.parse_args()
+    if a.against:
+        against(a.against, [arg for arg in sys.argv[1:] if arg not in ("--against", a.against)])
+        print("this tree:")
     torch.set_num_threads(1)
     args = evaluate.parse_args(["--checkpoint", a.checkpoint, "--tau", str(a.tau)])
     jobs = evaluate.make_jobs("test", a.tasks.split(","), [0], a.episodes, [a.condition], a.tau, args)
@@ -88,6 +96,20 @@ def main() -> None:
     print(f"  {'the rest':<40} {rest / len(jobs):6.2f} s per episode  {100 * rest / wall:5.1f} %")
     print(f"and before each episode, once for all its conditions: the clean expert run that sets the key-pose "
           f"budget, {budget_wall / len(jobs):.2f} s (no profiler)")
+
+
+def against(revision: str, argv: list) -> None:
+    """This benchmark at `revision`, run in a temporary git worktree of it, its lines printed."""
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+    with tempfile.TemporaryDirectory() as folder:
+        tree = os.path.join(folder, "tree")
+        subprocess.run(["git", "-C", root, "worktree", "add", "--detach", "-q", tree, revision], check=True)
+        try:
+            print(f"{revision}:", flush=True)
+            subprocess.run([sys.executable, os.path.join(tree, "benchmarks", "profile_episode.py"), *argv], cwd=tree,
+                           check=True)
+        finally:
+            subprocess.run(["git", "-C", root, "worktree", "remove", "--force", tree], check=True)
 
 
 if __name__ == "__main__":

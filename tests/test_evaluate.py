@@ -534,15 +534,25 @@ def test_a_swept_episode_whose_off_twin_never_saw_d_above_tau_is_that_episode(ch
 
 
 def test_a_swept_episode_at_the_tests_tau_is_the_test_episode(checkpoint, tmp_path):
-    """The sweep's point at the chosen tau reuses the test's 'on' episode; at another tau, with an
-    'off' twin that saw d above it, the episode runs."""
+    """The sweep's point at the chosen tau reuses the test's 'on' episode; so does a tau that
+    decides every one of its steps alike (no d between the two taus), and the copy equals what
+    running it gives. At a tau that decides a step otherwise (and with an 'off' twin that saw d
+    above it), the episode runs."""
     args = evaluate.parse_args(["--checkpoint", str(checkpoint), "--workers", "1", "--out", str(tmp_path / "e")])
     path, done = str(tmp_path / "episodes.jsonl"), {}
     runs = evaluate.run_jobs(evaluate.make_jobs("test", [TASK], [0], 1, ["off", "on"], -1.0, args), args, path, done)
     on = next(r for r in runs if r["condition"] == "on")
     copies = evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], -1.0, args), runs, path, done)
     assert [c["repeats"] for c in copies] == [on["key"]] and copies[0]["rollbacks"] == on["rollbacks"] > 0
-    assert evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], -0.5, args), runs, path, done) == []
+    alike = evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], -0.5, args)  # every d >= 0 > -0.5 > -1
+    copies = evaluate.copy_unfired(alike, runs, path, done)
+    assert [c["repeats"] for c in copies] == [on["key"]]
+    real = evaluate.run_episode(alike[0])
+    assert ({k: v for k, v in copies[0].items() if k not in ("repeats", "wall_s")}
+            == {k: v for k, v in real.items() if k != "wall_s"})
+    largest = max(s["d"] for s in on["steps"])  # no rollback at the step of the largest d
+    assert evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], largest, args), runs, path,
+                                 done) == []
 
 
 def test_table_5s_automatic_taus_of_a_share_stop_at_1_and_eq_8s_do_not():
