@@ -117,28 +117,34 @@ def svg_document(width: float, height: float, title: str, parts: list[str], subt
 
 
 def svg_image_grid(title: str, cells: list, column_titles: list, row_titles=(), cell: int = 256, notes=(),
-                   legend=(), subtitle: str = "") -> str:
+                   legend=(), subtitle: str = "", wrap: int = 0) -> str:
     """Raster panels in rows (cells[row][column], [H,W,3] uint8 each, drawn cell x cell px), a title
     over each column, the row titles left of the rows, lines of text under each column
-    (notes[column] = [(text, colour), ...]) and a legend below."""
+    (notes[column] = [(text, colour), ...]) and a legend below. With `wrap`, the columns run in
+    bands of at most that many, one band under the other."""
     gap, top = 12, 54 + (18 if subtitle else 0)
     left = 16 + (7 * max(map(len, row_titles)) if row_titles else 0)
     n_cols = len(column_titles)
+    band = min(wrap or n_cols, n_cols)
     n_notes = max((len(n) for n in notes), default=0)
-    parts = [svg_text(left + c * (cell + gap) + cell / 2, top - 8, t, 13, weight="bold")
-             for c, t in enumerate(column_titles)]
-    for r, row in enumerate(cells):
-        y = top + r * (cell + gap)
-        if row_titles:
-            parts.append(svg_text(left - 8, y + cell / 2, row_titles[r], 12, "end", weight="bold"))
-        parts += [svg_image(left + c * (cell + gap), y, image, cell, cell) for c, image in enumerate(row)]
-    bottom = top + len(cells) * (cell + gap)
-    for c, lines in enumerate(notes):
-        parts += [svg_text(left + c * (cell + gap) + cell / 2, bottom + 8 + 16 * i, s, 12, color=color)
-                  for i, (s, color) in enumerate(lines)]
+    parts = []
+    for first in range(0, max(n_cols, 1), max(band, 1)):
+        columns = range(first, min(first + band, n_cols))
+        x = lambda c: left + (c - first) * (cell + gap)  # noqa: E731
+        parts += [svg_text(x(c) + cell / 2, top - 8, column_titles[c], 13, weight="bold") for c in columns]
+        for r, row in enumerate(cells):
+            y = top + r * (cell + gap)
+            if row_titles:
+                parts.append(svg_text(left - 8, y + cell / 2, row_titles[r], 12, "end", weight="bold"))
+            parts += [svg_image(x(c), y, row[c], cell, cell) for c in columns]
+        bottom = top + len(cells) * (cell + gap)
+        for c in columns:
+            parts += [svg_text(x(c) + cell / 2, bottom + 8 + 16 * i, s, 12, color=color)
+                      for i, (s, color) in enumerate(notes[c] if c < len(notes) else [])]
+        top = bottom + 16 * n_notes + 32  # the next band's column titles
     bottom += 16 * n_notes + (12 if legend else 0)
     parts += svg_legend(left, bottom + 8, legend)
-    width = max([left + n_cols * (cell + gap) + 4, text_width(title, 15) + 24, text_width(subtitle) + 24]
+    width = max([left + band * (cell + gap) + 4, text_width(title, 15) + 24, text_width(subtitle) + 24]
                 + [left + 46 + text_width(label) for label, *_ in legend])
     return svg_document(width, bottom + 18 * len(legend) + 8, title, parts, subtitle)
 
@@ -313,6 +319,9 @@ def foresight_of_objects(frame: dict) -> torch.Tensor:
     return frame["predicted"][~torch.isin(labels, torch.tensor(NOT_OBJECTS))]
 
 
+STRIP_COLUMNS = 6  # key poses per band of an episode strip: six 160 px columns fit a page
+
+
 def episode_strip(record: dict, frames: list, job: dict) -> str:
     """One episode of Algorithm 1 as a strip, one column per key-pose step (run_episode's on_step
     frames of `job`): the front view before, the foresight of the objects over the view after, the
@@ -338,7 +347,7 @@ def episode_strip(record: dict, frames: list, job: dict) -> str:
                 f'({TAU_UNITS[job["detector"]]})' + (f"; injected: {injected}" if injected else ""))
     return svg_image_grid(title, cells, [f"key pose {n + 1}" for n in range(len(frames))],
                           ["observed before", "foresight (red) on the view after", "observed after"], cell=160,
-                          notes=notes, subtitle=subtitle)
+                          notes=notes, subtitle=subtitle, wrap=STRIP_COLUMNS)
 
 
 def show_episode(job: dict, out_dir: str) -> tuple[str, dict]:
