@@ -188,6 +188,8 @@ RED, BLUE = (220, 40, 40), (40, 80, 220)  # Fig. 5 and the episode strip: the fo
 
 def hex_colour(rgb: tuple) -> str:
     return "#" + "".join(f"{c:02x}" for c in rgb)
+
+
 def nice_ticks(top: float, most: int = 6) -> list[float]:
     """Tick values 0, step, 2 step, ... <= top, the step 1, 2, 2.5 or 5 x 10^k that gives at most `most`."""
     for k in range(math.floor(math.log10(top)) - 1, math.floor(math.log10(top)) + 2):
@@ -306,8 +308,6 @@ def write_fig5(args: Args, task: str, tau: float, out_dir: str) -> str:
     with open(path, "w") as f:
         f.write(fig5_svg(task, frames))
     return path
-
-
 
 
 def foresight_of_objects(frame: dict) -> torch.Tensor:
