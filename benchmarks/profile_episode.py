@@ -67,10 +67,11 @@ def main() -> None:
     parser.add_argument("--condition", default="on", help="off or on (self-correction, Algorithm 1)")
     parser.add_argument("--tau", type=float, default=evaluate.FALLBACK_TAU["visible-outliers"], help="threshold of the 'on' rows")
     parser.add_argument("--against", default="", help="a git revision to measure first, in a temporary worktree, "
-                        "with the same arguments")
+                        "with the same arguments (the same checkpoint file)")
     a = parser.parse_args()
     if a.against:
-        against(a.against, [arg for arg in sys.argv[1:] if arg not in ("--against", a.against)])
+        against(a.against, ["--checkpoint", os.path.abspath(a.checkpoint), "--tasks", a.tasks, "--episodes",
+                            str(a.episodes), "--condition", a.condition, "--tau", str(a.tau)])
         print("this tree:")
     torch.set_num_threads(1)
     args = evaluate.parse_args(["--checkpoint", a.checkpoint, "--tau", str(a.tau)])
