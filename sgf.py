@@ -444,16 +444,21 @@ class SegmentationFeatures(nn.Module):
 # l_cur, Eq. (4): the current scene's Gaussians rendered into the supervision views
 # ----------------------------------------------------------------------------------------------
 
-def _gaussians_of(gaussians: dict, b: int) -> dict:
-    return {k: v[b] for k, v in gaussians.items()}
-
-
 def render_in_views(g: dict, Ks: torch.Tensor, Ts: torch.Tensor, size: int, features: bool) -> list:
     """Render one scene's Gaussians (dict of [N,...]) into V cameras (Ks [V,3,3], Ts [V,4,4])."""
     return [render_gaussians(g["means"], g["quats"], g["scales"], g["opacities"], g["colors"],
                              Camera(K=K, world_to_camera=T, width=size, height=size),
                              features=g["features"] if features else None)
             for K, T in zip(Ks, Ts)]
+
+
+def supervision_renders(gaussians: dict, batch: dict, cfg: Config, features: bool):
+    """(b, v, render) for each scene b of the batch (gaussians: dict of [B,N,...]) in each of its
+    supervision views v (batch["sup_K"] [B,V,3,3], batch["sup_T"] [B,V,4,4]), scene by scene."""
+    for b in range(batch["sup_K"].shape[0]):
+        g = {k: x[b] for k, x in gaussians.items()}
+        for v, out in enumerate(render_in_views(g, batch["sup_K"][b], batch["sup_T"][b], cfg.image_size, features)):
+            yield b, v, out
 
 
 def over_background(out: dict, background: float) -> torch.Tensor:
@@ -479,16 +484,13 @@ def current_scene_loss(gaussians: dict, batch: dict, psi: nn.Module, cfg: Config
     but the table beyond the bounds has no Gaussian and only teaches the model to bloat its
     Gaussians). 1 - cos is averaged over the pixels that show an object (label > 0)."""
     color, sem = 0.0, 0.0
+    for b, v, out in supervision_renders(gaussians, batch, cfg, features=True):
+        color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background, batch["sup_mask"][b, v])
+        target = psi(batch["sup_seg"][b, v])  # [H,W,F]
+        fg = batch["sup_seg"][b, v] > 0
+        cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
+        sem = sem + (1 - cos).mean() if cos.numel() else sem
     B = batch["sup_rgb"].shape[0]
-    for b in range(B):
-        views = render_in_views(_gaussians_of(gaussians, b), batch["sup_K"][b], batch["sup_T"][b],
-                                cfg.image_size, features=True)
-        for v, out in enumerate(views):
-            color = color + color_error(out, batch["sup_rgb"][b, v], cfg.background, batch["sup_mask"][b, v])
-            target = psi(batch["sup_seg"][b, v])  # [H,W,F]
-            fg = batch["sup_seg"][b, v] > 0
-            cos = F.cosine_similarity(out["features"][fg], target[fg], dim=-1, eps=1e-6)
-            sem = sem + (1 - cos).mean() if cos.numel() else sem
     color, sem = color / B, sem / B
     return {"cur": color + cfg.lambda_sem * sem, "cur_color": color, "cur_sem": sem}
 
@@ -605,12 +607,10 @@ def future_scene_loss(predicted: dict, batch: dict, cfg: Config) -> dict:
     workspace, as in Eq. 4) + lambda_p x Chamfer between the predicted means and the ground-truth
     next cloud."""
     color, chamfer = 0.0, 0.0
+    for b, v, out in supervision_renders(predicted, batch, cfg, features=False):
+        color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background, batch["next_sup_mask"][b, v])
     B = batch["next_sup_rgb"].shape[0]
     for b in range(B):
-        views = render_in_views(_gaussians_of(predicted, b), batch["sup_K"][b], batch["sup_T"][b],
-                                cfg.image_size, features=False)
-        for v, out in enumerate(views):
-            color = color + color_error(out, batch["next_sup_rgb"][b, v], cfg.background, batch["next_sup_mask"][b, v])
         chamfer = chamfer + chamfer_distance(predicted["means"][b], batch["next_points"][b])
     color, chamfer = color / B, chamfer / B
     return {"pre": color + cfg.lambda_p * chamfer, "pre_color": color, "pre_chamfer": chamfer}
