@@ -14,10 +14,13 @@ learned policy under injected slips and knocks, an extra beside the paper.
 
 Read top to bottom: the command line; the protocol (main, run_evaluation); one episode
 (run_episode, Algorithm 1 at every key pose); the label-free tau rule; the tables; the default d
-beside Eq. (8); the plumbing (jobs, the resume log, workers). The studies beyond the paper
-(studies/README.md) are scripts built on run_episode and run_evaluation. Every finished episode is appended to OUT/episodes.jsonl under a key that names the
-checkpoint by its content; a rerun with the same OUT skips them, and another checkpoint runs its
-own. Ctrl-C or SIGTERM cancels the running episodes and exits with 130; the same command continues.
+beside Eq. (8); the plumbing (jobs, the resume log, the worker processes). The studies beyond
+the paper (studies/README.md) are scripts built on run_episode and run_evaluation.
+
+Every episode of a run goes to one set of --workers processes. Every finished episode is
+appended to OUT/episodes.jsonl under a key that names the checkpoint by its content; a rerun
+with the same OUT skips them, and another checkpoint runs its own. Ctrl-C or SIGTERM cancels the
+running episodes and exits with 130; the same command continues.
 """
 from __future__ import annotations
 
@@ -194,11 +197,15 @@ def main(argv=None) -> dict:
 
 
 def run_evaluation(args: Args, report: str = "results", rows: list | None = None, episode=None,
-                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None) -> dict:
+                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None, workers=None) -> dict:
     """Every table of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary.
     A study changes what runs: `rows` (default protocol_rows), `episode` (default run_episode; a
     study's runs it with its own actor or execution), `judged` (the row whose clean validation steps set tau), `tau_source`
-    (where a given tau came from) and `tag_test` (jobs -> jobs, applied to the test jobs)."""
+    (where a given tau came from) and `tag_test` (jobs -> jobs, applied to the test jobs). Every
+    episode runs in `workers` (a tasks.Workers; None: --workers processes started for this run)."""
+    if workers is None:  # one set of worker processes for every table: none starts again, none waits for a table to end
+        with tasks.Workers(args.workers) as workers:
+            return run_evaluation(args, report, rows, episode, judged, tau_source, tag_test, workers)
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
@@ -219,7 +226,7 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     t0 = time.perf_counter()
 
     def run(jobs):
-        return run_jobs(jobs, args, results_path, done, episode)
+        return run_jobs(jobs, args, results_path, done, episode, workers)
 
     # Choose tau without failure labels and never on test: the clean validation episodes of the
     # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
@@ -254,21 +261,20 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
             copy_unfired(jobs, test + [r for _, rs in sweep for r in rs], results_path, done)
             sweep.append((t, run(jobs)))
 
-    perturbed = []
     perts = [] if args.perturbations == "none" else (
         list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
     p_tasks = [t for t in TABLE4_TASKS if t in names]
     policy_rows = [c for c in conditions if not c.startswith("expert-") and not c.endswith("oracle")] or conditions[:1]
-    for p in perts:
-        perturbed.append((p, run(make_jobs("perturb", p_tasks, [0], args.perturbation_episodes, policy_rows, tau, args,
-                                           perturbation=p)
-                                 + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p))))
+    ran = run([j for p in perts for j in make_jobs("perturb", p_tasks, [0], args.perturbation_episodes, policy_rows,
+                                                   tau, args, perturbation=p)
+               + baseline_jobs("perturb", p_tasks, [0], args.perturbation_episodes, p)])
+    perturbed = [(p, [r for r in ran if r["perturbation"] == p]) for p in perts]
     wall = time.perf_counter() - t0
 
     summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
     if protocol and args.injected_episodes and args.self_correction == "both" and not any(
             getattr(args, k) for k in CLEAN):
-        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected")
+        summary["injected"] = run_evaluation(injected_experiment(args), "results_injected", workers=workers)
         with open(os.path.join(args.out, "results_injected.md")) as f:
             extra = f.read().replace("\n#", "\n##").removeprefix("# ")
         with open(os.path.join(args.out, f"{report}.md"), "a") as f:
@@ -958,28 +964,31 @@ def checkpoint_id(path: str) -> str:
     return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
 
 
-def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None) -> list:
-    """Run the jobs not in `done` (appending each result to results_path as it comes). An 'off'
-    episode is the same episode as its 'on' twin (same seed, same actions, the same d at every
-    step) until the twin's first rollback, so an 'off' job whose twin ran without rolling back is
-    not run again: its result is the twin's, marked `repeats` (the twin's key)."""
+def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None) -> list:
+    """Run the jobs not in `done` (appending each result to results_path as it comes) in `workers`
+    (a tasks.Workers; None: --workers new processes). An 'off' episode is the same episode as its
+    'on' twin (same seed, same actions, the same d at every step) until the twin's first rollback,
+    so an 'off' job waits for its twin: if the twin never rolled back, the job is not run and its
+    result is the twin's, marked `repeats` (the twin's key); otherwise it starts then."""
     todo = [j for j in jobs if j["key"] not in done]
     out = [done[j["key"]] for j in jobs if j["key"] in done]
-    if not todo:
-        return out
     twins = {pair_of(j): j["key"] for j in jobs if j.get("condition") in TWINS.values()}
-    later = [j for j in todo if j.get("condition") in TWINS and pair_of(j) in twins]
-    waiting = {j["key"] for j in later}
-    out += _run(args, results_path, done, [j for j in todo if j["key"] not in waiting], episode)
-    copies, rest = [], []
-    for j in later:
-        twin = done.get(twins[pair_of(j)])
-        if twin is not None and twin["rollbacks"] == 0:
-            copies.append({**twin, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": twin["key"]})
-        else:
-            rest.append(j)
-    record(copies, results_path, done)
-    return out + copies + _run(args, results_path, done, rest, episode)
+    waiting = {twins[pair_of(j)]: j for j in todo if j.get("condition") in TWINS and pair_of(j) in twins}
+
+    def twin_done(twin: dict) -> list:
+        """The job waiting for `twin`'s result: [] when copied from it, [job] when it must run."""
+        j = waiting.pop(twin["key"], None)
+        if j is None or twin["rollbacks"] > 0:
+            return [] if j is None else [j]
+        copy = {**twin, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": twin["key"]}
+        record([copy], results_path, done)
+        out.append(copy)
+        return []
+    start = [j for j in todo if j["key"] not in {w["key"] for w in waiting.values()}]
+    for key in [key for key in waiting if key in done]:  # twins finished before (a resumed run)
+        start += twin_done(done[key])
+    out += _run(args, results_path, done, start, episode, workers, then=twin_done)
+    return out
 
 
 TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
@@ -1020,25 +1029,32 @@ def record(results: list, results_path: str, done: dict) -> None:
             done[r["key"]] = r
 
 
-def _run(args: Args, results_path: str, done: dict, todo: list, episode=None) -> list:
-    """episode (a study's; None: run_episode) on each of `todo`, in --workers processes, with a progress line."""
+def _run(args: Args, results_path: str, done: dict, todo: list, episode=None, workers=None, then=None) -> list:
+    """episode (a study's; None: run_episode) on each of `todo` and on the jobs then(result) adds,
+    in `workers` (None: --workers new processes), with a progress line."""
     out = []
     if not todo:
         return out
-    start = time.perf_counter()
-    with open(results_path, "a") as f:
-        for n, r in enumerate(tasks.in_processes(episode or run_episode, todo, args.workers), 1):
-            f.write(json.dumps(r) + "\n")
-            f.flush()
-            done[r["key"]] = r
-            out.append(r)
-            rate = n / (time.perf_counter() - start)
-            print(f"\r[{todo[0]['phase']}] {n}/{len(todo)} episodes, {rate * 60:.1f}/min, "
-                  f"eta {(len(todo) - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
+    if workers is None:
+        with tasks.Workers(args.workers) as workers:
+            return _run(args, results_path, done, todo, episode, workers, then)
+    start, total = time.perf_counter(), len(todo)
+
+    def count(result: dict) -> list:
+        nonlocal total
+        more = then(result) if then else []
+        total += len(more)
+        return more
+    for n, r in enumerate(workers.run(episode or run_episode, todo, then=count), 1):
+        record([r], results_path, done)
+        out.append(r)
+        rate = n / (time.perf_counter() - start)
+        print(f"\r[{todo[0]['phase']}] {n}/{total} episodes, {rate * 60:.1f}/min, "
+              f"eta {(total - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
     spent = WALL_BY_PHASE.setdefault(todo[0]["phase"], [0.0, 0])
     spent[0] += time.perf_counter() - start
-    spent[1] += len(todo)
+    spent[1] += len(out)
     return out
 
 

@@ -34,6 +34,7 @@ import dataclasses
 import math
 import multiprocessing
 import os
+import queue
 import shutil
 import signal
 import string
@@ -2438,25 +2439,76 @@ class BrokenDemo(ValueError):
 
 def in_processes(function, jobs: list, workers: int, ordered: bool = False) -> Iterator:
     """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`), in
-    `workers` spawned processes (fresh interpreters: no forked PyBullet or torch state); with one
-    worker, here. The workers ignore Ctrl-C, which a terminal sends to its whole process group: the
-    caller alone handles it. Leaving the loop early, by a break or an exception, cancels the jobs
-    still running."""
-    if workers <= 1:
-        yield from map(function, jobs)
-        return
-    if not jobs:
-        return
-    default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
-    try:
-        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_ignore_interrupts)
-    finally:
-        signal.signal(signal.SIGINT, default)
-    try:
-        yield from (pool.imap if ordered else pool.imap_unordered)(function, jobs)
-    finally:
-        pool.terminate()  # idle after the last result; early, it cancels the running jobs
-        pool.join()
+    `workers` processes of their own (Workers); with one worker, here."""
+    with Workers(workers) as pool:
+        yield from pool.run(function, jobs, ordered=ordered)
+
+
+class Workers:
+    """`n` spawned worker processes (fresh interpreters: no forked PyBullet or torch state), started
+    at the first job and kept for every batch of jobs run through them; with n <= 1 the jobs run
+    here. The workers ignore Ctrl-C, which a terminal sends to its whole process group: the caller
+    alone handles it. Leaving the `with` block, or a run early by a break or an exception, stops
+    the jobs still running."""
+
+    def __init__(self, n: int):
+        self.n, self.pool = n, None
+
+    def __enter__(self) -> "Workers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.terminate()  # idle after the last result; early, it cancels the running jobs
+            self.pool.join()
+            self.pool = None
+
+    def start(self):
+        if self.pool is None:
+            default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
+            try:
+                self.pool = multiprocessing.get_context("spawn").Pool(self.n, initializer=_ignore_interrupts)
+            finally:
+                signal.signal(signal.SIGINT, default)
+        return self.pool
+
+    def run(self, function, jobs: list, ordered: bool = False, then=None) -> Iterator:
+        """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`).
+        then(result), when given, is called after each result is taken and returns the jobs that
+        it lets start, run as if they had been in `jobs`: none waits for the others to end."""
+        pending = list(jobs)
+        if self.n <= 1:
+            while pending:
+                result = function(pending.pop(0))
+                yield result
+                pending += then(result) if then else []
+            return
+        if not pending:
+            return
+        try:
+            if ordered:
+                assert then is None, "an ordered run takes no follow-up jobs"
+                yield from self.start().imap(function, pending)
+                return
+            finished = queue.SimpleQueue()  # filled by the pool's result thread
+
+            def submit(more: list) -> int:
+                for job in more:
+                    self.start().apply_async(function, (job,), callback=finished.put, error_callback=finished.put)
+                return len(more)
+            running = submit(pending)
+            while running:
+                result = finished.get()
+                if isinstance(result, BaseException):
+                    raise result
+                yield result
+                running += submit(then(result) if then else []) - 1
+        except BaseException:  # left early, by a break or an exception: cancel the jobs still running
+            self.close()
+            raise
 
 
 def _ignore_interrupts() -> None:

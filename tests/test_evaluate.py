@@ -514,6 +514,23 @@ def test_an_off_episode_is_its_on_twin_when_the_twin_never_rolled_back(checkpoin
     assert sorted(r["key"] for r in lines) == sorted(done)  # the copy is kept for a resumed run too
 
 
+@pytest.mark.parametrize("rollbacks", [0, 1])
+def test_an_off_job_whose_twin_finished_in_an_earlier_run_is_copied_or_run_now(rollbacks, tmp_path, monkeypatch):
+    """A resumed run: the 'on' twin is in the log already. Without a rollback the 'off' job is its
+    copy and nothing runs; with one, the 'off' job runs (and only it)."""
+    ran = []
+    monkeypatch.setattr(evaluate, "run_episode", lambda job: ran.append(job["key"]) or {**job, "rollbacks": 0})
+    jobs = [{"key": f"test|{c}|{TASK}|0|0|{tau}|None|rest", "phase": "test", "condition": c, "tau": tau}
+            for c, tau in (("off", None), ("on", 0.5))]
+    off, on = jobs
+    done = {on["key"]: {**on, "rollbacks": rollbacks, "steps": []}}
+    results = evaluate.run_jobs(jobs, evaluate.Args(workers=1), str(tmp_path / "episodes.jsonl"), done)
+    assert sorted(r["key"] for r in results) == sorted(j["key"] for j in jobs) == sorted(done)
+    copy = next(r for r in results if r["key"] == off["key"])
+    assert ran == ([] if rollbacks == 0 else [off["key"]])
+    assert copy.get("repeats") == (on["key"] if rollbacks == 0 else None)
+
+
 @pytest.mark.parametrize("tau, copied", [(1e9, True), (-1.0, False)])
 def test_a_swept_episode_whose_off_twin_never_saw_d_above_tau_is_that_episode(checkpoint, tmp_path, tau, copied):
     """Table 5's sweep does not run an 'on' episode at tau whose 'off' twin (the same test
