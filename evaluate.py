@@ -984,7 +984,8 @@ def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None
         record([copy], results_path, done)
         out.append(copy)
         return []
-    start = [j for j in todo if j["key"] not in {w["key"] for w in waiting.values()}]
+    waiting_keys = {j["key"] for j in waiting.values()}
+    start = [j for j in todo if j["key"] not in waiting_keys]  # all but the 'off' jobs that wait
     for key in [key for key in waiting if key in done]:  # twins finished before (a resumed run)
         start += twin_done(done[key])
     out += _run(args, results_path, done, start, episode, workers, then=twin_done)
