@@ -2571,16 +2571,17 @@ def generate_demos(task_names, n_per_task: int, cache_dir: str, split: str = "tr
         return jobs
 
     jobs = pending_jobs()
-    while jobs:
-        for name, seed, kept, k in in_processes(_demo_worker, jobs, workers):
-            counts[name]["kept" if kept else "dropped"] += 1
-            transitions += k
-            done = sum(c["kept"] + c["skipped"] for c in counts.values())
-            dropped = sum(c["dropped"] for c in counts.values())
-            rate = transitions / max(time.time() - start, 1e-9)
-            print(f"\rdemos {split}: {done}/{n_per_task * len(task_names)} kept, {dropped} dropped, "
-                  f"{rate:.1f} transitions/s", end="", file=sys.stderr, flush=True)
-        jobs = pending_jobs()  # replacements for dropped seeds
+    with Workers(workers) as pool:  # one set of workers for the first round and every round of replacements
+        while jobs:
+            for name, seed, kept, k in pool.run(_demo_worker, jobs):
+                counts[name]["kept" if kept else "dropped"] += 1
+                transitions += k
+                done = sum(c["kept"] + c["skipped"] for c in counts.values())
+                dropped = sum(c["dropped"] for c in counts.values())
+                rate = transitions / max(time.time() - start, 1e-9)
+                print(f"\rdemos {split}: {done}/{n_per_task * len(task_names)} kept, {dropped} dropped, "
+                      f"{rate:.1f} transitions/s", end="", file=sys.stderr, flush=True)
+            jobs = pending_jobs()  # replacements for dropped seeds
     print(file=sys.stderr)
     total = {k: sum(c[k] for c in counts.values()) for k in ("kept", "dropped", "skipped")}
     return {**total, "transitions": transitions, "seconds": time.time() - start, "per_task": counts}
