@@ -181,7 +181,6 @@ def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict
 
 PHASE2_COST = 2.0  # a phase-2 iteration costs about this many phase-1 iterations (renders); for the ETA only
 PHASE3_COST = 0.37  # a phase-3 step (two threads), caching included, per phase-1 iteration (measured: 5.6 min
-
 # for 1500 steps after 1.77 phase-1 iterations a second); for the ETA only
 
 
@@ -342,7 +341,6 @@ def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, ch
 # ----------------------------------------------------------------------------------------------
 
 OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off" (the detector's
-
 # resolution, about a pixel of the front camera at the table; phase 3 calls a point moving beyond it)
 ROBOT_LABEL = tasks.SEMANTIC_CLASSES.index("robot")  # its Gaussians and points are left out
 ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
