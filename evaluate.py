@@ -3,9 +3,8 @@ self-correction (Algorithm 1), at CPU scale on the PyBullet suite of tasks.py.
 
 It chooses tau without a failure label on clean validation episodes, then writes the paper's
 Table 1 (success per task; Table 2 with --tasks table2), Table 3 (by category, without and with
-self-correction), Table 4 (visual perturbations) and Table 5 (success against tau), and, where
-failures are injected, how well each detector's d finds them. After the clean protocol it runs the
-learned policy under injected slips and knocks, an extra beside the paper.
+self-correction), Table 4 (visual perturbations) and Table 5 (success against tau). After the
+clean protocol it runs the learned policy under injected slips and knocks, an extra beside the paper.
 
     python evaluate.py                                   # the committed reference, the paper's protocol, then
                                                          # the learned policy under injected failures (an extra)
@@ -61,13 +60,6 @@ TAU_UNITS = {"eq8": "m^2", "visible-outliers": "share of points", "object-outlie
 FALLBACK_TAU = {"visible-outliers": 0.0446, "object-outliers": 0.974}
 
 ORACLE_TAU = 0.5  # the oracle detector's d is 1 on a failed step and 0 otherwise
-DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
-                 ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
-                 ("d_free", "model-free: Chamfer(pre, post) (m^2)"),
-                 ("visible_outliers_free", "model-free: visible outlier share(pre, post)"),
-                 ("object_outliers", "foresight, the largest visible outlier share of one object (not Eq. 8)"),
-                 ("object_outliers_free", "model-free: the largest visible outlier share of one object(pre, post)"))
-
 # A row (condition) is an actor and a detector: '' the learned policy or 'expert-' the scripted
 # expert's plan (studies/expert_plan.py), then 'off' (never roll back), 'on' (Algorithm 1 with the
 # foresight's d) or 'oracle' (Algorithm 1 with a truth as d: the simulator's; studies/policy_oracle.py's
@@ -197,15 +189,17 @@ def main(argv=None) -> dict:
 
 
 def run_evaluation(args: Args, report: str = "results", rows: list | None = None, episode=None,
-                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None, workers=None) -> dict:
+                   judged: str = "off", tau_source: str = "given by --tau", tag_test=None, workers=None,
+                   tables=()) -> dict:
     """Every table of `args`, written to OUT/REPORT.md and OUT/REPORT.csv; returns the summary.
     A study changes what runs: `rows` (default protocol_rows), `episode` (default run_episode; a
     study's runs it with its own actor or execution), `judged` (the row whose clean validation steps set tau), `tau_source`
-    (where a given tau came from) and `tag_test` (jobs -> jobs, applied to the test jobs). Every
+    (where a given tau came from), `tag_test` (jobs -> jobs, applied to the test jobs) and `tables`
+    (its own table writers, see write_reports). Every
     episode runs in `workers` (a tasks.Workers; None: --workers processes started for this run)."""
     if workers is None:  # one set of worker processes for every table: none starts again, none waits for a table to end
         with tasks.Workers(args.workers) as workers:
-            return run_evaluation(args, report, rows, episode, judged, tau_source, tag_test, workers)
+            return run_evaluation(args, report, rows, episode, judged, tau_source, tag_test, workers, tables)
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
     model, cfg, vocab = check_checkpoint(args)
@@ -271,7 +265,8 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     perturbed = [(p, [r for r in ran if r["perturbation"] == p]) for p in perts]
     wall = time.perf_counter() - t0
 
-    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report)
+    summary = write_reports(args, names, seeds, rows, tau, val_steps, tau_source, test, sweep, perturbed, wall, report,
+                            tables)
     if protocol and args.injected_episodes and args.self_correction == "both" and not any(
             getattr(args, k) for k in CLEAN):
         summary["injected"] = run_evaluation(injected_experiment(args), "results_injected", workers=workers)
@@ -409,7 +404,7 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
                     "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
                     "ok": bool(run.infos[0].get("ok", True))}
             step.update(run.step_labels())
-            if job.get("every_detector", True):  # every detector's d, for the detection table; Algorithm 1's is outcome.d
+            if job.get("every_detector", True):  # every detector's d (studies/failure_detection.py); Algorithm 1's is outcome.d
                 step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
             if on_step is not None:
@@ -513,17 +508,20 @@ def sweep_taus(args: Args, tau: float) -> list[float]:
 
 
 # ----------------------------------------------------------------------------------------------
-# The tables: Tables 1-5, failure detection, the wall time
+# The tables: Tables 1-5, the wall time
 # ----------------------------------------------------------------------------------------------
 
 def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
-                  name: str = "results") -> dict:
+                  name: str = "results", tables=()) -> dict:
     """Write `name`.md and `name`.csv under args.out, one section per table, print the markdown and
-    return the headline numbers (each row's average success, each detector's AUROC)."""
+    return the headline numbers (each row's average success). Each of `tables` (a study's) is
+    called as table(args, tau, val_steps, test, md, rows_csv, summary) after Table 3 and adds its
+    sections, csv rows and numbers."""
     md, rows_csv = report_header(args, names, seeds, conditions, tau, tau_source), []
     first = success_tables(names, seeds, conditions, test, md, rows_csv)
     summary = category_table(conditions, first, test, md, rows_csv)
-    detection_tables(args, tau, val_steps, test, md, rows_csv, summary)
+    for table in tables:  # a study's tables (studies/failure_detection.py)
+        table(args, tau, val_steps, test, md, rows_csv, summary)
     if sweep:
         threshold_table(args, sweep, test, conditions, md, rows_csv)
     if perturbed:
@@ -532,7 +530,7 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     text = "\n".join(md)
     with open(os.path.join(args.out, f"{name}.md"), "w") as f:
         f.write(text)
-    fields = ["table", "condition", "task", "seed", "success", "tau", "precision", "recall", "auroc"]
+    fields = list(dict.fromkeys(["table", "condition", "task", "seed", "success", "tau"] + [k for r in rows_csv for k in r]))
     with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
@@ -637,91 +635,6 @@ def categories_of(table: dict) -> dict:
         if task in tasks.CATEGORIES:  # Table 2's tasks have no category
             groups.setdefault(tasks.CATEGORIES[task], []).append(np.nanmean(rates))
     return {c: float(np.mean(v)) for c, v in groups.items()}
-
-
-def detection_tables(args, tau, val_steps, test, md, rows_csv, summary) -> None:
-    """Failure detection on the uncorrected runs of each actor, against the injected ground truth
-    and (studies/policy_oracle.py) the actor's own failures; then the AUROC by kind of injected failure.
-    Every step logs each detector's d; each row's threshold is the same label-free quantile rule
-    on the clean validation steps (the row of --detector is the tau Algorithm 1 used)."""
-    for prefix, actor in (("", "learned policy"), ("expert-", "scripted expert")):
-        base = [s for r in test if r["condition"] == prefix + "off" for s in r["steps"]]
-        if not base:
-            continue
-        injected, labelled = any(s["failure"] for s in base), all("policy_failure" in s for s in base)
-        if not (injected or labelled):  # the clean protocol: nothing to score d against
-            md.append(f"No failure was injected into the {actor}'s {len(base)} key-pose steps, so there is no label "
-                      "to score the detectors against (the failure-detection table needs --slip-prob or "
-                      "--disturbance-prob, or studies/policy_oracle.py for the actor's own failures).\n")
-            continue
-        for label_key, tag in ([("failure", "")] if injected else []) + ([("policy_failure", "policy_")] if labelled else []):
-            y = [s[label_key] for s in base]
-            det = []
-            for key, label in DETECTOR_ROWS:
-                scores = [s[key] for s in base]
-                threshold = tau if key == DETECTOR_KEYS[args.detector] else choose_tau(val_steps, args.tau_quantile, key)
-                p, r = precision_recall(np.array(scores) > threshold, y)
-                det.append([label + (" (used)" if key == DETECTOR_KEYS[args.detector] else ""), f"{threshold:.3g}",
-                            fmt(100 * p), fmt(100 * r), f"{auroc(scores, y):.3f}"])
-                summary[f"{prefix}{tag}auroc_{key}"] = auroc(scores, y)
-                rows_csv.append({"table": f"{tag}detection", "condition": f"{prefix}{key}", "task": "", "seed": "",
-                                 "success": "", "tau": threshold, "precision": det[-1][2], "recall": det[-1][3],
-                                 "auroc": det[-1][4]})
-            if label_key == "failure":
-                title = f"Failure detection, {actor} without correction ({sum(y)} failures in {len(y)} key-pose steps)"
-            else:
-                lost = sum(s["expert_could_finish"] and not s["expert_can_finish"] for s in base)
-                nothing = sum(s["policy_failure"] for s in base) - lost
-                title = (f"Detecting the {actor}'s own failures without correction (the policy-failure oracle: {sum(y)} "
-                         f"of {len(y)} key-pose steps failed; after {lost} the expert could no longer finish, "
-                         f"{nothing} closed the hand on nothing)")
-            md.append(f"## {title}\n\n"
-                      + markdown_table(["detector", "threshold", "precision (%)", "recall (%)", "AUROC"], det) + "\n")
-            summary[prefix + tag + "auroc"] = summary[f"{prefix}{tag}auroc_{DETECTOR_KEYS[args.detector]}"]
-        if injected:
-            md += failure_kind_table(base)
-
-
-FAILURE_EVENTS = ("slip", "disturbance", "pose_noise", "grasp_lost")  # the kinds of failure the detection table splits
-
-
-def event_of(step: dict, event: str) -> bool:
-    """Did this logged step have `event` (an injected event type, or 'grasp_lost': the hand ran without its object)?"""
-    return bool(step.get("grasp_lost")) if event == "grasp_lost" else event in step.get("events", [])
-
-
-def precision_recall(flags, labels) -> tuple[float, float]:
-    flags, labels = np.asarray(flags, dtype=bool), np.asarray(labels, dtype=bool)
-    tp = (flags & labels).sum()
-    precision = tp / flags.sum() if flags.sum() else float("nan")
-    recall = tp / labels.sum() if labels.sum() else float("nan")
-    return float(precision), float(recall)
-
-
-def auroc(scores, labels) -> float:
-    """Area under the ROC curve by the rank-sum (Mann-Whitney U) statistic; ties count half."""
-    scores, labels = np.asarray(scores, dtype=float), np.asarray(labels, dtype=bool)
-    pos, neg = scores[labels], scores[~labels]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
-    return float(greater / (len(pos) * len(neg)))
-
-
-def failure_kind_table(base: list) -> list[str]:
-    """Each detector's AUROC on each kind of injected failure, its steps against the correct ones."""
-    by_event = []
-    correct = [s for s in base if not s["failure"]]
-    for event in FAILURE_EVENTS:
-        hit = [s for s in base if s["failure"] and event_of(s, event)]
-        if hit and correct:
-            labels = [1] * len(hit) + [0] * len(correct)
-            by_event.append([event, str(len(hit))] + [f"{auroc([s[key] for s in hit + correct], labels):.3f}"
-                                                      for key, _ in DETECTOR_ROWS])
-    if not by_event:
-        return []
-    return [f"AUROC by kind of failure (its steps against the {len(correct)} correct ones):\n\n"
-            + markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n"]
 
 
 def threshold_table(args, sweep, test, conditions, md, rows_csv) -> None:
@@ -904,7 +817,7 @@ class StepDistances:
         return {"eq8": None, "visible-outliers": self.visible_outliers, "object-outliers": self.object_outliers}[detector]
 
     def every(self, P_tilde, P_plus, o_plus, known: dict) -> dict:
-        """Every detector's d for the detection table (the ones in `known` are not computed again)."""
+        """Every detector's d, for studies/failure_detection.py (the ones in `known` are not computed again)."""
         pick = lambda key, f: known[key] if key in known else float(f())  # noqa: E731
         return {"d_free": float(sgf.chamfer_distance(self.before, P_plus)),
                 "eq8": pick("eq8", lambda: sgf.chamfer_distance(P_tilde, P_plus)),
@@ -936,8 +849,8 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, 
                     key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
                            f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{IGNORE_ROBOT}|"
                            f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
-                    # the detection table scores every detector on the test steps of runs with an
-                    # injected failure, with thresholds from the validation steps; elsewhere d alone
+                    # studies/failure_detection.py scores every detector on the test steps of runs with
+                    # an injected failure, with thresholds from the validation steps; elsewhere d alone
                     every = phase == "val" or any(inj[k] for k in CLEAN)
                     jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
                                  "every_detector": every, "episode": i, "env_seed": env_seed, "tau": tau,

@@ -16,7 +16,7 @@ lines 3-12, the env's info) it prints
      episode's first failure, and per kind of failure;
 
 and writes every step's record to --out (JSON, distances in m^2) so a threshold can be chosen
-later without re-running. The rows that evaluate.py's detection table also has (Eq. 8, the
+later without re-running. The rows that studies/failure_detection.py's table also has (Eq. 8, the
 model-free Chamfer, evaluate.visible_outlier_distance, evaluate.object_outlier_distance, with and without
 the model) are run_episode's own logged values.
 
@@ -40,6 +40,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import evaluate  # noqa: E402
 import expert_plan  # noqa: E402
+import failure_detection  # noqa: E402
 import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
@@ -237,7 +238,7 @@ def ablation_table(injected: list) -> str:
         s = np.array([r.get(key, np.nan) for r in injected], dtype=float)
         row = [label + ("" if has.all() else f" [{has.sum()} steps]")]
         for sel in [has, has & first] + [has & (m | ~y) for m in cats.values()]:
-            row.append(f"{evaluate.auroc(s[sel], y[sel]):.3f}".replace("nan", "-"))
+            row.append(f"{failure_detection.auroc(s[sel], y[sel]):.3f}".replace("nan", "-"))
         rows.append(row)
     return evaluate.markdown_table(header, rows)
 
@@ -282,7 +283,7 @@ def main(argv=None) -> dict:
     episodes = evaluate.parse_args(["--checkpoint", args.checkpoint, "--set", f"split={args.split}", "--workers", "1",
                                     "--out", os.path.dirname(os.path.abspath(args.out))])
 
-    def jobs(task, inj):  # the expert's blind plan, every detector's d logged (evaluate.py's detection table)
+    def jobs(task, inj):  # the expert's blind plan, every detector's d logged (studies/failure_detection.py)
         return [{**j, "every_detector": True} for j in evaluate.make_jobs(
             "breakdown", [task], [0], args.episodes, ["expert-off"], None, episodes, injection=inj)]
     records, start, total = [], time.perf_counter(), len(args.task_names) * args.episodes

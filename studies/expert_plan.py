@@ -7,7 +7,8 @@ validation steps. A perfect plan whose execution fails is where a rollback can p
 
     python studies/expert_plan.py --out runs/reference/expert_plan   # 10 test episodes per task x 3 seeds
 
-It takes evaluate.py's flags; its report is evaluate.py's, in OUT/results.md.
+It takes evaluate.py's flags; its report is evaluate.py's with studies/failure_detection.py's
+tables, in OUT/results.md.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import torch  # noqa: E402
 
 import evaluate  # noqa: E402
+import failure_detection  # noqa: E402
 import tasks  # noqa: E402
 
 
@@ -59,8 +61,9 @@ def parse_args(argv=None) -> evaluate.Args:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     rows = ["expert-" + r for r in evaluate.protocol_rows(args)]
-    return evaluate.interruptible(lambda: evaluate.run_evaluation(args, rows=rows, episode=episode,
-                                                                  judged="expert-off"), args.out)
+    return evaluate.interruptible(lambda: evaluate.run_evaluation(args, rows=rows, episode=episode, judged="expert-off",
+                                                                  tables=[failure_detection.detection_tables]),
+                                  args.out)
 
 
 if __name__ == "__main__":

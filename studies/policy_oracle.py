@@ -9,7 +9,8 @@ self-correction on clean execution.
 
     python studies/policy_oracle.py --out runs/reference/policy_oracle   # 10 test episodes per task x 3 seeds
 
-It takes evaluate.py's flags; its report is evaluate.py's, in OUT/results.md.
+It takes evaluate.py's flags; its report is evaluate.py's with studies/failure_detection.py's
+tables, in OUT/results.md.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import evaluate  # noqa: E402
+import failure_detection  # noqa: E402
 import train  # noqa: E402
 
 ROW = "policy-oracle"
@@ -83,8 +85,9 @@ def parse_args(argv=None) -> evaluate.Args:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     rows = evaluate.protocol_rows(args) + [ROW]
-    return evaluate.interruptible(lambda: evaluate.run_evaluation(args, rows=rows, episode=episode,
-                                                                  tag_test=labelled), args.out)
+    return evaluate.interruptible(lambda: evaluate.run_evaluation(args, rows=rows, episode=episode, tag_test=labelled,
+                                                                  tables=[failure_detection.detection_tables]),
+                                  args.out)
 
 
 if __name__ == "__main__":

@@ -34,36 +34,8 @@ TASK = "open_drawer"
 
 
 # ----------------------------------------------------------------------------------------------
-# Metrics
+# The label-free tau rule
 # ----------------------------------------------------------------------------------------------
-
-def auroc_brute(scores, labels) -> float:
-    """P(score of a random positive > score of a random negative), ties counting half."""
-    pos = [s for s, y in zip(scores, labels) if y]
-    neg = [s for s, y in zip(scores, labels) if not y]
-    wins = sum(1.0 if p > n else 0.5 if p == n else 0.0 for p, n in itertools.product(pos, neg))
-    return wins / (len(pos) * len(neg))
-
-
-@given(st.lists(st.tuples(st.integers(0, 5), st.booleans()), min_size=2, max_size=30))
-def test_auroc_matches_brute_force(pairs):
-    scores, labels = [float(s) for s, _ in pairs], [y for _, y in pairs]
-    got = evaluate.auroc(scores, labels)
-    if all(labels) or not any(labels):
-        assert np.isnan(got)
-    else:
-        assert got == pytest.approx(auroc_brute(scores, labels), abs=1e-12)
-
-
-def test_auroc_of_a_perfect_and_a_reversed_detector():
-    assert evaluate.auroc([0.1, 0.2, 0.9, 1.0], [False, False, True, True]) == 1.0
-    assert evaluate.auroc([0.9, 1.0, 0.1, 0.2], [False, False, True, True]) == 0.0
-
-
-def test_precision_recall_by_hand():
-    p, r = evaluate.precision_recall([True, True, False, False, True], [True, False, True, False, True])
-    assert (p, r) == (pytest.approx(2 / 3), pytest.approx(2 / 3))
-
 
 def test_choose_tau_is_the_quantile_of_d_over_clean_steps():
     steps = [{"d": float(d), "d_free": float(10 * d)} for d in range(101)]  # d = 0..100
@@ -210,7 +182,7 @@ def test_smoke_run_writes_tables_and_resumes(started):
     assert first.returncode == 0, first.stderr[-2000:]
 
     tables = parse_markdown_tables((out / "results.md").read_text())
-    assert len(tables) == 5  # Table 1, Table 3, failure detection, Table 5, Table 4
+    assert len(tables) == 4  # Table 1, Table 3, Table 5, Table 4 (no detection table: studies/failure_detection.py)
     for table in tables:
         assert len(table) >= 3 and all(len(row) == len(table[0]) for row in table)
         assert set(table[1]) == {"---"}
@@ -439,7 +411,7 @@ def test_baselines_are_rows_of_tables_1_2_3_and_4(started):
     text = (out / "results.md").read_text()
     assert "## Table 1:" in text and "## Table 2:" in text
     assert f"`peract-off`: the baseline checkpoint {checkpoint} without self-correction" in text  # the legend
-    assert "so there is no label to score the detectors against" in text  # no detection table of NaNs
+    assert "Failure detection" not in text and "AUROC" not in text  # not the protocol's (studies/failure_detection.py)
     tables = parse_markdown_tables(text)
     table1, table2, table3, table4 = tables[0], tables[1], tables[2], tables[-1]
     assert table1[0][1:-1] == [TASK.replace("_", " ")] and table2[0][1:-1] == [second.replace("_", " ")]

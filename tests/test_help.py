@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "studies"))
 import detection_breakdown  # noqa: E402
 import expert_plan  # noqa: E402
+import failure_detection  # noqa: E402
 import policy_oracle  # noqa: E402
 import tau_rules  # noqa: E402
 
@@ -29,8 +30,10 @@ PARSE_ARGS = {"train.py": train.parse_args,  # scripts that finish their argumen
               "evaluate.py": evaluate.parse_args,  # what runs is what their own parse_args returns
               "studies/detection_breakdown.py": detection_breakdown.parse_args,
               "studies/expert_plan.py": expert_plan.parse_args, "studies/policy_oracle.py": policy_oracle.parse_args,
-              "studies/tau_rules.py": tau_rules.parse_args}  # the last three: evaluate.parse_args with their defaults
-EVALUATE_PARSER = ("evaluate.py", "studies/expert_plan.py", "studies/policy_oracle.py", "studies/tau_rules.py")
+              "studies/failure_detection.py": failure_detection.parse_args,
+              "studies/tau_rules.py": tau_rules.parse_args}  # the last four: evaluate.parse_args with their defaults
+EVALUATE_PARSER = ("evaluate.py", "studies/expert_plan.py", "studies/policy_oracle.py", "studies/failure_detection.py",
+                   "studies/tau_rules.py")
 ARGS_DATACLASS = {"train.py": train.Args, "evaluate.py": evaluate.Args}  # each flag a field of one dataclass
 RESOLVED = {("studies/detection_breakdown.py", "--out")}  # shows '' and says what '' resolves to; checked
 # against the parser's value

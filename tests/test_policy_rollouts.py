@@ -3,6 +3,8 @@
 judges, and the main command reports the learned policy under injected failures as its own table."""
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +15,9 @@ import evaluate
 import synthetic
 import tasks
 import train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+import failure_detection  # noqa: E402
 
 TASK = "open_drawer"
 
@@ -116,8 +121,8 @@ def test_a_saturated_tail_still_gives_a_threshold_that_can_fire():
 def test_the_main_command_reports_the_learned_policy_under_injected_failures(tiny_checkpoint, tmp_path, capsys):
     """A clean run with --injected-episodes: tau from the learned policy's own clean validation
     steps, then the extra table (no correction, Algorithm 1, the simulator's truth) under
-    tasks.INJECTED_FAILURES on the same test seeds, with its detection table, in its own report and
-    in results.md."""
+    tasks.INJECTED_FAILURES on the same test seeds, in its own report and in results.md; no
+    detection table (studies/failure_detection.py prints it from the same episodes, none run again)."""
     out = tmp_path / "eval"
     report = evaluate.main(["--checkpoint", str(tiny_checkpoint), "--tasks", TASK, "--episodes", "1", "--seeds", "0",
                             "--set", "val_episodes=1", "--set", "sweep=none", "--perturbations", "none",
@@ -136,12 +141,20 @@ def test_the_main_command_reports_the_learned_policy_under_injected_failures(tin
         condition = row[0].strip()
         want = 100.0 * np.mean([r["success"] for r in injected if r["condition"] == condition])
         assert float(row[1]) == pytest.approx(want, abs=0.05)
-    assert "Failure detection, learned policy without correction" in text
-    assert set(report["injected"]) >= {"off", "on", "oracle", "auroc"}
+    assert "Failure detection" not in text and "AUROC" not in text
+    assert set(report["injected"]) >= {"off", "on", "oracle"} and "auroc" not in report["injected"]
     assert "slip 0.3, pose noise 0.0 m, disturbance 0.1" in text
     main = (out / "results.md").read_text()
     assert main.index("failure injection: slip 0.0") < main.index("# An extra experiment beside the paper's protocol")
-    assert "### Failure detection, learned policy without correction" in main
+    assert "Failure detection" not in main
+
+    study = failure_detection.main(["--checkpoint", str(tiny_checkpoint), "--tasks", TASK, "--episodes", "2",
+                                    "--seeds", "0", "--set", "val_episodes=1", "--workers", "1", "--out", str(out)])
+    assert (out / "episodes.jsonl").read_text().splitlines() == [json.dumps(r) for r in records]  # nothing ran again
+    detection = (out / "failure_detection.md").read_text()
+    assert "## Failure detection, learned policy without correction" in detection
+    assert [study[k] for k in ("off", "on", "oracle")] == [report["injected"][k] for k in ("off", "on", "oracle")]
+    assert 0.0 <= study["auroc"] <= 1.0 or math.isnan(study["auroc"])
 
 
 def test_a_results_folder_never_reports_another_checkpoints_episodes(tiny_checkpoint, tmp_path, monkeypatch):

@@ -1,7 +1,8 @@
 """The report writer against hand-made episode records: every cell of Tables 1-5, the detection and
-failure-kind tables, the averages and the summary lines of results.md and results.csv, each
-against a value this file computes from the records with plain Python (and the headline cells
-also written out by hand), never with evaluate.py's own functions."""
+failure-kind tables of studies/failure_detection.py (a study's tables in the same report), the
+averages and the summary lines of results.md and results.csv, each against a value this file
+computes from the records with plain Python (and the headline cells also written out by hand),
+never with evaluate.py's own functions."""
 from __future__ import annotations
 
 import csv
@@ -9,10 +10,15 @@ import itertools
 import math
 import re
 import statistics
+import sys
+from pathlib import Path
 
 import pytest
 
 import evaluate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+import failure_detection  # noqa: E402
 
 SEEDS = [0, 1]
 TABLE1 = ["close_jar", "sweep_to_dustpan", "slide_block_to_target"]  # Screw, Tools, Tools
@@ -50,7 +56,7 @@ SUCCESS = {  # (row, task): (seed 0's four test episodes, seed 1's four), 1 = su
 ROLLBACKS = {("on", "close_jar", 0, 0): 2, ("on", "close_jar", 1, 3): 1, ("on", "phone_on_base", 0, 1): 3,
              ("oracle", "sweep_to_dustpan", 0, 0): 1}  # (row, task, seed, episode): rollbacks; the rest none
 DETECTOR_KEYS = ["eq8", "visible_outliers", "d_free", "visible_outliers_free", "object_outliers",
-                 "object_outliers_free"]  # evaluate.DETECTOR_ROWS' order
+                 "object_outliers_free"]  # failure_detection.DETECTOR_ROWS' order
 SCALE = dict(zip(DETECTOR_KEYS, [0.001, 0.01, 0.002, 0.02, 0.025, 0.03]))  # each detector's validation d = k x this
 TAU = 0.45  # Algorithm 1's tau, given; the detector used is object-outliers
 
@@ -180,7 +186,8 @@ def report(tmp_path_factory):
                          perturbation_episodes=2, workers=2, out=str(out), slip_prob=0.3, disturbance_prob=0.1)
     evaluate.WALL_BY_PHASE.clear()
     summary = evaluate.write_reports(args, NAMES, SEEDS, ROWS, TAU, VAL_STEPS, "given", episode_records(),
-                                     sweep_records(), perturbed_records(), 90.0)
+                                     sweep_records(), perturbed_records(), 90.0,
+                                     tables=[failure_detection.detection_tables])
     md = (out / "results.md").read_text()
     with open(out / "results.csv", newline="") as f:
         rows_csv = list(csv.DictReader(f))
@@ -299,7 +306,7 @@ def test_the_rollback_lines_count_rollbacks_episodes_and_their_successes_over_ev
 # Failure detection
 # ----------------------------------------------------------------------------------------------
 
-LABELS = list(dict(evaluate.DETECTOR_ROWS).values())
+LABELS = list(dict(failure_detection.DETECTOR_ROWS).values())
 
 
 def detection_rows(steps, label_key) -> list[list[str]]:
@@ -320,7 +327,7 @@ def test_the_injected_failure_table_of_each_actor_scores_every_detector_at_its_t
         failures = sum(s["failure"] for s in steps)
         assert head.endswith(f"({failures} failures in {len(steps)} key-pose steps)")
         assert rows == detection_rows(steps, "failure"), title
-        for (key, _), row in zip(evaluate.DETECTOR_ROWS, rows):
+        for (key, _), row in zip(failure_detection.DETECTOR_ROWS, rows):
             (hit,) = csv_rows(rows_csv, table="detection", condition=prefix + key)
             assert [hit["precision"], hit["recall"], hit["auroc"]] == row[2:]
             assert float(hit["tau"]) == pytest.approx(THRESHOLD[key])
@@ -342,7 +349,7 @@ def test_the_policy_failure_table_counts_the_lost_and_the_empty_grasps_and_score
     assert f"{failed} of {len(POLICY_STEPS)} key-pose steps failed; after {lost} the expert could no longer " \
            f"finish, {failed - lost} closed the hand on nothing" in head
     assert rows == detection_rows(POLICY_STEPS, "policy_failure")
-    for (key, _), row in zip(evaluate.DETECTOR_ROWS, rows):
+    for (key, _), row in zip(failure_detection.DETECTOR_ROWS, rows):
         (hit,) = csv_rows(rows_csv, table="policy_detection", condition=key)
         assert [hit["precision"], hit["recall"], hit["auroc"]] == row[2:]
     assert "Detecting the scripted expert's own failures" not in md  # its steps carry no such label
