@@ -697,13 +697,14 @@ def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
     n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
     ran = [r for r in test if "repeats" not in r]
     copies = [r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs if "repeats" in r]
-    twins = sum(r["condition"] in TWINS for r in copies)
+    twins, truths = (sum(r["condition"] in rows for r in copies) for rows in (TWINS, FOLLOWS))
     md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
           f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
           f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
           f"with {args.workers} workers ({n_eps} episodes in all, of which copies not run twice: {twins} episodes "
-          f"without self-correction whose twin with it never rolled back, and {len(copies) - twins} with it whose "
-          f"every step a run at another tau decided alike).\n"]
+          f"without self-correction whose twin with it never rolled back, {truths} with the simulator's truth as d "
+          f"where no step failed without it, and {len(copies) - twins - truths} with self-correction whose every "
+          f"step a run at another tau decided alike).\n"]
     if WALL_BY_PHASE:
         md.append("Wall time by part (episodes run now): " + ", ".join(
             f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
@@ -879,39 +880,59 @@ def checkpoint_id(path: str) -> str:
 
 def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None) -> list:
     """Run the jobs not in `done` (appending each result to results_path as it comes) in `workers`
-    (a tasks.Workers; None: --workers new processes). An 'off' episode is the same episode as its
-    'on' twin (same seed, same actions, the same d at every step) until the twin's first rollback,
-    so an 'off' job waits for its twin: if the twin never rolled back, the job is not run and its
-    result is the twin's, marked `repeats` (the twin's key); otherwise it starts then."""
+    (a tasks.Workers; None: --workers new processes). Some jobs wait for another job of the same
+    episode (LEADS): an 'off' episode is its 'on' twin (same seed, same actions, the same d at
+    every step) until the twin's first rollback, and an 'oracle' episode (the simulator's truth
+    as d) is the 'off' one until its first failed step. So such a job waits: if the episode it
+    waits for never got there, the job is not run and its result is that one's, marked `repeats`
+    (the key of the run it repeats); otherwise it starts then."""
     todo = [j for j in jobs if j["key"] not in done]
     out = [done[j["key"]] for j in jobs if j["key"] in done]
-    twins = {pair_of(j): j["key"] for j in jobs if j.get("condition") in TWINS.values()}
-    waiting = {twins[pair_of(j)]: j for j in todo if j.get("condition") in TWINS and pair_of(j) in twins}
+    keys = {(j["condition"], episode_of(j)): j["key"] for j in jobs if j.get("condition") in LEADS.values()}
+    waiting = {}  # the key of the job waited for -> the job that waits
+    for j in todo:
+        lead = keys.get((LEADS[j["condition"]], episode_of(j))) if j.get("condition") in LEADS else None
+        if lead is not None:
+            waiting[lead] = j
 
-    def twin_done(twin: dict) -> list:
-        """The job waiting for `twin`'s result: [] when copied from it, [job] when it must run."""
-        j = waiting.pop(twin["key"], None)
-        if j is None or twin["rollbacks"] > 0:
-            return [] if j is None else [j]
-        copy = {**twin, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": twin["key"]}
+    def lead_done(lead: dict) -> list:
+        """The job waiting for `lead`'s result: [] when copied from it (and so on down the chain), [job] to run."""
+        j = waiting.pop(lead["key"], None)
+        if j is None:
+            return []
+        if not repeats(j, lead):
+            return [j]
+        copy = {**lead, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": lead.get("repeats", lead["key"])}
+        if j["condition"] in FOLLOWS:  # the truth's d on each step: 0, no step failed
+            copy["steps"] = [{**step, "d": 0.0} for step in lead["steps"]]
         record([copy], results_path, done)
         out.append(copy)
-        return []
+        return lead_done(copy)
     waiting_keys = {j["key"] for j in waiting.values()}
-    start = [j for j in todo if j["key"] not in waiting_keys]  # all but the 'off' jobs that wait
-    for key in [key for key in waiting if key in done]:  # twins finished before (a resumed run)
-        start += twin_done(done[key])
-    out += _run(args, results_path, done, start, episode, workers, then=twin_done)
+    start = [j for j in todo if j["key"] not in waiting_keys]  # all but the jobs that wait
+    for key in [key for key in waiting if key in done]:  # what they wait for finished before (a resumed run)
+        start += lead_done(done[key])
+    out += _run(args, results_path, done, start, episode, workers, then=lead_done)
     return out
 
 
 TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
+FOLLOWS = {"oracle": "off", "expert-oracle": "expert-off"}  # the simulator's truth as d, and the run it rolls back from
+LEADS = {**TWINS, **FOLLOWS}  # a condition -> the condition of the same episode whose result it waits for
 
 
-def pair_of(job: dict) -> tuple:
-    """What two jobs share when they run the same episode, one with and one without rollbacks."""
+def repeats(job: dict, lead: dict) -> bool:
+    """Is `job`'s episode `lead`'s (LEADS) step for step? An 'off' one is, when its twin never
+    rolled back; an 'oracle' one, when no step of the run without rollbacks failed."""
+    if job["condition"] in FOLLOWS:
+        return not any(step["failure"] for step in lead["steps"])
+    return lead["rollbacks"] == 0
+
+
+def episode_of(job: dict) -> tuple:
+    """What the jobs of one episode share, whatever their condition and tau."""
     fields = job["key"].split("|")  # phase|condition|task|seed|episode|tau|...
-    return (fields[0], TWINS.get(job["condition"], job["condition"]), *fields[2:5], *fields[6:])
+    return (fields[0], *fields[2:5], *fields[6:])
 
 
 def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
@@ -920,16 +941,18 @@ def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
     tau' (tau' = inf for the 'off' twin) whose every d lies on the same side of tau as of tau'
     is the job's episode step for step. They are recorded as the jobs' own, marked `repeats`,
     and not run."""
-    runs_of = {}  # by pair_of without the phase: the same episode, whichever table ran it
+    def episode(r: dict) -> tuple:  # the same episode, whichever table ran it, with or without rollbacks
+        return (TWINS.get(r["condition"], r["condition"]), *episode_of(r)[1:])
+    runs_of = {}
     for r in runs:
-        runs_of.setdefault(pair_of(r)[1:], []).append(r)
+        runs_of.setdefault(episode(r), []).append(r)
 
     def same_decisions(r: dict, tau: float) -> bool:
         ran_at = math.inf if r["condition"] in TWINS else r["tau"]
         return all((s["d"] > tau) == (s["d"] > ran_at) for s in r["steps"])
     copies = []
     for j in jobs:
-        same = [r for r in runs_of.get(pair_of(j)[1:], []) if same_decisions(r, j["tau"])]
+        same = [r for r in runs_of.get(episode(j), []) if same_decisions(r, j["tau"])]
         if j["key"] not in done and same:
             copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
     record(copies, results_path, done)

@@ -503,6 +503,52 @@ def test_an_off_job_whose_twin_finished_in_an_earlier_run_is_copied_or_run_now(r
     assert copy.get("repeats") == (on["key"] if rollbacks == 0 else None)
 
 
+@pytest.mark.parametrize("disturbance, copied", [(0.0, True), (1.0, False)])
+def test_an_oracle_episode_is_the_off_one_when_no_step_of_it_failed(checkpoint, tmp_path, disturbance, copied):
+    """The simulator's truth as d rolls back only after a failed step: where the 'off' episode
+    had none, run_jobs does not run the 'oracle' one, and the copy (d 0 at every step) equals
+    what running it gives, but for its wall time. A nudge after every step (a failure each) makes
+    it run for real."""
+    args = evaluate.parse_args(["--checkpoint", str(checkpoint), "--workers", "1", "--out", str(tmp_path / "e"),
+                                "--disturbance-prob", str(disturbance)])
+    jobs = evaluate.make_jobs("test", [TASK], [0], 1, ["off", "on", "oracle"], math.inf, args)
+    done = {}
+    results = {r["condition"]: r for r in evaluate.run_jobs(jobs, args, str(tmp_path / "episodes.jsonl"), done)}
+    assert set(results) == {"off", "on", "oracle"} and set(done) == {j["key"] for j in jobs}
+    assert (not any(s["failure"] for s in results["off"]["steps"])) == copied
+    assert ("repeats" in results["oracle"]) == copied
+    if copied:
+        assert results["oracle"]["repeats"] == results["on"]["key"]  # 'off' is a copy of 'on' too (tau inf)
+        real = evaluate.run_episode(next(j for j in jobs if j["condition"] == "oracle"))
+        assert [s["d"] for s in real["steps"]] == [0.0] * len(real["steps"])
+        assert ({k: v for k, v in results["oracle"].items() if k not in ("repeats", "wall_s")}
+                == {k: v for k, v in real.items() if k != "wall_s"})
+    else:
+        assert results["oracle"]["rollbacks"] > 0
+
+
+@pytest.mark.parametrize("failed", [False, True])
+def test_a_resumed_run_copies_down_the_chain_on_off_oracle(failed, tmp_path, monkeypatch):
+    """A resumed run with only the 'on' episode in the log (no rollback): 'off' is its copy and
+    'oracle' the copy of that, nothing runs; where a step of it failed, 'oracle' runs (and only it)."""
+    ran = []
+    monkeypatch.setattr(evaluate, "run_episode", lambda job: ran.append(job["key"]) or {**job, "rollbacks": 1,
+                                                                                        "steps": []})
+    jobs = [{"key": f"test|{c}|{TASK}|0|0|{tau}|None|rest", "phase": "test", "condition": c, "tau": tau}
+            for c, tau in (("off", None), ("on", 0.5), ("oracle", None))]
+    off, on, oracle = jobs
+    steps = [{"d": 0.1, "failure": False}, {"d": 0.7, "failure": failed}]
+    done = {on["key"]: {**on, "rollbacks": 0, "steps": steps}}
+    results = {r["key"]: r for r in evaluate.run_jobs(jobs, evaluate.Args(workers=1), str(tmp_path / "episodes.jsonl"),
+                                                      done)}
+    assert sorted(results) == sorted(j["key"] for j in jobs) == sorted(done)
+    assert results[off["key"]]["repeats"] == on["key"] and results[off["key"]]["steps"] == steps
+    assert ran == ([oracle["key"]] if failed else [])
+    if not failed:
+        assert results[oracle["key"]]["repeats"] == on["key"] and results[oracle["key"]]["condition"] == "oracle"
+        assert [s["d"] for s in results[oracle["key"]]["steps"]] == [0.0, 0.0]
+
+
 @pytest.mark.parametrize("tau, copied", [(1e9, True), (-1.0, False)])
 def test_a_swept_episode_whose_off_twin_never_saw_d_above_tau_is_that_episode(checkpoint, tmp_path, tau, copied):
     """Table 5's sweep does not run an 'on' episode at tau whose 'off' twin (the same test

@@ -436,22 +436,25 @@ def test_the_wall_time_line_counts_every_episode_of_the_report(report):
     assert n == 192 + 32 + 16
     assert f"Wall time 1.5 min for the episodes run now; 2.0 s per test episode in a worker, 60.0 episodes per " \
            f"minute with 2 workers ({n} episodes in all, of which copies not run twice: 0 episodes without " \
-           f"self-correction whose twin with it never rolled back, and 0 with it whose every step a run at another " \
-           f"tau decided alike)." in md
+           f"self-correction whose twin with it never rolled back, 0 with the simulator's truth as d where no step " \
+           f"failed without it, and 0 with self-correction whose every step a run at another tau decided alike)." in md
 
 
 def test_the_wall_time_line_counts_each_kind_of_copy_and_the_speed_of_the_episodes_run():
     """Copies (records with `repeats`) are counted by kind: an uncorrected row's copy of its twin,
-    and a corrected row's copy of a run at another tau; the speed is that of the test episodes
-    that ran (3 s and 5 s in a worker: 4.0 s each, 2 / 8 s x 60 x 2 workers = 30 a minute)."""
+    the truth row's copy of the uncorrected run, and a corrected row's copy of a run at another
+    tau; the speed is that of the test episodes that ran (3 s and 5 s in a worker: 4.0 s each,
+    2 / 8 s x 60 x 2 workers = 30 a minute)."""
     args = evaluate.parse_args(["--workers", "2", "--out", "runs/unused"])
     ran = [record("on", "close_jar", 0, 0, True, wall_s=3.0), record("off", "close_jar", 0, 1, False, wall_s=5.0)]
-    test = ran + [record("off", "close_jar", 0, 0, True, wall_s=3.0, repeats="k0")]
+    test = ran + [record("off", "close_jar", 0, 0, True, wall_s=3.0, repeats="k0"),
+                  record("oracle", "close_jar", 0, 0, True, wall_s=3.0, repeats="k0")]
     sweep = [(0.5, [record("on", "close_jar", 0, 0, True, wall_s=3.0, repeats="k0"),
                     record("on", "close_jar", 0, 1, False, wall_s=3.0, repeats="k1")])]
     evaluate.WALL_BY_PHASE.clear()
     line = evaluate.wall_lines(args, test, sweep, [], 90.0)[0]
     assert line == ("Wall time 1.5 min for the episodes run now; 4.0 s per test episode in a worker, 30.0 episodes per "
-                    "minute with 2 workers (5 episodes in all, of which copies not run twice: 1 episodes without "
-                    "self-correction whose twin with it never rolled back, and 2 with it whose every step a run at "
-                    "another tau decided alike).\n")
+                    "minute with 2 workers (6 episodes in all, of which copies not run twice: 1 episodes without "
+                    "self-correction whose twin with it never rolled back, 1 with the simulator's truth as d where no "
+                    "step failed without it, and 2 with self-correction whose every step a run at another tau decided "
+                    "alike).\n")
