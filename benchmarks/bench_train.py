@@ -1,6 +1,7 @@
 """Time per training iteration at the default sizes, phase 1 and phase 2, with a breakdown by part.
 
     python benchmarks/bench_train.py            # about a minute on 2 cores
+    python benchmarks/bench_train.py --against HEAD~1   # that revision first, then this tree
 
 Batches are real demo transitions (one demo per task, generated into --cache when missing) at
 the default batch size (sgf.Config.batch_size) with augmentation, as train.py draws them (in one
@@ -26,6 +27,7 @@ sys.path.insert(0, ROOT)
 import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
+from profile_episode import against  # noqa: E402
 
 TARGET_PHASE2_S = 0.3
 
@@ -49,7 +51,13 @@ def main(argv=None):
     p.add_argument("--cache", default="cache/demos", help="demo cache; one demo per task is generated into it when missing")
     p.add_argument("--repeats", type=int, default=10, help="timed runs per part (the median is reported)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--against", default="", help="a git revision to measure first, in a temporary worktree, "
+                   "with the same arguments (the same demo cache)")
     args = p.parse_args(argv)
+    if args.against:
+        against(args.against, "bench_train.py", ["--cache", os.path.abspath(args.cache), "--repeats", str(args.repeats),
+                                                 "--threads", str(args.threads)])
+        print("this tree:")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = sgf.Config()

@@ -70,8 +70,9 @@ def main() -> None:
                         "with the same arguments (the same checkpoint file)")
     a = parser.parse_args()
     if a.against:
-        against(a.against, ["--checkpoint", os.path.abspath(a.checkpoint), "--tasks", a.tasks, "--episodes",
-                            str(a.episodes), "--condition", a.condition, "--tau", str(a.tau)])
+        against(a.against, "profile_episode.py", ["--checkpoint", os.path.abspath(a.checkpoint), "--tasks", a.tasks,
+                                                  "--episodes", str(a.episodes), "--condition", a.condition,
+                                                  "--tau", str(a.tau)])
         print("this tree:")
     torch.set_num_threads(1)
     args = evaluate.parse_args(["--checkpoint", a.checkpoint, "--tau", str(a.tau)])
@@ -99,16 +100,15 @@ def main() -> None:
           f"budget, {budget_wall / len(jobs):.2f} s (no profiler)")
 
 
-def against(revision: str, argv: list) -> None:
-    """This benchmark at `revision`, run in a temporary git worktree of it, its lines printed."""
+def against(revision: str, script: str, argv: list) -> None:
+    """benchmarks/SCRIPT at `revision`, run in a temporary git worktree of it, its lines printed."""
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
     with tempfile.TemporaryDirectory() as folder:
         tree = os.path.join(folder, "tree")
         subprocess.run(["git", "-C", root, "worktree", "add", "--detach", "-q", tree, revision], check=True)
         try:
             print(f"{revision}:", flush=True)
-            subprocess.run([sys.executable, os.path.join(tree, "benchmarks", "profile_episode.py"), *argv], cwd=tree,
-                           check=True)
+            subprocess.run([sys.executable, os.path.join(tree, "benchmarks", script), *argv], cwd=tree, check=True)
         finally:
             subprocess.run(["git", "-C", root, "worktree", "remove", "--force", tree], check=True)
 
