@@ -721,16 +721,13 @@ class VoxelEncoder(nn.Module):
         fine = self.stem(voxels)  # [B,10,R,R,R] -> [B,C/2,R,R,R]
         coarse = self.down(fine)  # -> [B,C,R/2,R/2,R/2]
         # fuse(cat(fine, nearest_up(coarse))) with the 1x1 conv split in its two halves: a 1x1
-        # conv commutes with nearest upsampling, so the coarse half runs at R/2 and each coarse
-        # voxel's result is added to its 2^3 fine voxels by broadcasting
-        B, C, h = coarse.shape[0], coarse.shape[1], coarse.shape[2]
+        # conv commutes with nearest upsampling, so the coarse half runs at R/2 and is upsampled
+        # after it (each coarse voxel's result added to its 2^3 fine voxels)
         conv = self.fuse[0]
         from_fine = F.conv3d(fine, conv.weight[:, : fine.shape[1]], conv.bias)  # [B,C,R,R,R]
         from_coarse = F.conv3d(coarse, conv.weight[:, fine.shape[1]:])  # [B,C,R/2,R/2,R/2]
-        # [B,C,R,R,R] -> [B,C,h,2,h,2,h,2]: fine voxel (2a+u, 2b+v, 2c+w) sits at [a,u,b,v,c,w],
-        # so coarse voxel (a, b, c) [B,C,h,1,h,1,h,1] broadcasts over its 2^3 fine voxels
-        out = from_fine.view(B, C, h, 2, h, 2, h, 2) + from_coarse[:, :, :, None, :, None, :, None]
-        return self.fuse[1](out.view(B, C, 2 * h, 2 * h, 2 * h))  # [B,C,R,R,R]
+        out = from_fine + F.interpolate(from_coarse, size=from_fine.shape[2:], mode="nearest")
+        return self.fuse[1](out)  # [B,C,R,R,R]
 
 
 # ----------------------------------------------------------------------------------------------
