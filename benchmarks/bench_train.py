@@ -27,7 +27,7 @@ sys.path.insert(0, ROOT)
 import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
-from profile_episode import against  # noqa: E402
+from benchmarks.profile_episode import against  # noqa: E402 (a namespace package under ROOT)
 
 TARGET_PHASE2_S = 0.3
 
