@@ -23,7 +23,6 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import evaluate  # noqa: E402
-import tasks  # noqa: E402
 
 DETECTOR_ROWS = (("eq8", "foresight, Eq. (8) Chamfer (m^2)"),
                  ("visible_outliers", "foresight, visible outlier share (not Eq. 8)"),
@@ -117,8 +116,9 @@ def failure_kind_table(base: list) -> list[str]:
             + evaluate.markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n"]
 
 
-DEFAULTS = {**tasks.INJECTED_FAILURES, "episodes": evaluate.Args.injected_episodes, "perturbations": "none",
-            "sweep": "none", "injected_episodes": 0}  # the main command's injected-failure extra (injected_experiment)
+EXTRA = evaluate.injected_experiment(evaluate.Args())  # the main command's injected-failure extra
+DEFAULTS = {k: getattr(EXTRA, k) for k in ("slip_prob", "disturbance_prob", "episodes", "self_correction", "baselines",
+                                           "perturbations", "sweep", "injected_episodes")}  # its settings, its keys
 
 
 def parse_args(argv=None) -> evaluate.Args:
