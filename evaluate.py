@@ -941,18 +941,18 @@ def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
     tau' (tau' = inf for the 'off' twin) whose every d lies on the same side of tau as of tau'
     is the job's episode step for step. They are recorded as the jobs' own, marked `repeats`,
     and not run."""
-    def episode(r: dict) -> tuple:  # the same episode, whichever table ran it, with or without rollbacks
+    def same_episode(r: dict) -> tuple:  # whichever table ran it, with or without rollbacks
         return (TWINS.get(r["condition"], r["condition"]), *episode_of(r)[1:])
     runs_of = {}
     for r in runs:
-        runs_of.setdefault(episode(r), []).append(r)
+        runs_of.setdefault(same_episode(r), []).append(r)
 
     def same_decisions(r: dict, tau: float) -> bool:
         ran_at = math.inf if r["condition"] in TWINS else r["tau"]
         return all((s["d"] > tau) == (s["d"] > ran_at) for s in r["steps"])
     copies = []
     for j in jobs:
-        same = [r for r in runs_of.get(episode(j), []) if same_decisions(r, j["tau"])]
+        same = [r for r in runs_of.get(same_episode(j), []) if same_decisions(r, j["tau"])]
         if j["key"] not in done and same:
             copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
     record(copies, results_path, done)
