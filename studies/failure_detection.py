@@ -15,6 +15,7 @@ tables in their reports too (the policy-failure oracle's labels beside the injec
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 
@@ -116,9 +117,9 @@ def failure_kind_table(base: list) -> list[str]:
             + evaluate.markdown_table(["failure", "steps"] + [label for _, label in DETECTOR_ROWS], by_event) + "\n"]
 
 
-EXTRA = evaluate.injected_experiment(evaluate.Args())  # the main command's injected-failure extra
-DEFAULTS = {k: getattr(EXTRA, k) for k in ("slip_prob", "disturbance_prob", "episodes", "self_correction", "baselines",
-                                           "perturbations", "sweep", "injected_episodes")}  # its settings, its keys
+PROTOCOL, EXTRA = evaluate.Args(), evaluate.injected_experiment(evaluate.Args())  # the main command's injected extra
+DEFAULTS = {f.name: getattr(EXTRA, f.name) for f in dataclasses.fields(EXTRA)
+            if getattr(EXTRA, f.name) != getattr(PROTOCOL, f.name)}  # what the extra changes: its settings, its keys
 
 
 def parse_args(argv=None) -> evaluate.Args:
