@@ -2452,7 +2452,7 @@ class Workers:
     the jobs still running."""
 
     def __init__(self, n: int):
-        self.n, self.pool = n, None
+        self.n, self.pool, self.busy = n, None, False
 
     def __enter__(self) -> "Workers":
         return self
@@ -2461,10 +2461,16 @@ class Workers:
         self.close()
 
     def close(self) -> None:
+        """Idle, the workers finish and exit; with jobs still running (a run left early), they are
+        killed. Pool.terminate alone is not used on an idle pool: its teardown races with the
+        workers' own exit and can hang (CPython issues 96995, 78178)."""
         if self.pool is not None:
-            self.pool.terminate()  # idle after the last result; early, it cancels the running jobs
+            if self.busy:
+                self.pool.terminate()
+            else:
+                self.pool.close()
             self.pool.join()
-            self.pool = None
+            self.pool, self.busy = None, False
 
     def start(self):
         if self.pool is None:
@@ -2488,10 +2494,12 @@ class Workers:
             return
         if not pending:
             return
+        self.busy = True
         try:
             if ordered:
                 assert then is None, "an ordered run takes no follow-up jobs"
                 yield from self.start().imap(function, pending)
+                self.busy = False
                 return
             finished = queue.SimpleQueue()  # filled by the pool's result thread
 
@@ -2506,6 +2514,7 @@ class Workers:
                     raise result
                 yield result
                 running += submit(then(result) if then else []) - 1
+            self.busy = False
         except BaseException:  # left early, by a break or an exception: cancel the jobs still running
             self.close()
             raise

@@ -3,6 +3,7 @@ when a result lets them (`then`), and what leaving early or a failing job does."
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
 
@@ -15,6 +16,11 @@ def square(x: int) -> int:
 
 def pid_of(_) -> int:
     return os.getpid()
+
+
+def sleep_for(seconds: float) -> float:
+    time.sleep(seconds)
+    return seconds
 
 
 def fail_on_three(x: int) -> int:
@@ -58,3 +64,19 @@ def test_a_failing_job_raises_here_and_leaving_early_stops_the_workers():
             break
         assert workers.pool is None
         assert sorted(workers.run(square, [1, 2])) == [1, 4]  # and started again for the next batch
+
+
+def test_idle_workers_are_closed_and_busy_ones_killed():
+    """Idle, the pool is closed (its workers finish and exit; Pool.terminate's teardown can hang
+    on an idle pool); with a job still running when the `with` block ends, it is killed at once."""
+    with tasks.Workers(2) as workers:
+        assert sorted(workers.run(square, [1, 2])) == [1, 4]
+        pool, calls = workers.pool, []
+        pool.terminate = lambda: calls.append("terminate")
+    assert calls == [] and workers.pool is None
+    assert all(p.exitcode == 0 for p in pool._pool)
+    start = time.monotonic()
+    with tasks.Workers(2) as workers:
+        run = workers.run(sleep_for, [0.0, 60.0])
+        assert next(run) == 0.0  # the 60-second job is still running as the block ends
+    assert workers.pool is None and time.monotonic() - start < 30
