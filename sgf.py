@@ -707,14 +707,26 @@ def voxelize(points: torch.Tensor, colors: torch.Tensor, bounds, resolution: int
 # f_sem, Eq. (9): a multi-scale voxel encoder (a shallow 3D U-Net)
 # ----------------------------------------------------------------------------------------------
 
+class Conv3d(nn.Conv3d):
+    """nn.Conv3d through oneDNN on a CPU at every batch size. For one example this small,
+    PyTorch's kernel choice falls to its im2col convolution, 4-8x slower here than the oneDNN
+    kernel that the training batches get (and a few ulp away from it)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[0] == 1 and x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available():
+            return torch.ops.aten.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
+                                                     self.dilation, self.groups)
+        return super().forward(x)
+
+
 class VoxelEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         C = cfg.encoder_channels
         # the full-resolution layers set the cost on a CPU, so the fine scale is kept narrow
-        self.stem = nn.Sequential(nn.Conv3d(VOXEL_CHANNELS, C // 2, 3, padding=1), nn.GELU())
-        self.down = nn.Sequential(nn.Conv3d(C // 2, C, 3, stride=2, padding=1), nn.GELU(),
-                                  nn.Conv3d(C, C, 3, padding=1), nn.GELU())
+        self.stem = nn.Sequential(Conv3d(VOXEL_CHANNELS, C // 2, 3, padding=1), nn.GELU())
+        self.down = nn.Sequential(Conv3d(C // 2, C, 3, stride=2, padding=1), nn.GELU(),
+                                  Conv3d(C, C, 3, padding=1), nn.GELU())
         self.fuse = nn.Sequential(nn.Conv3d(C // 2 + C, C, 1), nn.GELU())
 
     def forward(self, voxels: torch.Tensor) -> torch.Tensor:

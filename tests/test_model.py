@@ -158,6 +158,27 @@ def test_nearest_upsampling_path_equals_the_concatenation_it_replaces(vocab):
     torch.testing.assert_close(enc(voxels), want, rtol=1e-12, atol=1e-12)
 
 
+def test_f_sem_of_one_example_is_its_row_of_a_batch():
+    """At evaluation f_sem sees one observation: it computes, to the bit, what a training batch
+    computes for that example (sgf.Conv3d keeps batch 1 on the batches' kernel), at the default
+    grid, where PyTorch would otherwise pick another kernel for one example; with gradients too."""
+    torch.manual_seed(0)
+    cfg = sgf.Config()
+    enc = sgf.VoxelEncoder(cfg)
+    R = cfg.voxel_resolution
+    voxels = torch.rand(3, sgf.VOXEL_CHANNELS, R, R, R) * (torch.rand(3, 1, R, R, R) < 0.05)
+    with torch.no_grad():
+        batch = enc(voxels)
+        for i in range(3):
+            assert torch.equal(enc(voxels[i:i + 1]), batch[i:i + 1])
+    one = voxels[:1].clone().requires_grad_()
+    enc(one).square().sum().backward()
+    rows = voxels.clone().requires_grad_()
+    enc.zero_grad()
+    enc(rows)[:1].square().sum().backward()
+    torch.testing.assert_close(one.grad, rows.grad[:1], rtol=1e-5, atol=1e-7)
+
+
 def test_conditioned_patches_tell_every_voxel_the_instruction_and_the_stage(cfg, vocab, batch):
     """The instruction and proprioception reach each patch token directly: with the latents'
     cross-attention cut (its output zeroed), the heatmap still changes with the words and with
