@@ -2494,30 +2494,29 @@ class Workers:
             return
         if not pending:
             return
+        finished = queue.SimpleQueue()  # filled by the pool's result thread
+
+        def submit(more: list) -> int:
+            for job in more:
+                self.start().apply_async(function, (job,), callback=finished.put, error_callback=finished.put)
+            return len(more)
         self.busy = True
         try:
             if ordered:
                 assert then is None, "an ordered run takes no follow-up jobs"
                 yield from self.start().imap(function, pending)
-                self.busy = False
-                return
-            finished = queue.SimpleQueue()  # filled by the pool's result thread
-
-            def submit(more: list) -> int:
-                for job in more:
-                    self.start().apply_async(function, (job,), callback=finished.put, error_callback=finished.put)
-                return len(more)
-            running = submit(pending)
-            while running:
-                result = finished.get()
-                if isinstance(result, BaseException):
-                    raise result
-                yield result
-                running += submit(then(result) if then else []) - 1
-            self.busy = False
+            else:
+                running = submit(pending)
+                while running:
+                    result = finished.get()
+                    if isinstance(result, BaseException):
+                        raise result
+                    yield result
+                    running += submit(then(result) if then else []) - 1
         except BaseException:  # left early, by a break or an exception: cancel the jobs still running
             self.close()
             raise
+        self.busy = False  # every result is in: the workers are idle
 
 
 def _ignore_interrupts() -> None:
