@@ -11,8 +11,9 @@ within one bin (circularly), the gripper flag. Also split by the index of the ke
 demo, since the first key pose is the hardest. Each miss (more than one voxel off on some axis)
 is sorted by where the prediction went: onto another key pose of the same demo (within one voxel
 of its target: the wrong stage), a near miss (2-3 voxels off), or elsewhere; and for every task,
-the accuracy of each key pose index, so a task's weak stage shows. Missing demos are generated
-into --cache. Prints markdown tables; --json writes the numbers.
+the accuracy of each key pose index, so a task's weak stage shows. The key poses that must choose
+an object by its colour word (CHOOSING) are also reported apart from the rest. Missing demos are
+generated into --cache. Prints markdown tables; --json writes the numbers.
 """
 from __future__ import annotations
 
@@ -33,6 +34,11 @@ import train  # noqa: E402
 METRICS = ("trans_1", "trans", "rot_1", "grip")
 NAMES = {"trans_1": "voxel <= 1", "trans": "exact voxel", "rot_1": "rotation <= 1 bin", "grip": "gripper"}
 MISS_KINDS = ("another key pose of the demo", "2-3 voxels off", "elsewhere")
+# The key poses (by index in the expert's demo) whose target is an object named by its colour word:
+# push buttons' approach to and press of the first button, stack blocks' reach for each block of the
+# named colour, reach and drag's drag toward the named target, slide block's approach (its side
+# depends on where the named target is).
+CHOOSING = {"push_buttons": (0, 1), "stack_blocks": (0, 3, 6), "reach_and_drag": (2,), "slide_block_to_target": (0,)}
 
 
 def miss_kind(predicted: torch.Tensor, target: torch.Tensor, k: int) -> str | None:
@@ -56,6 +62,12 @@ def key_poses(model, demos: list[dict], cfg, vocab) -> list[tuple[int, dict, str
         out += [(k, {m: bool(hits[m][k]) for m in METRICS}, miss_kind(a["trans_index"], batch["trans_index"], k))
                 for k in range(len(batch["trans_index"]))]
     return out
+
+
+def split_choosing(task: str, results: list) -> tuple[list, list]:
+    """key_poses results of one task -> (those at a CHOOSING index of that task, the others)."""
+    picks = CHOOSING.get(task, ())
+    return [r for r in results if r[0] in picks], [r for r in results if r[0] not in picks]
 
 
 def shares(results: list) -> dict:
@@ -87,11 +99,13 @@ def main(argv=None):
     tasks.generate_demos(names, args.demos, args.cache, split="val", workers=1, image_size=cfg.image_size,
                          n_views=cfg.n_views)
     torch.set_num_threads(1)
-    rows, every, kinds, stages = {}, [], {}, {}
+    rows, every, kinds, stages, choosing, others = {}, [], {}, {}, [], []
     for name in names:
         demos = [tasks.load_demo(path) for path in sorted(tasks.list_demos(args.cache, [name], "val"))[: args.demos]]
         results = key_poses(model, demos, cfg, vocab)
         every += results
+        chosen, rest = split_choosing(name, results)
+        choosing, others = choosing + chosen, others + rest
         rows[name] = shares(results)
         kinds[name] = {kind: sum(miss == kind for _, _, miss in results) for kind in MISS_KINDS}
         stages[name] = {k: [sum(miss is None for j, _, miss in results if j == k), sum(j == k for j, _, _ in results)]
@@ -100,6 +114,9 @@ def main(argv=None):
     by_index = {k: shares([r for r in every if r[0] == k]) for k in sorted({r[0] for r in every})}
     rows["mean over tasks"] = {m: sum(rows[n][m] for n in names) / len(names) for m in METRICS}
     rows["mean over tasks"]["n"] = sum(rows[n]["n"] for n in names)
+    if choosing:
+        rows["choosing by colour word"] = shares(choosing)
+        rows["all others"] = shares(others)
 
     print(f"\n{args.checkpoint}: {args.demos} validation demos per task ({time.time() - start:.0f} s)\n")
     print("| task | key poses | " + " | ".join(NAMES[m] for m in METRICS) + " |")

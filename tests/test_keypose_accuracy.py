@@ -34,6 +34,16 @@ def test_two_or_three_voxels_off_is_a_near_miss_and_further_is_elsewhere():
     assert kind([30, 30, 30]) == "elsewhere"
 
 
+def test_the_choosing_key_poses_are_split_from_the_rest_by_task_and_index():
+    hit, miss = {m: True for m in ka.METRICS}, {m: False for m in ka.METRICS}
+    results = [(0, miss, "elsewhere"), (1, hit, None), (2, hit, None), (3, miss, "elsewhere"), (6, hit, None)]
+    chosen, rest = ka.split_choosing("stack_blocks", results)  # its reaches: key poses 0, 3 and 6
+    assert [k for k, _, _ in chosen] == [0, 3, 6] and [k for k, _, _ in rest] == [1, 2]
+    assert ka.shares(chosen)["trans_1"] == 1 / 3 and ka.shares(rest)["trans_1"] == 1.0
+    chosen, rest = ka.split_choosing("reach_and_drag", results)  # its drag: key pose 2
+    assert [k for k, _, _ in chosen] == [2] and len(rest) == 4
+    assert ka.split_choosing("close_jar", results) == ([], results)  # no choice by colour
+
 
 def test_one_pass_gives_the_training_metric_and_sorts_each_miss():
     """key_poses' shares over two synthetic demos equal train.measure_accuracy on the same key
