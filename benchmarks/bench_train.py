@@ -10,10 +10,17 @@ its own inputs (detached from the parts before it), median of --repeats runs aft
 encoder f_sem, transformer f_action, regressor f_reg, predictor f_predict, renderer (every
 render of Eq. 4 and Eq. 7 for the batch) and Chamfer (Eq. 7's term for the batch). Target: a
 phase-2 iteration <= 0.3 s on 2 cores.
+
+Then a whole training step (train.train_step: forward, backward, clipping, LAMB) on one thread at
+one process's batch (train.py's default splits the batch over 2 processes), in float32 and with
+Config.bfloat16, the two alternated in one process; the fastest of --repeats of each. On a CPU
+without bfloat16 units that comparison is skipped with a line saying so (train.py falls back to
+float32 there).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -145,6 +152,37 @@ def main(argv=None):
     total = phase2 + rows[0][1]
     print(f"\nphase-2 iteration with data: {total:.3f} s (target <= {TARGET_PHASE2_S} s: "
           f"{'met' if total <= TARGET_PHASE2_S else 'NOT met'})")
+    compare_precisions(cfg, vocab, batches, args.repeats)
+
+
+def compare_precisions(cfg, vocab, batches, repeats: int) -> None:
+    """train_step in float32 and with cfg.bfloat16, alternated, one thread, one process's batch."""
+    print(f"\nfloat32 against bfloat16 autocast: {os.cpu_count()} cores, bfloat16 units: "
+          f"{'yes' if train.has_bfloat16_units('cpu') else 'no'}")
+    if not train.has_bfloat16_units("cpu"):
+        print("no bfloat16 units on this CPU (autocast would emulate them, slower): train.py trains in float32 here")
+        return
+    torch.set_num_threads(1)
+    share = cfg.batch_size // 2
+    small = [{k: v[:share] for k, v in b.items()} for b in batches]
+    trainers = {}
+    for name, bf16 in (("float32", False), ("bfloat16", True)):
+        c = dataclasses.replace(cfg, bfloat16=bf16)
+        torch.manual_seed(0)
+        model = sgf.ForesightPolicy(c, vocab)
+        trainers[name] = (train.PolicyLoss(model), train.make_optimizer(model, c))
+    print(f"\n| train_step, batch {share}, 1 thread (fastest of {repeats}) | float32 ms | bfloat16 ms | speed-up |")
+    print("|---|---|---|---|")
+    for phase in (1, 2):
+        best = {name: float("inf") for name in trainers}
+        for i in range(repeats + 1):  # the first round warms up
+            for name, (trainer, optimizer) in trainers.items():
+                t0 = time.perf_counter()
+                train.train_step(trainer, optimizer, small[i % len(small)], phase, lr=1e-4, grad_clip=cfg.grad_clip)
+                if i:
+                    best[name] = min(best[name], time.perf_counter() - t0)
+        print(f"| phase {phase} | {1e3 * best['float32']:.0f} | {1e3 * best['bfloat16']:.0f} | "
+              f"{best['float32'] / best['bfloat16']:.2f}x |")
 
 
 if __name__ == "__main__":
