@@ -33,6 +33,7 @@ Shridhar et al. 2022, "Perceiver-Actor" (PerAct).
 """
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from dataclasses import dataclass
@@ -120,6 +121,7 @@ class Config:
     n_layers: int = 4  # self-attention layers of f_action; paper (PerAct): 6
     n_heads: int = 4  # attention heads (not given in the paper)
     max_tokens: int = 20  # instruction length (the longest template has 17 words); PerAct: 77 CLIP tokens
+    color_prior: bool = True  # colour words carry their palette RGB, f_sem sees where it is (PALETTE); PerAct: CLIP
     proprio_dim: int = 4  # gripper open, two finger positions, timestep
     timestep_scale: float = 0.1  # proprio timestep = keyframes executed x this
     rotation_bins: int = 72  # per Euler axis, 5 degrees each (paper, PerAct)
@@ -152,12 +154,14 @@ class Config:
     warmup_fraction: float = 0.05  # linear warm-up over this share of the iterations, then cosine (not in the paper)
     weight_decay: float = 1e-6  # not given in the paper
     grad_clip: float = 1.0  # global gradient norm clip (0: none; not in the paper)
+    bfloat16: bool = True  # training's f_sem and f_action under bfloat16 autocast; weights, losses, renders float32
     batch_size: int = 4  # paper: 2; split over train.py's two processes
-    iterations: int = 4000  # paper: 300000
+    iterations: int = 8000  # paper: 300000
     phase1_fraction: float = 0.8  # paper: 3000 / 300000
     # SE(3) augmentation (PerAct: +-0.125 m, +-45 deg yaw over a 1 m workspace)
     aug_translation: float = 0.03  # m, uniform in [-a, a] along x and y
     aug_yaw: float = 10.0  # degrees, uniform in [-a, a] about the workspace centre
+    aug_red_blue: float = 0.5  # share of examples whose painted objects and colour words swap red and blue
     # Algorithm 1
     rollback_noise: float = 0.001  # eps ~ N(0, 1) x 0.001 on the position (paper)
     tau: float = 0.0004  # Eq. (8)'s threshold, m^2 (paper: 0.40, units not given), for --detector eq8 without
@@ -347,6 +351,17 @@ def _overlaps(uv: torch.Tensor, Sigma2d: torch.Tensor, opacities: torch.Tensor, 
         return gid, row * width + col
 
 
+def in_own_precision(function):
+    """Run `function` with autocast off, so a float32 call stays float32 inside a bfloat16 region."""
+    @functools.wraps(function)
+    def run(*args, **kwargs):
+        device = next(a for a in (*args, *kwargs.values()) if torch.is_tensor(a)).device
+        with torch.autocast(device.type, enabled=False):
+            return function(*args, **kwargs)
+    return run
+
+
+@in_own_precision
 def render_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
                      opacities: torch.Tensor, colors: torch.Tensor, camera: Camera,
                      features: torch.Tensor | None = None) -> dict:
@@ -583,6 +598,7 @@ class ForesightPredictor(nn.Module):
 # Chamfer distance: Eq. (8)
 # ----------------------------------------------------------------------------------------------
 
+@in_own_precision
 def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Eq. (8): mean_x min_y |x-y|^2 + mean_y min_x |x-y|^2 for clouds x [N,3], y [M,3].
 
@@ -719,12 +735,17 @@ class Conv3d(nn.Conv3d):
         return super().forward(x)
 
 
+def observation_channels(cfg: Config) -> int:
+    """The channels of o: PerAct's ten, and with cfg.color_prior the colour matches (color_match)."""
+    return VOXEL_CHANNELS + (COLOR_MATCH_WORDS if cfg.color_prior else 0)
+
+
 class VoxelEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         C = cfg.encoder_channels
         # the full-resolution layers set the cost on a CPU, so the fine scale is kept narrow
-        self.stem = nn.Sequential(Conv3d(VOXEL_CHANNELS, C // 2, 3, padding=1), nn.GELU())
+        self.stem = nn.Sequential(Conv3d(observation_channels(cfg), C // 2, 3, padding=1), nn.GELU())
         self.down = nn.Sequential(Conv3d(C // 2, C, 3, stride=2, padding=1), nn.GELU(),
                                   Conv3d(C, C, 3, padding=1), nn.GELU())
         self.fuse = nn.Sequential(nn.Conv3d(C // 2 + C, C, 1), nn.GELU())
@@ -767,19 +788,70 @@ class AttentionBlock(nn.Module):
         return q + self.mlp(self.norm_mlp(q))
 
 
-class LanguageEncoder(nn.Module):
-    """Word embeddings + positions + one self-attention layer: the stand-in for CLIP's text tower."""
+# The stand-in for what CLIP knows of colour words, declared as psi stands in for Stable Diffusion:
+# a colour word's embedding carries its palette value in COLOR_DIMS fixed dimensions, so f_action
+# can learn one comparison between a word's colour and a voxel's instead of one link per word.
+PALETTE = {  # RLBench's 20 colour names and values (rlbench/const.py); tasks.py paints with them
+    "red": (1.0, 0.0, 0.0), "maroon": (0.5, 0.0, 0.0), "lime": (0.0, 1.0, 0.0),
+    "green": (0.0, 0.5, 0.0), "blue": (0.0, 0.0, 1.0), "navy": (0.0, 0.0, 0.5),
+    "yellow": (1.0, 1.0, 0.0), "cyan": (0.0, 1.0, 1.0), "magenta": (1.0, 0.0, 1.0),
+    "silver": (0.75, 0.75, 0.75), "gray": (0.5, 0.5, 0.5), "orange": (1.0, 0.5, 0.0),
+    "olive": (0.5, 0.5, 0.0), "purple": (0.5, 0.0, 0.5), "teal": (0.0, 0.5, 0.5),
+    "azure": (0.0, 0.5, 1.0), "violet": (0.5, 0.0, 1.0), "rose": (1.0, 0.0, 0.5),
+    "black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0),
+}
+COLOR_DIMS = 4  # the palette's r, g, b and a 1 that says "a colour word"; zeros for every other word
+# With the same knowledge f_sem sees where the named colours are: per colour word, how near each
+# voxel's colour is to the word's paint under some shade of light.
+COLOR_MATCH_WORDS = 3  # the instruction's first three colour words (push buttons names three)
+SHADE = (0.55, 0.95)  # a lit face shows its paint times this (the front camera, measured)
+COLOR_MATCH_SIGMA = 0.1  # rgb distance at which the match falls to exp(-1/2)
 
-    def __init__(self, vocab_size: int, cfg: Config):
+
+def word_colors(vocab: Vocabulary) -> torch.Tensor:
+    """[len(vocab), COLOR_DIMS]: each token's (palette rgb, 1) if it is a colour word, else zeros."""
+    known = torch.zeros(len(vocab), COLOR_DIMS)
+    for word, i in vocab.index.items():
+        if word in PALETTE:
+            known[i] = torch.tensor([*PALETTE[word], 1.0])
+    return known
+
+
+def color_match(voxels: torch.Tensor, word_colors: torch.Tensor) -> torch.Tensor:
+    """voxels [B,10,R,R,R], the instruction's words as word_colors rows [B,L,4] ->
+    [B,COLOR_MATCH_WORDS,R,R,R]: occupancy x exp(-|rgb - s c|^2 / (2 sigma^2)) for the paint c of
+    each of the first colour words, s the best shade in SHADE; zeros where there are fewer words.
+    With cfg.color_prior these channels follow PerAct's ten in o, the input of f_sem."""
+    first = torch.argsort((word_colors[..., 3] == 0).to(torch.int8), dim=1, stable=True)[:, :COLOR_MATCH_WORDS]
+    words = torch.gather(word_colors, 1, first[..., None].expand(-1, -1, COLOR_DIMS))  # [B,K,4]
+    paint, present = words[..., :3], words[..., 3]  # [B,K,3], [B,K]
+    rgb, occupied = voxels[:, 3:6], voxels[:, 9]  # [B,3,R,R,R], [B,R,R,R]
+    grid = (...,) + (None,) * 3
+    shade = torch.einsum("bkc,bcxyz->bkxyz", paint, rgb) / (paint ** 2).sum(-1).clamp_min(1e-6)[grid]
+    shade = shade.clamp(*SHADE)  # [B,K,R,R,R]; any shade for black, whose paint is 0
+    d2 = ((rgb[:, None] - shade[:, :, None] * paint[..., None, None, None]) ** 2).sum(2)  # [B,K,R,R,R]
+    return occupied[:, None] * present[grid] * torch.exp(-d2 / (2 * COLOR_MATCH_SIGMA ** 2))
+
+
+class LanguageEncoder(nn.Module):
+    """Word embeddings + positions + one self-attention layer: the stand-in for CLIP's text tower.
+    With cfg.color_prior the first COLOR_DIMS dimensions of each word are fixed (PALETTE)."""
+
+    def __init__(self, vocab: Vocabulary, cfg: Config):
         super().__init__()
-        self.embed = nn.Embedding(vocab_size, cfg.latent_dim, padding_idx=PAD)
+        self.embed = nn.Embedding(len(vocab), cfg.latent_dim, padding_idx=PAD)
         self.position = nn.Parameter(torch.randn(cfg.max_tokens, cfg.latent_dim) * INIT_STD)
         self.block = AttentionBlock(cfg.latent_dim, cfg.n_heads)
+        self.color_prior = cfg.color_prior
+        self.register_buffer("word_colors", word_colors(vocab), persistent=False)  # derived from the vocabulary
 
     def forward(self, tokens: torch.Tensor):
         pad = tokens == PAD  # [B,L]
         pad = pad & ~pad.all(1, keepdim=True)  # an empty instruction still attends to its pads
-        x = self.embed(tokens) + self.position[: tokens.shape[1]]  # [B,L] -> [B,L,D]
+        x = self.embed(tokens)  # [B,L] -> [B,L,D]
+        if self.color_prior:
+            x = torch.cat([self.word_colors[tokens], x[..., COLOR_DIMS:]], -1)
+        x = x + self.position[: tokens.shape[1]]
         return self.block(x, padding_mask=pad), pad
 
 
@@ -792,7 +864,7 @@ class ActionTransformer(nn.Module):
     into its p^3 voxels, plus a per-voxel term from f_sem), and rotation / gripper / collision
     from the features at the chosen voxel and a global max-pool."""
 
-    def __init__(self, vocab_size: int, cfg: Config):
+    def __init__(self, vocab: Vocabulary, cfg: Config):
         super().__init__()
         C, D, R, p = cfg.encoder_channels, cfg.latent_dim, cfg.voxel_resolution, cfg.patch_size
         if R % p:
@@ -801,7 +873,7 @@ class ActionTransformer(nn.Module):
         n_patches = (R // p) ** 3
         self.patchify = nn.Conv3d(C, D, p, stride=p)
         self.patch_position = nn.Parameter(torch.randn(n_patches, D) * INIT_STD)
-        self.language = LanguageEncoder(vocab_size, cfg)
+        self.language = LanguageEncoder(vocab, cfg)
         self.proprio = nn.Linear(cfg.proprio_dim, D)
         # [pooled words, proprio] -> a vector added to every patch token
         self.condition = nn.Sequential(nn.Linear(2 * D, D), nn.GELU(), nn.Linear(D, D))
@@ -975,7 +1047,7 @@ class ForesightPolicy(nn.Module):
         self.cfg = cfg
         self.vocab = vocab
         self.f_sem = VoxelEncoder(cfg)
-        self.f_action = ActionTransformer(len(vocab), cfg)
+        self.f_action = ActionTransformer(vocab, cfg)
         self.f_reg = GaussianRegressor(cfg)
         self.f_predict = ForesightPredictor(cfg)
         self.psi = psi if psi is not None else SegmentationFeatures(cfg.n_semantic_classes, cfg.feature_dim)
@@ -1003,7 +1075,9 @@ class ForesightPolicy(nn.Module):
         """Phase 1: l_action only. Phase 2: Eq. (11) with the expert's action driving f_predict;
         with lambda_cur = lambda_pre = 0 it is l_action alone (the PerAct-style baseline), and the
         Gaussians are not rendered at all."""
-        z, logits = self(batch)
+        with torch.autocast(batch["voxels"].device.type, dtype=torch.bfloat16, enabled=self.cfg.bfloat16):
+            z, logits = self(batch)
+        z, logits = z.float(), {k: v.float() for k, v in logits.items()}  # everything after f_action in float32
         terms = action_loss(logits, batch, self.cfg)
         if phase == 1 or (self.cfg.lambda_cur == 0 and self.cfg.lambda_pre == 0):  # or PerAct-style
             terms["total"] = terms["action"]
@@ -1210,7 +1284,7 @@ _POSITIVE_INTS = ("image_size", "n_views", "render_views", "voxel_resolution", "
 _COUNTS = ("n_layers", "max_rollbacks", "foresight_iterations", "foresight_rollouts")  # integers >= 0
 _POSITIVE = ("lr", "min_scale", "max_scale", "max_offset", "residual_bound", "foresight_lr")
 _NOT_NEGATIVE = ("grad_clip", "lambda_still", "lambda_flow")
-_FRACTIONS = ("phase1_fraction", "warmup_fraction")
+_FRACTIONS = ("phase1_fraction", "warmup_fraction", "aug_red_blue")
 
 
 def _check_config(cfg) -> None:

@@ -83,16 +83,7 @@ WORKSPACE_BOUNDS = ((0.10, -0.32, -0.01), (0.74, 0.32, 0.63))
 TABLE_SIZE = (1.4, 1.2, 0.05)  # m; x from -0.3 so the robot's base stands on it
 TABLE_COLOR = (0.62, 0.52, 0.42, 1.0)
 
-# RLBench's 20 colour names and values (rlbench/const.py)
-COLORS = {
-    "red": (1.0, 0.0, 0.0), "maroon": (0.5, 0.0, 0.0), "lime": (0.0, 1.0, 0.0),
-    "green": (0.0, 0.5, 0.0), "blue": (0.0, 0.0, 1.0), "navy": (0.0, 0.0, 0.5),
-    "yellow": (1.0, 1.0, 0.0), "cyan": (0.0, 1.0, 1.0), "magenta": (1.0, 0.0, 1.0),
-    "silver": (0.75, 0.75, 0.75), "gray": (0.5, 0.5, 0.5), "orange": (1.0, 0.5, 0.0),
-    "olive": (0.5, 0.5, 0.0), "purple": (0.5, 0.0, 0.5), "teal": (0.0, 0.5, 0.5),
-    "azure": (0.0, 0.5, 1.0), "violet": (0.5, 0.0, 1.0), "rose": (1.0, 0.0, 0.5),
-    "black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0),
-}
+COLORS = sgf.PALETTE  # RLBench's 20 colour names and values
 COLOR_NAMES = tuple(COLORS)
 GREY = (0.55, 0.55, 0.58, 1.0)
 DARK = (0.2, 0.2, 0.22, 1.0)

@@ -28,6 +28,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -179,9 +180,9 @@ def train_step(trainer: nn.Module, optimizer: torch.optim.Optimizer, batch: dict
 # The training loop
 # ----------------------------------------------------------------------------------------------
 
-PHASE2_COST = 2.0  # a phase-2 iteration costs about this many phase-1 iterations (renders); for the ETA only
-PHASE3_COST = 0.37  # a phase-3 step (two threads), caching included, per phase-1 iteration (measured: 5.6 min
-# for 1500 steps after 1.77 phase-1 iterations a second); for the ETA only
+PHASE2_COST = 1.6  # a phase-2 iteration costs about this many phase-1 iterations (renders); for the ETA only
+PHASE3_COST = 0.5  # a phase-3 step (two threads, float32), caching included, per phase-1 iteration (bfloat16);
+# for the ETA only (benchmarks/bench_train.py's step ratios applied to the float32 run's 1.47 and 0.37)
 
 
 def eta_seconds(i: int, cfg: sgf.Config, seconds_per_iteration: dict, stop_at: int = 0) -> float:
@@ -643,7 +644,43 @@ def sample_augmentation(generator: torch.Generator, cfg: sgf.Config) -> dict:
     t[2] = 0.0  # the table sits at the bottom of the workspace; moving it up or down crops it
     yaw = float((torch.rand(1, generator=generator) * 2 - 1) * cfg.aug_yaw)
     views = torch.randperm(cfg.n_views, generator=generator)[: cfg.render_views]
-    return {"translation": t, "yaw": yaw, "views": views}
+    if not cfg.aug_red_blue:  # no draw, so the other augmentations keep their random stream
+        return {"translation": t, "yaw": yaw, "views": views}
+    return {"translation": t, "yaw": yaw, "views": views,
+            "red_blue": bool(torch.rand(1, generator=generator) < cfg.aug_red_blue)}
+
+
+# Colour-swap augmentation. Exchanging the red and blue channels maps RLBench's palette onto itself
+# (red <-> blue, maroon <-> navy, yellow <-> cyan, orange <-> azure, rose <-> violet, olive <-> teal;
+# the other eight stay), and a pixel's shading scales its colour, so it scales the swapped colour the
+# same way. Applied to the pixels of the objects the tasks paint from the palette, and to the colour
+# words of the instruction, it makes another scene of the same task with the same expert actions:
+# every object keeps its place, and the one the instruction names is still the one it names.
+PAINTED_CLASSES = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("block", "target", "button", "jar", "ball", "item"))
+RED_BLUE_WORDS = {word: {rgb: w for w, rgb in sgf.PALETTE.items()}[(r, g, b)[::-1]]
+                  for word, (r, g, b) in sgf.PALETTE.items()}  # a KeyError here: the palette lost the symmetry
+
+
+def swap_red_blue(rgb: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """rgb uint8 [...,H,W,3] with its semantic ids [...,H,W]: the red and blue channels exchanged
+    on the pixels of PAINTED_CLASSES."""
+    out = rgb.copy()
+    painted = np.isin(seg, PAINTED_CLASSES)
+    out[painted] = rgb[painted][:, ::-1]
+    return out
+
+
+def swap_red_blue_words(instruction: str) -> str:
+    return re.sub(r"[A-Za-z]+", lambda m: RED_BLUE_WORDS.get(m.group(0).lower(), m.group(0)), instruction)
+
+
+def red_blue_swapped(demo: dict, k: int) -> dict:
+    """The demo with observations k and k+1 and the instruction colour-swapped (the others as they were)."""
+    rgb = demo["rgb"].copy()
+    rgb[k: k + 2] = swap_red_blue(demo["rgb"][k: k + 2], demo["seg"][k: k + 2])
+    instruction = demo["instruction"]
+    instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
+    return {**demo, "rgb": rgb, "instruction": swap_red_blue_words(instruction)}
 
 
 HALF_TURN_Z = (0.0, 0.0, 0.0, 1.0)  # a half turn about the gripper's own approach (z) axis
@@ -716,11 +753,15 @@ def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, t
     pose = torch.as_tensor(gripper_pose, dtype=torch.float32)
     extra = {} if flow is None else {  # a motion turns with the scene: R_aug v for every row v
         "point_flow": (torch.as_tensor(flow, dtype=torch.float32).reshape(-1, 3)[keep] @ aug[:3, :3].T)[pick]}  # [N,3]
+    voxels = sgf.voxelize(points, colors, cfg.bounds, cfg.voxel_resolution)  # [10,R,R,R]
+    tokens = vocab.encode(instruction, cfg.max_tokens)  # [L]
+    if cfg.color_prior:  # [10+3,R,R,R]: where the instruction's colours are
+        voxels = torch.cat([voxels, sgf.color_match(voxels[None], sgf.word_colors(vocab)[tokens][None])[0]])
     return {**extra,
-        "voxels": sgf.voxelize(points, colors, cfg.bounds, cfg.voxel_resolution),  # [10,R,R,R]
+        "voxels": voxels,
         "points": points[pick], "point_colors": colors[pick],  # [N,3], [N,3]
         "point_labels": labels[pick],  # [N] semantic label of each point's pixel (0 if unknown)
-        "tokens": vocab.encode(instruction, cfg.max_tokens),  # [L]
+        "tokens": tokens,
         "proprio": torch.cat([torch.as_tensor(proprio, dtype=torch.float32),
                               torch.tensor([timestep * cfg.timestep_scale])]),  # [4]
         "gripper_pose": torch.cat([sgf.transform_points(aug, pose[None, :3])[0],
@@ -732,9 +773,12 @@ def make_example(demo: dict, k: int, cfg: sgf.Config, vocab: sgf.Vocabulary, aug
     """Transition k of a demo (observation k, action k, observation k+1) -> model tensors.
 
     With `augment`, the clouds, supervision cameras, gripper pose and action are moved together
-    by one rigid transform (skipped when it would push the action or gripper out of bounds).
+    by one rigid transform (skipped when it would push the action or gripper out of bounds), and
+    with its "red_blue" the scene's painted objects and colour words swap red and blue.
     """
     bounds = cfg.bounds
+    if augment is not None and augment.get("red_blue"):
+        demo = red_blue_swapped(demo, k)
     aug = torch.eye(4)
     pos = torch.as_tensor(demo["action_position"][k], dtype=torch.float32)
     grip_pos = torch.as_tensor(demo["gripper_pose"][k][:3], dtype=torch.float32)
@@ -1080,9 +1124,13 @@ def make_config(args: Args) -> sgf.Config:
         if key not in changes and getattr(cfg, key):
             changes[key] = max(1, round(getattr(cfg, key) * args.iterations / DEFAULT_ITERATIONS))
     try:
-        return dataclasses.replace(cfg, **changes)
+        cfg = dataclasses.replace(cfg, **changes)
     except ValueError as e:
         fail(f"--set: {e}")
+    if cfg.bfloat16 and not has_bfloat16_units(args.device):
+        print(f"bfloat16: no bfloat16 units on this {args.device} (it would run slower), training in float32", flush=True)
+        cfg = dataclasses.replace(cfg, bfloat16=False)
+    return cfg
 
 
 def check_args(args: Args, cfg: sgf.Config) -> None:
@@ -1178,6 +1226,18 @@ def launch_ranks(argv: list[str], n: int) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return next((p.returncode for p in processes if p.returncode != 0), 0)
+
+
+def has_bfloat16_units(device_kind: str) -> bool:
+    """Whether bfloat16 arithmetic is native here: on a CPU without AVX512-BF16 or AMX, autocast
+    emulates it and a step gets slower, not faster."""
+    if device_kind == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def pick_device(args: Args, ranks: Ranks) -> torch.device:

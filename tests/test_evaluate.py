@@ -585,8 +585,11 @@ def test_a_swept_episode_at_the_tests_tau_is_the_test_episode(checkpoint, tmp_pa
     real = evaluate.run_episode(alike[0])
     assert ({k: v for k, v in copies[0].items() if k not in ("repeats", "wall_s")}
             == {k: v for k, v in real.items() if k != "wall_s"})
-    largest = max(s["d"] for s in on["steps"])  # no rollback at the step of the largest d
-    assert evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], largest, args), runs, path,
+    off = next(r for r in runs if r["condition"] == "off")
+    # at the 'on' run's smallest d its step no longer rolls back, and the 'off' twin saw a d above it
+    smallest = min(s["d"] for s in on["steps"])
+    assert smallest < max(s["d"] for s in off["steps"])
+    assert evaluate.copy_unfired(evaluate.make_jobs("sweep", [TASK], [0], 1, ["on"], smallest, args), runs, path,
                                  done) == []
 
 

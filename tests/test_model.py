@@ -150,7 +150,7 @@ def test_nearest_upsampling_path_equals_the_concatenation_it_replaces(vocab):
     fuse(cat(fine, each coarse voxel copied to its 2^3 fine voxels))."""
     torch.manual_seed(0)
     enc = sgf.VoxelEncoder(synthetic.tiny_config()).double()
-    voxels = torch.randn(2, sgf.VOXEL_CHANNELS, 16, 16, 16, dtype=torch.float64)
+    voxels = torch.randn(2, sgf.observation_channels(synthetic.tiny_config()), 16, 16, 16, dtype=torch.float64)
     fine = enc.stem(voxels)
     coarse = enc.down(fine)
     copied = coarse.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
@@ -166,7 +166,7 @@ def test_f_sem_of_one_example_is_its_row_of_a_batch():
     cfg = sgf.Config()
     enc = sgf.VoxelEncoder(cfg)
     R = cfg.voxel_resolution
-    voxels = torch.rand(3, sgf.VOXEL_CHANNELS, R, R, R) * (torch.rand(3, 1, R, R, R) < 0.05)
+    voxels = torch.rand(3, sgf.observation_channels(cfg), R, R, R) * (torch.rand(3, 1, R, R, R) < 0.05)
     with torch.no_grad():
         batch = enc(voxels)
         for i in range(3):
@@ -597,7 +597,7 @@ def test_overfits_a_few_transitions(demo, cfg, vocab):
 # ----------------------------------------------------------------------------------------------
 
 EXAMPLE_SHAPES = {
-    "voxels": (sgf.VOXEL_CHANNELS, 16, 16, 16), "points": (96, 3), "point_colors": (96, 3),
+    "voxels": (sgf.observation_channels(synthetic.tiny_config()), 16, 16, 16), "points": (96, 3), "point_colors": (96, 3),
     "point_labels": (96,), "tokens": (20,), "proprio": (4,), "gripper_pose": (7,), "next_points": (96, 3),
     "trans_index": (3,), "rot_bins": (3,), "grip": (), "coll": (), "action_position": (3,),
     "action_quaternion": (4,), "sup_K": (1, 3, 3), "sup_T": (1, 4, 4), "sup_rgb": (1, 16, 16, 3),
@@ -697,6 +697,10 @@ def test_policy_inputs_of_make_example_and_of_a_live_observation_are_the_front_c
         "proprio": np.append(demo["proprio"][k], k * cfg.timestep_scale),
         "gripper_pose": demo["gripper_pose"][k],
     }
+    if cfg.color_prior:  # the colour matches of the oracle's grid (color_match is pinned by hand elsewhere)
+        grid = torch.from_numpy(expected["voxels"]).float()[None]
+        match = sgf.color_match(grid, sgf.word_colors(vocab)[torch.from_numpy(expected["tokens"])][None])[0]
+        expected["voxels"] = np.concatenate([expected["voxels"], match.numpy()])
     example = train.make_example(demo, k, cfg, vocab)
     live = train.observation_tensors(rgb, depth, demo["intrinsics"][0], demo["world_to_camera"][0], demo["proprio"][k],
                                    demo["gripper_pose"][k], k, synthetic.INSTRUCTION, cfg, vocab, seg=seg)

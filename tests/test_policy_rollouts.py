@@ -86,7 +86,7 @@ def test_iterations_scale_phase_3_unless_set():
     default = config()
     assert (default.foresight_iterations, default.foresight_rollouts) == (4500, 10)
     tiny = config("--iterations", "24")
-    assert (tiny.foresight_iterations, tiny.foresight_rollouts) == (27, 1)  # 24/4000 of the default, at least 1
+    assert (tiny.foresight_iterations, tiny.foresight_rollouts) == (14, 1)  # 24/8000 of the default, at least 1
     given_ = config("--iterations", "24", "--set", "foresight_iterations=5", "--set", "foresight_rollouts=0")
     assert (given_.foresight_iterations, given_.foresight_rollouts) == (5, 0)
 
