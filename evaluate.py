@@ -11,10 +11,11 @@ clean protocol it runs the learned policy under injected slips and knocks, an ex
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
     python evaluate.py --quick --out runs/reference/eval_quick   # a first look: Tables 1 and 3, 3 episodes a cell
 
-Read top to bottom: the command line; the protocol (main, run_evaluation); one episode
-(run_episode, Algorithm 1 at every key pose); the label-free tau rule; the tables; the default d
-beside Eq. (8); the plumbing (jobs, the resume log, the worker processes). The studies beyond
-the paper (studies/README.md) are scripts built on run_episode and run_evaluation.
+Read top to bottom: the protocol (main, run_evaluation); one episode (run_episode, Algorithm 1
+at every key pose); the label-free tau rule; the tables; the default d beside Eq. (8). A fence
+ends the method; below it lies the plumbing (the command line, jobs, the resume log, the worker
+processes). The studies beyond the paper (studies/README.md) are scripts built on run_episode
+and run_evaluation.
 
 Every episode of a run goes to one set of --workers processes. Every finished episode is
 appended to OUT/episodes.jsonl under a key that names the checkpoint by its content; a rerun
@@ -79,104 +80,6 @@ ROW_MEANINGS = {  # the report's legend of its rows, the protocol's and those of
 IGNORE_ROBOT = True  # d compares the scene without the robot's own body (self-filtering)
 EPISODE_VIEWS = 0  # an episode renders the front camera alone: the supervision ring serves training only, and
 # rendering changes no physics, only the time
-
-
-# ----------------------------------------------------------------------------------------------
-# The command line: Args (what --help shows), then parse_args
-# ----------------------------------------------------------------------------------------------
-
-arg = train.arg  # a dataclass field that carries its --help text
-
-
-def setting(default, help: str):
-    """A field of Args that is not a flag of its own: `--set NAME=VALUE` changes it (the studies and
-    the tests use it; the paper's protocol never needs it)."""
-    return dataclasses.field(default=default, metadata={"help": help, "flag": False})
-
-
-@dataclass
-class Args:
-    checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
-                          "committed reference run")
-    baselines: str = arg("", "more rows: comma-separated NAME=CHECKPOINT, each run without self-correction "
-                             "(e.g. peract=runs/peract/weights.pt)")
-    tasks: str = arg("", "comma-separated task names, 'table2' (Table 2's six) or 'all16'; empty or 'all': "
-                         "Table 1's ten (tasks.TASK_NAMES)")
-    episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
-    seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
-    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
-                                  "None: chosen on the validation episodes", type=float)
-    self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
-    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips; "
-                                "with any injection the simulator's truth as d is a row too")
-    disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
-    perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
-    detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
-                                            "(visible_outlier_distance) or 'object-outliers' "
-                                            "(object_outlier_distance, per task object)")
-    workers: int = arg(2, "parallel episode processes")
-    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
-                                          "another --checkpoint's default is the eval folder beside it")
-    quick: bool = arg(False, "a first look: Tables 1 and 3 from 3 test episodes per task and seed, into OUT_quick "
-                             "(its numbers are mostly noise)")
-    # Settings (--set NAME=VALUE)
-    sweep: str = setting("auto", "Table 5's taus: comma-separated, 'auto' (0.5-3 x the chosen tau) or 'none'")
-    sweep_episodes: int = setting(8, "episodes per task for each swept tau (seed 0 only)")
-    perturbation_episodes: int = setting(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
-    val_episodes: int = setting(4, "clean validation episodes per task, without correction, whose d sets tau")
-    tau_quantile: float = setting(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this")
-    injected_episodes: int = setting(3, "after a clean run with self-correction both: test episodes per task and "
-                                        "seed of the learned policy under tasks.INJECTED_FAILURES, into "
-                                        "OUT/results_injected.md (0: none)")
-    pose_noise: float = setting(0.0, "failure injection: sigma of the commanded position noise, m")
-    budget_factor: float = setting(3.0, "key-pose budget per episode = this x the expert's key poses")
-    split: str = setting("test", "the tables' episodes: 'test', or 'val' to compare recipes without the test split "
-                                 "(with seeds 1,2: seed 0's first val_episodes choose tau)")
-    device: str = setting("cpu", "'cpu' or 'cuda'")
-
-
-QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
-SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
-
-
-def parse_setting(text: str) -> tuple[str, object]:
-    """'NAME=VALUE' of one of SETTINGS -> (name, the value in the field's type)."""
-    name, sep, value = text.partition("=")
-    field = next((f for f in SETTINGS if f.name == name.strip().replace("-", "_")), None)
-    if not sep or field is None:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(f.name for f in SETTINGS)}; "
-                                         f"got {text!r}")
-    try:
-        return field.name, type(field.default)(value.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{field.name} takes a {type(field.default).__name__}, got {value!r}")
-
-
-def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
-    """The command line -> Args; a study gives its own description and `defaults` (Args field -> value)."""
-    unknown = set(defaults) - {f.name for f in dataclasses.fields(Args)}
-    assert not unknown, f"not fields of evaluate.Args: {sorted(unknown)}"
-    default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
-    p = argparse.ArgumentParser(description=(description or __doc__).split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    train.add_arguments(p, [f for f in dataclasses.fields(Args) if f not in SETTINGS], default)
-    p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,
-                   metavar="NAME=VALUE", help="change a setting that has no flag (repeatable); each shown as NAME=its default: what it "
-                   "is: " + "; ".join(f"{f.name}={default[f.name]}: {f.metadata['help']}" for f in SETTINGS))
-    parsed = vars(p.parse_args(argv))
-    settings = {f.name: default[f.name] for f in SETTINGS} | dict(parsed.pop("settings", []))
-    args = Args(**parsed, **settings)
-    if args.out == default["out"]:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
-        if os.path.abspath(args.checkpoint) != os.path.abspath(Args.checkpoint):
-            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", os.path.basename(args.out))
-        args.out += "_quick" if args.quick else ""
-    if args.quick:  # the counts the command line left at their defaults
-        for name, value in QUICK.items():
-            if getattr(args, name) == default[name]:
-                setattr(args, name, value)
-    for problem in argument_problems(args):
-        p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
-    return args
 
 
 # ----------------------------------------------------------------------------------------------
@@ -292,15 +195,6 @@ def injected_experiment(args: Args) -> Args:
                                baselines="", perturbations="none", sweep="none", injected_episodes=0)
 
 
-def check_checkpoint(args: Args):
-    if not os.path.exists(args.checkpoint):
-        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
-    try:
-        return train.cached_model(args.checkpoint, args.device)
-    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
-
-
 def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
     """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
     maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
@@ -310,20 +204,6 @@ def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
 def baseline_row(name: str) -> str:
     """The row (condition) of the baseline called `name`: its checkpoint without self-correction."""
     return f"{name}-off"
-
-
-def parse_baselines(text: str) -> list[tuple[str, str]]:
-    """'name=path,name2=path2' -> [(name, path), ...]; ValueError says what is wrong."""
-    pairs = []
-    for item in [t for t in text.split(",") if t.strip()]:
-        name, sep, path = item.partition("=")
-        name, path = name.strip(), path.strip()
-        if not sep or not name or not path:
-            raise ValueError(f"expected NAME=CHECKPOINT, got {item!r}")
-        if name == "expert" or "|" in name or name in [n for n, _ in pairs]:
-            raise ValueError(f"baseline name {name!r} is reserved or given twice")
-        pairs.append((name, path))
-    return pairs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -828,8 +708,193 @@ class StepDistances:
                 "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
 
 
+# ==============================================================================================
+# The method ends here. Below: the command line, the jobs and their keys, the twin copies, the resume
+# log, the worker processes and the signals (plumbing a reader of the protocol may skip)
+# ==============================================================================================
+
+
 # ----------------------------------------------------------------------------------------------
-# Plumbing: jobs and their keys, the resume log, worker processes, Ctrl-C, the arguments' checks
+# The command line: Args (what --help shows), then parse_args
+# ----------------------------------------------------------------------------------------------
+
+arg = train.arg  # a dataclass field that carries its --help text
+
+
+def setting(default, help: str):
+    """A field of Args that is not a flag of its own: `--set NAME=VALUE` changes it (the studies and
+    the tests use it; the paper's protocol never needs it)."""
+    return dataclasses.field(default=default, metadata={"help": help, "flag": False})
+
+
+@dataclass
+class Args:
+    checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
+                          "committed reference run")
+    baselines: str = arg("", "more rows: comma-separated NAME=CHECKPOINT, each run without self-correction "
+                             "(e.g. peract=runs/peract/weights.pt)")
+    tasks: str = arg("", "comma-separated task names, 'table2' (Table 2's six) or 'all16'; empty or 'all': "
+                         "Table 1's ten (tasks.TASK_NAMES)")
+    episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
+    seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
+    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
+                                  "None: chosen on the validation episodes", type=float)
+    self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
+    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips; "
+                                "with any injection the simulator's truth as d is a row too")
+    disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
+    perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
+    detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
+                                            "(visible_outlier_distance) or 'object-outliers' "
+                                            "(object_outlier_distance, per task object)")
+    workers: int = arg(2, "parallel episode processes")
+    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
+                                          "another --checkpoint's default is the eval folder beside it")
+    quick: bool = arg(False, "a first look: Tables 1 and 3 from 3 test episodes per task and seed, into OUT_quick "
+                             "(its numbers are mostly noise)")
+    # Settings (--set NAME=VALUE)
+    sweep: str = setting("auto", "Table 5's taus: comma-separated, 'auto' (0.5-3 x the chosen tau) or 'none'")
+    sweep_episodes: int = setting(8, "episodes per task for each swept tau (seed 0 only)")
+    perturbation_episodes: int = setting(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
+    val_episodes: int = setting(4, "clean validation episodes per task, without correction, whose d sets tau")
+    tau_quantile: float = setting(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this")
+    injected_episodes: int = setting(3, "after a clean run with self-correction both: test episodes per task and "
+                                        "seed of the learned policy under tasks.INJECTED_FAILURES, into "
+                                        "OUT/results_injected.md (0: none)")
+    pose_noise: float = setting(0.0, "failure injection: sigma of the commanded position noise, m")
+    budget_factor: float = setting(3.0, "key-pose budget per episode = this x the expert's key poses")
+    split: str = setting("test", "the tables' episodes: 'test', or 'val' to compare recipes without the test split "
+                                 "(with seeds 1,2: seed 0's first val_episodes choose tau)")
+    device: str = setting("cpu", "'cpu' or 'cuda'")
+
+
+QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
+SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
+
+
+def parse_setting(text: str) -> tuple[str, object]:
+    """'NAME=VALUE' of one of SETTINGS -> (name, the value in the field's type)."""
+    name, sep, value = text.partition("=")
+    field = next((f for f in SETTINGS if f.name == name.strip().replace("-", "_")), None)
+    if not sep or field is None:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(f.name for f in SETTINGS)}; "
+                                         f"got {text!r}")
+    try:
+        return field.name, type(field.default)(value.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{field.name} takes a {type(field.default).__name__}, got {value!r}")
+
+
+def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
+    """The command line -> Args; a study gives its own description and `defaults` (Args field -> value)."""
+    unknown = set(defaults) - {f.name for f in dataclasses.fields(Args)}
+    assert not unknown, f"not fields of evaluate.Args: {sorted(unknown)}"
+    default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
+    p = argparse.ArgumentParser(description=(description or __doc__).split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    train.add_arguments(p, [f for f in dataclasses.fields(Args) if f not in SETTINGS], default)
+    p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,
+                   metavar="NAME=VALUE", help="change a setting that has no flag (repeatable); each shown as NAME=its default: what it "
+                   "is: " + "; ".join(f"{f.name}={default[f.name]}: {f.metadata['help']}" for f in SETTINGS))
+    parsed = vars(p.parse_args(argv))
+    settings = {f.name: default[f.name] for f in SETTINGS} | dict(parsed.pop("settings", []))
+    args = Args(**parsed, **settings)
+    if args.out == default["out"]:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
+        if os.path.abspath(args.checkpoint) != os.path.abspath(Args.checkpoint):
+            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", os.path.basename(args.out))
+        args.out += "_quick" if args.quick else ""
+    if args.quick:  # the counts the command line left at their defaults
+        for name, value in QUICK.items():
+            if getattr(args, name) == default[name]:
+                setattr(args, name, value)
+    for problem in argument_problems(args):
+        p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
+    return args
+
+
+def parse_baselines(text: str) -> list[tuple[str, str]]:
+    """'name=path,name2=path2' -> [(name, path), ...]; ValueError says what is wrong."""
+    pairs = []
+    for item in [t for t in text.split(",") if t.strip()]:
+        name, sep, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if not sep or not name or not path:
+            raise ValueError(f"expected NAME=CHECKPOINT, got {item!r}")
+        if name == "expert" or "|" in name or name in [n for n, _ in pairs]:
+            raise ValueError(f"baseline name {name!r} is reserved or given twice")
+        pairs.append((name, path))
+    return pairs
+
+
+def check_checkpoint(args: Args):
+    if not os.path.exists(args.checkpoint):
+        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
+    try:
+        return train.cached_model(args.checkpoint, args.device)
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
+
+
+def argument_problems(args: Args) -> list[str]:
+    """What is wrong with the arguments, one sentence each (empty when they can run)."""
+    problems = []
+    if args.self_correction not in ("on", "off", "both"):
+        problems.append(f"--self-correction must be on, off or both, got {args.self_correction!r}")
+    try:
+        tasks.resolve_tasks(args.tasks)
+    except ValueError as e:
+        problems.append(f"--tasks: {e}")
+    seeds = [s.strip() for s in args.seeds.split(",")]
+    if not all(s.isdigit() for s in seeds):
+        problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
+    if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
+        problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
+                        f"got {args.tau}")
+    if args.split not in ("test", "val"):
+        problems.append(f"--set split= must be test or val, got {args.split!r}")
+    if not 0.0 < args.tau_quantile < 1.0:
+        problems.append(f"--set tau_quantile= must lie in (0, 1), got {args.tau_quantile}")
+    for name in ("episodes", "workers"):
+        if getattr(args, name) < 1:
+            problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
+    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes", "injected_episodes"):
+        if getattr(args, name) < 0:
+            problems.append(f"--set {name}= must be at least 0, got {getattr(args, name)}")
+    for name in ("slip_prob", "disturbance_prob"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            problems.append(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(args, name)}")
+    if not (math.isfinite(args.pose_noise) and args.pose_noise >= 0):
+        problems.append(f"--set pose_noise= must be a finite number >= 0 (m), got {args.pose_noise}")
+    if not (math.isfinite(args.budget_factor) and args.budget_factor > 0):
+        problems.append(f"--set budget_factor= must be positive, got {args.budget_factor}")
+    bad = [q for q in args.perturbations.split(",") if q not in tasks.PERTURBATIONS]
+    if args.perturbations not in ("all", "none") and bad:
+        problems.append(f"--perturbations: unknown {', '.join(bad)}; valid: all, none or a list of "
+                        f"{', '.join(tasks.PERTURBATIONS)}")
+    if args.sweep not in ("auto", "none"):
+        try:
+            if not all(float(t) >= 0 for t in args.sweep.split(",")):
+                raise ValueError
+        except ValueError:
+            problems.append(f"--set sweep= must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
+    problem = train.out_folder_problem(Path(args.out))
+    if problem:
+        problems.append(f"--out {args.out}: {problem}")
+    if args.device not in ("cpu", "cuda"):
+        problems.append(f"--set device= must be cpu or cuda, got {args.device!r}")
+    try:
+        for name, path in parse_baselines(args.baselines):
+            if not os.path.isfile(path):
+                problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
+    except ValueError as e:
+        problems.append(f"--baselines: {e}")
+    if args.detector not in DETECTORS:
+        problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
+    return problems
+
+
+# ----------------------------------------------------------------------------------------------
+# Jobs and their keys
 # ----------------------------------------------------------------------------------------------
 
 def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
@@ -877,6 +942,10 @@ def checkpoint_id(path: str) -> str:
     status = os.stat(path)
     return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
 
+
+# ----------------------------------------------------------------------------------------------
+# Twin copies: an episode that another job's result already gives is copied, not run
+# ----------------------------------------------------------------------------------------------
 
 def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None) -> list:
     """Run the jobs not in `done` (appending each result to results_path as it comes) in `workers`
@@ -959,6 +1028,10 @@ def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
     return copies
 
 
+# ----------------------------------------------------------------------------------------------
+# The resume log and the worker processes
+# ----------------------------------------------------------------------------------------------
+
 def record(results: list, results_path: str, done: dict) -> None:
     with open(results_path, "a") as f:
         for r in results:
@@ -1030,6 +1103,10 @@ def load_done(path: str) -> dict:
     return done
 
 
+# ----------------------------------------------------------------------------------------------
+# Ctrl-C and SIGTERM
+# ----------------------------------------------------------------------------------------------
+
 def interruptible(run, out: str):
     """run() with Ctrl-C and SIGTERM stopping it in one line, exit 130, the finished episodes kept."""
     previous = signal.signal(signal.SIGTERM, interrupt)
@@ -1052,64 +1129,5 @@ def interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def argument_problems(args: Args) -> list[str]:
-    """What is wrong with the arguments, one sentence each (empty when they can run)."""
-    problems = []
-    if args.self_correction not in ("on", "off", "both"):
-        problems.append(f"--self-correction must be on, off or both, got {args.self_correction!r}")
-    try:
-        tasks.resolve_tasks(args.tasks)
-    except ValueError as e:
-        problems.append(f"--tasks: {e}")
-    seeds = [s.strip() for s in args.seeds.split(",")]
-    if not all(s.isdigit() for s in seeds):
-        problems.append(f"--seeds must be comma-separated non-negative integers, e.g. 0,1,2; got {args.seeds!r}")
-    if args.tau is not None and not (math.isfinite(args.tau) and args.tau >= 0):
-        problems.append(f"--tau must be a finite number >= 0 ({TAU_UNITS.get(args.detector, 'the units of --detector')}), "
-                        f"got {args.tau}")
-    if args.split not in ("test", "val"):
-        problems.append(f"--set split= must be test or val, got {args.split!r}")
-    if not 0.0 < args.tau_quantile < 1.0:
-        problems.append(f"--set tau_quantile= must lie in (0, 1), got {args.tau_quantile}")
-    for name in ("episodes", "workers"):
-        if getattr(args, name) < 1:
-            problems.append(f"--{name} must be at least 1, got {getattr(args, name)}")
-    for name in ("val_episodes", "sweep_episodes", "perturbation_episodes", "injected_episodes"):
-        if getattr(args, name) < 0:
-            problems.append(f"--set {name}= must be at least 0, got {getattr(args, name)}")
-    for name in ("slip_prob", "disturbance_prob"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            problems.append(f"--{name.replace('_', '-')} is a probability in [0, 1], got {getattr(args, name)}")
-    if not (math.isfinite(args.pose_noise) and args.pose_noise >= 0):
-        problems.append(f"--set pose_noise= must be a finite number >= 0 (m), got {args.pose_noise}")
-    if not (math.isfinite(args.budget_factor) and args.budget_factor > 0):
-        problems.append(f"--set budget_factor= must be positive, got {args.budget_factor}")
-    bad = [q for q in args.perturbations.split(",") if q not in tasks.PERTURBATIONS]
-    if args.perturbations not in ("all", "none") and bad:
-        problems.append(f"--perturbations: unknown {', '.join(bad)}; valid: all, none or a list of "
-                        f"{', '.join(tasks.PERTURBATIONS)}")
-    if args.sweep not in ("auto", "none"):
-        try:
-            if not all(float(t) >= 0 for t in args.sweep.split(",")):
-                raise ValueError
-        except ValueError:
-            problems.append(f"--set sweep= must be auto, none or comma-separated taus >= 0, got {args.sweep!r}")
-    problem = train.out_folder_problem(Path(args.out))
-    if problem:
-        problems.append(f"--out {args.out}: {problem}")
-    if args.device not in ("cpu", "cuda"):
-        problems.append(f"--set device= must be cpu or cuda, got {args.device!r}")
-    try:
-        for name, path in parse_baselines(args.baselines):
-            if not os.path.isfile(path):
-                problems.append(f"--baselines: {name}'s checkpoint {path} does not exist")
-    except ValueError as e:
-        problems.append(f"--baselines: {e}")
-    if args.detector not in DETECTORS:
-        problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
-    return problems
-
-
 if __name__ == "__main__":
     main()
-
