@@ -122,8 +122,8 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     WALL_BY_PHASE.clear()
     t0 = time.perf_counter()
 
-    def run(jobs):
-        return run_jobs(jobs, args, results_path, done, episode, workers)
+    def run(jobs, reuse=()):
+        return run_jobs(jobs, args, results_path, done, episode, workers, reuse)
 
     # Choose tau without failure labels and never on test: the clean validation episodes of the
     # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
@@ -155,8 +155,7 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     if args.sweep != "none" and corrected_rows:
         for t in sweep_taus(args, tau):
             jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
-            copy_unfired(jobs, test + [r for _, rs in sweep for r in rs], results_path, done)
-            sweep.append((t, run(jobs)))
+            sweep.append((t, run(jobs, reuse=test + [r for _, rs in sweep for r in rs])))
 
     perts = [] if args.perturbations == "none" else (
         list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
@@ -574,16 +573,15 @@ def perturbation_table(args, perturbed, test, conditions, md, rows_csv) -> None:
 
 def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
     """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
-    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
+    every = test + [r for _, rs in list(sweep) + list(perturbed) for r in rs]
     ran = [r for r in test if "repeats" not in r]
-    copies = [r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs if "repeats" in r]
-    twins, truths = (sum(r["condition"] in rows for r in copies) for rows in (TWINS, FOLLOWS))
+    twins, truths, retuned = copies_by_kind(every)
     md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
           f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
           f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-          f"with {args.workers} workers ({n_eps} episodes in all, of which copies not run twice: {twins} episodes "
+          f"with {args.workers} workers ({len(every)} episodes in all, of which copies not run twice: {twins} episodes "
           f"without self-correction whose twin with it never rolled back, {truths} with the simulator's truth as d "
-          f"where no step failed without it, and {len(copies) - twins - truths} with self-correction whose every "
+          f"where no step failed without it, and {retuned} with self-correction whose every "
           f"step a run at another tau decided alike).\n"]
     if WALL_BY_PHASE:
         md.append("Wall time by part (episodes run now): " + ", ".join(
@@ -820,7 +818,7 @@ def parse_baselines(text: str) -> list[tuple[str, str]]:
         name, path = name.strip(), path.strip()
         if not sep or not name or not path:
             raise ValueError(f"expected NAME=CHECKPOINT, got {item!r}")
-        if name == "expert" or "|" in name or name in [n for n, _ in pairs]:
+        if name == "expert" or KEY_SEPARATOR in name or name in [n for n, _ in pairs]:
             raise ValueError(f"baseline name {name!r} is reserved or given twice")
         pairs.append((name, path))
     return pairs
@@ -897,6 +895,43 @@ def argument_problems(args: Args) -> list[str]:
 # Jobs and their keys
 # ----------------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class JobKey:
+    """What an episode's result depends on, the checkpoint by its content. A job's "key" in the
+    resume log is text() of one; parse() reads it back; no other code knows the text's layout."""
+    phase: str  # val, test, sweep, perturb
+    condition: str  # the row, e.g. 'off', 'on', 'oracle', 'expert-on'
+    task: str
+    seed: int
+    episode: int
+    tau: float | None  # None on the rows that never read it ('off', 'oracle')
+    perturbation: str | None
+    slip_prob: float
+    pose_noise: float
+    disturbance_prob: float
+    budget_factor: float
+    ignore_robot: bool
+    detector: str
+    checkpoint: str  # checkpoint_id
+    split: str
+    study: str = ""  # a study's mark on its jobs, e.g. studies/policy_oracle.py's 'policy-labels'
+
+    def text(self) -> str:
+        values = [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return KEY_SEPARATOR.join(str(v) for v in (values if self.study else values[:-1]))
+
+    @classmethod
+    def parse(cls, text: str) -> JobKey:
+        f = text.split(KEY_SEPARATOR)
+        if len(f) not in (15, 16):
+            raise ValueError(f"not a job key: {text!r}")
+        optional = lambda value, kind: None if value == "None" else kind(value)  # noqa: E731
+        return cls(f[0], f[1], f[2], int(f[3]), int(f[4]), optional(f[5], float), optional(f[6], str), float(f[7]),
+                   float(f[8]), float(f[9]), float(f[10]), f[11] == "True", f[12], f[13], f[14], *f[15:])
+
+
+KEY_SEPARATOR = "|"  # parse_baselines refuses it in a row's name
+
 def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
               injection: dict | None = None, checkpoint: str | None = None) -> list:
     """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
@@ -912,9 +947,9 @@ def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, 
                 for i in range(episodes):
                     env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
                     used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
-                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
-                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{IGNORE_ROBOT}|"
-                           f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
+                    key = JobKey(phase, condition, task, s, i, used_tau, perturbation, inj["slip_prob"],
+                                 inj["pose_noise"], inj["disturbance_prob"], args.budget_factor, IGNORE_ROBOT,
+                                 args.detector, checkpoint_id(checkpoint or args.checkpoint), split).text()
                     # studies/failure_detection.py scores every detector on the test steps of runs with
                     # an injected failure, with thresholds from the validation steps; elsewhere d alone
                     every = phase == "val" or any(inj[k] for k in CLEAN)
@@ -947,14 +982,18 @@ def checkpoint_id(path: str) -> str:
 # Twin copies: an episode that another job's result already gives is copied, not run
 # ----------------------------------------------------------------------------------------------
 
-def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None) -> list:
-    """Run the jobs not in `done` (appending each result to results_path as it comes) in `workers`
-    (a tasks.Workers; None: --workers new processes). Some jobs wait for another job of the same
-    episode (LEADS): an 'off' episode is its 'on' twin (same seed, same actions, the same d at
-    every step) until the twin's first rollback, and an 'oracle' episode (the simulator's truth
-    as d) is the 'off' one until its first failed step. So such a job waits: if the episode it
-    waits for never got there, the job is not run and its result is that one's, marked `repeats`
-    (the key of the run it repeats); otherwise it starts then."""
+def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None,
+             reuse: list = ()) -> list:
+    """The results of `jobs`: those in `done`, copies, and the rest run (appending each result to
+    results_path as it comes) in `workers` (a tasks.Workers; None: --workers new processes).
+    A job that one of the results `reuse` already gives is copied (copy_unfired). Some jobs wait
+    for another job of the same episode (LEADS): an 'off' episode is its 'on' twin (same seed,
+    same actions, the same d at every step) until the twin's first rollback, and an 'oracle'
+    episode (the simulator's truth as d) is the 'off' one until its first failed step. So such a
+    job waits: if the episode it waits for never got there, the job is not run and its result is
+    that one's, marked `repeats` (the key of the run it repeats); otherwise it starts then."""
+    if reuse:
+        copy_unfired(jobs, list(reuse), results_path, done)
     todo = [j for j in jobs if j["key"] not in done]
     out = [done[j["key"]] for j in jobs if j["key"] in done]
     keys = {(j["condition"], episode_of(j)): j["key"] for j in jobs if j.get("condition") in LEADS.values()}
@@ -990,6 +1029,14 @@ FOLLOWS = {"oracle": "off", "expert-oracle": "expert-off"}  # the simulator's tr
 LEADS = {**TWINS, **FOLLOWS}  # a condition -> the condition of the same episode whose result it waits for
 
 
+def copies_by_kind(results: list) -> tuple[int, int, int]:
+    """How many of `results` are copies, not run: of an 'off' twin (TWINS), of a run without the
+    simulator's truth as d (FOLLOWS), and of a run at another tau (copy_unfired)."""
+    copies = [r for r in results if "repeats" in r]
+    twins, truths = (sum(r["condition"] in rows for r in copies) for rows in (TWINS, FOLLOWS))
+    return twins, truths, len(copies) - twins - truths
+
+
 def repeats(job: dict, lead: dict) -> bool:
     """Is `job`'s episode `lead`'s (LEADS) step for step? An 'off' one is, when its twin never
     rolled back; an 'oracle' one, when no step of the run without rollbacks failed."""
@@ -998,10 +1045,9 @@ def repeats(job: dict, lead: dict) -> bool:
     return lead["rollbacks"] == 0
 
 
-def episode_of(job: dict) -> tuple:
+def episode_of(job: dict) -> JobKey:
     """What the jobs of one episode share, whatever their condition and tau."""
-    fields = job["key"].split("|")  # phase|condition|task|seed|episode|tau|...
-    return (fields[0], *fields[2:5], *fields[6:])
+    return dataclasses.replace(JobKey.parse(job["key"]), condition="", tau=None)
 
 
 def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
@@ -1010,8 +1056,8 @@ def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
     tau' (tau' = inf for the 'off' twin) whose every d lies on the same side of tau as of tau'
     is the job's episode step for step. They are recorded as the jobs' own, marked `repeats`,
     and not run."""
-    def same_episode(r: dict) -> tuple:  # whichever table ran it, with or without rollbacks
-        return (TWINS.get(r["condition"], r["condition"]), *episode_of(r)[1:])
+    def same_episode(r: dict) -> JobKey:  # whichever table ran it, with or without rollbacks
+        return dataclasses.replace(episode_of(r), phase="", condition=TWINS.get(r["condition"], r["condition"]))
     runs_of = {}
     for r in runs:
         runs_of.setdefault(same_episode(r), []).append(r)

@@ -31,7 +31,7 @@ import evaluate  # noqa: E402
 import sgf  # noqa: E402
 import tasks  # noqa: E402
 import train  # noqa: E402
-from evaluate import (CLEAN, NOT_OBJECTS, ROW_MEANINGS, TAU_UNITS, Args, make_jobs,  # noqa: E402
+from evaluate import (CLEAN, NOT_OBJECTS, ROW_MEANINGS, TAU_UNITS, Args, JobKey, make_jobs,  # noqa: E402
                       policy_input, run_episode, scene_cloud)
 
 # ----------------------------------------------------------------------------------------------
@@ -371,13 +371,13 @@ def runs_of(log_dir: str, checkpoint: str) -> list[dict]:
     if not os.path.exists(path):
         raise SystemExit(f"figures.py: error: --log {log_dir}: no episodes.jsonl there (run evaluate.py with that --out)")
     ours = evaluate.checkpoint_id(checkpoint)
-    return [r for r in evaluate.load_done(path).values() if r["key"].split("|")[13] == ours]
+    return [r for r in evaluate.load_done(path).values() if JobKey.parse(r["key"]).checkpoint == ours]
 
 
-def settings_of(r: dict) -> tuple:
-    """The key's fields after tau (perturbation, injection, budget, detector, checkpoint, split): two
-    episodes with the same settings belong to one table."""
-    return tuple(r["key"].split("|")[6:])
+def settings_of(r: dict) -> JobKey:
+    """The key but for its phase, row, task, seed, episode and tau (perturbation, injection, budget,
+    detector, checkpoint, split): two episodes with the same settings belong to one table."""
+    return dataclasses.replace(JobKey.parse(r["key"]), phase="", condition="", task="", seed=0, episode=0, tau=None)
 
 
 def table5_curve(runs: list, detector: str) -> str | None:
@@ -398,16 +398,20 @@ def table5_curve(runs: list, detector: str) -> str | None:
 def first_rollback(runs: list, args: Args) -> dict | None:
     """The job of the first test episode of Algorithm 1 that rolled back: a clean one before one with
     injected failures, and one whose rollback caught a failed step before one that did not."""
-    fired = [(any(map(float, r["key"].split("|")[7:10])), not any(s["rolled_back"] and s["failure"] for s in r["steps"]),
+    fired = [(any(injection_of(r).values()), not any(s["rolled_back"] and s["failure"] for s in r["steps"]),
               n, r) for n, r in enumerate(runs)
              if r["phase"] == "test" and r["condition"] == "on" and r["rollbacks"] and r["perturbation"] is None]
     if not fired:
         return None
     *_, r = min(fired, key=lambda f: f[:3])
-    fields = r["key"].split("|")
-    injection = dict(zip(CLEAN, map(float, fields[7:10])))
-    jobs = make_jobs("test", [r["task"]], [r["seed"]], r["episode"] + 1, ["on"], r["tau"], args, injection=injection)
+    jobs = make_jobs("test", [r["task"]], [r["seed"]], r["episode"] + 1, ["on"], r["tau"], args, injection=injection_of(r))
     return next(j for j in jobs if j["key"] == r["key"])
+
+
+def injection_of(r: dict) -> dict:
+    """The failure injection (CLEAN's names) an episode ran with, from its key."""
+    key = JobKey.parse(r["key"])
+    return {k: getattr(key, k) for k in CLEAN}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ tables, in OUT/results.md.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 
@@ -64,7 +65,8 @@ class LabelledExecution(evaluate.Execution):
 
 def labelled(jobs: list) -> list:
     """The test jobs, each labelled (its key says so: a labelled result is not an unlabelled one)."""
-    return [{**j, "key": j["key"] + "|policy-labels", "label_policy": True, "every_detector": True} for j in jobs]
+    return [{**j, "key": dataclasses.replace(evaluate.JobKey.parse(j["key"]), study="policy-labels").text(),
+             "label_policy": True, "every_detector": True} for j in jobs]
 
 
 def episode(job: dict, on_step=None) -> dict:

@@ -59,12 +59,12 @@ def paired(off: list[dict], other: list[dict]) -> tuple[int, int]:
 
 
 def setting_of(episode: dict) -> str:
-    """What an episode's run was, from its key (evaluate.make_jobs: phase|condition|task|seed|
-    episode|tau|perturbation|slip|pose noise|disturbance|budget|ignore robot|detector|checkpoint|
-    split[|policy-labels]): everything but the condition, the episode and tau, which only 'on' reads."""
-    f = episode["key"].split("|")
-    return (f"slip {f[7]}, pose noise {f[8]}, disturbance {f[9]}, budget {f[10]} x, detector {f[12]}, "
-            f"checkpoint {f[13]}, split {f[14]}" + (", policy labels" if len(f) > 15 else ""))
+    """What an episode's run was, from its key (evaluate.JobKey): its injection, budget, detector,
+    checkpoint and split, not the condition, the episode and tau, which only 'on' reads."""
+    k = evaluate.JobKey.parse(episode["key"])
+    return (f"slip {k.slip_prob}, pose noise {k.pose_noise}, disturbance {k.disturbance_prob}, budget "
+            f"{k.budget_factor} x, detector {k.detector}, checkpoint {k.checkpoint}, split {k.split}"
+            + (", policy labels" if k.study else ""))
 
 
 def report_setting(episodes: list[dict]) -> dict:

@@ -486,13 +486,38 @@ def test_an_off_episode_is_its_on_twin_when_the_twin_never_rolled_back(checkpoin
     assert sorted(r["key"] for r in lines) == sorted(done)  # the copy is kept for a resumed run too
 
 
+def key_of(condition: str, tau) -> str:
+    """The key of a hand-made job: test episode 0 of TASK, seed 0, clean, with `condition` and `tau`."""
+    return evaluate.JobKey("test", condition, TASK, 0, 0, tau, None, 0.0, 0.0, 0.0, 3.0, True, "object-outliers",
+                           "0123456789ab", "test").text()
+
+
+def test_a_jobs_key_reads_back_as_what_the_job_ran(tmp_path):
+    """make_jobs writes each job's key with JobKey.text; JobKey.parse gives back the job's own fields,
+    and a study's mark (policy-labels) survives the round trip."""
+    args = evaluate.parse_args(["--out", str(tmp_path), "--slip-prob", "0.3", "--set", "budget_factor=2"])
+    jobs = evaluate.make_jobs("sweep", [TASK], [1], 2, ["off", "on"], 0.25, args, perturbation="distractor")
+    for job in jobs:
+        key = evaluate.JobKey.parse(job["key"])
+        assert key.text() == job["key"]
+        assert (key.phase, key.condition, key.task, key.seed, key.episode, key.perturbation) == (
+            "sweep", job["condition"], TASK, 1, job["episode"], "distractor")
+        assert key.tau == (0.25 if job["condition"] == "on" else None)
+        assert (key.slip_prob, key.pose_noise, key.disturbance_prob, key.budget_factor) == (0.3, 0.0, 0.0, 2.0)
+        assert key.checkpoint == evaluate.checkpoint_id(args.checkpoint) and key.split == "test" and key.study == ""
+        marked = dataclasses.replace(key, study="policy-labels").text()
+        assert marked == job["key"] + "|policy-labels" and evaluate.JobKey.parse(marked).study == "policy-labels"
+    with pytest.raises(ValueError):
+        evaluate.JobKey.parse("test|on|open_drawer")
+
+
 @pytest.mark.parametrize("rollbacks", [0, 1])
 def test_an_off_job_whose_twin_finished_in_an_earlier_run_is_copied_or_run_now(rollbacks, tmp_path, monkeypatch):
     """A resumed run: the 'on' twin is in the log already. Without a rollback the 'off' job is its
     copy and nothing runs; with one, the 'off' job runs (and only it)."""
     ran = []
     monkeypatch.setattr(evaluate, "run_episode", lambda job: ran.append(job["key"]) or {**job, "rollbacks": 0})
-    jobs = [{"key": f"test|{c}|{TASK}|0|0|{tau}|None|rest", "phase": "test", "condition": c, "tau": tau}
+    jobs = [{"key": key_of(c, tau), "phase": "test", "condition": c, "tau": tau}
             for c, tau in (("off", None), ("on", 0.5))]
     off, on = jobs
     done = {on["key"]: {**on, "rollbacks": rollbacks, "steps": []}}
@@ -534,7 +559,7 @@ def test_a_resumed_run_copies_down_the_chain_on_off_oracle(failed, tmp_path, mon
     ran = []
     monkeypatch.setattr(evaluate, "run_episode", lambda job: ran.append(job["key"]) or {**job, "rollbacks": 1,
                                                                                         "steps": []})
-    jobs = [{"key": f"test|{c}|{TASK}|0|0|{tau}|None|rest", "phase": "test", "condition": c, "tau": tau}
+    jobs = [{"key": key_of(c, tau), "phase": "test", "condition": c, "tau": tau}
             for c, tau in (("off", None), ("on", 0.5), ("oracle", None))]
     off, on, oracle = jobs
     steps = [{"d": 0.1, "failure": False}, {"d": 0.7, "failure": failed}]
