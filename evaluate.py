@@ -327,7 +327,7 @@ def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool 
     """The front camera's world cloud inside the workspace, without the robot's own points when
     ignore_robot (what a real robot does by self-filtering with its forward kinematics); with
     `labels`, (cloud, the semantic label of each of its points)."""
-    points, keep = train.workspace_cloud(torch.as_tensor(obs["depth"][0]), camera, tasks.WORKSPACE_BOUNDS)
+    points, keep = sgf.workspace_cloud(torch.as_tensor(obs["depth"][0]), camera, tasks.WORKSPACE_BOUNDS)
     seg = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
     if ignore_robot:
         keep &= seg != train.ROBOT_LABEL
@@ -604,61 +604,10 @@ def markdown_table(header: list, rows: list) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# The default d, beside Eq. (8) and not in the paper: the outlier share where the front camera sees
-# both frames, for the scene and per task object
+# The default d (sgf.object_outlier_distance, beside Eq. (8)) and the other detectors on one step
 # ----------------------------------------------------------------------------------------------
 
-def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = train.OUTLIER_RADIUS) -> torch.Tensor:
-    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
-    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
-    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
-    empty, 1 when exactly one is."""
-    sgf._check("x", x, (None, 3), floating=True)
-    sgf._check("y", y, (None, 3), like=("x", x))
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
-    x_far = ((x - y[sgf.nearest_neighbours(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
-    y_far = ((y - x[sgf.nearest_neighbours(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
-
-
-def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: sgf.Camera,
-                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
-    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
-    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
-    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by
-    the outlier share instead of Chamfer's mean of squares. Both clouds lose the same pixels (the
-    arm in either frame, dilated), so what one side loses cannot show up as an outlier of the
-    other. Measured: the arm hiding and revealing the table dominates Eq. (8)'s d on correct steps
-    (studies/detection_breakdown.py)."""
-    sgf._check_camera(camera)
-    train._check_mask("robot_before", robot_before, camera)
-    train._check_mask("robot_after", robot_after, camera)
-    hidden = robot_before | robot_after  # [H,W]
-    return outlier_share(P_tilde[train.visible_points(P_tilde, camera, hidden)],
-                         P_plus[train.visible_points(P_plus, camera, hidden)])
-
-
 NOT_OBJECTS = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
-OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
-
-
-def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
-                            plus_labels: torch.Tensor, camera: sgf.Camera, robot_before: torch.Tensor,
-                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
-    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
-    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
-    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
-    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
-    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
-    sgf._check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
-    sgf._check("plus_labels", plus_labels, (P_plus.shape[0],))
-    worst = P_tilde.new_zeros(())
-    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
-        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
-        if max(a.shape[0], b.shape[0]) >= min_points:
-            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
-    return worst
 
 
 class StepDistances:
@@ -683,13 +632,13 @@ class StepDistances:
         return self.cloud_and_labels(o)[0]
 
     def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
-        return visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
+        return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
 
     def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
         """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
-        return object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
-                                       self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
-                                       robot_pixels(o_plus))
+        return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
+                                           self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
+                                           robot_pixels(o_plus), NOT_OBJECTS)
 
     def line14(self, detector: str):
         """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""

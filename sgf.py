@@ -1,15 +1,14 @@
 """sgf: self-correcting robot manipulation via Gaussian-splatted foresight, in one file.
 
 Paper: S. Pan et al., "Self-Correcting Robot Manipulation via Gaussian-Splatted Foresight".
-The file follows the paper's method section: "Foresight-driven self-correction" (Eq. 1-8),
-then "Foresight-driven self-correcting manipulation" (Eq. 9-11) and Algorithm 1, after the
-geometry they use (OpenCV pinhole cameras, the workspace bounds) and Config (every size, the
-paper's value beside the CPU default); quaternions sit beside f_reg, PerAct's voxel grid and
-rotation bins beside f_sem and f_action, each constant beside its user. Each section uses only
-those above it, apart from the plumbing at the end: the input checks (every public function
-names the argument that is wrong, Config its field) and the exact nearest-neighbour search
-behind chamfer_distance. What is not in the paper lives with its user: phase 3 in train.py, the
-detectors beside Eq. (8) in evaluate.py.
+The file follows the paper's method section: "Foresight-driven self-correction" (Eq. 1-8), then
+"Foresight-driven self-correcting manipulation" (Eq. 9-11) and Algorithm 1, after the geometry they
+use (OpenCV pinhole cameras, the workspace bounds) and Config (every size, the paper's value beside
+the CPU default); quaternions sit beside f_reg, PerAct's voxel grid and rotation bins beside f_sem
+and f_action, each constant beside its user; the default d, not in the paper, beside Eq. (8). Each
+section uses only those above it, apart from the plumbing at the end: the input checks (every public
+function names the argument that is wrong, Config its field) and the exact nearest-neighbour search
+behind chamfer_distance. Phase 3, not in the paper either, lives in train.py.
 
 Reading path (search for the name, or for "Eq. (n)"):
   Eq. (1)      Omega = f_reg(z)                  class GaussianRegressor
@@ -95,6 +94,15 @@ def in_bounds(points: torch.Tensor, bounds) -> torch.Tensor:
     _check("points", points, (None, 3), floating=True)  # integer points would round the bounds
     b = _as_bounds(bounds, points)
     return ((points >= b[0]) & (points < b[1])).all(-1)
+
+
+def workspace_cloud(depth: torch.Tensor, camera: Camera, bounds, aug: torch.Tensor | None = None) -> tuple:
+    """Depth [H,W] -> (the world points of every pixel [H*W,3], moved by `aug` [4,4] when given,
+    and the [H*W] mask of those inside bounds), in the dtype of depth and camera."""
+    points = depth_to_points(depth, camera)
+    if aug is not None:
+        points = transform_points(aug, points)
+    return points, in_bounds(points, bounds)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -596,6 +604,87 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     x_to_y = ((x - y[nearest_neighbours(x, y)]) ** 2).sum(1).mean()
     y_to_x = ((y - x[nearest_neighbours(y, x)]) ** 2).sum(1).mean()
     return x_to_y + y_to_x
+
+
+# ----------------------------------------------------------------------------------------------
+# The default d, not in the paper: the outlier share where the front camera sees both frames, per task object
+# ----------------------------------------------------------------------------------------------
+
+OUTLIER_RADIUS = 0.015  # m: a point with no neighbour within 1.5 cm (~a front-camera pixel at the table) is "off"
+ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
+OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
+
+
+def pixel_of(points: torch.Tensor, camera: Camera) -> torch.Tensor:
+    """World points [N,3] -> [N] row-major pixel index in `camera`, -1 behind the near plane or off the image."""
+    _check_camera(camera)
+    _check("points", points, (None, 3), floating=True)
+    cam, K = transform_points(camera.world_to_camera.to(points), points), camera.K.to(points)  # [N,3], [3,3]
+    z = cam[:, 2]
+    uv = cam[:, :2] / z.clamp_min(NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
+    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
+    inside = (z > NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
+
+
+def visible_points(points: torch.Tensor, camera: Camera, hidden: torch.Tensor,
+                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
+    """[N] bool: the points that project onto a pixel not covered by `hidden` [H,W] bool grown by `dilation` px."""
+    _check_camera(camera)
+    _check_mask("hidden", hidden, camera)
+    if dilation > 0:
+        grown = F.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)
+        hidden = grown[0, 0] > 0.5
+    pixels = pixel_of(points, camera)
+    keep = pixels >= 0
+    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
+    return keep
+
+
+def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADIUS) -> torch.Tensor:
+    """The share of points whose nearest neighbour in the other cloud is farther than `radius`, averaged
+    over x -> y and y -> x; in [0, 1]. A robust stand-in for Chamfer's mean of squares: a few far points
+    weigh no more than their share. 0 when both clouds are empty, 1 when exactly one is."""
+    _check("x", x, (None, 3), floating=True)
+    _check("y", y, (None, 3), like=("x", x))
+    if x.shape[0] == 0 or y.shape[0] == 0:
+        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
+    x_far = ((x - y[nearest_neighbours(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
+    y_far = ((y - x[nearest_neighbours(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
+    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
+
+
+def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
+                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
+    """Not Eq. (8): the outlier share of the foresight P_tilde [N,3] and the observation P_plus
+    [M,3] where the front camera sees both frames: both lose the points on the pixels the arm
+    covers before or after the action (robot_before / robot_after [H,W] bool, dilated), so what one
+    side loses is no outlier of the other. Measured: the arm hiding and revealing the table
+    dominates Eq. (8)'s d on correct steps (studies/detection_breakdown.py)."""
+    _check_camera(camera)
+    _check_mask("robot_before", robot_before, camera)
+    _check_mask("robot_after", robot_after, camera)
+    hidden = robot_before | robot_after  # [H,W]
+    return outlier_share(P_tilde[visible_points(P_tilde, camera, hidden)],
+                         P_plus[visible_points(P_plus, camera, hidden)])
+
+
+def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
+                            plus_labels: torch.Tensor, camera: Camera, robot_before: torch.Tensor, robot_after: torch.Tensor,
+                            not_objects: tuple, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
+    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
+    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
+    points, plus_labels [M]) but not_objects (background, table, robot); one with fewer than
+    min_points on both sides is skipped, and with none left d is 0. A small object nudged 3 cm is
+    a few per cent of the scene's points but most of its own, so its own share sees it."""
+    _check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
+    _check("plus_labels", plus_labels, (P_plus.shape[0],))
+    worst = P_tilde.new_zeros(())
+    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(not_objects)):
+        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
+        if max(a.shape[0], b.shape[0]) >= min_points:
+            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
+    return worst
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1177,6 +1266,12 @@ def _check(name: str, x: torch.Tensor, shape: tuple, finite: bool = True, floati
 def _check_camera(camera) -> None:
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be an sgf.Camera, got {type(camera).__name__}")
+
+
+def _check_mask(name: str, mask: torch.Tensor, camera: Camera) -> None:
+    _check(name, mask, (camera.height, camera.width))
+    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
+        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
 
 
 def _check_resolution(resolution) -> int:

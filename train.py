@@ -336,49 +336,11 @@ def cache_gaussians(model, demos: list[dict], cfg: sgf.Config, vocab, device, ch
 
 
 # ----------------------------------------------------------------------------------------------
-# What the front camera sees in both frames: phase 3's loss compares only that, as evaluate.py's
-# detectors do (not in the paper)
+# What the front camera sees in both frames (sgf.visible_points): phase 3's loss compares only that,
+# as the default d does (not in the paper)
 # ----------------------------------------------------------------------------------------------
 
-OUTLIER_RADIUS = 0.015  # m: a point with no neighbour in the other cloud within 1.5 cm is "off" (the detector's
-# resolution, about a pixel of the front camera at the table; phase 3 calls a point moving beyond it)
 ROBOT_LABEL = tasks.SEMANTIC_CLASSES.index("robot")  # its Gaussians and points are left out
-ROBOT_DILATION_PX = 2  # the arm's pixel mask grows by this much (~2.4 cm at the table) before it hides anything
-
-
-def pixel_of(points: torch.Tensor, camera: sgf.Camera) -> torch.Tensor:
-    """World points [N,3] -> [N] row-major pixel index in `camera` (pixel (r, c) spans
-    [c, c+1) x [r, r+1)), or -1 behind the near plane or outside the image."""
-    sgf._check_camera(camera)
-    sgf._check("points", points, (None, 3), floating=True)
-    cam = sgf.transform_points(camera.world_to_camera.to(points), points)  # [N,3]
-    z = cam[:, 2]
-    K = camera.K.to(points)
-    uv = cam[:, :2] / z.clamp_min(sgf.NEAR_Z)[:, None] @ K[:2, :2].T + K[:2, 2]  # [N,2]
-    c, r = uv[:, 0].floor().long(), uv[:, 1].floor().long()
-    inside = (z > sgf.NEAR_Z) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
-    return torch.where(inside, r * camera.width + c, torch.full_like(c, -1))
-
-
-def _check_mask(name: str, mask: torch.Tensor, camera: sgf.Camera) -> None:
-    sgf._check(name, mask, (camera.height, camera.width))
-    if mask.dtype != torch.bool:  # ~ of an integer mask is bitwise: ~1 = -2, still "hidden"
-        raise ValueError(f"{name} must be a bool mask, got {mask.dtype}")
-
-
-def visible_points(points: torch.Tensor, camera: sgf.Camera, hidden: torch.Tensor,
-                   dilation: int = ROBOT_DILATION_PX) -> torch.Tensor:
-    """[N] bool: the points that project into the image onto a pixel not covered by `hidden`
-    [H,W] bool (e.g. the arm's pixels) grown by `dilation` pixels."""
-    sgf._check_camera(camera)
-    _check_mask("hidden", hidden, camera)
-    if dilation > 0:
-        grown = nn.functional.max_pool2d(hidden[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)
-        hidden = grown[0, 0] > 0.5
-    pixels = pixel_of(points, camera)
-    keep = pixels >= 0
-    keep[keep.clone()] = ~hidden.reshape(-1)[pixels[keep]]
-    return keep
 
 
 def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
@@ -387,7 +349,7 @@ def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
     lambda_flow x the squared error of each scene Gaussian's motion Delta mu_i against the true
     motion of the point it was regressed from (batch["point_flow"], privileged: the simulator's
     link poses, training only, as the labels are), averaged over what moves more than
-    OUTLIER_RADIUS and what does not in each class, so that one carried block among several
+    sgf.OUTLIER_RADIUS and what does not in each class, so that one carried block among several
     weighs as much as the blocks that stay.
 
     Detection compares the foresight of the scene with the observed scene where the front camera
@@ -407,8 +369,8 @@ def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
         hidden = batch["robot_pixels"][b] | batch["next_robot_pixels"][b]  # [H,W]
         mu, labels = predicted["means"][b], batch["point_labels"][b]  # [N,3], [N]
         obs, obs_labels = batch["next_points"][b], batch["next_point_labels"][b]  # [M,3], [M]
-        keep = (labels != ROBOT_LABEL) & visible_points(mu.detach(), camera, hidden)  # [N]
-        obs_keep = (obs_labels != ROBOT_LABEL) & visible_points(obs, camera, hidden)  # [M]
+        keep = (labels != ROBOT_LABEL) & sgf.visible_points(mu.detach(), camera, hidden)  # [N]
+        obs_keep = (obs_labels != ROBOT_LABEL) & sgf.visible_points(obs, camera, hidden)  # [M]
         terms = [sgf.chamfer_distance(mu[keep & (labels == c)], obs[obs_keep & (obs_labels == c)])
                  for c in torch.unique(labels[keep]).tolist() if bool((obs_keep & (obs_labels == c)).any())]
         if terms:
@@ -418,7 +380,7 @@ def foresight_fit_loss(predicted: dict, batch: dict, cfg: sgf.Config) -> dict:
             still = still + (predicted["residual"][b][scene] ** 2).sum(-1).mean()
         if cfg.lambda_flow > 0 and bool(scene.any()):
             error = ((predicted["motion"][b] - batch["point_flow"][b]) ** 2).sum(-1)  # [N], m^2
-            moving = batch["point_flow"][b].norm(dim=-1) > OUTLIER_RADIUS  # [N]
+            moving = batch["point_flow"][b].norm(dim=-1) > sgf.OUTLIER_RADIUS  # [N]
             group = labels * 2 + moving.long()  # each class split into what moves and what stays
             flow = flow + torch.stack([error[group == g].mean() for g in torch.unique(group[scene]).tolist()]).mean()
     chamfer, still, flow = chamfer / B, still / B, flow / B
@@ -671,21 +633,12 @@ def float_camera(K, world_to_camera, image) -> sgf.Camera:
                       world_to_camera=torch.as_tensor(world_to_camera, dtype=torch.float32))
 
 
-def workspace_cloud(depth: torch.Tensor, camera: sgf.Camera, bounds, aug: torch.Tensor | None = None) -> tuple:
-    """Depth [H,W] -> (the world points of every pixel [H*W,3], moved by `aug` [4,4] when given,
-    and the [H*W] mask of those inside bounds), in the dtype of depth and camera."""
-    points = sgf.depth_to_points(depth, camera)
-    if aug is not None:
-        points = sgf.transform_points(aug, points)
-    return points, sgf.in_bounds(points, bounds)
-
-
 def front_cloud(depth, rgb, K, T, bounds, aug: torch.Tensor):
     """Front-camera depth [H,W] and rgb [H,W,3] -> world points and colours inside bounds, and
     the [H*W] mask of the pixels they came from. Every input may be an array of any dtype: the
     work is float32, as the model's."""
-    points, keep = workspace_cloud(torch.as_tensor(depth, dtype=torch.float32), float_camera(K, T, depth), bounds,
-                                   torch.as_tensor(aug, dtype=torch.float32))
+    points, keep = sgf.workspace_cloud(torch.as_tensor(depth, dtype=torch.float32), float_camera(K, T, depth), bounds,
+                                       torch.as_tensor(aug, dtype=torch.float32))
     colors = torch.as_tensor(rgb).reshape(-1, 3).float() / 255.0
     return points[keep], colors[keep], keep
 
@@ -695,8 +648,9 @@ def workspace_pixels(depth, K, world_to_camera, bounds, aug: torch.Tensor) -> to
     whose point, moved by `aug` [4,4], lies inside the workspace (what the Gaussians can explain).
     Computed in float32, whatever the inputs' dtype."""
     aug = torch.as_tensor(aug, dtype=torch.float32)
-    return torch.stack([workspace_cloud(torch.as_tensor(image, dtype=torch.float32), float_camera(k, t, image), bounds,
-                                        aug)[1].reshape(image.shape) for image, k, t in zip(depth, K, world_to_camera)])
+    return torch.stack([sgf.workspace_cloud(torch.as_tensor(image, dtype=torch.float32), float_camera(k, t, image),
+                                            bounds, aug)[1].reshape(image.shape)
+                        for image, k, t in zip(depth, K, world_to_camera)])
 
 
 def observation_tensors(rgb, depth, K, world_to_camera, proprio, gripper_pose, timestep: int,

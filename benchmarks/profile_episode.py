@@ -41,7 +41,7 @@ PARTS = {
                                                sgf.ForesightPredictor)],
     "simulator steps and IK": [("tasks.py", "_substep"), ("tasks.py", "ik")],
     "cameras": [("tasks.py", "render")],
-    "detectors (Chamfer, visible outliers)": [("sgf.py", "chamfer_distance"), ("evaluate.py", "visible_outlier_distance")],
+    "detectors (Chamfer, visible outliers)": [("sgf.py", "chamfer_distance"), ("sgf.py", "visible_outlier_distance")],
     "voxelisation and inputs": [("evaluate.py", "policy_input")],
 }
 

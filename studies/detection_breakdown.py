@@ -17,7 +17,7 @@ lines 3-12, the env's info) it prints
 
 and writes every step's record to --out (JSON, distances in m^2) so a threshold can be chosen
 later without re-running. The rows that studies/failure_detection.py's table also has (Eq. 8, the
-model-free Chamfer, evaluate.visible_outlier_distance, evaluate.object_outlier_distance, with and without
+model-free Chamfer, sgf.visible_outlier_distance, sgf.object_outlier_distance, with and without
 the model) are run_episode's own logged values.
 
     python studies/detection_breakdown.py --checkpoint reference/weights.pt --out runs/reference/detection_breakdown.json
@@ -65,7 +65,7 @@ def chamfer_or_missing(x: torch.Tensor, y: torch.Tensor, missing: float = MISSIN
 
 
 def share(x: torch.Tensor, y: torch.Tensor) -> float:
-    return float(evaluate.outlier_share(x, y))
+    return float(sgf.outlier_share(x, y))
 
 
 def failure_categories(info: dict) -> list:
@@ -117,9 +117,9 @@ DETECTORS = (  # (record key, what it is); the ablation table's rows in this ord
     ("objects_visible", "f. objects + visibility-aware, Chamfer"),
     ("outliers_objects_visible", "f. objects + visibility-aware + outlier share"),
     ("free_outliers_objects_visible", "f'. objects + visibility + outlier share, model-free"),
-    ("visible_outliers", "g. evaluate.visible_outlier_distance: both clouds off the arm's pixels of either frame, outlier share"),
+    ("visible_outliers", "g. sgf.visible_outlier_distance: both clouds off the arm's pixels of either frame, outlier share"),
     ("visible_outliers_free", "g'. the same, model-free (pre vs post)"),
-    ("object_outliers", "h. evaluate.object_outlier_distance: the largest share of one object (>= 20 points)"),
+    ("object_outliers", "h. sgf.object_outlier_distance: the largest share of one object (>= 20 points)"),
     ("object_outliers_free", "h'. the same, model-free (pre vs post)"),
     ("cf_objects", "ceiling: counterfactual objects Chamfer (post vs clean post)"),
     ("cf_outliers_objects", "ceiling: counterfactual objects outlier share"),
@@ -150,13 +150,13 @@ def measure_step(frame: dict, current: torch.Tensor, generator: torch.Generator,
          "objects": chamfer_or_missing(P_tilde[t_objects], P_plus[post_obj]),
          "free_objects": free_objects,
          "objects_moved": free_objects > OBJECT_MOVED_M ** 2,
-         "revealed_share": (~train.visible_points(P_plus, camera, pre.robot, dilation=0)).float().mean().item(),
-         "hidden_share": (~train.visible_points(pre.points, camera, post.robot, dilation=0)).float().mean().item()}
+         "revealed_share": (~sgf.visible_points(P_plus, camera, pre.robot, dilation=0)).float().mean().item(),
+         "hidden_share": (~sgf.visible_points(pre.points, camera, post.robot, dilation=0)).float().mean().item()}
 
     # visibility: leave out what lies on the arm's pixels (dilated) of the other frame
-    t_visible = train.visible_points(P_tilde, camera, post.robot)
-    post_visible = train.visible_points(P_plus, camera, pre.robot)
-    pre_visible = train.visible_points(pre.points, camera, post.robot)
+    t_visible = sgf.visible_points(P_tilde, camera, post.robot)
+    post_visible = sgf.visible_points(P_plus, camera, pre.robot)
+    pre_visible = sgf.visible_points(pre.points, camera, post.robot)
     r["visible"] = chamfer_or_missing(P_tilde[t_visible], P_plus[post_visible])
     r["free_visible"] = chamfer_or_missing(pre.points[pre_visible], P_plus[post_visible])
     r["outliers_visible"] = share(P_tilde[t_visible], P_plus[post_visible])
@@ -322,7 +322,7 @@ def main(argv=None) -> dict:
 
     meta = {"checkpoint": args.checkpoint, "iteration": iteration, "tasks": args.task_names,
             "episodes": args.episodes, "split": args.split, **injection, "wall_s": wall, "units": "m^2",
-            "outlier_m": train.OUTLIER_RADIUS, "robot_dilation_px": train.ROBOT_DILATION_PX, "missing_m2": MISSING_M2,
+            "outlier_m": sgf.OUTLIER_RADIUS, "robot_dilation_px": sgf.ROBOT_DILATION_PX, "missing_m2": MISSING_M2,
             "detectors": dict(DETECTORS)}
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:

@@ -6,13 +6,13 @@ f_predict driven by the expert's action against what happened, on the expert's v
 transitions (clean, so every step is a correct one): for every keyframe transition of --val-demos
 validation demos per task (generated into --cache when missing), un-augmented:
 - hand-only steps (no object class moved, see below): the share of the scene's Gaussians (not the
-  robot's) that the foresight moves more than train.OUTLIER_RADIUS (1.5 cm), over the whole scene
+  robot's) that the foresight moves more than sgf.OUTLIER_RADIUS (1.5 cm), over the whole scene
   and within NEAR_HAND_M of the gripper; the truth is 0;
 - steps where an object moved: for each object class that moved, the Chamfer distance of that
   class's foresight Gaussians to its observed points against doing nothing (its current points),
   both where the front camera sees the scene in both frames; ratio = do-nothing / foresight
   (> 1: the foresight beats standing still);
-- d = evaluate.visible_outlier_distance (the default detector) on every step, and the gate m on the
+- d = sgf.visible_outlier_distance (the default detector) on every step, and the gate m on the
   objects that moved.
 An object class moved when its visible points' Chamfer distance between the frames exceeds
 OBJECT_MOVED_M^2. Prints one JSON object.
@@ -76,14 +76,14 @@ def main(argv=None):
                 labels = e["point_labels"][0]
                 scene, objects = labels != train.ROBOT_LABEL, ~torch.isin(labels, static)
                 mu, mu_plus = current["means"][0], future["means"][0]
-                far = (mu_plus - mu).norm(dim=1) > train.OUTLIER_RADIUS  # [N]
+                far = (mu_plus - mu).norm(dim=1) > sgf.OUTLIER_RADIUS  # [N]
                 camera = sgf.Camera(K=e["front_K"][0], world_to_camera=e["front_T"][0], width=cfg.image_size,
                                     height=cfg.image_size)
                 before, after = e["robot_pixels"][0], e["next_robot_pixels"][0]
                 nxt, next_labels = e["next_points"][0], e["next_point_labels"][0]
-                seen_now = train.visible_points(e["points"][0], camera, before | after)  # [N]
-                seen_next = train.visible_points(nxt, camera, before | after)  # [M]
-                seen_plus = train.visible_points(mu_plus, camera, before | after)  # [N]
+                seen_now = sgf.visible_points(e["points"][0], camera, before | after)  # [N]
+                seen_next = sgf.visible_points(nxt, camera, before | after)  # [M]
+                seen_plus = sgf.visible_points(mu_plus, camera, before | after)  # [N]
                 moved = moved_classes(e, seen_now, seen_next, objects)
                 if not moved:
                     hand_share.append(float(far[scene].float().mean()))
@@ -97,8 +97,8 @@ def main(argv=None):
                         ratio = float(sgf.chamfer_distance(still, obs)) / max(float(sgf.chamfer_distance(pred, obs)), 1e-12)
                         ratios.setdefault(task, []).append(ratio)
                     gates.append(float(future["gate"][0][labels == c].mean()))
-                d_ok.append(float(evaluate.visible_outlier_distance(mu_plus[scene], nxt[next_labels != train.ROBOT_LABEL],
-                                                                    camera, before, after)))
+                d_ok.append(float(sgf.visible_outlier_distance(mu_plus[scene], nxt[next_labels != train.ROBOT_LABEL],
+                                                               camera, before, after)))
     every = np.array([r for v in ratios.values() for r in v])
     print(json.dumps({
         "checkpoint": args.checkpoint, "val_demos_per_task": args.val_demos, "steps": len(d_ok),

@@ -189,7 +189,7 @@ def test_the_oracle_never_rolls_back_a_clean_run(checkpoint, recorded):
 
 
 def test_the_per_object_detector_is_line_14s_d_and_fires_on_a_nudged_object(checkpoint):
-    """--detector object-outliers: Algorithm 1 thresholds evaluate.object_outlier_distance (the step's
+    """--detector object-outliers: Algorithm 1 thresholds sgf.object_outlier_distance (the step's
     d is the logged object_outliers), and with a nudge after every step it rolls back at tau 0.1
     where the clean run of the same seed does not (the tiny camera sees few points per object)."""
     nudged = expert_plan.episode({**job(checkpoint, "expert-on", tau=0.1, disturbance_prob=1.0,
@@ -203,7 +203,7 @@ def test_the_per_object_detector_is_line_14s_d_and_fires_on_a_nudged_object(chec
 
 def test_step_distances_are_the_sgf_detectors_on_the_observed_clouds():
     """StepDistances keeps the last observation's cloud and labels for the per-object share: its
-    d equals evaluate.object_outlier_distance on scene_cloud of that observation, also when another
+    d equals sgf.object_outlier_distance on scene_cloud of that observation, also when another
     observation's cloud was asked for in between."""
     env = tasks.make("slide_block_to_target", image_size=64, n_views=0, disturbance_prob=1.0)
     try:
@@ -217,8 +217,8 @@ def test_step_distances_are_the_sgf_detectors_on_the_observed_clouds():
             P_plus = distances.cloud_of(o_plus)
             distances.cloud_of(other)
             cloud, labels = evaluate.scene_cloud(o_plus, camera, True, labels=True)
-            want = evaluate.object_outlier_distance(distances.before, distances.before_labels, cloud, labels, camera,
-                                                    distances.robot_before, evaluate.robot_pixels(o_plus))
+            want = sgf.object_outlier_distance(distances.before, distances.before_labels, cloud, labels, camera,
+                                               distances.robot_before, evaluate.robot_pixels(o_plus), evaluate.NOT_OBJECTS)
             got = distances.object_outliers(distances.before, P_plus, o_plus, distances.before_labels)
             assert torch.equal(P_plus, cloud) and float(got) == float(want)
             ds.append(float(want))

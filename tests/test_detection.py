@@ -16,6 +16,7 @@ import tasks
 import train
 
 SIZE = 16
+NOT_OBJECTS = evaluate.NOT_OBJECTS  # background, table (label 1 here), robot
 
 
 def camera() -> sgf.Camera:
@@ -33,10 +34,10 @@ def unproject(cam: sgf.Camera, r: float, c: float, depth: float) -> torch.Tensor
 def test_pixel_of_inverts_unprojection_and_marks_points_off_the_image():
     cam = camera()
     pts = torch.stack([unproject(cam, r + 0.5, c + 0.5, 0.9) for r, c in ((0, 0), (3, 7), (15, 15))])
-    assert train.pixel_of(pts, cam).tolist() == [0, 3 * SIZE + 7, 15 * SIZE + 15]
+    assert sgf.pixel_of(pts, cam).tolist() == [0, 3 * SIZE + 7, 15 * SIZE + 15]
     off = torch.stack([unproject(cam, -2.0, 5.0, 0.9), unproject(cam, 5.0, SIZE + 1.0, 0.9),
                        sgf.transform_points(cam.camera_to_world, torch.tensor([[0.0, 0.0, -0.5]], dtype=torch.float64))[0]])
-    assert train.pixel_of(off, cam).tolist() == [-1, -1, -1]
+    assert sgf.pixel_of(off, cam).tolist() == [-1, -1, -1]
 
 
 def test_visible_points_drops_points_on_hidden_pixels_grown_by_the_dilation():
@@ -44,22 +45,22 @@ def test_visible_points_drops_points_on_hidden_pixels_grown_by_the_dilation():
     pts = torch.stack([unproject(cam, r + 0.5, c + 0.5, 0.9) for r, c in ((8, 8), (8, 10), (8, 12), (0, 0))])
     hidden = torch.zeros(SIZE, SIZE, dtype=torch.bool)
     hidden[8, 8] = True
-    assert train.visible_points(pts, cam, hidden, dilation=0).tolist() == [False, True, True, True]
-    assert train.visible_points(pts, cam, hidden, dilation=2).tolist() == [False, False, True, True]
+    assert sgf.visible_points(pts, cam, hidden, dilation=0).tolist() == [False, True, True, True]
+    assert sgf.visible_points(pts, cam, hidden, dilation=2).tolist() == [False, False, True, True]
     with pytest.raises(ValueError, match="hidden must have shape"):
-        train.visible_points(pts, cam, hidden[:4])
+        sgf.visible_points(pts, cam, hidden[:4])
 
 
 @pytest.mark.parametrize("call,name", [
-    (lambda c, p, m: train.pixel_of(p, None), "camera"),
-    (lambda c, p, m: train.pixel_of(p.long(), c), "points"),
-    (lambda c, p, m: train.visible_points(p, None, m), "camera"),
-    (lambda c, p, m: train.visible_points(p, c, m.long(), dilation=0), "hidden"),  # ~1 = -2 would count as hidden
-    (lambda c, p, m: evaluate.outlier_share(p, p.float()), "y"),  # float64 against float32
-    (lambda c, p, m: evaluate.outlier_share(p.long(), p.long()), "x"),
-    (lambda c, p, m: evaluate.visible_outlier_distance(p, p, c, None, m), "robot_before"),
-    (lambda c, p, m: evaluate.visible_outlier_distance(p, p, c, m, m[:4]), "robot_after"),
-    (lambda c, p, m: evaluate.visible_outlier_distance(p, p.float(), c, m, m), "y"),
+    (lambda c, p, m: sgf.pixel_of(p, None), "camera"),
+    (lambda c, p, m: sgf.pixel_of(p.long(), c), "points"),
+    (lambda c, p, m: sgf.visible_points(p, None, m), "camera"),
+    (lambda c, p, m: sgf.visible_points(p, c, m.long(), dilation=0), "hidden"),  # ~1 = -2 would count as hidden
+    (lambda c, p, m: sgf.outlier_share(p, p.float()), "y"),  # float64 against float32
+    (lambda c, p, m: sgf.outlier_share(p.long(), p.long()), "x"),
+    (lambda c, p, m: sgf.visible_outlier_distance(p, p, c, None, m), "robot_before"),
+    (lambda c, p, m: sgf.visible_outlier_distance(p, p, c, m, m[:4]), "robot_after"),
+    (lambda c, p, m: sgf.visible_outlier_distance(p, p.float(), c, m, m), "y"),
 ])
 def test_bad_clouds_cameras_and_masks_are_refused_by_name(call, name):
     cam = camera()
@@ -73,10 +74,10 @@ def test_outlier_share_by_hand():
     x = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
     y = torch.tensor([[0.0, 0, 0.01], [1.0, 0, 0.01]])  # 1 cm above the first two points of x
     # x -> y: 2 of 4 points farther than 1.5 cm; y -> x: none
-    assert evaluate.outlier_share(x, y).item() == pytest.approx(0.5 * (2 / 4 + 0))
-    assert evaluate.outlier_share(x, x).item() == 0.0
-    assert evaluate.outlier_share(x, x + torch.tensor([0.0, 0.0, 0.02])).item() == 1.0
-    assert evaluate.outlier_share(x[:0], y[:0]).item() == 0.0 and evaluate.outlier_share(x, y[:0]).item() == 1.0
+    assert sgf.outlier_share(x, y).item() == pytest.approx(0.5 * (2 / 4 + 0))
+    assert sgf.outlier_share(x, x).item() == 0.0
+    assert sgf.outlier_share(x, x + torch.tensor([0.0, 0.0, 0.02])).item() == 1.0
+    assert sgf.outlier_share(x[:0], y[:0]).item() == 0.0 and sgf.outlier_share(x, y[:0]).item() == 1.0
 
 
 @settings(max_examples=25, deadline=None)
@@ -94,13 +95,13 @@ def test_outlier_share_counts_exactly_the_points_moved_beyond_the_radius(seed, n
     x = rng.permutation(lattice)[:n]
     direction = rng.normal(size=(n, 3))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    length = np.where(np.arange(n) < k, 1 + 1e-6 if above else 1 - 1e-6, 0.2) * train.OUTLIER_RADIUS
+    length = np.where(np.arange(n) < k, 1 + 1e-6 if above else 1 - 1e-6, 0.2) * sgf.OUTLIER_RADIUS
     y = np.concatenate([x + length[:, None] * direction, 0.05 + 0.1 * rng.integers(0, 3, (extra, 3))])
     far = k if above else 0
     expected = 0.5 * (far / n + (far + extra) / (n + extra))
     x, y = torch.from_numpy(x), torch.from_numpy(y)
-    assert evaluate.outlier_share(x, y).item() == pytest.approx(expected, rel=1e-12)
-    assert evaluate.outlier_share(y, x).item() == pytest.approx(expected, rel=1e-12)
+    assert sgf.outlier_share(x, y).item() == pytest.approx(expected, rel=1e-12)
+    assert sgf.outlier_share(y, x).item() == pytest.approx(expected, rel=1e-12)
 
 
 def table_and_box(cam: sgf.Camera, box_rows, box_cols, table_depth=1.0, box_depth=0.9) -> torch.Tensor:
@@ -120,11 +121,11 @@ def test_the_arm_revealing_the_table_costs_nothing_and_a_moved_object_costs_its_
     arm_before[:, 12:] = True  # the arm hid columns 12-15 before the action
     arm_after = torch.zeros(SIZE, SIZE, dtype=torch.bool)  # and is gone after it
     observed = scene
-    foresight = scene[train.visible_points(scene, cam, arm_before, dilation=0)]  # it never saw what the arm hid
+    foresight = scene[sgf.visible_points(scene, cam, arm_before, dilation=0)]  # it never saw what the arm hid
     assert sgf.chamfer_distance(foresight, observed) > 0  # Eq. (8) counts the revealed table
-    assert evaluate.visible_outlier_distance(foresight, observed, cam, arm_before, arm_after).item() == 0.0
+    assert sgf.visible_outlier_distance(foresight, observed, cam, arm_before, arm_after).item() == 0.0
     moved = table_and_box(cam, range(6, 10), range(1, 5))  # the box is elsewhere in the observation
-    d = evaluate.visible_outlier_distance(foresight, moved, cam, arm_before, arm_after).item()
+    d = sgf.visible_outlier_distance(foresight, moved, cam, arm_before, arm_after).item()
     assert d > 0.05
 
 
@@ -144,18 +145,18 @@ def test_the_per_object_detector_is_the_worst_objects_own_share():
     P_plus, plus_labels = table_and_box(cam, *there), box_labels(*there, box=3)
     flat = torch.tensor([r >= 11 and c >= 11 for r in range(SIZE) for c in range(SIZE)])
     tilde_labels[flat], plus_labels[flat] = 5, 5  # a flat object on the table that stays (25 points)
-    box_alone = evaluate.visible_outlier_distance(P_tilde[tilde_labels == 3], P_plus[plus_labels == 3], cam, nothing, nothing)
-    d = evaluate.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels, cam, nothing, nothing)
+    box_alone = sgf.visible_outlier_distance(P_tilde[tilde_labels == 3], P_plus[plus_labels == 3], cam, nothing, nothing)
+    d = sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels, cam, nothing, nothing, NOT_OBJECTS)
     assert d.item() == box_alone.item() > 0.9  # the box moved by more than its width
-    scene_share = evaluate.visible_outlier_distance(P_tilde, P_plus, cam, nothing, nothing).item()
+    scene_share = sgf.visible_outlier_distance(P_tilde, P_plus, cam, nothing, nothing).item()
     assert scene_share < 0.2 < d.item()
-    still = evaluate.object_outlier_distance(P_tilde, tilde_labels, P_tilde + 0.5 * (tilde_labels == 1)[:, None],
-                                             tilde_labels, cam, nothing, nothing)
+    still = sgf.object_outlier_distance(P_tilde, tilde_labels, P_tilde + 0.5 * (tilde_labels == 1)[:, None],
+                                        tilde_labels, cam, nothing, nothing, NOT_OBJECTS)
     assert still.item() == 0.0  # only the table moved: not an object
-    assert evaluate.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels, cam, nothing, nothing,
-                                            min_points=26).item() == 0.0  # 25 box points on each side
+    assert sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels, cam, nothing, nothing, NOT_OBJECTS,
+                                       min_points=26).item() == 0.0  # 25 box points on each side
     with pytest.raises(ValueError, match="plus_labels"):
-        evaluate.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels[:-1], cam, nothing, nothing)
+        sgf.object_outlier_distance(P_tilde, tilde_labels, P_plus, plus_labels[:-1], cam, nothing, nothing, NOT_OBJECTS)
 
 
 def setup_policy():
@@ -179,7 +180,7 @@ def test_an_object_moved_on_either_side_alone_rolls_back(distance):
     box = predicted[:, 2] > predicted[:, 2].median()  # the upper half of the points: "the object"
     lifted = predicted.clone()
     lifted[box] += torch.tensor([0.0, 0.0, 0.1])
-    fn = None if distance is None else (lambda P, Q, _: evaluate.outlier_share(P, Q))
+    fn = None if distance is None else (lambda P, Q, _: sgf.outlier_share(P, Q))
     tau = 1e-4 if distance is None else 1 / 3
 
     def step(cloud_after):

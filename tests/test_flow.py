@@ -80,7 +80,7 @@ def test_a_carried_blocks_points_land_on_the_next_depth_and_the_table_stays(stac
         carried += 1
         points = sgf.depth_to_points(torch.from_numpy(demo["depth"][k, 0]), cam).numpy()[moving.reshape(-1)]
         landed = points + flow[k][moving]
-        pixels = train.pixel_of(torch.from_numpy(landed), cam).numpy()
+        pixels = sgf.pixel_of(torch.from_numpy(landed), cam).numpy()
         z = landed @ cam.world_to_camera[:3, :3].numpy().T + cam.world_to_camera[:3, 3].numpy()
         seen = pixels >= 0
         error = np.abs(demo["depth"][k + 1, 0].reshape(-1)[pixels[seen]] - z[seen, 2])
@@ -120,7 +120,7 @@ def expected_flow(predicted, batch) -> float:
     group of their own; the mean squared error of each group, averaged over groups."""
     error = ((predicted["motion"][0] - batch["point_flow"][0]).numpy() ** 2).sum(-1)
     labels = batch["point_labels"][0].numpy()
-    moving = np.linalg.norm(batch["point_flow"][0].numpy(), axis=-1) > train.OUTLIER_RADIUS
+    moving = np.linalg.norm(batch["point_flow"][0].numpy(), axis=-1) > sgf.OUTLIER_RADIUS
     groups = [error[(labels == c) & (moving == m)] for c in set(labels.tolist()) - {ROBOT} for m in (False, True)]
     return float(np.mean([g.mean() for g in groups if len(g)]))
 
@@ -133,7 +133,7 @@ def test_the_flow_term_averages_each_class_moving_and_still_parts_squared_motion
     assert exact["fit_flow"].item() == 0.0
     labels = batch["point_labels"][0]
     classes = sorted(set(labels.tolist()) - {ROBOT})
-    still = batch["point_flow"][0].norm(dim=-1) <= train.OUTLIER_RADIUS
+    still = batch["point_flow"][0].norm(dim=-1) <= sgf.OUTLIER_RADIUS
     assert still.any() and (~still).any()  # both kinds of group are drawn
     off = {k: v.clone() for k, v in predicted.items()}
     off["motion"][0, labels == classes[0], 0] += shift  # one class moves `shift` too far

@@ -90,14 +90,14 @@ def test_what_lies_on_the_arms_pixels_before_or_after_does_not_count():
     far = predicted["means"].clone()
     i = int(torch.nonzero(batch["point_labels"][0] != ROBOT)[0])
     far[0, i] = far[0, i] + torch.tensor([0.0, 0.0, 0.002], dtype=far.dtype)  # stays on its pixel
-    pixel = int(train.pixel_of(far[0, i:i + 1], cam)[0])
+    pixel = int(sgf.pixel_of(far[0, i:i + 1], cam)[0])
     assert pixel >= 0
     for key in ("robot_pixels", "next_robot_pixels"):
         hidden = dict(batch)
         hidden[key] = torch.zeros(1, H, W, dtype=torch.bool)
         hidden[key].view(1, -1)[0, pixel] = True
-        keep = train.visible_points(far[0], cam, hidden["robot_pixels"][0] | hidden["next_robot_pixels"][0])
-        obs_keep = train.visible_points(batch["next_points"][0], cam, hidden["robot_pixels"][0] | hidden["next_robot_pixels"][0])
+        keep = sgf.visible_points(far[0], cam, hidden["robot_pixels"][0] | hidden["next_robot_pixels"][0])
+        obs_keep = sgf.visible_points(batch["next_points"][0], cam, hidden["robot_pixels"][0] | hidden["next_robot_pixels"][0])
         assert not keep[i]
         dropped = {"means": far[:, keep], "residual": predicted["residual"]}
         reduced = dict(batch, point_labels=batch["point_labels"][:, keep], next_points=batch["next_points"][:, obs_keep],
