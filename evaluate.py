@@ -737,7 +737,7 @@ def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
     unknown = set(defaults) - {f.name for f in dataclasses.fields(Args)}
     assert not unknown, f"not fields of evaluate.Args: {sorted(unknown)}"
     default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
-    p = argparse.ArgumentParser(description=(description or __doc__).split("\n")[0],
+    p = argparse.ArgumentParser(description=" ".join((description or __doc__).split("\n\n")[0].split()),
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     train.add_arguments(p, [f for f in dataclasses.fields(Args) if f not in SETTINGS], default)
     p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,

@@ -77,7 +77,8 @@ def svg(records: list[dict], success: list, run: str) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--run", default="runs/default", help="a train.py output folder holding metrics.jsonl")
     p.add_argument("--success", default="", help="closed-loop success of snapshots, ITERATION=PERCENT,...; empty: none drawn")
     p.add_argument("--out", default="docs/learning_curve.svg", help="the SVG to write")

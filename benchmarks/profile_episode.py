@@ -80,7 +80,7 @@ def main() -> None:
     _, cfg, _ = train.cached_model(a.checkpoint, "cpu")  # loading is once per worker, not per episode
     start = time.perf_counter()  # the budget's clean expert run, shared by every condition of an episode
     for job in jobs:
-        evaluate.expert_keyframes(job["task"], job["env_seed"], None, cfg.image_size, cfg.n_views)
+        evaluate.expert_keyframes(job["task"], job["env_seed"], None, cfg.image_size, evaluate.EPISODE_VIEWS)
     budget_wall = time.perf_counter() - start
     profile = cProfile.Profile()
     start = time.perf_counter()

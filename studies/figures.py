@@ -433,7 +433,8 @@ class FigureArgs:
 
 
 def parse_args(argv=None) -> FigureArgs:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     train.add_arguments(p, dataclasses.fields(FigureArgs), {f.name: f.default for f in dataclasses.fields(FigureArgs)})
     a = FigureArgs(**vars(p.parse_args(argv)))
     if a.show:

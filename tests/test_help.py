@@ -99,6 +99,14 @@ def shown_defaults(help_text: str) -> list[str]:
     return re.findall(r"\(default:? ([^()]*)\)", help_text)
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_help_describes_the_script_in_whole_sentences(script, runs):
+    """The description --help shows after the usage is whole (the docstring's first paragraph), not a
+    first line cut mid-sentence."""
+    description = runs[script]["stdout"].split("\n\n")[1]
+    assert description.rstrip().endswith((".", "?")), description
+
+
 def test_shown_defaults_are_read_from_the_help():
     assert shown_defaults("optimiser steps (paper: 300000) (default: 4000)") == ["4000"]
     assert shown_defaults("torch threads per case (default 2)") == ["2"]
