@@ -12,15 +12,10 @@ clean protocol it runs the learned policy under injected slips and knocks, an ex
     python evaluate.py --quick --out runs/reference/eval_quick   # a first look: Tables 1 and 3, 3 episodes a cell
 
 Read top to bottom: the protocol (main, run_evaluation); one episode (run_episode, Algorithm 1
-at every key pose); the label-free tau rule; the tables; the default d beside Eq. (8). A fence
-ends the method; below it lies the plumbing (the command line, jobs, the resume log, the worker
-processes). The studies beyond the paper (studies/README.md) are scripts built on run_episode
-and run_evaluation.
-
-Every episode of a run goes to one set of --workers processes. Every finished episode is
-appended to OUT/episodes.jsonl under a key that names the checkpoint by its content; a rerun
-with the same OUT skips them, and another checkpoint runs its own. Ctrl-C or SIGTERM cancels the
-running episodes and exits with 130; the same command continues.
+at every key pose, and StepDistances: each detector's d on a step, the default one from sgf.py);
+the label-free tau rule; the tables. A fence ends the method; below it lies the plumbing (the
+command line, jobs, the resume log, the worker processes). The studies beyond the paper
+(studies/README.md) are scripts built on run_episode and run_evaluation.
 """
 from __future__ import annotations
 
@@ -194,12 +189,6 @@ def injected_experiment(args: Args) -> Args:
                                baselines="", perturbations="none", sweep="none", injected_episodes=0)
 
 
-def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
-    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
-    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
-    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
-
-
 def baseline_row(name: str) -> str:
     """The row (condition) of the baseline called `name`: its checkpoint without self-correction."""
     return f"{name}-off"
@@ -348,6 +337,58 @@ def expert_keyframes(task: str, seed: int, perturbation, image_size: int, n_view
         return sum(1 for _ in env.expert())
     finally:
         env.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# The default d (sgf.object_outlier_distance, beside Eq. (8)) and the other detectors on one step
+# ----------------------------------------------------------------------------------------------
+
+NOT_OBJECTS = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
+
+
+class StepDistances:
+    """The distances of one key-pose step that start from observation `obs` (`o`: its policy
+    input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
+    (P~, P+, o+) as sgf.self_correcting_step's `distance` takes them."""
+
+    def __init__(self, camera: sgf.Camera, obs: dict, o: dict, ignore_robot: bool):
+        self.camera, self.ignore_robot = camera, ignore_robot
+        self.before, self.before_labels = scene_cloud(obs, camera, ignore_robot, labels=True)
+        self.robot_before = robot_pixels(obs)
+        labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
+        self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
+        self._seen = (None, None, None)  # (observation, its scene cloud, their labels): the last one asked for
+
+    def cloud_and_labels(self, o: dict) -> tuple:
+        if self._seen[0] is not o:
+            self._seen = (o, *scene_cloud(o, self.camera, self.ignore_robot, labels=True))
+        return self._seen[1:]
+
+    def cloud_of(self, o: dict) -> torch.Tensor:
+        return self.cloud_and_labels(o)[0]
+
+    def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
+        return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
+
+    def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
+        """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
+        return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
+                                           self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
+                                           robot_pixels(o_plus), NOT_OBJECTS)
+
+    def line14(self, detector: str):
+        """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""
+        return {"eq8": None, "visible-outliers": self.visible_outliers, "object-outliers": self.object_outliers}[detector]
+
+    def every(self, P_tilde, P_plus, o_plus, known: dict) -> dict:
+        """Every detector's d, for studies/failure_detection.py (the ones in `known` are not computed again)."""
+        pick = lambda key, f: known[key] if key in known else float(f())  # noqa: E731
+        return {"d_free": float(sgf.chamfer_distance(self.before, P_plus)),
+                "eq8": pick("eq8", lambda: sgf.chamfer_distance(P_tilde, P_plus)),
+                "visible_outliers": pick("visible_outliers", lambda: self.visible_outliers(P_tilde, P_plus, o_plus)),
+                "visible_outliers_free": float(self.visible_outliers(self.before, P_plus, o_plus)),
+                "object_outliers": pick("object_outliers", lambda: self.object_outliers(P_tilde, P_plus, o_plus)),
+                "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -593,72 +634,15 @@ PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test"
                "sweep": "Table 5", "perturb": "Table 4"}
 
 
-def fmt(x: float) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
-
-
-def markdown_table(header: list, rows: list) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------------------------
-# The default d (sgf.object_outlier_distance, beside Eq. (8)) and the other detectors on one step
-# ----------------------------------------------------------------------------------------------
-
-NOT_OBJECTS = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
-
-
-class StepDistances:
-    """The distances of one key-pose step that start from observation `obs` (`o`: its policy
-    input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
-    (P~, P+, o+) as sgf.self_correcting_step's `distance` takes them."""
-
-    def __init__(self, camera: sgf.Camera, obs: dict, o: dict, ignore_robot: bool):
-        self.camera, self.ignore_robot = camera, ignore_robot
-        self.before, self.before_labels = scene_cloud(obs, camera, ignore_robot, labels=True)
-        self.robot_before = robot_pixels(obs)
-        labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
-        self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
-        self._seen = (None, None, None)  # (observation, its scene cloud, their labels): the last one asked for
-
-    def cloud_and_labels(self, o: dict) -> tuple:
-        if self._seen[0] is not o:
-            self._seen = (o, *scene_cloud(o, self.camera, self.ignore_robot, labels=True))
-        return self._seen[1:]
-
-    def cloud_of(self, o: dict) -> torch.Tensor:
-        return self.cloud_and_labels(o)[0]
-
-    def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
-        return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
-
-    def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
-        """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
-        return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
-                                           self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
-                                           robot_pixels(o_plus), NOT_OBJECTS)
-
-    def line14(self, detector: str):
-        """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""
-        return {"eq8": None, "visible-outliers": self.visible_outliers, "object-outliers": self.object_outliers}[detector]
-
-    def every(self, P_tilde, P_plus, o_plus, known: dict) -> dict:
-        """Every detector's d, for studies/failure_detection.py (the ones in `known` are not computed again)."""
-        pick = lambda key, f: known[key] if key in known else float(f())  # noqa: E731
-        return {"d_free": float(sgf.chamfer_distance(self.before, P_plus)),
-                "eq8": pick("eq8", lambda: sgf.chamfer_distance(P_tilde, P_plus)),
-                "visible_outliers": pick("visible_outliers", lambda: self.visible_outliers(P_tilde, P_plus, o_plus)),
-                "visible_outliers_free": float(self.visible_outliers(self.before, P_plus, o_plus)),
-                "object_outliers": pick("object_outliers", lambda: self.object_outliers(P_tilde, P_plus, o_plus)),
-                "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
-
-
 # ==============================================================================================
 # The method ends here. Below: the command line, the jobs and their keys, the twin copies, the resume
 # log, the worker processes and the signals (plumbing a reader of the protocol may skip)
 # ==============================================================================================
+
+# Every episode of a run goes to one set of --workers processes. Every finished episode is
+# appended to OUT/episodes.jsonl under a key that names the checkpoint by its content; a rerun
+# with the same OUT skips them, and another checkpoint runs its own. Ctrl-C or SIGTERM cancels the
+# running episodes and exits with 130; the same command continues.
 
 
 # ----------------------------------------------------------------------------------------------
@@ -782,6 +766,12 @@ def check_checkpoint(args: Args):
         raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
 
 
+def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
+    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
+    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
+    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
+
+
 def argument_problems(args: Args) -> list[str]:
     """What is wrong with the arguments, one sentence each (empty when they can run)."""
     problems = []
@@ -838,6 +828,20 @@ def argument_problems(args: Args) -> list[str]:
     if args.detector not in DETECTORS:
         problems.append(f"--detector must be one of {', '.join(DETECTORS)}, got {args.detector!r}")
     return problems
+
+
+# ----------------------------------------------------------------------------------------------
+# Markdown: a cell's number, a table
+# ----------------------------------------------------------------------------------------------
+
+def fmt(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+
+
+def markdown_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------------
