@@ -100,25 +100,9 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
             return run_evaluation(args, report, rows, episode, judged, tau_source, tag_test, workers, tables)
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
-    model, cfg, vocab = check_checkpoint(args)
-    unknown = unknown_words(names, vocab)
-    if unknown:
-        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
-              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
-    baselines = parse_baselines(args.baselines)
-    for name, path in baselines:
-        try:
-            train.cached_model(path, args.device)
-        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
-    os.makedirs(args.out, exist_ok=True)
-    results_path = os.path.join(args.out, "episodes.jsonl")
-    done = load_done(results_path)
-    WALL_BY_PHASE.clear()
+    cfg, baselines = checked_checkpoints(args, names)
+    run = runner(args, episode, workers)  # run(jobs, reuse=()) -> their results, from OUT/episodes.jsonl or run now
     t0 = time.perf_counter()
-
-    def run(jobs, reuse=()):
-        return run_jobs(jobs, args, results_path, done, episode, workers, reuse)
 
     # Choose tau without failure labels and never on test: the clean validation episodes of the
     # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
@@ -249,36 +233,28 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
             o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
             step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            if detector == "oracle":
-                line14, used = run.truth, "oracle"
-            else:
-                line14, used = step_d.line14(job["detector"]), job["detector"]
-            if detector == "off" or not allow:
-                tau = math.inf
-            else:
-                tau = ORACLE_TAU if detector == "oracle" else job["tau"]
+            oracle = detector == "oracle"
+            line14, used = (run.truth, "oracle") if oracle else (step_d.line14(job["detector"]), job["detector"])
+            tau = math.inf if detector == "off" or not allow else (ORACLE_TAU if oracle else job["tau"])
             try:
                 outcome = sgf.self_correcting_step(model, o, a_prev, run.execute, step_d.cloud_of, tau, generator,
                                                    act=plan.next if plan is not None else None, distance=line14)
             except StopIteration:  # the actor's plan is spent
                 break
-            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
-            events = list(run.infos[0].get("events", []))
-            failure = tasks.step_failed(run.infos[0])
-            rolled_back = outcome.rolled_back
-            obs = outcome.observation
+            info, obs = run.infos[0], outcome.observation  # the step's info; a rollback's follows it
+            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, info["observation"]
             executed += len(run.infos)
-            step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
-                    "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
-                    "ok": bool(run.infos[0].get("ok", True))}
+            step = {"d": outcome.d, "failure": tasks.step_failed(info),
+                    "events": [e.get("type") for e in info.get("events", [])], "grasp_lost": bool(info.get("grasp_lost")),
+                    "rolled_back": outcome.rolled_back, "ok": bool(info.get("ok", True))}
             step.update(run.step_labels())
             if job.get("every_detector", True):  # every detector's d (studies/failure_detection.py); Algorithm 1's is outcome.d
                 step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
             if on_step is not None:
                 on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
-                         "camera": env.cameras[0], "info": run.infos[0]})
-            if rolled_back:
+                         "camera": env.cameras[0], "info": info})
+            if outcome.rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
                 if plan is not None:
                     plan.replan()
@@ -450,12 +426,7 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     text = "\n".join(md)
     with open(os.path.join(args.out, f"{name}.md"), "w") as f:
         f.write(text)
-    fields = list(dict.fromkeys(["table", "condition", "task", "seed", "success", "tau"] + [k for r in rows_csv for k in r]))
-    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for row in rows_csv:
-            w.writerow({k: row.get(k, "") for k in fields})
+    write_csv(os.path.join(args.out, f"{name}.csv"), rows_csv)
     print(text)
     return summary
 
@@ -757,6 +728,24 @@ def parse_baselines(text: str) -> list[tuple[str, str]]:
     return pairs
 
 
+def checked_checkpoints(args: Args, names: list) -> tuple[sgf.Config, list]:
+    """The checkpoint's Config and the baselines [(name, path)], every checkpoint loaded once before
+    anything runs (one line and exit where one is unusable); a warning names the words of these
+    tasks' instructions that the checkpoint's vocabulary lacks."""
+    _, cfg, vocab = check_checkpoint(args)
+    unknown = unknown_words(names, vocab)
+    if unknown:
+        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
+              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
+    baselines = parse_baselines(args.baselines)
+    for name, path in baselines:
+        try:
+            train.cached_model(path, args.device)
+        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
+    return cfg, baselines
+
+
 def check_checkpoint(args: Args):
     if not os.path.exists(args.checkpoint):
         raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
@@ -831,7 +820,7 @@ def argument_problems(args: Args) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Markdown: a cell's number, a table
+# The report's files: a cell's number, a markdown table, the csv
 # ----------------------------------------------------------------------------------------------
 
 def fmt(x: float) -> str:
@@ -842,6 +831,16 @@ def markdown_table(header: list, rows: list) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def write_csv(path: str, rows_csv: list) -> None:
+    """The report's csv: one row per cell, the common columns first, then any a table adds."""
+    fields = list(dict.fromkeys(["table", "condition", "task", "seed", "success", "tau"] + [k for r in rows_csv for k in r]))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for row in rows_csv:
+            w.writerow({k: row.get(k, "") for k in fields})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1030,6 +1029,17 @@ def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
 # ----------------------------------------------------------------------------------------------
 # The resume log and the worker processes
 # ----------------------------------------------------------------------------------------------
+
+def runner(args: Args, episode=None, workers=None):
+    """run(jobs, reuse=()) -> the jobs' results (run_jobs) for one evaluation: the finished ones
+    from OUT/episodes.jsonl, the rest run in `workers` and appended to it; WALL_BY_PHASE starts
+    afresh."""
+    os.makedirs(args.out, exist_ok=True)
+    results_path = os.path.join(args.out, "episodes.jsonl")
+    done = load_done(results_path)
+    WALL_BY_PHASE.clear()
+    return lambda jobs, reuse=(): run_jobs(jobs, args, results_path, done, episode, workers, reuse)
+
 
 def record(results: list, results_path: str, done: dict) -> None:
     with open(results_path, "a") as f:
