@@ -404,7 +404,7 @@ def sweep_taus(args: Args, tau: float) -> list[float]:
 
 
 # ----------------------------------------------------------------------------------------------
-# The tables: Tables 1-5, the wall time
+# The tables: Tables 1-5 (the report's wall-time line, wall_lines, lies below the fence)
 # ----------------------------------------------------------------------------------------------
 
 def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
@@ -581,28 +581,6 @@ def perturbation_table(args, perturbed, test, conditions, md, rows_csv) -> None:
     md.append(f"## Table 4: success (%) under visual perturbations ({args.perturbation_episodes} episodes per cell, "
               f"seed 0)\n\n"
               + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
-
-
-def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
-    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
-    every = test + [r for _, rs in list(sweep) + list(perturbed) for r in rs]
-    ran = [r for r in test if "repeats" not in r]
-    twins, truths, retuned = copies_by_kind(every)
-    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
-          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
-          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-          f"with {args.workers} workers ({len(every)} episodes in all, of which copies not run twice: {twins} episodes "
-          f"without self-correction whose twin with it never rolled back, {truths} with the simulator's truth as d "
-          f"where no step failed without it, and {retuned} with self-correction whose every "
-          f"step a run at another tau decided alike).\n"]
-    if WALL_BY_PHASE:
-        md.append("Wall time by part (episodes run now): " + ", ".join(
-            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
-    return md
-
-
-PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
-               "sweep": "Table 5", "perturb": "Table 4"}
 
 
 # ==============================================================================================
@@ -1078,6 +1056,28 @@ def _run(args: Args, results_path: str, done: dict, todo: list, episode=None, wo
 
 
 WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
+
+
+def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
+    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
+    every = test + [r for _, rs in list(sweep) + list(perturbed) for r in rs]
+    ran = [r for r in test if "repeats" not in r]
+    twins, truths, retuned = copies_by_kind(every)
+    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
+          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
+          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
+          f"with {args.workers} workers ({len(every)} episodes in all, of which copies not run twice: {twins} episodes "
+          f"without self-correction whose twin with it never rolled back, {truths} with the simulator's truth as d "
+          f"where no step failed without it, and {retuned} with self-correction whose every "
+          f"step a run at another tau decided alike).\n"]
+    if WALL_BY_PHASE:
+        md.append("Wall time by part (episodes run now): " + ", ".join(
+            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
+    return md
+
+
+PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
+               "sweep": "Table 5", "perturb": "Table 4"}
 
 
 def load_done(path: str) -> dict:
