@@ -215,8 +215,8 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
     with its log entry plus what a picture of it needs: tau, the observations before and after,
     the policy's input, the foresight cloud, the env's info of the step."""
     model, cfg, vocab = train.cached_model(job["checkpoint"], job["device"])
-    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
-        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, EPISODE_VIEWS))))
+    budget = tasks.key_pose_budget(job["budget_factor"], expert_keyframes(
+        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, EPISODE_VIEWS))
     env = tasks.make(job["task"], image_size=cfg.image_size, n_views=EPISODE_VIEWS, slip_prob=job["slip_prob"],
                      pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"], max_steps=budget)
     start = time.perf_counter()

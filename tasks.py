@@ -2319,6 +2319,12 @@ def make(name: str, *, image_size: int = 64, n_views: int = 4, gui: bool = False
                 pose_noise=pose_noise, disturbance_prob=disturbance_prob, max_steps=max_steps)
 
 
+def key_pose_budget(factor: float, expert_key_poses: int) -> int:
+    """The key poses an episode may execute (its rollbacks included): `factor` x those of the clean
+    expert's plan, rounded up, at least one."""
+    return max(1, int(math.ceil(factor * expert_key_poses)))
+
+
 def _words(text: str) -> list:
     return text.lower().translate(str.maketrans("", "", string.punctuation)).split()
 

@@ -265,12 +265,22 @@ def policy_batch(obs: dict, camera: sgf.Camera, cfg: sgf.Config, vocab, timestep
 
 def env_action(a: dict) -> tasks.Action:
     """The policy's action, one (position [3], quaternion [4], gripper_open, avoid_collisions) or a
-    batch of one ([1,3], [1,4], [1], [1]), as the simulator takes it."""
+    batch of one ([1,3], [1,4], [1], [1]), as the simulator takes it; policy_action is the way back."""
     first = lambda x: torch.as_tensor(x).reshape(-1)[0]  # noqa: E731
     return tasks.Action(position=np.asarray(a["position"], dtype=np.float64).reshape(3),
                         quaternion=np.asarray(a["quaternion"], dtype=np.float64).reshape(4),
                         gripper_open=bool(first(a["gripper_open"]) > 0.5),
                         avoid_collisions=bool(first(a["avoid_collisions"])))
+
+
+def policy_action(action: tasks.Action) -> dict:
+    """A simulator Action (e.g. the scripted expert's) as the policy's action batch of one, as
+    policy.decode returns it: position [1,3], quaternion [1,4], gripper_open [1] (1.0 open),
+    avoid_collisions [1] bool."""
+    return {"position": torch.tensor([action.position], dtype=torch.float32),
+            "quaternion": torch.tensor([action.quaternion], dtype=torch.float32),
+            "gripper_open": torch.tensor([float(action.gripper_open)]),
+            "avoid_collisions": torch.tensor([bool(action.avoid_collisions)])}
 
 
 def policy_rollout(job: tuple) -> dict:
@@ -283,7 +293,7 @@ def policy_rollout(job: tuple) -> dict:
     env = tasks.make(task, image_size=cfg.image_size, n_views=cfg.n_views, **injection)
     try:
         env.reset(seed)
-        env.max_steps = ROLLOUT_BUDGET * sum(1 for _ in env.expert())  # the plan from the start, not executed
+        env.max_steps = tasks.key_pose_budget(ROLLOUT_BUDGET, sum(1 for _ in env.expert()))  # the plan, not executed
         obs = env.reset(seed)
 
         def choose(o: dict, k: int) -> tasks.Action | None:

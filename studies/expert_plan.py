@@ -17,19 +17,10 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import torch  # noqa: E402
-
 import evaluate  # noqa: E402
 import failure_detection  # noqa: E402
 import tasks  # noqa: E402
-
-
-def expert_batch(a: tasks.Action) -> dict:
-    """A scripted expert's Action as line 4's a, a batch of one as policy.decode returns it."""
-    return {"position": torch.tensor([a.position], dtype=torch.float32),
-            "quaternion": torch.tensor([a.quaternion], dtype=torch.float32),
-            "gripper_open": torch.tensor([float(a.gripper_open)]),
-            "avoid_collisions": torch.tensor([bool(a.avoid_collisions)])}
+import train  # noqa: E402
 
 
 class ExpertPlan:
@@ -39,7 +30,7 @@ class ExpertPlan:
         self.env, self.plan = env, env.expert()
 
     def next(self) -> dict:
-        return expert_batch(next(self.plan))  # StopIteration when the plan is spent
+        return train.policy_action(next(self.plan))  # line 4's a; StopIteration when the plan is spent
 
     def replan(self) -> None:
         self.plan = self.env.expert()

@@ -19,7 +19,6 @@ and per rollback position j, next to the clean expert's.
 Target: success after false alarms as high as the clean expert's, on every task and every j.
 """
 import argparse
-import math
 import os
 import sys
 import time
@@ -34,14 +33,6 @@ import tasks  # noqa: E402
 import train  # noqa: E402
 
 FAST = dict(image_size=16, n_views=0)  # rendering does not change the physics; it only costs time
-
-
-def as_policy_action(a: tasks.Action) -> dict:
-    """An expert Action as self_correcting_step's executed action (evaluate.run_episode's act(),
-    then Algorithm 1 line 6): float32 tensors, the gripper thresholded at 0.5."""
-    return {"position": torch.tensor([a.position], dtype=torch.float32)[0],
-            "quaternion": torch.tensor([a.quaternion], dtype=torch.float32)[0],
-            "gripper_open": bool(float(a.gripper_open) > 0.5), "avoid_collisions": bool(a.avoid_collisions)}
 
 
 def clean_key_poses(env, seed: int) -> tuple:
@@ -69,7 +60,7 @@ def episode_with_false_alarms(env, seed: int, alarm, budget: int, cfg: sgf.Confi
     executed, kept, rollbacks, errors = 0, 0, 0, []
     while executed < budget and not env.success():
         try:
-            action = as_policy_action(next(plan))
+            action = train.policy_action(next(plan))  # a batch of one, as evaluate.run_episode's actor gives
         except StopIteration:  # the plan is spent
             break
         allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget  # evaluate.run_episode's `allow`
@@ -142,7 +133,7 @@ def main():
             n, ok = clean_key_poses(env, seed)
             clean_ok += ok
             keyframes = evaluate.expert_keyframes(name, seed, None, FAST["image_size"], FAST["n_views"])
-            budget = max(1, int(math.ceil(args.budget_factor * keyframes)))  # as evaluate.run_episode
+            budget = tasks.key_pose_budget(args.budget_factor, keyframes)
             if args.alarm_prob is not None:
                 episode_rng = np.random.default_rng([seed, 7])
                 alarms = {"any": lambda kept: bool(episode_rng.random() < args.alarm_prob)}

@@ -27,6 +27,7 @@ from hypothesis import given, strategies as st
 import evaluate
 import sgf
 import tasks
+import train
 from run_scripts import run_scripts, run_until_stopped, tiny_checkpoint_path, wait_or_stop
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -484,6 +485,24 @@ def test_an_off_episode_is_its_on_twin_when_the_twin_never_rolled_back(checkpoin
         assert {k: v for k, v in results["off"].items() if k not in drop} == {k: v for k, v in real.items() if k != "wall_s"}
     lines = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["key"] for r in lines) == sorted(done)  # the copy is kept for a resumed run too
+
+
+def test_the_action_adapters_go_both_ways_and_the_budget_rounds_up():
+    """train.policy_action makes a simulator Action the policy's batch of one (decode's shapes and
+    dtypes); train.env_action gives the Action back. tasks.key_pose_budget: factor x the expert's
+    key poses, rounded up, at least one."""
+    a = tasks.Action(position=np.array([0.4, -0.1, 0.2]), quaternion=np.array(tasks.top_down(0.3)),
+                     gripper_open=False, avoid_collisions=True)
+    batch = train.policy_action(a)
+    assert [tuple(batch[k].shape) for k in ("position", "quaternion", "gripper_open", "avoid_collisions")] == [
+        (1, 3), (1, 4), (1,), (1,)]
+    assert batch["position"].dtype == torch.float32 and batch["gripper_open"].tolist() == [0.0]
+    back = train.env_action(batch)
+    np.testing.assert_allclose(back.position, a.position, atol=1e-7)
+    np.testing.assert_allclose(back.quaternion, a.quaternion, atol=1e-7)
+    assert (back.gripper_open, back.avoid_collisions) == (False, True)
+    assert train.env_action(train.policy_action(a._replace(gripper_open=True))).gripper_open
+    assert [tasks.key_pose_budget(f, n) for f, n in ((3.0, 4), (2.5, 3), (0.1, 2), (3.0, 0))] == [12, 8, 1, 1]
 
 
 def key_of(condition: str, tau) -> str:
