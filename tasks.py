@@ -6,9 +6,9 @@ front RGB-D camera and M supervision cameras (each an `sgf.Camera`), sixteen tas
 primitive shapes with language variations, scripted expert keyframe demos, success checks,
 failure injection (grasp slip, pose noise, disturbances) and Colosseum-style visual perturbations.
 
-Read it top to bottom: constants and the action, the URDF builder, the robot, the environment
-(its parts: scene, arm, hand, cameras, failure injection, perturbations; then _Env's reset and
-step), the ten tasks, Table 2's six, then demo generation.
+Read it top to bottom: constants, the API (make, Action, step_failed), the URDF builder, the
+robot, the environment (its parts: scene, arm, hand, cameras, failure injection, perturbations;
+then _Env's reset and step), the ten tasks, Table 2's six, demo generation, the worker processes.
 
     env = tasks.make("stack_blocks")
     obs = env.reset(seed=0)
@@ -140,6 +140,11 @@ MOVE_SLIP_FRACTION = (0.05, 0.25)  # a held object drops this far into a move: n
 EXPERT_PROBE_STEPS = 20  # key poses the expert may take to finish from a saved state (its plans take 2-12)
 
 
+# ----------------------------------------------------------------------------------------------
+# The API: make(name) -> an env (class _Env below: reset, step, success, expert), the Action it
+# steps with, the key-pose budget, and the simulator's truth on a step (step_failed, INJECTED_FAILURES)
+# ----------------------------------------------------------------------------------------------
+
 class Action(NamedTuple):
     """A PerAct next-best key pose: where the gripper goes, then whether it is open."""
     position: tuple  # xyz in metres, world frame
@@ -147,6 +152,67 @@ class Action(NamedTuple):
     gripper_open: bool
     avoid_collisions: bool  # True: rise to SAFE_Z, cross over, descend; False: straight line
 
+
+TASK_SPECS = {"all": TASK_NAMES, "": TASK_NAMES, "table2": TABLE2_TASK_NAMES,
+              "all16": TASK_NAMES + TABLE2_TASK_NAMES}  # what a --tasks value may name besides a list
+
+
+def _check_task(name: str) -> None:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASK_NAMES + TABLE2_TASK_NAMES)}")
+
+
+def resolve_tasks(spec: str) -> list:
+    """The task names a --tasks value stands for: 'all' or '' -> Table 1's ten, 'table2' -> Table
+    2's six, 'all16' -> all sixteen, else a comma-separated list of names (ValueError lists the
+    valid specs and names)."""
+    spec = spec.strip()
+    if spec in TASK_SPECS:
+        return list(TASK_SPECS[spec])
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    unknown = [n for n in names if n not in TASKS]
+    if unknown or not names:
+        raise ValueError(f"unknown task(s) {', '.join(unknown) or repr(spec)}; valid: all, table2, all16 or "
+                         f"comma-separated names of {', '.join(TASK_NAMES + TABLE2_TASK_NAMES)}")
+    return names
+
+
+def make(name: str, *, image_size: int = 64, n_views: int = 4, gui: bool = False, slip_prob: float = 0.0,
+         pose_noise: float = 0.0, disturbance_prob: float = 0.0, max_steps: int | None = None) -> _Env:
+    """An environment for task `name` (call reset(seed) before stepping).
+
+    slip_prob: probability that a grasp does not hold, and that a held object drops during a move.
+    pose_noise: std (m) of Gaussian noise added to every commanded position.
+    disturbance_prob: probability that a task object is nudged 2-4 cm after a step."""
+    _check_task(name)
+    return _Env(TASKS[name](), image_size=image_size, n_views=n_views, gui=gui, slip_prob=slip_prob,
+                pose_noise=pose_noise, disturbance_prob=disturbance_prob, max_steps=max_steps)
+
+
+def key_pose_budget(factor: float, expert_key_poses: int) -> int:
+    """The key poses an episode may execute (its rollbacks included): `factor` x those of the clean
+    expert's plan, rounded up, at least one."""
+    return max(1, int(math.ceil(factor * expert_key_poses)))
+
+
+POSE_NOISE_FAILURE = 0.01  # m: pose noise larger than this counts as an execution failure
+INJECTED_FAILURES = {"slip_prob": 0.3, "disturbance_prob": 0.1}  # the injected protocol of evaluate.py and phase 3
+
+
+def step_failed(info: dict) -> bool:
+    """The simulator's truth about one step (env.step's info): it had an injected slip or
+    disturbance or pose noise above POSE_NOISE_FAILURE, or it ran with a hand that had lost its
+    object."""
+    events = info.get("events", [])
+    return bool(info.get("grasp_lost")) or any(e.get("type") in ("slip", "disturbance") for e in events) or any(
+        e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > POSE_NOISE_FAILURE
+        for e in events)
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Poses and cameras: quaternions, PyBullet's camera matrices, the hand's yaw
+# ----------------------------------------------------------------------------------------------
 
 def top_down(yaw: float) -> tuple:
     """(w, x, y, z) of the gripper pointing straight down, turned by `yaw` radians about world z.
@@ -2276,55 +2342,13 @@ class TurnOvenOn(Task):
 
 
 # ----------------------------------------------------------------------------------------------
-# The suite: make(), the instruction vocabulary
+# The suite: TASKS by name, the instruction vocabulary
 # ----------------------------------------------------------------------------------------------
 
 TASKS = {cls.name: cls for cls in (CloseJar, OpenDrawer, SweepToDustpan, MeatOffGrill, TurnTap,
                                     SlideBlockToTarget, PutItemInDrawer, ReachAndDrag, PushButtons,
                                     StackBlocks, BasketballInHoop, ChangeClock, PhoneOnBase, PutRubbishInBin,
                                     StackWine, TurnOvenOn)}
-TASK_SPECS = {"all": TASK_NAMES, "": TASK_NAMES, "table2": TABLE2_TASK_NAMES,
-              "all16": TASK_NAMES + TABLE2_TASK_NAMES}  # what a --tasks value may name besides a list
-
-
-def _check_task(name: str) -> None:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASK_NAMES + TABLE2_TASK_NAMES)}")
-
-
-def resolve_tasks(spec: str) -> list:
-    """The task names a --tasks value stands for: 'all' or '' -> Table 1's ten, 'table2' -> Table
-    2's six, 'all16' -> all sixteen, else a comma-separated list of names (ValueError lists the
-    valid specs and names)."""
-    spec = spec.strip()
-    if spec in TASK_SPECS:
-        return list(TASK_SPECS[spec])
-    names = [s.strip() for s in spec.split(",") if s.strip()]
-    unknown = [n for n in names if n not in TASKS]
-    if unknown or not names:
-        raise ValueError(f"unknown task(s) {', '.join(unknown) or repr(spec)}; valid: all, table2, all16 or "
-                         f"comma-separated names of {', '.join(TASK_NAMES + TABLE2_TASK_NAMES)}")
-    return names
-
-
-def make(name: str, *, image_size: int = 64, n_views: int = 4, gui: bool = False, slip_prob: float = 0.0,
-         pose_noise: float = 0.0, disturbance_prob: float = 0.0, max_steps: int | None = None) -> _Env:
-    """An environment for task `name` (call reset(seed) before stepping).
-
-    slip_prob: probability that a grasp does not hold, and that a held object drops during a move.
-    pose_noise: std (m) of Gaussian noise added to every commanded position.
-    disturbance_prob: probability that a task object is nudged 2-4 cm after a step."""
-    _check_task(name)
-    return _Env(TASKS[name](), image_size=image_size, n_views=n_views, gui=gui, slip_prob=slip_prob,
-                pose_noise=pose_noise, disturbance_prob=disturbance_prob, max_steps=max_steps)
-
-
-def key_pose_budget(factor: float, expert_key_poses: int) -> int:
-    """The key poses an episode may execute (its rollbacks included): `factor` x those of the clean
-    expert's plan, rounded up, at least one."""
-    return max(1, int(math.ceil(factor * expert_key_poses)))
-
-
 def _words(text: str) -> list:
     return text.lower().translate(str.maketrans("", "", string.punctuation)).split()
 
@@ -2411,20 +2435,6 @@ def record_episode(env: _Env, obs: dict, choose) -> dict:
     }
 
 
-POSE_NOISE_FAILURE = 0.01  # m: pose noise larger than this counts as an execution failure
-INJECTED_FAILURES = {"slip_prob": 0.3, "disturbance_prob": 0.1}  # the injected protocol of evaluate.py and phase 3
-
-
-def step_failed(info: dict) -> bool:
-    """The simulator's truth about one step (env.step's info): it had an injected slip or
-    disturbance or pose noise above POSE_NOISE_FAILURE, or it ran with a hand that had lost its
-    object."""
-    events = info.get("events", [])
-    return bool(info.get("grasp_lost")) or any(e.get("type") in ("slip", "disturbance") for e in events) or any(
-        e.get("type") == "pose_noise" and float(np.linalg.norm(e.get("offset", 0.0))) > POSE_NOISE_FAILURE
-        for e in events)
-
-
 DEMO_KEYS = ("rgb", "depth", "seg", "proprio", "gripper_pose", "timestep", "action_position", "action_quaternion",
              "action_gripper_open", "action_avoid_collisions", "front_flow", "step_failed", "intrinsics", "world_to_camera",
              "instruction", "task", "variation", "seed")  # what record_episode stores
@@ -2441,93 +2451,6 @@ class BrokenDemo(ValueError):
         self.path, self.reason = path, reason
         super().__init__(f"{path} is not a readable demo ({reason}); delete it: train.py and "
                          f"tasks.generate_demos write the missing demos again")
-
-
-def in_processes(function, jobs: list, workers: int, ordered: bool = False) -> Iterator:
-    """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`), in
-    `workers` processes of their own (Workers); with one worker, here."""
-    with Workers(workers) as pool:
-        yield from pool.run(function, jobs, ordered=ordered)
-
-
-class Workers:
-    """`n` spawned worker processes (fresh interpreters: no forked PyBullet or torch state), started
-    at the first job and kept for every batch of jobs run through them; with n <= 1 the jobs run
-    here. The workers ignore Ctrl-C, which a terminal sends to its whole process group: the caller
-    alone handles it. Leaving the `with` block, or a run early by a break or an exception, stops
-    the jobs still running."""
-
-    def __init__(self, n: int):
-        self.n, self.pool, self.busy = n, None, False
-
-    def __enter__(self) -> "Workers":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        """Idle, the workers finish and exit; with jobs still running (a run left early), they are
-        killed. Pool.terminate alone is not used on an idle pool: its teardown races with the
-        workers' own exit and can hang (CPython issues 96995, 78178)."""
-        if self.pool is not None:
-            if self.busy:
-                self.pool.terminate()
-            else:
-                self.pool.close()
-            self.pool.join()
-            self.pool, self.busy = None, False
-
-    def start(self):
-        if self.pool is None:
-            default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
-            try:
-                self.pool = multiprocessing.get_context("spawn").Pool(self.n, initializer=_ignore_interrupts)
-            finally:
-                signal.signal(signal.SIGINT, default)
-        return self.pool
-
-    def run(self, function, jobs: list, ordered: bool = False, then=None) -> Iterator:
-        """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`).
-        then(result), when given, is called after each result is taken and returns the jobs that
-        it lets start, run as if they had been in `jobs`: none waits for the others to end."""
-        pending = list(jobs)
-        if self.n <= 1:
-            while pending:
-                result = function(pending.pop(0))
-                yield result
-                pending += then(result) if then else []
-            return
-        if not pending:
-            return
-        finished = queue.SimpleQueue()  # filled by the pool's result thread
-
-        def submit(more: list) -> int:
-            for job in more:
-                self.start().apply_async(function, (job,), callback=finished.put, error_callback=finished.put)
-            return len(more)
-        self.busy = True
-        try:
-            if ordered:
-                assert then is None, "an ordered run takes no follow-up jobs"
-                yield from self.start().imap(function, pending)
-            else:
-                running = submit(pending)
-                while running:
-                    result = finished.get()
-                    if isinstance(result, BaseException):
-                        raise result
-                    yield result
-                    running += submit(then(result) if then else []) - 1
-        except BaseException:  # left early, by a break or an exception: cancel the jobs still running
-            self.close()
-            raise
-        self.busy = False  # every result is in: the workers are idle
-
-
-def _ignore_interrupts() -> None:
-    """The pool's initializer, for a worker it starts later in place of one that died."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _demo_worker(job) -> tuple:
@@ -2642,3 +2565,94 @@ def demo_problem(path: str) -> str | None:
     except BrokenDemo as e:
         return e.reason
     return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Worker processes: in_processes and Workers, for demos, rollouts and evaluation episodes
+# ----------------------------------------------------------------------------------------------
+
+def in_processes(function, jobs: list, workers: int, ordered: bool = False) -> Iterator:
+    """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`), in
+    `workers` processes of their own (Workers); with one worker, here."""
+    with Workers(workers) as pool:
+        yield from pool.run(function, jobs, ordered=ordered)
+
+
+class Workers:
+    """`n` spawned worker processes (fresh interpreters: no forked PyBullet or torch state), started
+    at the first job and kept for every batch of jobs run through them; with n <= 1 the jobs run
+    here. The workers ignore Ctrl-C, which a terminal sends to its whole process group: the caller
+    alone handles it. Leaving the `with` block, or a run early by a break or an exception, stops
+    the jobs still running."""
+
+    def __init__(self, n: int):
+        self.n, self.pool, self.busy = n, None, False
+
+    def __enter__(self) -> "Workers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Idle, the workers finish and exit; with jobs still running (a run left early), they are
+        killed. Pool.terminate alone is not used on an idle pool: its teardown races with the
+        workers' own exit and can hang (CPython issues 96995, 78178)."""
+        if self.pool is not None:
+            if self.busy:
+                self.pool.terminate()
+            else:
+                self.pool.close()
+            self.pool.join()
+            self.pool, self.busy = None, False
+
+    def start(self):
+        if self.pool is None:
+            default = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by each worker from its first line
+            try:
+                self.pool = multiprocessing.get_context("spawn").Pool(self.n, initializer=_ignore_interrupts)
+            finally:
+                signal.signal(signal.SIGINT, default)
+        return self.pool
+
+    def run(self, function, jobs: list, ordered: bool = False, then=None) -> Iterator:
+        """function(job) for each job, yielded as each finishes (in the jobs' order with `ordered`).
+        then(result), when given, is called after each result is taken and returns the jobs that
+        it lets start, run as if they had been in `jobs`: none waits for the others to end."""
+        pending = list(jobs)
+        if self.n <= 1:
+            while pending:
+                result = function(pending.pop(0))
+                yield result
+                pending += then(result) if then else []
+            return
+        if not pending:
+            return
+        finished = queue.SimpleQueue()  # filled by the pool's result thread
+
+        def submit(more: list) -> int:
+            for job in more:
+                self.start().apply_async(function, (job,), callback=finished.put, error_callback=finished.put)
+            return len(more)
+        self.busy = True
+        try:
+            if ordered:
+                assert then is None, "an ordered run takes no follow-up jobs"
+                yield from self.start().imap(function, pending)
+            else:
+                running = submit(pending)
+                while running:
+                    result = finished.get()
+                    if isinstance(result, BaseException):
+                        raise result
+                    yield result
+                    running += submit(then(result) if then else []) - 1
+        except BaseException:  # left early, by a break or an exception: cancel the jobs still running
+            self.close()
+            raise
+        self.busy = False  # every result is in: the workers are idle
+
+
+def _ignore_interrupts() -> None:
+    """The pool's initializer, for a worker it starts later in place of one that died."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
