@@ -745,8 +745,7 @@ class _Observation:
     def observe(self) -> dict:
         self._require("observe")
         rgb, depth, seg = self.render()
-        points = sgf.depth_to_points(torch.from_numpy(depth[0]), self.cameras[0])  # [H*W,3]
-        keep = sgf.in_bounds(points, WORKSPACE_BOUNDS)
+        points, keep = sgf.workspace_cloud(torch.from_numpy(depth[0]), self.cameras[0], WORKSPACE_BOUNDS)  # [H*W,3]
         colors = rgb[0].reshape(-1, 3)[keep.numpy()].astype(np.float32) / 255.0
         pos, orn = self.robot.ee_pose()
         return {
