@@ -97,8 +97,7 @@ def in_bounds(points: torch.Tensor, bounds) -> torch.Tensor:
 
 
 def workspace_cloud(depth: torch.Tensor, camera: Camera, bounds, aug: torch.Tensor | None = None) -> tuple:
-    """Depth [H,W] -> (the world points of every pixel [H*W,3], moved by `aug` [4,4] when given,
-    and the [H*W] mask of those inside bounds), in the dtype of depth and camera."""
+    """Depth [H,W] -> (every pixel's world point [H*W,3], moved by `aug` [4,4] if given; [H*W] inside bounds)."""
     points = depth_to_points(depth, camera)
     if aug is not None:
         points = transform_points(aug, points)
@@ -656,11 +655,10 @@ def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = OUTLIER_RADI
 
 def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: Camera,
                              robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
-    """Not Eq. (8): the outlier share of the foresight P_tilde [N,3] and the observation P_plus
-    [M,3] where the front camera sees both frames: both lose the points on the pixels the arm
-    covers before or after the action (robot_before / robot_after [H,W] bool, dilated), so what one
-    side loses is no outlier of the other. Measured: the arm hiding and revealing the table
-    dominates Eq. (8)'s d on correct steps (studies/detection_breakdown.py)."""
+    """Not Eq. (8): the outlier share of the foresight P_tilde [N,3] and the observation P_plus [M,3] where the
+    front camera sees both frames: both lose the points on the pixels the arm covers before or after the action
+    (robot_before / robot_after [H,W] bool, dilated), so what one side loses is no outlier of the other; the arm
+    hiding and revealing the table dominates Eq. (8)'s d on correct steps (studies/detection_breakdown.py)."""
     _check_camera(camera)
     _check_mask("robot_before", robot_before, camera)
     _check_mask("robot_after", robot_after, camera)
@@ -1034,8 +1032,7 @@ def action_loss(logits: dict, batch: dict, cfg: Config) -> dict:
         "rot": soft_cross_entropy(rot.flatten(0, 1),
                                   rotation_target(batch["rot_bins"], rot.shape[-1], cfg.rot_sigma).flatten(0, 1))
         * 3,  # the mean over B x 3 Euler axes, times 3: summed over the axes as PerAct does
-        "grip": F.cross_entropy(logits["gripper"], batch["grip"]),
-        "coll": F.cross_entropy(logits["collision"], batch["coll"]),
+        "grip": F.cross_entropy(logits["gripper"], batch["grip"]), "coll": F.cross_entropy(logits["collision"], batch["coll"]),
     }
     terms["action"] = terms["trans"] + terms["rot"] + terms["grip"] + terms["coll"]
     return terms
@@ -1056,6 +1053,12 @@ def total_loss(l_action: torch.Tensor, l_cur: torch.Tensor, l_pre: torch.Tensor,
 def gripper_was_open(batch: dict) -> torch.Tensor:
     """[B] 1 where the gripper was open before the action, 0 where closed: proprio's first entry."""
     return batch["proprio"][:, 0]
+
+
+def expert_action(batch: dict, dtype: torch.dtype = torch.float32) -> dict:
+    """The demo's key pose of each example of a training batch as an action batch (f_predict's a)."""
+    return {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
+            "gripper_open": batch["grip"].to(dtype)}
 
 
 class ForesightPolicy(nn.Module):
@@ -1097,9 +1100,7 @@ class ForesightPolicy(nn.Module):
         if phase == 1 or (self.cfg.lambda_cur == 0 and self.cfg.lambda_pre == 0):  # or PerAct-style
             terms["total"] = terms["action"]
             return terms
-        expert = {"position": batch["action_position"], "quaternion": batch["action_quaternion"],
-                  "gripper_open": batch["grip"].to(z.dtype)}
-        current, future = self.foresee(z, batch, expert)
+        current, future = self.foresee(z, batch, expert_action(batch, z.dtype))
         terms.update(current_scene_loss(current, batch, self.psi, self.cfg))
         terms.update(future_scene_loss(future, batch, self.cfg))
         terms["total"] = total_loss(terms["action"], terms["cur"], terms["pre"], self.cfg)
@@ -1133,8 +1134,7 @@ class ForesightPolicy(nn.Module):
         bin_error = bin_distance(a["rot_bins"], batch["rot_bins"], self.cfg.rotation_bins)  # [B,3]
         return {"trans": (a["trans_index"] == batch["trans_index"]).all(1),
                 "trans_1": ((a["trans_index"] - batch["trans_index"]).abs() <= 1).all(1),
-                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1),
-                "rot_1": (bin_error <= 1).all(1),
+                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1), "rot_1": (bin_error <= 1).all(1),
                 "grip": a["gripper_open"].long() == batch["grip"],
                 "coll": a["avoid_collisions"].long() == batch["coll"]}, a
 

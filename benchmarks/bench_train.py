@@ -90,7 +90,7 @@ def main(argv=None):
 
     b0 = batches[0]
     z0 = model.f_sem(b0["voxels"]).detach()
-    expert = {"position": b0["action_position"], "quaternion": b0["action_quaternion"], "gripper_open": b0["grip"].float()}
+    expert = sgf.expert_action(b0)
 
     def encoder():
         backward(model.f_sem(b0["voxels"]))

@@ -70,9 +70,7 @@ def main(argv=None):
             demo = tasks.load_demo(path)
             for k in range(len(demo["action_position"])):
                 e = train.collate([train.make_example(demo, k, cfg, vocab)])
-                expert = {"position": e["action_position"], "quaternion": e["action_quaternion"],
-                          "gripper_open": e["grip"].float()}
-                current, future = model.foresee(model.f_sem(e["voxels"]), e, expert)
+                current, future = model.foresee(model.f_sem(e["voxels"]), e, sgf.expert_action(e))
                 labels = e["point_labels"][0]
                 scene, objects = labels != train.ROBOT_LABEL, ~torch.isin(labels, static)
                 mu, mu_plus = current["means"][0], future["means"][0]
