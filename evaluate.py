@@ -11,15 +11,11 @@ clean protocol it runs the learned policy under injected slips and knocks, an ex
     python evaluate.py --checkpoint runs/default/weights.pt --out runs/default/eval
     python evaluate.py --quick --out runs/reference/eval_quick   # a first look: Tables 1 and 3, 3 episodes a cell
 
-Read top to bottom: the command line; the protocol (main, run_evaluation); one episode
-(run_episode, Algorithm 1 at every key pose); the label-free tau rule; the tables; the default d
-beside Eq. (8); the plumbing (jobs, the resume log, the worker processes). The studies beyond
-the paper (studies/README.md) are scripts built on run_episode and run_evaluation.
-
-Every episode of a run goes to one set of --workers processes. Every finished episode is
-appended to OUT/episodes.jsonl under a key that names the checkpoint by its content; a rerun
-with the same OUT skips them, and another checkpoint runs its own. Ctrl-C or SIGTERM cancels the
-running episodes and exits with 130; the same command continues.
+Read top to bottom: the protocol (main, run_evaluation); one episode (run_episode, Algorithm 1
+at every key pose, and StepDistances: each detector's d on a step, the default one from sgf.py);
+the label-free tau rule; the tables. A fence ends the method; below it lies the plumbing (the
+command line, jobs, the resume log, the worker processes). The studies beyond the paper
+(studies/README.md) are scripts built on run_episode and run_evaluation.
 """
 from __future__ import annotations
 
@@ -82,104 +78,6 @@ EPISODE_VIEWS = 0  # an episode renders the front camera alone: the supervision 
 
 
 # ----------------------------------------------------------------------------------------------
-# The command line: Args (what --help shows), then parse_args
-# ----------------------------------------------------------------------------------------------
-
-arg = train.arg  # a dataclass field that carries its --help text
-
-
-def setting(default, help: str):
-    """A field of Args that is not a flag of its own: `--set NAME=VALUE` changes it (the studies and
-    the tests use it; the paper's protocol never needs it)."""
-    return dataclasses.field(default=default, metadata={"help": help, "flag": False})
-
-
-@dataclass
-class Args:
-    checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
-                          "committed reference run")
-    baselines: str = arg("", "more rows: comma-separated NAME=CHECKPOINT, each run without self-correction "
-                             "(e.g. peract=runs/peract/weights.pt)")
-    tasks: str = arg("", "comma-separated task names, 'table2' (Table 2's six) or 'all16'; empty or 'all': "
-                         "Table 1's ten (tasks.TASK_NAMES)")
-    episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
-    seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
-    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
-                                  "None: chosen on the validation episodes", type=float)
-    self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
-    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips; "
-                                "with any injection the simulator's truth as d is a row too")
-    disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
-    perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
-    detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
-                                            "(visible_outlier_distance) or 'object-outliers' "
-                                            "(object_outlier_distance, per task object)")
-    workers: int = arg(2, "parallel episode processes")
-    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
-                                          "another --checkpoint's default is the eval folder beside it")
-    quick: bool = arg(False, "a first look: Tables 1 and 3 from 3 test episodes per task and seed, into OUT_quick "
-                             "(its numbers are mostly noise)")
-    # Settings (--set NAME=VALUE)
-    sweep: str = setting("auto", "Table 5's taus: comma-separated, 'auto' (0.5-3 x the chosen tau) or 'none'")
-    sweep_episodes: int = setting(8, "episodes per task for each swept tau (seed 0 only)")
-    perturbation_episodes: int = setting(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
-    val_episodes: int = setting(4, "clean validation episodes per task, without correction, whose d sets tau")
-    tau_quantile: float = setting(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this")
-    injected_episodes: int = setting(3, "after a clean run with self-correction both: test episodes per task and "
-                                        "seed of the learned policy under tasks.INJECTED_FAILURES, into "
-                                        "OUT/results_injected.md (0: none)")
-    pose_noise: float = setting(0.0, "failure injection: sigma of the commanded position noise, m")
-    budget_factor: float = setting(3.0, "key-pose budget per episode = this x the expert's key poses")
-    split: str = setting("test", "the tables' episodes: 'test', or 'val' to compare recipes without the test split "
-                                 "(with seeds 1,2: seed 0's first val_episodes choose tau)")
-    device: str = setting("cpu", "'cpu' or 'cuda'")
-
-
-QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
-SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
-
-
-def parse_setting(text: str) -> tuple[str, object]:
-    """'NAME=VALUE' of one of SETTINGS -> (name, the value in the field's type)."""
-    name, sep, value = text.partition("=")
-    field = next((f for f in SETTINGS if f.name == name.strip().replace("-", "_")), None)
-    if not sep or field is None:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(f.name for f in SETTINGS)}; "
-                                         f"got {text!r}")
-    try:
-        return field.name, type(field.default)(value.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{field.name} takes a {type(field.default).__name__}, got {value!r}")
-
-
-def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
-    """The command line -> Args; a study gives its own description and `defaults` (Args field -> value)."""
-    unknown = set(defaults) - {f.name for f in dataclasses.fields(Args)}
-    assert not unknown, f"not fields of evaluate.Args: {sorted(unknown)}"
-    default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
-    p = argparse.ArgumentParser(description=(description or __doc__).split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    train.add_arguments(p, [f for f in dataclasses.fields(Args) if f not in SETTINGS], default)
-    p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,
-                   metavar="NAME=VALUE", help="change a setting that has no flag (repeatable); each shown as NAME=its default: what it "
-                   "is: " + "; ".join(f"{f.name}={default[f.name]}: {f.metadata['help']}" for f in SETTINGS))
-    parsed = vars(p.parse_args(argv))
-    settings = {f.name: default[f.name] for f in SETTINGS} | dict(parsed.pop("settings", []))
-    args = Args(**parsed, **settings)
-    if args.out == default["out"]:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
-        if os.path.abspath(args.checkpoint) != os.path.abspath(Args.checkpoint):
-            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", os.path.basename(args.out))
-        args.out += "_quick" if args.quick else ""
-    if args.quick:  # the counts the command line left at their defaults
-        for name, value in QUICK.items():
-            if getattr(args, name) == default[name]:
-                setattr(args, name, value)
-    for problem in argument_problems(args):
-        p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
-    return args
-
-
-# ----------------------------------------------------------------------------------------------
 # The protocol: main -> tau from clean validation episodes -> Tables 1-3, Table 5, Table 4 -> the injected-failure extra
 # ----------------------------------------------------------------------------------------------
 
@@ -202,25 +100,9 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
             return run_evaluation(args, report, rows, episode, judged, tau_source, tag_test, workers, tables)
     names = tasks.resolve_tasks(args.tasks)
     seeds = [int(s) for s in args.seeds.split(",")]
-    model, cfg, vocab = check_checkpoint(args)
-    unknown = unknown_words(names, vocab)
-    if unknown:
-        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
-              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
-    baselines = parse_baselines(args.baselines)
-    for name, path in baselines:
-        try:
-            train.cached_model(path, args.device)
-        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
-    os.makedirs(args.out, exist_ok=True)
-    results_path = os.path.join(args.out, "episodes.jsonl")
-    done = load_done(results_path)
-    WALL_BY_PHASE.clear()
+    cfg, baselines = checked_checkpoints(args, names)
+    run = runner(args, episode, workers)  # run(jobs, reuse=()) -> their results, from OUT/episodes.jsonl or run now
     t0 = time.perf_counter()
-
-    def run(jobs):
-        return run_jobs(jobs, args, results_path, done, episode, workers)
 
     # Choose tau without failure labels and never on test: the clean validation episodes of the
     # actor d will judge (no injection, no correction) give d on steps that went as planned; tau is
@@ -252,8 +134,7 @@ def run_evaluation(args: Args, report: str = "results", rows: list | None = None
     if args.sweep != "none" and corrected_rows:
         for t in sweep_taus(args, tau):
             jobs = make_jobs("sweep", names, [0], args.sweep_episodes, corrected_rows, t, args)
-            copy_unfired(jobs, test + [r for _, rs in sweep for r in rs], results_path, done)
-            sweep.append((t, run(jobs)))
+            sweep.append((t, run(jobs, reuse=test + [r for _, rs in sweep for r in rs])))
 
     perts = [] if args.perturbations == "none" else (
         list(tasks.PERTURBATIONS) if args.perturbations == "all" else args.perturbations.split(","))
@@ -292,38 +173,9 @@ def injected_experiment(args: Args) -> Args:
                                baselines="", perturbations="none", sweep="none", injected_episodes=0)
 
 
-def check_checkpoint(args: Args):
-    if not os.path.exists(args.checkpoint):
-        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
-    try:
-        return train.cached_model(args.checkpoint, args.device)
-    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
-
-
-def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
-    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
-    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
-    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
-
-
 def baseline_row(name: str) -> str:
     """The row (condition) of the baseline called `name`: its checkpoint without self-correction."""
     return f"{name}-off"
-
-
-def parse_baselines(text: str) -> list[tuple[str, str]]:
-    """'name=path,name2=path2' -> [(name, path), ...]; ValueError says what is wrong."""
-    pairs = []
-    for item in [t for t in text.split(",") if t.strip()]:
-        name, sep, path = item.partition("=")
-        name, path = name.strip(), path.strip()
-        if not sep or not name or not path:
-            raise ValueError(f"expected NAME=CHECKPOINT, got {item!r}")
-        if name == "expert" or "|" in name or name in [n for n, _ in pairs]:
-            raise ValueError(f"baseline name {name!r} is reserved or given twice")
-        pairs.append((name, path))
-    return pairs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -363,8 +215,8 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
     with its log entry plus what a picture of it needs: tau, the observations before and after,
     the policy's input, the foresight cloud, the env's info of the step."""
     model, cfg, vocab = train.cached_model(job["checkpoint"], job["device"])
-    budget = max(1, int(math.ceil(job["budget_factor"] * expert_keyframes(
-        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, EPISODE_VIEWS))))
+    budget = tasks.key_pose_budget(job["budget_factor"], expert_keyframes(
+        job["task"], job["env_seed"], job["perturbation"], cfg.image_size, EPISODE_VIEWS))
     env = tasks.make(job["task"], image_size=cfg.image_size, n_views=EPISODE_VIEWS, slip_prob=job["slip_prob"],
                      pose_noise=job["pose_noise"], disturbance_prob=job["disturbance_prob"], max_steps=budget)
     start = time.perf_counter()
@@ -381,36 +233,28 @@ def run_episode(job: dict, on_step=None, actor=None, execution=Execution) -> dic
             o_before, o = obs, policy_input(obs, env, cfg, vocab, timestep, job["ignore_robot"])
             step_d = StepDistances(env.cameras[0], obs, o, job["ignore_robot"])
             allow = rollbacks < cfg.max_rollbacks and executed + 1 < budget
-            if detector == "oracle":
-                line14, used = run.truth, "oracle"
-            else:
-                line14, used = step_d.line14(job["detector"]), job["detector"]
-            if detector == "off" or not allow:
-                tau = math.inf
-            else:
-                tau = ORACLE_TAU if detector == "oracle" else job["tau"]
+            oracle = detector == "oracle"
+            line14, used = (run.truth, "oracle") if oracle else (step_d.line14(job["detector"]), job["detector"])
+            tau = math.inf if detector == "off" or not allow else (ORACLE_TAU if oracle else job["tau"])
             try:
                 outcome = sgf.self_correcting_step(model, o, a_prev, run.execute, step_d.cloud_of, tau, generator,
                                                    act=plan.next if plan is not None else None, distance=line14)
             except StopIteration:  # the actor's plan is spent
                 break
-            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, run.infos[0]["observation"]
-            events = list(run.infos[0].get("events", []))
-            failure = tasks.step_failed(run.infos[0])
-            rolled_back = outcome.rolled_back
-            obs = outcome.observation
+            info, obs = run.infos[0], outcome.observation  # the step's info; a rollback's follows it
+            P_tilde, P_plus, after = outcome.predicted_points, outcome.observed_points, info["observation"]
             executed += len(run.infos)
-            step = {"d": outcome.d, "failure": failure, "events": [e.get("type") for e in events],
-                    "grasp_lost": bool(run.infos[0].get("grasp_lost")), "rolled_back": rolled_back,
-                    "ok": bool(run.infos[0].get("ok", True))}
+            step = {"d": outcome.d, "failure": tasks.step_failed(info),
+                    "events": [e.get("type") for e in info.get("events", [])], "grasp_lost": bool(info.get("grasp_lost")),
+                    "rolled_back": outcome.rolled_back, "ok": bool(info.get("ok", True))}
             step.update(run.step_labels())
             if job.get("every_detector", True):  # every detector's d (studies/failure_detection.py); Algorithm 1's is outcome.d
                 step.update(step_d.every(P_tilde, P_plus, after, {DETECTOR_KEYS.get(used): outcome.d}))
             log.append(step)
             if on_step is not None:
                 on_step({**step, "tau": tau, "before": o_before, "after": after, "batch": o, "predicted": P_tilde,
-                         "camera": env.cameras[0], "info": run.infos[0]})
-            if rolled_back:
+                         "camera": env.cameras[0], "info": info})
+            if outcome.rolled_back:
                 rollbacks += 1  # the arm is back at a^-: same key-pose index, replan from there
                 if plan is not None:
                     plan.replan()
@@ -448,7 +292,7 @@ def scene_cloud(obs: dict, camera: sgf.Camera, ignore_robot: bool, labels: bool 
     """The front camera's world cloud inside the workspace, without the robot's own points when
     ignore_robot (what a real robot does by self-filtering with its forward kinematics); with
     `labels`, (cloud, the semantic label of each of its points)."""
-    points, keep = train.workspace_cloud(torch.as_tensor(obs["depth"][0]), camera, tasks.WORKSPACE_BOUNDS)
+    points, keep = sgf.workspace_cloud(torch.as_tensor(obs["depth"][0]), camera, tasks.WORKSPACE_BOUNDS)
     seg = torch.as_tensor(obs["seg"][0].astype(np.int64)).reshape(-1)
     if ignore_robot:
         keep &= seg != train.ROBOT_LABEL
@@ -469,6 +313,58 @@ def expert_keyframes(task: str, seed: int, perturbation, image_size: int, n_view
         return sum(1 for _ in env.expert())
     finally:
         env.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# The default d (sgf.object_outlier_distance, beside Eq. (8)) and the other detectors on one step
+# ----------------------------------------------------------------------------------------------
+
+NOT_OBJECTS = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
+
+
+class StepDistances:
+    """The distances of one key-pose step that start from observation `obs` (`o`: its policy
+    input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
+    (P~, P+, o+) as sgf.self_correcting_step's `distance` takes them."""
+
+    def __init__(self, camera: sgf.Camera, obs: dict, o: dict, ignore_robot: bool):
+        self.camera, self.ignore_robot = camera, ignore_robot
+        self.before, self.before_labels = scene_cloud(obs, camera, ignore_robot, labels=True)
+        self.robot_before = robot_pixels(obs)
+        labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
+        self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
+        self._seen = (None, None, None)  # (observation, its scene cloud, their labels): the last one asked for
+
+    def cloud_and_labels(self, o: dict) -> tuple:
+        if self._seen[0] is not o:
+            self._seen = (o, *scene_cloud(o, self.camera, self.ignore_robot, labels=True))
+        return self._seen[1:]
+
+    def cloud_of(self, o: dict) -> torch.Tensor:
+        return self.cloud_and_labels(o)[0]
+
+    def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
+        return sgf.visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
+
+    def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
+        """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
+        return sgf.object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
+                                           self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
+                                           robot_pixels(o_plus), NOT_OBJECTS)
+
+    def line14(self, detector: str):
+        """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""
+        return {"eq8": None, "visible-outliers": self.visible_outliers, "object-outliers": self.object_outliers}[detector]
+
+    def every(self, P_tilde, P_plus, o_plus, known: dict) -> dict:
+        """Every detector's d, for studies/failure_detection.py (the ones in `known` are not computed again)."""
+        pick = lambda key, f: known[key] if key in known else float(f())  # noqa: E731
+        return {"d_free": float(sgf.chamfer_distance(self.before, P_plus)),
+                "eq8": pick("eq8", lambda: sgf.chamfer_distance(P_tilde, P_plus)),
+                "visible_outliers": pick("visible_outliers", lambda: self.visible_outliers(P_tilde, P_plus, o_plus)),
+                "visible_outliers_free": float(self.visible_outliers(self.before, P_plus, o_plus)),
+                "object_outliers": pick("object_outliers", lambda: self.object_outliers(P_tilde, P_plus, o_plus)),
+                "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -508,7 +404,7 @@ def sweep_taus(args: Args, tau: float) -> list[float]:
 
 
 # ----------------------------------------------------------------------------------------------
-# The tables: Tables 1-5, the wall time
+# The tables: Tables 1-5 (the report's wall-time line, wall_lines, lies below the fence)
 # ----------------------------------------------------------------------------------------------
 
 def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, test, sweep, perturbed, wall,
@@ -530,12 +426,7 @@ def write_reports(args, names, seeds, conditions, tau, val_steps, tau_source, te
     text = "\n".join(md)
     with open(os.path.join(args.out, f"{name}.md"), "w") as f:
         f.write(text)
-    fields = list(dict.fromkeys(["table", "condition", "task", "seed", "success", "tau"] + [k for r in rows_csv for k in r]))
-    with open(os.path.join(args.out, f"{name}.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for row in rows_csv:
-            w.writerow({k: row.get(k, "") for k in fields})
+    write_csv(os.path.join(args.out, f"{name}.csv"), rows_csv)
     print(text)
     return summary
 
@@ -692,364 +583,160 @@ def perturbation_table(args, perturbed, test, conditions, md, rows_csv) -> None:
               + markdown_table(["perturbation"] + [f"{t} ({c})" for c, t in cols], rows) + "\n")
 
 
-def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
-    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
-    n_eps = len(test) + sum(len(rs) for _, rs in sweep) + sum(len(rs) for _, rs in perturbed)
-    ran = [r for r in test if "repeats" not in r]
-    copies = [r for rs in [test] + [rs for _, rs in sweep] + [rs for _, rs in perturbed] for r in rs if "repeats" in r]
-    twins, truths = (sum(r["condition"] in rows for r in copies) for rows in (TWINS, FOLLOWS))
-    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
-          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
-          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
-          f"with {args.workers} workers ({n_eps} episodes in all, of which copies not run twice: {twins} episodes "
-          f"without self-correction whose twin with it never rolled back, {truths} with the simulator's truth as d "
-          f"where no step failed without it, and {len(copies) - twins - truths} with self-correction whose every "
-          f"step a run at another tau decided alike).\n"]
-    if WALL_BY_PHASE:
-        md.append("Wall time by part (episodes run now): " + ", ".join(
-            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
-    return md
+# ==============================================================================================
+# The method ends here. Below: the command line, the jobs and their keys, the twin copies, the resume
+# log, the worker processes and the signals (plumbing a reader of the protocol may skip)
+# ==============================================================================================
 
-
-PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
-               "sweep": "Table 5", "perturb": "Table 4"}
-
-
-def fmt(x: float) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
-
-
-def markdown_table(header: list, rows: list) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
+# Every episode of a run goes to one set of --workers processes. Every finished episode is
+# appended to OUT/episodes.jsonl under a key that names the checkpoint by its content; a rerun
+# with the same OUT skips them, and another checkpoint runs its own. Ctrl-C or SIGTERM cancels the
+# running episodes and exits with 130; the same command continues.
 
 
 # ----------------------------------------------------------------------------------------------
-# The default d, beside Eq. (8) and not in the paper: the outlier share where the front camera sees
-# both frames, for the scene and per task object
+# The command line: Args (what --help shows), then parse_args
 # ----------------------------------------------------------------------------------------------
 
-def outlier_share(x: torch.Tensor, y: torch.Tensor, radius: float = train.OUTLIER_RADIUS) -> torch.Tensor:
-    """The share of points whose nearest neighbour in the other cloud is farther than `radius`,
-    averaged over the two directions (x -> y, y -> x); in [0, 1]. A robust stand-in for Chamfer's
-    mean of squares: a few far points weigh no more than their share. 0 when both clouds are
-    empty, 1 when exactly one is."""
-    sgf._check("x", x, (None, 3), floating=True)
-    sgf._check("y", y, (None, 3), like=("x", x))
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        return torch.tensor(float(x.shape[0] != y.shape[0]), dtype=x.dtype, device=x.device)
-    x_far = ((x - y[sgf.nearest_neighbours(x, y)]) ** 2).sum(1) > radius ** 2  # [N]
-    y_far = ((y - x[sgf.nearest_neighbours(y, x)]) ** 2).sum(1) > radius ** 2  # [M]
-    return 0.5 * (x_far.to(x.dtype).mean() + y_far.to(x.dtype).mean())  # in the clouds' dtype
+arg = train.arg  # a dataclass field that carries its --help text
 
 
-def visible_outlier_distance(P_tilde: torch.Tensor, P_plus: torch.Tensor, camera: sgf.Camera,
-                             robot_before: torch.Tensor, robot_after: torch.Tensor) -> torch.Tensor:
-    """Not Eq. (8): a detector variant. Compare the foresight P_tilde [N,3] and the observation
-    P_plus [M,3] only where the front camera sees the scene in both frames (points on pixels the
-    arm covers before or after the action, robot_before / robot_after [H,W] bool, are dropped), by
-    the outlier share instead of Chamfer's mean of squares. Both clouds lose the same pixels (the
-    arm in either frame, dilated), so what one side loses cannot show up as an outlier of the
-    other. Measured: the arm hiding and revealing the table dominates Eq. (8)'s d on correct steps
-    (studies/detection_breakdown.py)."""
-    sgf._check_camera(camera)
-    train._check_mask("robot_before", robot_before, camera)
-    train._check_mask("robot_after", robot_after, camera)
-    hidden = robot_before | robot_after  # [H,W]
-    return outlier_share(P_tilde[train.visible_points(P_tilde, camera, hidden)],
-                         P_plus[train.visible_points(P_plus, camera, hidden)])
+def setting(default, help: str):
+    """A field of Args that is not a flag of its own: `--set NAME=VALUE` changes it (the studies and
+    the tests use it; the paper's protocol never needs it)."""
+    return dataclasses.field(default=default, metadata={"help": help, "flag": False})
 
 
-NOT_OBJECTS = tuple(tasks.SEMANTIC_CLASSES.index(c) for c in ("background", "table", "robot"))
-OBJECT_MIN_POINTS = 20  # an object with fewer points than this in both clouds is too small to judge
+@dataclass
+class Args:
+    checkpoint: str = arg("reference/weights.pt", "a train.py checkpoint or weights.pt; the default is the "
+                          "committed reference run")
+    baselines: str = arg("", "more rows: comma-separated NAME=CHECKPOINT, each run without self-correction "
+                             "(e.g. peract=runs/peract/weights.pt)")
+    tasks: str = arg("", "comma-separated task names, 'table2' (Table 2's six) or 'all16'; empty or 'all': "
+                         "Table 1's ten (tasks.TASK_NAMES)")
+    episodes: int = arg(25, "test episodes per task and seed (paper: 25)")
+    seeds: str = arg("0,1,2", "comma-separated evaluation seeds (paper: 3)")
+    tau: float | None = arg(None, "threshold on d (m^2 for eq8, a share of points for visible-outliers and object-outliers); "
+                                  "None: chosen on the validation episodes", type=float)
+    self_correction: str = arg("both", "run the learned policy with Algorithm 1's rollback on, off or both")
+    slip_prob: float = arg(0.0, "failure injection (0: the paper's protocol): probability that a grasp slips; "
+                                "with any injection the simulator's truth as d is a row too")
+    disturbance_prob: float = arg(0.0, "failure injection: probability of a nudge after a step (e.g. 0.1)")
+    perturbations: str = arg("all", "Table 4: comma-separated tasks.PERTURBATIONS, 'all' or 'none'")
+    detector: str = arg("object-outliers", "d: 'eq8' (the paper's Chamfer), 'visible-outliers' "
+                                            "(visible_outlier_distance) or 'object-outliers' "
+                                            "(object_outlier_distance, per task object)")
+    workers: int = arg(2, "parallel episode processes")
+    out: str = arg("runs/reference/eval", "folder for episodes.jsonl (the resume log), results.md and results.csv; "
+                                          "another --checkpoint's default is the eval folder beside it")
+    quick: bool = arg(False, "a first look: Tables 1 and 3 from 3 test episodes per task and seed, into OUT_quick "
+                             "(its numbers are mostly noise)")
+    # Settings (--set NAME=VALUE)
+    sweep: str = setting("auto", "Table 5's taus: comma-separated, 'auto' (0.5-3 x the chosen tau) or 'none'")
+    sweep_episodes: int = setting(8, "episodes per task for each swept tau (seed 0 only)")
+    perturbation_episodes: int = setting(25, "episodes per Table 4 task and perturbation (seed 0 only; paper: 25)")
+    val_episodes: int = setting(4, "clean validation episodes per task, without correction, whose d sets tau")
+    tau_quantile: float = setting(0.95, "tau = the d of those steps whose false-alarm rate is closest to 1 - this")
+    injected_episodes: int = setting(3, "after a clean run with self-correction both: test episodes per task and "
+                                        "seed of the learned policy under tasks.INJECTED_FAILURES, into "
+                                        "OUT/results_injected.md (0: none)")
+    pose_noise: float = setting(0.0, "failure injection: sigma of the commanded position noise, m")
+    budget_factor: float = setting(3.0, "key-pose budget per episode = this x the expert's key poses")
+    split: str = setting("test", "the tables' episodes: 'test', or 'val' to compare recipes without the test split "
+                                 "(with seeds 1,2: seed 0's first val_episodes choose tau)")
+    device: str = setting("cpu", "'cpu' or 'cuda'")
 
 
-def object_outlier_distance(P_tilde: torch.Tensor, tilde_labels: torch.Tensor, P_plus: torch.Tensor,
-                            plus_labels: torch.Tensor, camera: sgf.Camera, robot_before: torch.Tensor,
-                            robot_after: torch.Tensor, min_points: int = OBJECT_MIN_POINTS) -> torch.Tensor:
-    """Not Eq. (8): visible_outlier_distance of each task object on its own, the largest. The
-    objects are the semantic labels (of the Gaussians, tilde_labels [N], and of the observed
-    points, plus_labels [M]) other than NOT_OBJECTS; one with fewer than min_points on both
-    sides is skipped, and with none left d is 0. A small object nudged 3 cm is a few per cent of
-    the scene's points but most of its own, so a share per object sees it where the scene's does not."""
-    sgf._check("tilde_labels", tilde_labels, (P_tilde.shape[0],))
-    sgf._check("plus_labels", plus_labels, (P_plus.shape[0],))
-    worst = P_tilde.new_zeros(())
-    for c in sorted((set(tilde_labels.tolist()) | set(plus_labels.tolist())) - set(NOT_OBJECTS)):
-        a, b = P_tilde[tilde_labels == c], P_plus[plus_labels == c]
-        if max(a.shape[0], b.shape[0]) >= min_points:
-            worst = torch.maximum(worst, visible_outlier_distance(a, b, camera, robot_before, robot_after))
-    return worst
+QUICK = {"episodes": 3, "val_episodes": 2, "sweep": "none", "perturbations": "none", "injected_episodes": 0}  # --quick
+SETTINGS = [f for f in dataclasses.fields(Args) if not f.metadata.get("flag", True)]
 
 
-class StepDistances:
-    """The distances of one key-pose step that start from observation `obs` (`o`: its policy
-    input): the clouds Algorithm 1 compares (scene_cloud) and each detector's d, as functions of
-    (P~, P+, o+) as sgf.self_correcting_step's `distance` takes them."""
-
-    def __init__(self, camera: sgf.Camera, obs: dict, o: dict, ignore_robot: bool):
-        self.camera, self.ignore_robot = camera, ignore_robot
-        self.before, self.before_labels = scene_cloud(obs, camera, ignore_robot, labels=True)
-        self.robot_before = robot_pixels(obs)
-        labels = o["point_labels"][0]  # of the Gaussians; P~ keeps those of foresight_mask
-        self.tilde_labels = labels[o["foresight_mask"][0]] if "foresight_mask" in o else labels
-        self._seen = (None, None, None)  # (observation, its scene cloud, their labels): the last one asked for
-
-    def cloud_and_labels(self, o: dict) -> tuple:
-        if self._seen[0] is not o:
-            self._seen = (o, *scene_cloud(o, self.camera, self.ignore_robot, labels=True))
-        return self._seen[1:]
-
-    def cloud_of(self, o: dict) -> torch.Tensor:
-        return self.cloud_and_labels(o)[0]
-
-    def visible_outliers(self, P_tilde, P_plus, o_plus) -> torch.Tensor:
-        return visible_outlier_distance(P_tilde, P_plus, self.camera, self.robot_before, robot_pixels(o_plus))
-
-    def object_outliers(self, P_tilde, P_plus, o_plus, P_labels=None) -> torch.Tensor:
-        """P_labels: the labels of P_tilde's points (default: the foresight's Gaussians')."""
-        return object_outlier_distance(P_tilde, self.tilde_labels if P_labels is None else P_labels, P_plus,
-                                       self.cloud_and_labels(o_plus)[1], self.camera, self.robot_before,
-                                       robot_pixels(o_plus))
-
-    def line14(self, detector: str):
-        """The `distance` for sgf.self_correcting_step: None is Eq. (8) itself."""
-        return {"eq8": None, "visible-outliers": self.visible_outliers, "object-outliers": self.object_outliers}[detector]
-
-    def every(self, P_tilde, P_plus, o_plus, known: dict) -> dict:
-        """Every detector's d, for studies/failure_detection.py (the ones in `known` are not computed again)."""
-        pick = lambda key, f: known[key] if key in known else float(f())  # noqa: E731
-        return {"d_free": float(sgf.chamfer_distance(self.before, P_plus)),
-                "eq8": pick("eq8", lambda: sgf.chamfer_distance(P_tilde, P_plus)),
-                "visible_outliers": pick("visible_outliers", lambda: self.visible_outliers(P_tilde, P_plus, o_plus)),
-                "visible_outliers_free": float(self.visible_outliers(self.before, P_plus, o_plus)),
-                "object_outliers": pick("object_outliers", lambda: self.object_outliers(P_tilde, P_plus, o_plus)),
-                "object_outliers_free": float(self.object_outliers(self.before, P_plus, o_plus, self.before_labels))}
-
-
-# ----------------------------------------------------------------------------------------------
-# Plumbing: jobs and their keys, the resume log, worker processes, Ctrl-C, the arguments' checks
-# ----------------------------------------------------------------------------------------------
-
-def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
-              injection: dict | None = None, checkpoint: str | None = None) -> list:
-    """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
-    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN; `checkpoint`
-    replaces --checkpoint (a baseline's row); `split` replaces --split. A job's key names everything
-    its result depends on, the checkpoint by its content."""
-    inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
-    split = split or args.split
-    jobs = []
-    for condition in conditions:
-        for task in names:
-            for s in seeds:
-                for i in range(episodes):
-                    env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
-                    used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
-                    key = (f"{phase}|{condition}|{task}|{s}|{i}|{used_tau}|{perturbation}|{inj['slip_prob']}|"
-                           f"{inj['pose_noise']}|{inj['disturbance_prob']}|{args.budget_factor}|{IGNORE_ROBOT}|"
-                           f"{args.detector}|{checkpoint_id(checkpoint or args.checkpoint)}|{split}")
-                    # studies/failure_detection.py scores every detector on the test steps of runs with
-                    # an injected failure, with thresholds from the validation steps; elsewhere d alone
-                    every = phase == "val" or any(inj[k] for k in CLEAN)
-                    jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
-                                 "every_detector": every, "episode": i, "env_seed": env_seed, "tau": tau,
-                                 "perturbation": perturbation, "checkpoint": checkpoint or args.checkpoint,
-                                 "device": args.device, **inj, "budget_factor": args.budget_factor,
-                                 "ignore_robot": IGNORE_ROBOT, "detector": args.detector})
-    return jobs
-
-
-CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
-
-
-@functools.lru_cache(maxsize=None)
-def content_id(path: str, stamp: tuple) -> str:
-    """The first 12 hex digits of the SHA-256 of the file at `path` (stamp: its size and mtime,
-    so that a rewritten file is hashed again): what names an evaluated checkpoint in the resume
-    log, so that no episode of one model is ever reported for another."""
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()[:12]
-
-
-def checkpoint_id(path: str) -> str:
-    status = os.stat(path)
-    return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
-
-
-def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None) -> list:
-    """Run the jobs not in `done` (appending each result to results_path as it comes) in `workers`
-    (a tasks.Workers; None: --workers new processes). Some jobs wait for another job of the same
-    episode (LEADS): an 'off' episode is its 'on' twin (same seed, same actions, the same d at
-    every step) until the twin's first rollback, and an 'oracle' episode (the simulator's truth
-    as d) is the 'off' one until its first failed step. So such a job waits: if the episode it
-    waits for never got there, the job is not run and its result is that one's, marked `repeats`
-    (the key of the run it repeats); otherwise it starts then."""
-    todo = [j for j in jobs if j["key"] not in done]
-    out = [done[j["key"]] for j in jobs if j["key"] in done]
-    keys = {(j["condition"], episode_of(j)): j["key"] for j in jobs if j.get("condition") in LEADS.values()}
-    waiting = {}  # the key of the job waited for -> the job that waits
-    for j in todo:
-        lead = keys.get((LEADS[j["condition"]], episode_of(j))) if j.get("condition") in LEADS else None
-        if lead is not None:
-            waiting[lead] = j
-
-    def lead_done(lead: dict) -> list:
-        """The job waiting for `lead`'s result: [] when copied from it (and so on down the chain), [job] to run."""
-        j = waiting.pop(lead["key"], None)
-        if j is None:
-            return []
-        if not repeats(j, lead):
-            return [j]
-        copy = {**lead, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": lead.get("repeats", lead["key"])}
-        if j["condition"] in FOLLOWS:  # the truth's d on each step: 0, no step failed
-            copy["steps"] = [{**step, "d": 0.0} for step in lead["steps"]]
-        record([copy], results_path, done)
-        out.append(copy)
-        return lead_done(copy)
-    waiting_keys = {j["key"] for j in waiting.values()}
-    start = [j for j in todo if j["key"] not in waiting_keys]  # all but the jobs that wait
-    for key in [key for key in waiting if key in done]:  # what they wait for finished before (a resumed run)
-        start += lead_done(done[key])
-    out += _run(args, results_path, done, start, episode, workers, then=lead_done)
-    return out
-
-
-TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
-FOLLOWS = {"oracle": "off", "expert-oracle": "expert-off"}  # the simulator's truth as d, and the run it rolls back from
-LEADS = {**TWINS, **FOLLOWS}  # a condition -> the condition of the same episode whose result it waits for
-
-
-def repeats(job: dict, lead: dict) -> bool:
-    """Is `job`'s episode `lead`'s (LEADS) step for step? An 'off' one is, when its twin never
-    rolled back; an 'oracle' one, when no step of the run without rollbacks failed."""
-    if job["condition"] in FOLLOWS:
-        return not any(step["failure"] for step in lead["steps"])
-    return lead["rollbacks"] == 0
-
-
-def episode_of(job: dict) -> tuple:
-    """What the jobs of one episode share, whatever their condition and tau."""
-    fields = job["key"].split("|")  # phase|condition|task|seed|episode|tau|...
-    return (fields[0], *fields[2:5], *fields[6:])
-
-
-def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
-    """The results of the 'on' jobs at tau that `runs` already holds: a run of the same episode
-    that decided every step as this tau decides it. A step rolls back when d > tau, so a run at
-    tau' (tau' = inf for the 'off' twin) whose every d lies on the same side of tau as of tau'
-    is the job's episode step for step. They are recorded as the jobs' own, marked `repeats`,
-    and not run."""
-    def same_episode(r: dict) -> tuple:  # whichever table ran it, with or without rollbacks
-        return (TWINS.get(r["condition"], r["condition"]), *episode_of(r)[1:])
-    runs_of = {}
-    for r in runs:
-        runs_of.setdefault(same_episode(r), []).append(r)
-
-    def same_decisions(r: dict, tau: float) -> bool:
-        ran_at = math.inf if r["condition"] in TWINS else r["tau"]
-        return all((s["d"] > tau) == (s["d"] > ran_at) for s in r["steps"])
-    copies = []
-    for j in jobs:
-        same = [r for r in runs_of.get(same_episode(j), []) if same_decisions(r, j["tau"])]
-        if j["key"] not in done and same:
-            copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
-    record(copies, results_path, done)
-    return copies
-
-
-def record(results: list, results_path: str, done: dict) -> None:
-    with open(results_path, "a") as f:
-        for r in results:
-            f.write(json.dumps(r) + "\n")
-            done[r["key"]] = r
-
-
-def _run(args: Args, results_path: str, done: dict, todo: list, episode=None, workers=None, then=None) -> list:
-    """episode (a study's; None: run_episode) on each of `todo` and on the jobs then(result) adds,
-    in `workers` (None: --workers new processes), with a progress line."""
-    out = []
-    if not todo:
-        return out
-    if workers is None:
-        with tasks.Workers(args.workers) as workers:
-            return _run(args, results_path, done, todo, episode, workers, then)
-    start, total = time.perf_counter(), len(todo)
-
-    def count(result: dict) -> list:
-        nonlocal total
-        more = then(result) if then else []
-        total += len(more)
-        return more
-    for n, r in enumerate(workers.run(episode or run_episode, todo, then=count), 1):
-        record([r], results_path, done)
-        out.append(r)
-        rate = n / (time.perf_counter() - start)
-        print(f"\r[{todo[0]['phase']}] {n}/{total} episodes, {rate * 60:.1f}/min, "
-              f"eta {(total - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
-    spent = WALL_BY_PHASE.setdefault(todo[0]["phase"], [0.0, 0])
-    spent[0] += time.perf_counter() - start
-    spent[1] += len(out)
-    return out
-
-
-WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
-
-
-def load_done(path: str) -> dict:
-    """The finished episodes of OUT/episodes.jsonl by key. A last line cut short by an interrupted
-    run is reported and cut off the file (its episode runs again), and the file is left ending in a
-    newline, so that the next record starts on a line of its own; other unreadable lines are
-    reported and skipped."""
-    done = {}
-    if not os.path.exists(path):
-        return done
-    with open(path, "rb") as f:
-        lines = f.read().splitlines(keepends=True)
-    unreadable = []
-    for number, line in enumerate(lines, 1):
-        try:
-            record = json.loads(line)
-            done[record["key"]] = record
-        except (ValueError, KeyError, TypeError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-            unreadable.append(number)
-    if unreadable and unreadable[-1] == len(lines) and not lines[-1].endswith(b"\n"):
-        with open(path, "r+b") as f:
-            f.truncate(sum(len(line) for line in lines[:-1]))
-        print(f"{path}: dropped its last line, cut short by an interrupted run (that episode runs again)",
-              file=sys.stderr)
-        unreadable.pop()
-    elif lines and not lines[-1].endswith(b"\n"):  # a whole record whose newline was never written
-        with open(path, "ab") as f:
-            f.write(b"\n")
-    if unreadable:
-        print(f"{path}: skipped unreadable line(s) {', '.join(map(str, unreadable))} (those episodes run again)",
-              file=sys.stderr)
-    return done
-
-
-def interruptible(run, out: str):
-    """run() with Ctrl-C and SIGTERM stopping it in one line, exit 130, the finished episodes kept."""
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
-    # command it puts in the background ('&') or as CI runners do
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+def parse_setting(text: str) -> tuple[str, object]:
+    """'NAME=VALUE' of one of SETTINGS -> (name, the value in the field's type)."""
+    name, sep, value = text.partition("=")
+    field = next((f for f in SETTINGS if f.name == name.strip().replace("-", "_")), None)
+    if not sep or field is None:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(f.name for f in SETTINGS)}; "
+                                         f"got {text!r}")
     try:
-        return run()
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: every finished episode is kept in {os.path.join(out, 'episodes.jsonl')}; "
-              f"the same command continues from there", file=sys.stderr, flush=True)
-        raise SystemExit(train.EXIT_INTERRUPTED)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
+        return field.name, type(field.default)(value.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{field.name} takes a {type(field.default).__name__}, got {value!r}")
 
 
-def interrupt(signum, frame):
-    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
-    raise KeyboardInterrupt
+def parse_args(argv=None, description: str | None = None, **defaults) -> Args:
+    """The command line -> Args; a study gives its own description and `defaults` (Args field -> value)."""
+    unknown = set(defaults) - {f.name for f in dataclasses.fields(Args)}
+    assert not unknown, f"not fields of evaluate.Args: {sorted(unknown)}"
+    default = {f.name: defaults.get(f.name, f.default) for f in dataclasses.fields(Args)}
+    p = argparse.ArgumentParser(description=" ".join((description or __doc__).split("\n\n")[0].split()),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    train.add_arguments(p, [f for f in dataclasses.fields(Args) if f not in SETTINGS], default)
+    p.add_argument("--set", dest="settings", type=parse_setting, action="append", default=argparse.SUPPRESS,
+                   metavar="NAME=VALUE", help="change a setting that has no flag (repeatable); each shown as NAME=its default: what it "
+                   "is: " + "; ".join(f"{f.name}={default[f.name]}: {f.metadata['help']}" for f in SETTINGS))
+    parsed = vars(p.parse_args(argv))
+    settings = {f.name: default[f.name] for f in SETTINGS} | dict(parsed.pop("settings", []))
+    args = Args(**parsed, **settings)
+    if args.out == default["out"]:  # the default folder is the checkpoint's own (the reference's is runs/reference/eval)
+        if os.path.abspath(args.checkpoint) != os.path.abspath(Args.checkpoint):
+            args.out = os.path.join(os.path.dirname(args.checkpoint) or ".", os.path.basename(args.out))
+        args.out += "_quick" if args.quick else ""
+    if args.quick:  # the counts the command line left at their defaults
+        for name, value in QUICK.items():
+            if getattr(args, name) == default[name]:
+                setattr(args, name, value)
+    for problem in argument_problems(args):
+        p.error(problem)  # one line "evaluate.py: error: ...", exit 2, before anything runs or is written
+    return args
+
+
+def parse_baselines(text: str) -> list[tuple[str, str]]:
+    """'name=path,name2=path2' -> [(name, path), ...]; ValueError says what is wrong."""
+    pairs = []
+    for item in [t for t in text.split(",") if t.strip()]:
+        name, sep, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if not sep or not name or not path:
+            raise ValueError(f"expected NAME=CHECKPOINT, got {item!r}")
+        if name == "expert" or KEY_SEPARATOR in name or name in [n for n, _ in pairs]:
+            raise ValueError(f"baseline name {name!r} is reserved or given twice")
+        pairs.append((name, path))
+    return pairs
+
+
+def checked_checkpoints(args: Args, names: list) -> tuple[sgf.Config, list]:
+    """The checkpoint's Config and the baselines [(name, path)], every checkpoint loaded once before
+    anything runs (one line and exit where one is unusable); a warning names the words of these
+    tasks' instructions that the checkpoint's vocabulary lacks."""
+    _, cfg, vocab = check_checkpoint(args)
+    unknown = unknown_words(names, vocab)
+    if unknown:
+        print(f"warning: the checkpoint's vocabulary lacks {len(unknown)} words of these tasks' instructions; the "
+              f"policy reads each as the unknown token: {', '.join(unknown)}", file=sys.stderr)
+    baselines = parse_baselines(args.baselines)
+    for name, path in baselines:
+        try:
+            train.cached_model(path, args.device)
+        except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+            raise SystemExit(f"evaluate.py: error: --baselines: cannot use {name}'s checkpoint {path}: {e}")
+    return cfg, baselines
+
+
+def check_checkpoint(args: Args):
+    if not os.path.exists(args.checkpoint):
+        raise SystemExit(f"error: checkpoint {args.checkpoint} does not exist (train one with `python train.py`)")
+    try:
+        return train.cached_model(args.checkpoint, args.device)
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot use checkpoint {args.checkpoint}: {e}")
+
+
+def unknown_words(names, vocab: sgf.Vocabulary) -> list[str]:
+    """The words of these tasks' instructions that the vocabulary lacks (sgf.Vocabulary.encode
+    maps them to sgf.UNKNOWN): a model trained on Table 1's ten has never seen Table 2's nouns."""
+    return sorted(set(tasks.instruction_vocabulary(names)) - set(vocab.words))
 
 
 def argument_problems(args: Args) -> list[str]:
@@ -1110,6 +797,346 @@ def argument_problems(args: Args) -> list[str]:
     return problems
 
 
+# ----------------------------------------------------------------------------------------------
+# The report's files: a cell's number, a markdown table, the csv
+# ----------------------------------------------------------------------------------------------
+
+def fmt(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+
+
+def markdown_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_csv(path: str, rows_csv: list) -> None:
+    """The report's csv: one row per cell, the common columns first, then any a table adds."""
+    fields = list(dict.fromkeys(["table", "condition", "task", "seed", "success", "tau"] + [k for r in rows_csv for k in r]))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for row in rows_csv:
+            w.writerow({k: row.get(k, "") for k in fields})
+
+
+# ----------------------------------------------------------------------------------------------
+# Jobs and their keys
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class JobKey:
+    """What an episode's result depends on, the checkpoint by its content. A job's "key" in the
+    resume log is text() of one; parse() reads it back; no other code knows the text's layout."""
+    phase: str  # val, test, sweep, perturb
+    condition: str  # the row, e.g. 'off', 'on', 'oracle', 'expert-on'
+    task: str
+    seed: int
+    episode: int
+    tau: float | None  # None on the rows that never read it ('off', 'oracle')
+    perturbation: str | None
+    slip_prob: float
+    pose_noise: float
+    disturbance_prob: float
+    budget_factor: float
+    ignore_robot: bool
+    detector: str
+    checkpoint: str  # checkpoint_id
+    split: str
+    study: str = ""  # a study's mark on its jobs, e.g. studies/policy_oracle.py's 'policy-labels'
+
+    def text(self) -> str:
+        values = [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return KEY_SEPARATOR.join(str(v) for v in (values if self.study else values[:-1]))
+
+    @classmethod
+    def parse(cls, text: str) -> JobKey:
+        f = text.split(KEY_SEPARATOR)
+        if len(f) not in (15, 16):
+            raise ValueError(f"not a job key: {text!r}")
+        optional = lambda value, kind: None if value == "None" else kind(value)  # noqa: E731
+        return cls(f[0], f[1], f[2], int(f[3]), int(f[4]), optional(f[5], float), optional(f[6], str), float(f[7]),
+                   float(f[8]), float(f[9]), float(f[10]), f[11] == "True", f[12], f[13], f[14], *f[15:])
+
+
+KEY_SEPARATOR = "|"  # parse_baselines refuses it in a row's name
+
+def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
+              injection: dict | None = None, checkpoint: str | None = None) -> list:
+    """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,
+    disturbance_prob) replaces the command line's failure injection, e.g. CLEAN; `checkpoint`
+    replaces --checkpoint (a baseline's row); `split` replaces --split. A job's key names everything
+    its result depends on, the checkpoint by its content."""
+    inj = {k: getattr(args, k) for k in CLEAN} if injection is None else injection
+    split = split or args.split
+    jobs = []
+    for condition in conditions:
+        for task in names:
+            for s in seeds:
+                for i in range(episodes):
+                    env_seed = tasks.SPLIT_SEEDS[split] + 1000 * s + i
+                    used_tau = tau if condition.endswith("on") else None  # 'off' and 'oracle' never read it
+                    key = JobKey(phase, condition, task, s, i, used_tau, perturbation, inj["slip_prob"],
+                                 inj["pose_noise"], inj["disturbance_prob"], args.budget_factor, IGNORE_ROBOT,
+                                 args.detector, checkpoint_id(checkpoint or args.checkpoint), split).text()
+                    # studies/failure_detection.py scores every detector on the test steps of runs with
+                    # an injected failure, with thresholds from the validation steps; elsewhere d alone
+                    every = phase == "val" or any(inj[k] for k in CLEAN)
+                    jobs.append({"key": key, "phase": phase, "condition": condition, "task": task, "seed": s,
+                                 "every_detector": every, "episode": i, "env_seed": env_seed, "tau": tau,
+                                 "perturbation": perturbation, "checkpoint": checkpoint or args.checkpoint,
+                                 "device": args.device, **inj, "budget_factor": args.budget_factor,
+                                 "ignore_robot": IGNORE_ROBOT, "detector": args.detector})
+    return jobs
+
+
+CLEAN = {"slip_prob": 0.0, "pose_noise": 0.0, "disturbance_prob": 0.0}
+
+
+@functools.lru_cache(maxsize=None)
+def content_id(path: str, stamp: tuple) -> str:
+    """The first 12 hex digits of the SHA-256 of the file at `path` (stamp: its size and mtime,
+    so that a rewritten file is hashed again): what names an evaluated checkpoint in the resume
+    log, so that no episode of one model is ever reported for another."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()[:12]
+
+
+def checkpoint_id(path: str) -> str:
+    status = os.stat(path)
+    return content_id(os.path.abspath(path), (status.st_size, status.st_mtime_ns))
+
+
+# ----------------------------------------------------------------------------------------------
+# Twin copies: an episode that another job's result already gives is copied, not run
+# ----------------------------------------------------------------------------------------------
+
+def run_jobs(jobs: list, args: Args, results_path: str, done: dict, episode=None, workers=None,
+             reuse: list = ()) -> list:
+    """The results of `jobs`: those in `done`, copies, and the rest run (appending each result to
+    results_path as it comes) in `workers` (a tasks.Workers; None: --workers new processes).
+    A job that one of the results `reuse` already gives is copied (copy_unfired). Some jobs wait
+    for another job of the same episode (LEADS): an 'off' episode is its 'on' twin (same seed,
+    same actions, the same d at every step) until the twin's first rollback, and an 'oracle'
+    episode (the simulator's truth as d) is the 'off' one until its first failed step. So such a
+    job waits: if the episode it waits for never got there, the job is not run and its result is
+    that one's, marked `repeats` (the key of the run it repeats); otherwise it starts then."""
+    if reuse:
+        copy_unfired(jobs, list(reuse), results_path, done)
+    todo = [j for j in jobs if j["key"] not in done]
+    out = [done[j["key"]] for j in jobs if j["key"] in done]
+    keys = {(j["condition"], episode_of(j)): j["key"] for j in jobs if j.get("condition") in LEADS.values()}
+    waiting = {}  # the key of the job waited for -> the job that waits
+    for j in todo:
+        lead = keys.get((LEADS[j["condition"]], episode_of(j))) if j.get("condition") in LEADS else None
+        if lead is not None:
+            waiting[lead] = j
+
+    def lead_done(lead: dict) -> list:
+        """The job waiting for `lead`'s result: [] when copied from it (and so on down the chain), [job] to run."""
+        j = waiting.pop(lead["key"], None)
+        if j is None:
+            return []
+        if not repeats(j, lead):
+            return [j]
+        copy = {**lead, **{k: j[k] for k in ("key", "condition", "tau")}, "repeats": lead.get("repeats", lead["key"])}
+        if j["condition"] in FOLLOWS:  # the truth's d on each step: 0, no step failed
+            copy["steps"] = [{**step, "d": 0.0} for step in lead["steps"]]
+        record([copy], results_path, done)
+        out.append(copy)
+        return lead_done(copy)
+    waiting_keys = {j["key"] for j in waiting.values()}
+    start = [j for j in todo if j["key"] not in waiting_keys]  # all but the jobs that wait
+    for key in [key for key in waiting if key in done]:  # what they wait for finished before (a resumed run)
+        start += lead_done(done[key])
+    out += _run(args, results_path, done, start, episode, workers, then=lead_done)
+    return out
+
+
+TWINS = {"off": "on", "expert-off": "expert-on"}  # a condition without rollbacks, and the one that may roll back
+FOLLOWS = {"oracle": "off", "expert-oracle": "expert-off"}  # the simulator's truth as d, and the run it rolls back from
+LEADS = {**TWINS, **FOLLOWS}  # a condition -> the condition of the same episode whose result it waits for
+
+
+def copies_by_kind(results: list) -> tuple[int, int, int]:
+    """How many of `results` are copies, not run: of an 'off' twin (TWINS), of a run without the
+    simulator's truth as d (FOLLOWS), and of a run at another tau (copy_unfired)."""
+    copies = [r for r in results if "repeats" in r]
+    twins, truths = (sum(r["condition"] in rows for r in copies) for rows in (TWINS, FOLLOWS))
+    return twins, truths, len(copies) - twins - truths
+
+
+def repeats(job: dict, lead: dict) -> bool:
+    """Is `job`'s episode `lead`'s (LEADS) step for step? An 'off' one is, when its twin never
+    rolled back; an 'oracle' one, when no step of the run without rollbacks failed."""
+    if job["condition"] in FOLLOWS:
+        return not any(step["failure"] for step in lead["steps"])
+    return lead["rollbacks"] == 0
+
+
+def episode_of(job: dict) -> JobKey:
+    """What the jobs of one episode share, whatever their condition and tau."""
+    return dataclasses.replace(JobKey.parse(job["key"]), condition="", tau=None)
+
+
+def copy_unfired(jobs: list, runs: list, results_path: str, done: dict) -> list:
+    """The results of the 'on' jobs at tau that `runs` already holds: a run of the same episode
+    that decided every step as this tau decides it. A step rolls back when d > tau, so a run at
+    tau' (tau' = inf for the 'off' twin) whose every d lies on the same side of tau as of tau'
+    is the job's episode step for step. They are recorded as the jobs' own, marked `repeats`,
+    and not run."""
+    def same_episode(r: dict) -> JobKey:  # whichever table ran it, with or without rollbacks
+        return dataclasses.replace(episode_of(r), phase="", condition=TWINS.get(r["condition"], r["condition"]))
+    runs_of = {}
+    for r in runs:
+        runs_of.setdefault(same_episode(r), []).append(r)
+
+    def same_decisions(r: dict, tau: float) -> bool:
+        ran_at = math.inf if r["condition"] in TWINS else r["tau"]
+        return all((s["d"] > tau) == (s["d"] > ran_at) for s in r["steps"])
+    copies = []
+    for j in jobs:
+        same = [r for r in runs_of.get(same_episode(j), []) if same_decisions(r, j["tau"])]
+        if j["key"] not in done and same:
+            copies.append({**same[0], **{k: j[k] for k in ("key", "phase", "condition", "tau")}, "repeats": same[0]["key"]})
+    record(copies, results_path, done)
+    return copies
+
+
+# ----------------------------------------------------------------------------------------------
+# The resume log and the worker processes
+# ----------------------------------------------------------------------------------------------
+
+def runner(args: Args, episode=None, workers=None):
+    """run(jobs, reuse=()) -> the jobs' results (run_jobs) for one evaluation: the finished ones
+    from OUT/episodes.jsonl, the rest run in `workers` and appended to it; WALL_BY_PHASE starts
+    afresh."""
+    os.makedirs(args.out, exist_ok=True)
+    results_path = os.path.join(args.out, "episodes.jsonl")
+    done = load_done(results_path)
+    WALL_BY_PHASE.clear()
+    return lambda jobs, reuse=(): run_jobs(jobs, args, results_path, done, episode, workers, reuse)
+
+
+def record(results: list, results_path: str, done: dict) -> None:
+    with open(results_path, "a") as f:
+        for r in results:
+            f.write(json.dumps(r) + "\n")
+            done[r["key"]] = r
+
+
+def _run(args: Args, results_path: str, done: dict, todo: list, episode=None, workers=None, then=None) -> list:
+    """episode (a study's; None: run_episode) on each of `todo` and on the jobs then(result) adds,
+    in `workers` (None: --workers new processes), with a progress line."""
+    out = []
+    if not todo:
+        return out
+    if workers is None:
+        with tasks.Workers(args.workers) as workers:
+            return _run(args, results_path, done, todo, episode, workers, then)
+    start, total = time.perf_counter(), len(todo)
+
+    def count(result: dict) -> list:
+        nonlocal total
+        more = then(result) if then else []
+        total += len(more)
+        return more
+    for n, r in enumerate(workers.run(episode or run_episode, todo, then=count), 1):
+        record([r], results_path, done)
+        out.append(r)
+        rate = n / (time.perf_counter() - start)
+        print(f"\r[{todo[0]['phase']}] {n}/{total} episodes, {rate * 60:.1f}/min, "
+              f"eta {(total - n) / rate / 60:.1f} min   ", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    spent = WALL_BY_PHASE.setdefault(todo[0]["phase"], [0.0, 0])
+    spent[0] += time.perf_counter() - start
+    spent[1] += len(out)
+    return out
+
+
+WALL_BY_PHASE = {}  # phase -> [seconds, episodes] run by this process now; the report's time line
+
+
+def wall_lines(args, test, sweep, perturbed, wall) -> list[str]:
+    """The run's wall time, its speed per worker, and the wall time by part of the protocol."""
+    every = test + [r for _, rs in list(sweep) + list(perturbed) for r in rs]
+    ran = [r for r in test if "repeats" not in r]
+    twins, truths, retuned = copies_by_kind(every)
+    md = [f"Wall time {wall / 60:.1f} min for the episodes run now; "
+          f"{np.mean([r['wall_s'] for r in ran]) if ran else float('nan'):.1f} s per test episode in a worker, "
+          f"{len(ran) / max(sum(r['wall_s'] for r in ran), 1e-9) * 60 * args.workers:.1f} episodes per minute "
+          f"with {args.workers} workers ({len(every)} episodes in all, of which copies not run twice: {twins} episodes "
+          f"without self-correction whose twin with it never rolled back, {truths} with the simulator's truth as d "
+          f"where no step failed without it, and {retuned} with self-correction whose every "
+          f"step a run at another tau decided alike).\n"]
+    if WALL_BY_PHASE:
+        md.append("Wall time by part (episodes run now): " + ", ".join(
+            f"{PHASE_NAMES.get(p, p)} {t / 60:.1f} min ({n} episodes)" for p, (t, n) in WALL_BY_PHASE.items()) + ".\n")
+    return md
+
+
+PHASE_NAMES = {"val": "validation", "valsweep": "tau's validation sweep", "test": "Tables 1-3",
+               "sweep": "Table 5", "perturb": "Table 4"}
+
+
+def load_done(path: str) -> dict:
+    """The finished episodes of OUT/episodes.jsonl by key. A last line cut short by an interrupted
+    run is reported and cut off the file (its episode runs again), and the file is left ending in a
+    newline, so that the next record starts on a line of its own; other unreadable lines are
+    reported and skipped."""
+    done = {}
+    if not os.path.exists(path):
+        return done
+    with open(path, "rb") as f:
+        lines = f.read().splitlines(keepends=True)
+    unreadable = []
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+            done[record["key"]] = record
+        except (ValueError, KeyError, TypeError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            unreadable.append(number)
+    if unreadable and unreadable[-1] == len(lines) and not lines[-1].endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(sum(len(line) for line in lines[:-1]))
+        print(f"{path}: dropped its last line, cut short by an interrupted run (that episode runs again)",
+              file=sys.stderr)
+        unreadable.pop()
+    elif lines and not lines[-1].endswith(b"\n"):  # a whole record whose newline was never written
+        with open(path, "ab") as f:
+            f.write(b"\n")
+    if unreadable:
+        print(f"{path}: skipped unreadable line(s) {', '.join(map(str, unreadable))} (those episodes run again)",
+              file=sys.stderr)
+    return done
+
+
+# ----------------------------------------------------------------------------------------------
+# Ctrl-C and SIGTERM
+# ----------------------------------------------------------------------------------------------
+
+def interruptible(run, out: str):
+    """run() with Ctrl-C and SIGTERM stopping it in one line, exit 130, the finished episodes kept."""
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    # Ctrl-C stops the run even when it was started with SIGINT ignored, as a shell does for a
+    # command it puts in the background ('&') or as CI runners do
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return run()
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: every finished episode is kept in {os.path.join(out, 'episodes.jsonl')}; "
+              f"the same command continues from there", file=sys.stderr, flush=True)
+        raise SystemExit(train.EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
+
+
+def interrupt(signum, frame):
+    """SIGTERM (kill, a job scheduler) stops the evaluation as Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
 if __name__ == "__main__":
     main()
-
