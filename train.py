@@ -496,86 +496,6 @@ def run_phase3(args: Args, cfg: sgf.Config, vocab, task_names: list[str], ckpt_p
 
 
 # ----------------------------------------------------------------------------------------------
-# Seeding: the only places that seed anything
-# ----------------------------------------------------------------------------------------------
-
-def seed_everything(seed: int) -> None:
-    """Seeds model initialisation (and numpy/random for any library that uses them)."""
-    random.seed(seed)
-    np.random.seed(seed % 2 ** 32)
-    torch.manual_seed(seed)
-
-
-def iteration_seed(seed: int, iteration: int) -> int:
-    """The one seed behind iteration `iteration`: its batch, its augmentation, its dropout."""
-    return seed * SEED_STRIDE + iteration
-
-
-def seed_iteration(seed: int, iteration: int, rank: int) -> torch.Generator:
-    """A generator for the data of iteration i (the same on every rank), and the global torch
-    RNG reseeded per rank for anything random inside the model. Both depend on (seed, i) only,
-    which is what makes --resume exact."""
-    torch.manual_seed(iteration_seed(seed, iteration) * SEED_STRIDE + rank)
-    return torch.Generator().manual_seed(iteration_seed(seed, iteration))
-
-
-# ----------------------------------------------------------------------------------------------
-# Demos: generate what is missing, then hold every demo in memory
-# ----------------------------------------------------------------------------------------------
-
-def demo_paths(args: Args, task_names: list[str], split: str = "train", count: int | None = None) -> dict[str, list[str]]:
-    count = args.demos_per_task if count is None else count
-    return {t: sorted(tasks.list_demos(args.cache, [t], split))[:count] for t in task_names}
-
-
-def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], ranks: Ranks, split: str = "train",
-                 count: int | None = None) -> dict[str, list[str]]:
-    """Rank 0 generates the demos the cache lacks or cannot read; every rank then lists the same files."""
-    count = args.demos_per_task if count is None else count
-    if ranks.is_main:
-        short = [t for t, paths in demo_paths(args, task_names, split, count).items()
-                 if len(paths) < count or any(tasks.demo_problem(p) for p in paths)]  # generate_demos names each broken file
-        if short:
-            print(f"generating {split} demos for {', '.join(short)} into {args.cache} ...", flush=True)
-            start, threads = time.time(), torch.get_num_threads()
-            counts = tasks.generate_demos(short, count, args.cache, split=split,
-                                          workers=args.workers, image_size=cfg.image_size,
-                                          n_views=cfg.n_views)
-            torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
-            print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
-                  f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
-    barrier(ranks)
-    paths = demo_paths(args, task_names, split, count)
-    empty = [t for t, p in paths.items() if not p]
-    if empty:
-        fail(f"no {split} demos for {', '.join(empty)} in {args.cache} after generation "
-             f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
-    for t, p in paths.items():
-        if len(p) < count and ranks.is_main:
-            print(f"warning: {t} has {len(p)} {split} demos, fewer than the {count} asked for", flush=True)
-    return paths
-
-
-def load_demos(paths: dict[str, list[str]], cfg: sgf.Config) -> list[dict]:
-    demos = []
-    for path in (p for task in sorted(paths) for p in paths[task]):
-        try:
-            demos.append(tasks.load_demo(path))
-        except tasks.BrokenDemo as e:  # one generate_demos could not write again (its name is not a seed's)
-            fail(str(e))
-        check_demo_fits(demos[-1], cfg, path)
-    return demos
-
-
-def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
-    """A cache made at another image size or with fewer views cannot feed this config."""
-    frames, views, height, width = demo["rgb"].shape[:4]  # [K+1, 1 + M, H, W, 3]
-    if (height, width) != (cfg.image_size, cfg.image_size) or views < 1 + cfg.n_views:
-        fail(f"{path} holds {height}x{width} images from {views} cameras, but this config needs "
-             f"{cfg.image_size}x{cfg.image_size} and 1 + {cfg.n_views}; pass a --cache for these sizes")
-
-
-# ----------------------------------------------------------------------------------------------
 # Examples: a keyframe transition of a demo -> the policy's tensors (with PerAct's SE(3) augmentation)
 # ----------------------------------------------------------------------------------------------
 
@@ -843,6 +763,12 @@ def to_device(batch, device: torch.device):
     if isinstance(batch, (list, tuple)):
         return type(batch)(to_device(v, device) for v in batch)
     return batch
+
+
+# ==============================================================================================
+# The recipe ends here. Below it: the command line (main and its arguments), seeding, the demos on
+# disk, processes, checkpoints, logging and Ctrl-C, which the recipe and main call
+# ==============================================================================================
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1117,9 +1043,86 @@ def check_args(args: Args, cfg: sgf.Config) -> None:
              f"use --set batch_size=<a multiple of {args.processes}>")
 
 
-# ==============================================================================================
-# Plumbing: processes, checkpoints, logging and Ctrl-C, which the loop and main call
-# ==============================================================================================
+# ----------------------------------------------------------------------------------------------
+# Seeding: the only places that seed anything
+# ----------------------------------------------------------------------------------------------
+
+def seed_everything(seed: int) -> None:
+    """Seeds model initialisation (and numpy/random for any library that uses them)."""
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    """The one seed behind iteration `iteration`: its batch, its augmentation, its dropout."""
+    return seed * SEED_STRIDE + iteration
+
+
+def seed_iteration(seed: int, iteration: int, rank: int) -> torch.Generator:
+    """A generator for the data of iteration i (the same on every rank), and the global torch
+    RNG reseeded per rank for anything random inside the model. Both depend on (seed, i) only,
+    which is what makes --resume exact."""
+    torch.manual_seed(iteration_seed(seed, iteration) * SEED_STRIDE + rank)
+    return torch.Generator().manual_seed(iteration_seed(seed, iteration))
+
+
+# ----------------------------------------------------------------------------------------------
+# Demos: generate what is missing, then hold every demo in memory
+# ----------------------------------------------------------------------------------------------
+
+def demo_paths(args: Args, task_names: list[str], split: str = "train", count: int | None = None) -> dict[str, list[str]]:
+    count = args.demos_per_task if count is None else count
+    return {t: sorted(tasks.list_demos(args.cache, [t], split))[:count] for t in task_names}
+
+
+def ensure_demos(args: Args, cfg: sgf.Config, task_names: list[str], ranks: Ranks, split: str = "train",
+                 count: int | None = None) -> dict[str, list[str]]:
+    """Rank 0 generates the demos the cache lacks or cannot read; every rank then lists the same files."""
+    count = args.demos_per_task if count is None else count
+    if ranks.is_main:
+        short = [t for t, paths in demo_paths(args, task_names, split, count).items()
+                 if len(paths) < count or any(tasks.demo_problem(p) for p in paths)]  # generate_demos names each broken file
+        if short:
+            print(f"generating {split} demos for {', '.join(short)} into {args.cache} ...", flush=True)
+            start, threads = time.time(), torch.get_num_threads()
+            counts = tasks.generate_demos(short, count, args.cache, split=split,
+                                          workers=args.workers, image_size=cfg.image_size,
+                                          n_views=cfg.n_views)
+            torch.set_num_threads(threads)  # with workers=1 the demo worker runs here and pins torch to 1 thread
+            print(f"  {counts.get('kept', 0)} kept, {counts.get('dropped', 0)} dropped (expert failed), "
+                  f"{counts.get('skipped', 0)} already cached; {time.time() - start:.0f} s", flush=True)
+    barrier(ranks)
+    paths = demo_paths(args, task_names, split, count)
+    empty = [t for t, p in paths.items() if not p]
+    if empty:
+        fail(f"no {split} demos for {', '.join(empty)} in {args.cache} after generation "
+             f"(did the expert fail on every seed? see tasks.generate_demos' counts above)")
+    for t, p in paths.items():
+        if len(p) < count and ranks.is_main:
+            print(f"warning: {t} has {len(p)} {split} demos, fewer than the {count} asked for", flush=True)
+    return paths
+
+
+def load_demos(paths: dict[str, list[str]], cfg: sgf.Config) -> list[dict]:
+    demos = []
+    for path in (p for task in sorted(paths) for p in paths[task]):
+        try:
+            demos.append(tasks.load_demo(path))
+        except tasks.BrokenDemo as e:  # one generate_demos could not write again (its name is not a seed's)
+            fail(str(e))
+        check_demo_fits(demos[-1], cfg, path)
+    return demos
+
+
+def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
+    """A cache made at another image size or with fewer views cannot feed this config."""
+    frames, views, height, width = demo["rgb"].shape[:4]  # [K+1, 1 + M, H, W, 3]
+    if (height, width) != (cfg.image_size, cfg.image_size) or views < 1 + cfg.n_views:
+        fail(f"{path} holds {height}x{width} images from {views} cameras, but this config needs "
+             f"{cfg.image_size}x{cfg.image_size} and 1 + {cfg.n_views}; pass a --cache for these sizes")
+
+
 
 # ----------------------------------------------------------------------------------------------
 # Distributed setup: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK; without them this is one process
