@@ -278,8 +278,8 @@ def policy_action(action: tasks.Action) -> dict:
     """A simulator Action (e.g. the scripted expert's) as the policy's action batch of one, as
     policy.decode returns it: position [1,3], quaternion [1,4], gripper_open [1] (1.0 open),
     avoid_collisions [1] bool."""
-    return {"position": torch.tensor([action.position], dtype=torch.float32),
-            "quaternion": torch.tensor([action.quaternion], dtype=torch.float32),
+    return {"position": torch.tensor(np.asarray(action.position, dtype=np.float32)[None]),
+            "quaternion": torch.tensor(np.asarray(action.quaternion, dtype=np.float32)[None]),
             "gripper_open": torch.tensor([float(action.gripper_open)]),
             "avoid_collisions": torch.tensor([bool(action.avoid_collisions)])}
 
