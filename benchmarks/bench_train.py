@@ -91,9 +91,9 @@ def main(argv=None):
         model.zero_grad(set_to_none=True)
         model.losses(batch(), phase)["total"].backward()
 
-    def data():
+    def data(red_blue: bool):
         demo = demos[next(it) % len(demos)]
-        train.make_example(demo, 0, cfg, vocab, train.sample_augmentation(g, cfg))
+        train.make_example(demo, 0, cfg, vocab, {**train.sample_augmentation(g, cfg), "red_blue": red_blue})
 
     b0 = batches[0]
     z0 = model.f_sem(b0["voxels"]).detach()
@@ -133,7 +133,8 @@ def main(argv=None):
         means = current["means"].clone().requires_grad_(True)
         backward(*[sgf.chamfer_distance(means[b], b0["next_points"][b]) for b in range(cfg.batch_size)])
 
-    rows = [("data (one make_example)", median_time(data, args.repeats) * cfg.batch_size),
+    rows = [("data (one make_example, times the batch)", median_time(lambda: data(False), args.repeats) * cfg.batch_size),
+            ("data, every example red-blue swapped", median_time(lambda: data(True), args.repeats) * cfg.batch_size),
             ("encoder f_sem", median_time(encoder, args.repeats)),
             ("transformer f_action", median_time(transformer, args.repeats)),
             ("regressor f_reg", median_time(regressor, args.repeats)),
@@ -149,7 +150,7 @@ def main(argv=None):
         print(f"| {name} | {1e3 * t:.1f} |")
     print(f"| **phase-1 iteration** (model, without data) | {1e3 * phase1:.1f} |")
     print(f"| **phase-2 iteration** (model, without data) | {1e3 * phase2:.1f} |")
-    total = phase2 + rows[0][1]
+    total = phase2 + (1 - cfg.aug_red_blue) * rows[0][1] + cfg.aug_red_blue * rows[1][1]  # the default's share swapped
     print(f"\nphase-2 iteration with data: {total:.3f} s (target <= {TARGET_PHASE2_S} s: "
           f"{'met' if total <= TARGET_PHASE2_S else 'NOT met'})")
     compare_precisions(cfg, vocab, batches, args.repeats)
