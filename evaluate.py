@@ -862,6 +862,7 @@ class JobKey:
 
 KEY_SEPARATOR = "|"  # parse_baselines refuses it in a row's name
 
+
 def make_jobs(phase, names, seeds, episodes, conditions, tau, args, split=None, perturbation=None,
               injection: dict | None = None, checkpoint: str | None = None) -> list:
     """One job per (condition, task, seed, episode); `injection` (slip_prob, pose_noise,

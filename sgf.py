@@ -1104,7 +1104,8 @@ def action_loss(logits: dict, batch: dict, cfg: Config) -> dict:
         "rot": soft_cross_entropy(rot.flatten(0, 1),
                                   rotation_target(batch["rot_bins"], rot.shape[-1], cfg.rot_sigma).flatten(0, 1))
         * 3,  # the mean over B x 3 Euler axes, times 3: summed over the axes as PerAct does
-        "grip": F.cross_entropy(logits["gripper"], batch["grip"]), "coll": F.cross_entropy(logits["collision"], batch["coll"]),
+        "grip": F.cross_entropy(logits["gripper"], batch["grip"]),
+        "coll": F.cross_entropy(logits["collision"], batch["coll"]),
     }
     terms["action"] = terms["trans"] + terms["rot"] + terms["grip"] + terms["coll"]
     return terms
@@ -1208,7 +1209,8 @@ class ForesightPolicy(nn.Module):
         bin_error = bin_distance(a["rot_bins"], batch["rot_bins"], self.cfg.rotation_bins)  # [B,3]
         return {"trans": (a["trans_index"] == batch["trans_index"]).all(1),
                 "trans_1": ((a["trans_index"] - batch["trans_index"]).abs() <= 1).all(1),
-                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1), "rot_1": (bin_error <= 1).all(1),
+                "rot": (a["rot_bins"] == batch["rot_bins"]).all(1),
+                "rot_1": (bin_error <= 1).all(1),
                 "grip": a["gripper_open"].long() == batch["grip"],
                 "coll": a["avoid_collisions"].long() == batch["coll"]}, a
 

@@ -200,7 +200,6 @@ def step_failed(info: dict) -> bool:
         for e in events)
 
 
-
 # ----------------------------------------------------------------------------------------------
 # Poses and cameras: quaternions, PyBullet's camera matrices, the hand's yaw
 # ----------------------------------------------------------------------------------------------

@@ -566,13 +566,17 @@ def swap_red_blue_words(instruction: str) -> str:
     return re.sub(r"[A-Za-z]+", lambda m: RED_BLUE_WORDS.get(m.group(0).lower(), m.group(0)), instruction)
 
 
+def demo_instruction(demo: dict) -> str:
+    """The demo's instruction as text (a loaded demo holds it as a 0-d numpy array)."""
+    instruction = demo["instruction"]
+    return str(instruction.item() if hasattr(instruction, "item") else instruction)
+
+
 def red_blue_swapped(demo: dict, k: int) -> dict:
     """The demo with observations k and k+1 and the instruction colour-swapped (the others as they were)."""
     rgb = demo["rgb"].copy()
     rgb[k: k + 2] = swap_red_blue(demo["rgb"][k: k + 2], demo["seg"][k: k + 2])
-    instruction = demo["instruction"]
-    instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
-    return {**demo, "rgb": rgb, "instruction": swap_red_blue_words(instruction)}
+    return {**demo, "rgb": rgb, "instruction": swap_red_blue_words(demo_instruction(demo))}
 
 
 HALF_TURN_Z = (0.0, 0.0, 0.0, 1.0)  # a half turn about the gripper's own approach (z) axis
@@ -675,10 +679,8 @@ def make_example(demo: dict, k: int, cfg: sgf.Config, vocab: sgf.Vocabulary, aug
     sup = sup.numpy()
 
     K, W2C = demo["intrinsics"], demo["world_to_camera"]
-    instruction = demo["instruction"]
-    instruction = str(instruction.item() if hasattr(instruction, "item") else instruction)
     example = observation_tensors(demo["rgb"][k, 0], demo["depth"][k, 0], K[0], W2C[0], demo["proprio"][k],
-                                  demo["gripper_pose"][k], int(demo["timestep"][k]), instruction, cfg, vocab, aug,
+                                  demo["gripper_pose"][k], int(demo["timestep"][k]), demo_instruction(demo), cfg, vocab, aug,
                                   seg=demo["seg"][k, 0], flow=demo["front_flow"][k] if "front_flow" in demo else None)
     next_points, _, next_keep = front_cloud(demo["depth"][k + 1, 0], demo["rgb"][k + 1, 0], K[0], W2C[0], bounds, aug)
     next_pick = subsample(next_points.shape[0], cfg.n_gaussians)
@@ -1121,7 +1123,6 @@ def check_demo_fits(demo: dict, cfg: sgf.Config, path: str) -> None:
     if (height, width) != (cfg.image_size, cfg.image_size) or views < 1 + cfg.n_views:
         fail(f"{path} holds {height}x{width} images from {views} cameras, but this config needs "
              f"{cfg.image_size}x{cfg.image_size} and 1 + {cfg.n_views}; pass a --cache for these sizes")
-
 
 
 # ----------------------------------------------------------------------------------------------
