@@ -1020,7 +1020,9 @@ def make_config(args: Args) -> sgf.Config:
     except ValueError as e:
         fail(f"--set: {e}")
     if cfg.bfloat16 and not has_bfloat16_units(args.device):
-        print(f"bfloat16: no bfloat16 units on this {args.device} (it would run slower), training in float32", flush=True)
+        if os.environ.get(LAUNCHED_ENV) != "1" and os.environ.get("RANK", "0") == "0":  # one line a run, not a rank
+            print(f"bfloat16: no bfloat16 units on this {args.device} (it would run slower), training in float32",
+                  flush=True)
         cfg = dataclasses.replace(cfg, bfloat16=False)
     return cfg
 

@@ -94,6 +94,10 @@ def test_a_machine_without_bfloat16_units_trains_in_float32_and_says_so(monkeypa
     cfg = train.make_config(train.parse_args(["--set", "bfloat16=true"]))
     assert cfg.bfloat16 is False
     assert "training in float32" in capsys.readouterr().out
+    monkeypatch.setenv(train.LAUNCHED_ENV, "1")  # a rank that launch_ranks started: the launcher said it already
+    assert train.make_config(train.parse_args(["--set", "bfloat16=true"])).bfloat16 is False
+    assert "float32" not in capsys.readouterr().out
+    monkeypatch.delenv(train.LAUNCHED_ENV)
     monkeypatch.setattr(train, "has_bfloat16_units", lambda device: True)
     assert train.make_config(train.parse_args(["--set", "bfloat16=true"])).bfloat16 is True
 
